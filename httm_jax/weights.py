@@ -1,0 +1,248 @@
+"""Torch state dict (VGGT checkpoint naming) -> Flax Linen params, by rule, checked against a target tree.
+
+Naming rules (the Flax modules mirror the checkpoint; see docs/ARCHITECTURE.md):
+  * `a.b.c` follows submodules `a` / `b` / `c`;
+  * `name.N` is either list element N of a Linen submodule list (Flax names it `name_N`), or block N of a
+    stacked (scanned) module `name`, whose leaves carry a leading axis of size num_blocks;
+  * torch leaf `weight` maps to Flax `kernel` (Dense: (out,in)->(in,out); Conv: OIHW->HWIO), `scale`
+    (LayerNorm/GroupNorm), or `weight` (kept in torch layout, e.g. ConvTranspose, MHA in_proj); any other
+    leaf name (bias, gamma, camera_token, ...) is copied as is.
+The target tree is a params tree of arrays or ShapeDtypeStructs (from `jax.eval_shape(model.init, ...)`),
+so the mapping never guesses: every key must land on a leaf of the right shape, and every leaf must be
+filled exactly once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+
+_WEIGHT_ALIASES = ("kernel", "scale", "weight")
+
+
+class CheckpointMismatchError(ValueError):
+    """Raised when a state dict does not fit the model: lists every missing, unexpected, mis-shaped key."""
+
+    def __init__(self, missing=(), unexpected=(), misshaped=(), duplicated=()):
+        self.missing = sorted(missing)
+        self.unexpected = sorted(unexpected)
+        self.misshaped = sorted(misshaped)
+        self.duplicated = sorted(duplicated)
+        lines = ["the checkpoint does not match the model config:"]
+        for title, items in (
+            ("missing (the model needs them, the checkpoint lacks them)", self.missing),
+            ("unexpected (in the checkpoint, unknown to the model)", self.unexpected),
+            ("mis-shaped (checkpoint shape vs expected torch shape)", self.misshaped),
+            ("duplicated", self.duplicated),
+        ):
+            if items:
+                lines.append(f"  {len(items)} {title}:")
+                lines.extend(f"    {k}" for k in items)
+        lines.append("  fix: convert with the config the checkpoint was trained with (--config), "
+                     "or pass the matching checkpoint")
+        super().__init__("\n".join(lines))
+
+
+@dataclasses.dataclass(frozen=True)
+class LeafTarget:
+    """Where one torch tensor lands: Flax path, stack index (or None), layout transform, shapes."""
+
+    path: tuple[str, ...]
+    index: int | None
+    transform: str  # "id" | "linear" | "conv"
+    torch_shape: tuple[int, ...]
+    flax_shape: tuple[int, ...]  # of the whole Flax leaf (stacked axis included)
+
+
+def _to_flax_layout(x: np.ndarray, transform: str) -> np.ndarray:
+    if transform == "linear":
+        return x.T
+    if transform == "conv":
+        return x.transpose(2, 3, 1, 0)
+    return x
+
+
+def _torch_shape_of(flax_shape: tuple[int, ...], transform: str) -> tuple[int, ...]:
+    if transform == "linear":
+        return tuple(reversed(flax_shape))
+    if transform == "conv":
+        h, w, i, o = flax_shape
+        return (o, i, h, w)
+    return tuple(flax_shape)
+
+
+def _resolve(tree: Mapping[str, Any], key: str) -> tuple[tuple[str, ...], int | None, str, tuple]:
+    """Walk `tree` along a torch key; returns (flax path, stack index, transform, leaf shape).
+
+    Raises KeyError when the key has no place in the tree.
+    """
+    parts = key.split(".")
+    node: Any = tree
+    path: list[str] = []
+    index: int | None = None
+    i = 0
+    while i < len(parts):
+        p = parts[i]
+        last = i == len(parts) - 1
+        if not isinstance(node, Mapping):
+            raise KeyError(key)
+        if last:
+            names = _WEIGHT_ALIASES if p == "weight" else (p,)
+            for name in names:
+                if name in node and not isinstance(node[name], Mapping):
+                    leaf = node[name]
+                    shape = tuple(leaf.shape)
+                    nd = len(shape) - (index is not None)
+                    transform = "id"
+                    if name == "kernel":
+                        transform = {2: "linear", 4: "conv"}.get(nd, "id")
+                    return tuple(path + [name]), index, transform, shape
+            raise KeyError(key)
+        nxt = parts[i + 1]
+        if nxt.isdigit() and f"{p}_{nxt}" in node:  # Linen submodule list
+            path.append(f"{p}_{nxt}")
+            node = node[f"{p}_{nxt}"]
+            i += 2
+            continue
+        if p in node:
+            path.append(p)
+            node = node[p]
+            if nxt.isdigit() and nxt not in node:  # stacked blocks: the digit indexes the leading axis
+                if index is not None:
+                    raise KeyError(key)
+                index = int(nxt)
+                i += 2
+            else:
+                i += 1
+            continue
+        raise KeyError(key)
+    raise KeyError(key)
+
+
+def _flatten(tree: Mapping[str, Any], prefix=()) -> dict[tuple[str, ...], Any]:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, prefix + (k,)))
+        else:
+            out[prefix + (k,)] = v
+    return out
+
+
+def _unflatten(flat: Mapping[tuple[str, ...], Any]) -> dict:
+    out: dict = {}
+    for path, v in flat.items():
+        node = out
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+        node[path[-1]] = v
+    return out
+
+
+def plan(target: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]) -> dict[str, LeafTarget]:
+    """Map every torch key (name -> shape) onto the target params tree; raise one error listing all faults.
+
+    target: a Linen params tree (the dict under "params", or including it), leaves with `.shape`.
+    shapes: torch key -> torch shape, e.g. from a safetensors header.
+    """
+    if "params" in target and len(target) == 1:
+        target = target["params"]
+    flat = _flatten(target)
+    filled: dict[tuple[tuple[str, ...], int | None], str] = {}
+    stack_seen: dict[tuple[str, ...], set[int]] = {}
+    result: dict[str, LeafTarget] = {}
+    unexpected, misshaped, duplicated = [], [], []
+    for key, tshape in shapes.items():
+        tshape = tuple(int(s) for s in tshape)
+        try:
+            path, index, transform, fshape = _resolve(target, key)
+        except KeyError:
+            unexpected.append(key)
+            continue
+        per_block = fshape[1:] if index is not None else fshape
+        if index is not None and index >= fshape[0]:
+            unexpected.append(f"{key} (block {index} >= {fshape[0]} stacked blocks)")
+            continue
+        want = _torch_shape_of(per_block, transform)
+        if want != tshape:
+            misshaped.append(f"{key}: {list(tshape)} vs {list(want)}")
+            continue
+        slot = (path, index)
+        if slot in filled:
+            duplicated.append(f"{key} (same slot as {filled[slot]})")
+            continue
+        filled[slot] = key
+        if index is not None:
+            stack_seen.setdefault(path, set()).add(index)
+        result[key] = LeafTarget(path, index, transform, tshape, fshape)
+    missing = []
+    for path, leaf in flat.items():
+        name = ".".join(path)
+        if path in stack_seen:
+            n = leaf.shape[0]
+            missing.extend(f"{name}[{i}]" for i in range(n) if i not in stack_seen[path])
+        elif (path, None) not in filled:
+            missing.append(name)
+    if missing or unexpected or misshaped or duplicated:
+        raise CheckpointMismatchError(missing, unexpected, misshaped, duplicated)
+    return result
+
+
+def convert_tensors(
+    tensors: Iterable[tuple[str, np.ndarray]] | Mapping[str, np.ndarray],
+    leaf_plan: Mapping[str, LeafTarget],
+    *,
+    dtype: Any = None,
+    on_tensor: Callable[[str, np.ndarray], None] | None = None,
+) -> dict:
+    """Fill a params tree one tensor at a time (streaming: peak memory ~ the output's size).
+
+    tensors: (torch key, array) pairs, consumed lazily; leaf_plan: from `plan`.
+    dtype: output dtype (default: each tensor's own); on_tensor: progress callback.
+    """
+    if isinstance(tensors, Mapping):
+        tensors = tensors.items()
+    out: dict[tuple[str, ...], np.ndarray] = {}
+    for key, arr in tensors:
+        t = leaf_plan[key]
+        arr = np.asarray(arr)
+        x = _to_flax_layout(arr, t.transform)
+        dt = np.dtype(dtype) if dtype is not None else x.dtype
+        if t.index is None:
+            out[t.path] = np.array(x, dtype=dt, copy=True)
+        else:
+            buf = out.get(t.path)
+            if buf is None:
+                buf = out[t.path] = np.empty(t.flax_shape, dtype=dt)
+            buf[t.index] = x
+        if on_tensor is not None:
+            on_tensor(key, arr)
+    return _unflatten(out)
+
+
+def from_torch_state_dict(state_dict: Mapping[str, Any], config: Any = None, *, target: Any = None,
+                          dtype: Any = None) -> dict:
+    """Torch-named arrays -> Linen params {"params": ...} for `VGGT(config)`.
+
+    state_dict: key -> array (numpy, or anything np.asarray takes, torch tensors via .numpy()).
+    config: a VGGTConfig (its abstract init gives the target tree), or pass `target` directly.
+    Raises CheckpointMismatchError listing every missing, unexpected and mis-shaped key.
+    """
+    if target is None:
+        from httm_jax.models.vggt import abstract_params
+
+        target = abstract_params(config)
+    arrays = {k: _as_numpy(v) for k, v in state_dict.items()}
+    leaf_plan = plan(target, {k: v.shape for k, v in arrays.items()})
+    return {"params": convert_tensors(arrays, leaf_plan, dtype=dtype)}
+
+
+def _as_numpy(v: Any) -> np.ndarray:
+    if hasattr(v, "detach"):  # torch tensor
+        v = v.detach().cpu()
+        if str(v.dtype) == "torch.bfloat16":
+            v = v.float()
+        return v.numpy()
+    return np.asarray(v)
