@@ -99,6 +99,17 @@ def test_frames_chunk_does_not_change_results(tiny, depth, chunk):
     np.testing.assert_allclose(np.asarray(c), np.asarray(c8), rtol=1e-6, atol=0)
 
 
+def test_list_input_and_chunked_init(tiny, depth):
+    # The reference's list of every layer is accepted; init under the chunked scan gives the same tree.
+    model, params, (d8, _) = depth
+    layers = [tiny["tokens"].get(i, jnp.zeros_like(tiny["tokens"][0])) for i in range(6)]
+    d, _ = model.apply(params, layers, tiny["images"], PATCH_START, 3)
+    np.testing.assert_allclose(np.asarray(d), np.asarray(d8), rtol=1e-6, atol=0)
+    shapes = jax.eval_shape(functools.partial(model.init, patch_start_idx=PATCH_START, frames_chunk=3),
+                            jax.random.PRNGKey(0), tiny["tokens"], tiny["images"])
+    assert jax.tree.map(lambda a: a.shape, shapes) == jax.tree.map(lambda a: a.shape, params)
+
+
 def test_feature_only_smoke(tiny):
     cfg = track_feature_config(dim_in=tiny["kw"]["dim_in"], features=32,
                                out_channels=tiny["kw"]["out_channels"],

@@ -317,7 +317,7 @@ class DPTHead(nn.Module):
 
     __call__(tokens_by_layer, images, patch_start_idx, frames_chunk=8):
       tokens_by_layer: {layer index: [B, S, P, dim_in]} aggregator outputs (only config.intermediate_layer_idx
-        are read), P = patch_start_idx + (H // patch_size) * (W // patch_size).
+        are read; a list of every layer also works), P = patch_start_idx + (H // patch_size) * (W // patch_size).
       images: [B, S, H, W, 3] (only H and W are used).
       patch_start_idx: static int, number of special tokens per frame.
       frames_chunk: frames (over B*S) processed per step (static int; None = all at once). Frames are
@@ -375,12 +375,17 @@ class DPTHead(nn.Module):
         ph, pw = height // cfg.patch_size, width // cfg.patch_size
         if ph < 1 or pw < 1:
             raise ValueError(f"images of {height}x{width} are smaller than one {cfg.patch_size}px patch")
-        if isinstance(patch_start_idx, jax.core.Tracer):
-            raise ValueError("patch_start_idx is traced: pass it as a static Python int (e.g. "
-                             "static_argnums, or functools.partial before jax.eval_shape / jit)")
-        if isinstance(patch_start_idx, (jax.Array, np.ndarray)) and patch_start_idx.ndim == 0:
-            patch_start_idx = int(patch_start_idx)
+        if isinstance(patch_start_idx, (jax.Array, np.ndarray)):
+            try:
+                if patch_start_idx.ndim != 0 or not jnp.issubdtype(patch_start_idx.dtype, jnp.integer):
+                    raise TypeError
+                patch_start_idx = int(patch_start_idx)
+            except TypeError:  # also jax's ConcretizationTypeError (a traced value)
+                raise ValueError(f"patch_start_idx={patch_start_idx!r} must be a static Python int (under "
+                                 "jit / eval_shape: static_argnums or functools.partial)") from None
         _check_pos_int_arg("patch_start_idx", patch_start_idx, lo=0)
+        if isinstance(tokens_by_layer, (list, tuple)):  # the reference's list of all layers
+            tokens_by_layer = dict(enumerate(tokens_by_layer))
         tokens = []
         for idx in cfg.intermediate_layer_idx:
             if idx not in tokens_by_layer:
@@ -425,7 +430,7 @@ class DPTHead(nn.Module):
                          for buf, o in zip(bufs, outs))
             return bufs, None
 
-        # Allocate the output buffers from the per-chunk output shapes.
+        # Output buffers [F, h, w, ...] filled chunk by chunk (the params are fp32, so the outputs are too).
         dtype = jnp.result_type(tokens[0].dtype, jnp.float32)
         size = self.output_size(height, width)
         cfg = self.config
