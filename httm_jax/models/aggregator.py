@@ -1,0 +1,135 @@
+"""VGGT's aggregator: DINOv2 patch embedding + alternating frame / global attention (Flax Linen).
+
+Params under `aggregator`: `patch_embed` (DinoViT), `camera_token` [1, 2, 1, C], `register_token`
+[1, 2, R, C] (index 0 for frame 0, index 1 for every other frame), and the stacks `frame_blocks` and
+`global_blocks` (leading axis = depth).
+
+Memory (as FastVGGT's VGGT*): only the layers the heads read are kept. The depth loop is one `lax.scan`
+(one per run of layers with the same merge setting) that writes each requested layer into a carried
+buffer in place; no other layer is stacked, and layers after the last requested one are never computed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import flax.linen as nn
+
+from httm_jax.models.dino import DinoViT
+from httm_jax.models.layers import Block, slice_stack, stacked_param
+from httm_jax.models.rope import grid_positions
+
+Array = jax.Array
+IMAGE_MEAN = (0.485, 0.456, 0.406)
+IMAGE_STD = (0.229, 0.224, 0.225)
+
+
+def special_tokens(token: Array, batch: int, frames: int) -> Array:
+    """[1, 2, X, C] learned tokens -> [B, S, X, C]: index 0 for frame 0, index 1 for frames 1..S-1."""
+    _, _, x, c = token.shape
+    rest = jnp.broadcast_to(token[:, 1:2], (1, frames - 1, x, c))
+    both = jnp.concatenate([token[:, 0:1], rest], axis=1)
+    return jnp.broadcast_to(both, (batch, frames, x, c))
+
+
+def merge_runs(num_layers: int, merged: tuple[bool, ...]) -> list[tuple[int, int]]:
+    """Split layers 0..num_layers-1 into maximal [start, stop) runs of equal `merged[i]` (a scan body has
+    one static merge setting)."""
+    out, start = [], 0
+    for i in range(num_layers):
+        if i == num_layers - 1 or merged[i] != merged[i + 1]:
+            out.append((start, i + 1))
+            start = i + 1
+    return out
+
+
+class Aggregator(nn.Module):
+    """images [B, S, H, W, 3] in [0, 1] -> {layer i: [B, S, P, 2C]} for i in `output_layers`.
+
+    P = 1 + R + (H/p)(W/p) (camera, registers, patches). Layer i's output is concat(frame block i output,
+    global block i output) on channels. `config` is a VGGTConfig.
+    """
+
+    config: Any
+    output_layers: tuple[int, ...]
+
+    @property
+    def compute_dtype(self):
+        return jnp.bfloat16 if self.config.dtype == "bfloat16" else jnp.float32
+
+    def block(self, merge: Any = None) -> Block:
+        c = self.config
+        return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=c.qk_norm, init_values=c.init_values,
+                     norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=self.compute_dtype, merge=merge,
+                     parent=None)
+
+    def merged_layers(self) -> tuple[bool, ...]:
+        c = self.config
+        if c.merge is None:
+            return (False,) * c.depth
+        chosen = set(range(c.depth) if c.merge_layers is None else c.merge_layers)
+        return tuple(i in chosen for i in range(c.depth))
+
+    @nn.compact
+    def __call__(self, images: Array) -> dict[int, Array]:
+        c = self.config
+        b, s, height, width, _ = images.shape
+        dim, reg, p = c.embed_dim, c.num_register_tokens, c.patch_size
+        h, w = height // p, width // p
+        for i in self.output_layers:
+            if not 0 <= i < c.depth:
+                raise ValueError(f"aggregator output layer {i} is out of range: the model has {c.depth} layers")
+
+        x = (images.astype(jnp.float32) - jnp.array(IMAGE_MEAN, jnp.float32)) / jnp.array(IMAGE_STD, jnp.float32)
+        patches = DinoViT(c.dino, img_size=c.img_size, patch_size=p, dtype=self.compute_dtype,
+                          name="patch_embed")(x.reshape(b * s, height, width, 3))  # [B*S, h*w, C]
+        init = nn.initializers.normal(1e-6)
+        camera_token = self.param("camera_token", init, (1, 2, 1, dim), jnp.float32)
+        register_token = self.param("register_token", init, (1, 2, reg, dim), jnp.float32)
+        special = jnp.concatenate([special_tokens(camera_token, b, s), special_tokens(register_token, b, s)],
+                                  axis=2).reshape(b * s, 1 + reg, dim)
+        tokens = jnp.concatenate([special, patches.astype(jnp.float32)], axis=1)  # [B*S, P, C]
+        n_tok = tokens.shape[1]
+
+        pos = pos_global = None
+        if c.rope_freq > 0:
+            pos_np = grid_positions(h, w, 1 + reg)  # [P, 2]
+            pos, pos_global = jnp.asarray(pos_np), jnp.asarray(np.tile(pos_np, (s, 1)))
+
+        example = jnp.zeros((1, 1, dim), jnp.float32)
+        frame_params = stacked_param(self, "frame_blocks", self.block(), c.depth, example)
+        global_params = stacked_param(self, "global_blocks", self.block(), c.depth, example)
+        if not self.output_layers:
+            return {}
+
+        # One scan body per run of equal merge setting (usually one run). The layers the heads read are
+        # written into a carried buffer [n_out + 1, B, S, P, 2C] in place; every other layer writes the
+        # spare last slot, so nothing else is ever stacked.
+        wanted = sorted(set(self.output_layers))
+        stop_at = wanted[-1] + 1
+        slot_of = np.full((stop_at,), len(wanted), np.int32)
+        slot_of[wanted] = np.arange(len(wanted), dtype=np.int32)
+        merged = self.merged_layers()
+        frame_block = self.block()
+        buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), jnp.float32)
+        for start, stop in merge_runs(stop_at, merged):
+            global_block = self.block(c.merge if merged[start] else None)
+
+            def layer(carry, xs, global_block=global_block):
+                x_in, out = carry
+                pf, pg, slot = xs
+                f = frame_block.apply({"params": pf}, x_in, pos)  # [B*S, P, C]
+                g = global_block.apply({"params": pg}, f.reshape(b, s * n_tok, dim), pos_global,
+                                       num_frames=s, patch_hw=(h, w))  # [B, S*P, C]
+                both = jnp.concatenate([f.reshape(b, s, n_tok, dim), g.reshape(b, s, n_tok, dim)], axis=-1)
+                out = jax.lax.dynamic_update_index_in_dim(out, both, slot, axis=0)
+                return (g.reshape(b * s, n_tok, dim), out), None
+
+            xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop),
+                  jnp.asarray(slot_of[start:stop]))
+            (tokens, buf), _ = jax.lax.scan(layer, (tokens, buf), xs)
+        return {layer_idx: buf[i] for i, layer_idx in enumerate(wanted)}
+

@@ -1,0 +1,319 @@
+"""VGGT (Visual Geometry Grounded Transformer) in Flax Linen: config, model, abstract params.
+
+    model = VGGT(VGGTConfig())                      # VGGT-1B architecture
+    params = model.init(jax.random.PRNGKey(0), images)
+    out = jax.jit(model.apply)(params, images)      # images [B, S, H, W, 3] or [S, H, W, 3] in [0, 1]
+
+Unbatched images [S, H, W, 3] (and query points [N, 2]) get a batch axis of 1, as the reference does:
+every output then carries B = 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any, Mapping, Optional, Union
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from httm_jax.models.aggregator import Aggregator
+from httm_jax.models.camera_head import CameraHead, CameraHeadConfig
+from httm_jax.models.dino import DinoConfig
+from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
+
+try:  # DPT heads (depth / points): httm_jax/models/dpt_head.py
+    from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
+except ImportError:  # pragma: no cover - until the DPT head lands
+    DPTHead = None
+
+    @dataclasses.dataclass(frozen=True)
+    class DPTHeadConfig:  # type: ignore[no-redef]
+        dim_in: int = 2048
+        features: int = 256
+        out_channels: tuple[int, ...] = (256, 512, 1024, 1024)
+        intermediate_layer_idx: tuple[int, ...] = (4, 11, 17, 23)
+
+try:  # track head: httm_jax/models/track_head.py
+    from httm_jax.models.track_head import TrackHead, TrackHeadConfig
+except ImportError:  # pragma: no cover - until the track head lands
+    TrackHead = None
+
+    @dataclasses.dataclass(frozen=True)
+    class TrackHeadConfig:  # type: ignore[no-redef]
+        features: int = 128
+        iters: int = 4
+        stride: int = 2
+        corr_levels: int = 7
+        corr_radius: int = 4
+        hidden_size: int = 384
+        tracker_depth: int = 6
+        out_channels: tuple[int, ...] = (256, 512, 1024, 1024)
+        intermediate_layer_idx: tuple[int, ...] = (4, 11, 17, 23)
+
+Array = jax.Array
+MergeConfig = Union[HTTMConfig, FastVGGTConfig, None]
+_DTYPES = ("float32", "bfloat16")
+_MERGE_TYPES = {"HTTMConfig": HTTMConfig, "FastVGGTConfig": FastVGGTConfig}
+_NESTED = {"dino": DinoConfig, "camera_head": CameraHeadConfig, "dpt": DPTHeadConfig,
+           "track_head": TrackHeadConfig}
+
+
+def _int_field(name: str, value: Any, lo: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+        raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= {lo}")
+
+
+@dataclasses.dataclass(frozen=True)
+class VGGTConfig:
+    """Architecture, switches and precision of VGGT. Defaults: VGGT-1B (the released checkpoint).
+
+    Architecture fields use the names of the golden config.json (`from_reference_json` reads it).
+    enable_*: which heads exist (their params and outputs). dtype "float32" or "bfloat16" (the official
+    bf16 recipe: matmuls and attention in bf16, LayerNorms / residual stream / heads in fp32).
+    dpt_frames_chunk: frames per DPT chunk. merge: None (dense), HTTMConfig or FastVGGTConfig, applied to
+    the global blocks listed in merge_layers (None: all of them).
+    """
+
+    img_size: int = 518
+    patch_size: int = 14
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4
+    qk_norm: bool = True
+    rope_freq: float = 100
+    init_values: float = 0.01
+    dino: DinoConfig = dataclasses.field(default_factory=DinoConfig)
+    camera_head: CameraHeadConfig = dataclasses.field(default_factory=CameraHeadConfig)
+    dpt: DPTHeadConfig = dataclasses.field(default_factory=DPTHeadConfig)
+    track_head: TrackHeadConfig = dataclasses.field(default_factory=TrackHeadConfig)
+    enable_camera: bool = True
+    enable_depth: bool = True
+    enable_point: bool = True
+    enable_track: bool = True
+    dtype: str = "float32"
+    dpt_frames_chunk: int = 8
+    merge: MergeConfig = None
+    merge_layers: Optional[tuple[int, ...]] = None
+
+    def __post_init__(self):
+        for name, lo in (("img_size", 1), ("patch_size", 1), ("embed_dim", 1), ("depth", 1), ("num_heads", 1),
+                         ("num_register_tokens", 0), ("dpt_frames_chunk", 1)):
+            _int_field(name, getattr(self, name), lo)
+        if self.img_size % self.patch_size:
+            raise ValueError(f"img_size={self.img_size} must be a multiple of patch_size={self.patch_size} "
+                             "(the pos-embed grid is img_size / patch_size on each side)")
+        if self.embed_dim % self.num_heads:
+            raise ValueError(f"embed_dim={self.embed_dim} must be divisible by num_heads={self.num_heads}")
+        head_dim = self.embed_dim // self.num_heads
+        if self.rope_freq > 0 and head_dim % 4:
+            raise ValueError(f"2D RoPE needs a head dim divisible by 4; embed_dim / num_heads = {head_dim}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"dtype={self.dtype!r} is unknown: choose one of {', '.join(_DTYPES)}")
+        for name, cls in _NESTED.items():
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+        if self.dino.embed_dim != self.embed_dim:
+            raise ValueError(f"dino.embed_dim={self.dino.embed_dim} must equal embed_dim={self.embed_dim}: the "
+                             "aggregator consumes the DINO patch tokens directly")
+        if self.dino.num_register_tokens != self.num_register_tokens:
+            raise ValueError(f"dino.num_register_tokens={self.dino.num_register_tokens} must equal "
+                             f"num_register_tokens={self.num_register_tokens}")
+        two_c = 2 * self.embed_dim
+        heads = (("camera_head", self.enable_camera, self.camera_head.dim_in),
+                 ("dpt", self.enable_depth or self.enable_point, self.dpt.dim_in))
+        for name, on, dim_in in heads:
+            if on and dim_in != two_c:
+                raise ValueError(f"{name}.dim_in={dim_in} must be 2 * embed_dim = {two_c}")
+        for name, on, idx in (("dpt", self.enable_depth or self.enable_point, self.dpt.intermediate_layer_idx),
+                              ("track_head", self.enable_track, self.track_head.intermediate_layer_idx)):
+            bad = [i for i in idx if not (isinstance(i, int) and 0 <= i < self.depth)]
+            if on and bad:
+                raise ValueError(f"{name}.intermediate_layer_idx has layers {bad} outside 0..{self.depth - 1}")
+        if self.merge is not None and not isinstance(self.merge, (HTTMConfig, FastVGGTConfig)):
+            raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(self.merge).__name__}")
+        if self.merge_layers is not None:
+            if not isinstance(self.merge_layers, tuple):
+                raise ValueError(f"merge_layers must be a tuple of global block indices or None, got "
+                                 f"{self.merge_layers!r}")
+            bad = [i for i in self.merge_layers if not (isinstance(i, int) and 0 <= i < self.depth)]
+            if bad:
+                raise ValueError(f"merge_layers has layers {bad} outside 0..{self.depth - 1}")
+
+    # ---------------------------------------------------------------- derived
+    @property
+    def compute_dtype(self):
+        return jnp.bfloat16 if self.dtype == "bfloat16" else jnp.float32
+
+    def output_layers(self) -> tuple[int, ...]:
+        """Aggregator layers the enabled heads read (the camera head reads the last one)."""
+        layers: set[int] = set()
+        if self.enable_camera:
+            layers.add(self.depth - 1)
+        if self.enable_depth or self.enable_point:
+            layers.update(self.dpt.intermediate_layer_idx)
+        if self.enable_track:
+            layers.update(self.track_head.intermediate_layer_idx)
+        return tuple(sorted(layers))
+
+    # ---------------------------------------------------------------- (de)serialisation
+    def to_dict(self) -> dict:
+        """JSON-able dict (tuples as lists; merge as {"type": "HTTMConfig" | "FastVGGTConfig", ...})."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name == "merge":
+                v = None if v is None else {"type": type(v).__name__, **_jsonable(dataclasses.asdict(v))}
+            elif dataclasses.is_dataclass(v):
+                v = _jsonable(dataclasses.asdict(v))
+            else:
+                v = _jsonable(v)
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "VGGTConfig":
+        """Inverse of `to_dict`; unknown keys raise a ValueError naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown VGGTConfig keys {unknown}; known keys: {sorted(names)}")
+        kw = dict(d)
+        for name, sub in _NESTED.items():
+            if name in kw and isinstance(kw[name], Mapping):
+                kw[name] = _build(sub, kw[name], prefix=name)
+        if kw.get("merge") is not None and isinstance(kw["merge"], Mapping):
+            m = dict(kw["merge"])
+            kind = m.pop("type", None)
+            if kind not in _MERGE_TYPES:
+                raise ValueError(f"merge.type={kind!r} is unknown: choose one of {', '.join(_MERGE_TYPES)}")
+            kw["merge"] = _build(_MERGE_TYPES[kind], m, prefix="merge")
+        if kw.get("merge_layers") is not None:
+            kw["merge_layers"] = tuple(kw["merge_layers"])
+        return cls(**kw)
+
+    @classmethod
+    def from_reference_json(cls, path: Union[str, os.PathLike], **overrides) -> "VGGTConfig":
+        """Config from a reference constructor-arguments JSON (golden tiny/config.json format).
+
+        Missing nested sections keep their defaults; `overrides` set any other field (e.g. enable_track).
+        """
+        with open(path) as fh:
+            d = json.load(fh)
+        d.update(overrides)
+        return cls.from_dict(d)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, (tuple, list)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    return v
+
+
+def _build(cls: type, d: Mapping[str, Any], prefix: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ValueError(f"unknown {prefix} keys {unknown}; known keys: {sorted(names)}")
+    kw = {k: (tuple(_tuplify(x) for x in v) if isinstance(v, list) else v) for k, v in d.items()}
+    return cls(**kw)
+
+
+def _tuplify(v: Any) -> Any:
+    return tuple(_tuplify(x) for x in v) if isinstance(v, list) else v
+
+
+# -------------------------------------------------------------------- input checks
+def check_inputs(images: Any, query_points: Any, patch_size: int) -> tuple[Array, Optional[Array]]:
+    """Validate and batch the inputs: images -> [B, S, H, W, 3] float32; query points -> [B, N, 2] or None."""
+    shape = tuple(getattr(images, "shape", ()))
+    if len(shape) not in (4, 5):
+        raise ValueError(f"images must be [B, S, H, W, 3] or [S, H, W, 3] (channels-last, values in [0, 1]); "
+                         f"got shape {shape}")
+    if shape[-1] != 3:
+        hint = ""
+        if len(shape) >= 3 and shape[-3] == 3:
+            hint = " (this looks like torch layout [..., 3, H, W]: move channels last with jnp.moveaxis(x, -3, -1))"
+        raise ValueError(f"images must have 3 RGB channels in the last axis; got shape {shape}{hint}")
+    images = jnp.asarray(images)
+    if images.ndim == 4:
+        images = images[None]
+    b, s, h, w, _ = images.shape
+    if b == 0 or s == 0:
+        raise ValueError(f"images hold an empty sequence (shape {shape}): pass at least one frame")
+    if h == 0 or w == 0 or h % patch_size or w % patch_size:
+        raise ValueError(f"image height and width must be positive multiples of the patch size {patch_size}; got "
+                         f"{h}x{w}: resize or crop (e.g. httm_jax.utils.preprocess.load_and_preprocess_images)")
+    images = images.astype(jnp.float32)
+    if query_points is None:
+        return images, None
+    qshape = tuple(getattr(query_points, "shape", ()))
+    if len(qshape) not in (2, 3) or qshape[-1] != 2:
+        raise ValueError(f"query_points must be [B, N, 2] or [N, 2] pixel coordinates (x, y); got shape {qshape}")
+    query_points = jnp.asarray(query_points, jnp.float32)
+    if query_points.ndim == 2:
+        query_points = query_points[None]
+    if query_points.shape[0] != b:
+        raise ValueError(f"query_points batch {query_points.shape[0]} does not match the images batch {b}")
+    if query_points.shape[1] == 0:
+        raise ValueError("query_points holds no points: pass at least one (x, y) or None")
+    return images, query_points
+
+
+# -------------------------------------------------------------------- model
+class VGGT(nn.Module):
+    """images [B, S, H, W, 3] (or [S, H, W, 3]) in [0, 1], optional query_points [B, N, 2] (or [N, 2]) in
+    pixels (x, y) -> dict of predictions:
+
+      pose_enc [B, S, 9] and pose_enc_list (one per camera iteration)      (enable_camera)
+      depth [B, S, H, W, 1], depth_conf [B, S, H, W]                       (enable_depth)
+      world_points [B, S, H, W, 3], world_points_conf [B, S, H, W]          (enable_point)
+      track [B, S, N, 2], vis [B, S, N], conf [B, S, N]                     (enable_track and query points)
+      images [B, S, H, W, 3] (the batched input)
+    """
+
+    config: VGGTConfig = dataclasses.field(default_factory=VGGTConfig)
+
+    @nn.compact
+    def __call__(self, images: Array, query_points: Optional[Array] = None) -> dict[str, Any]:
+        cfg = self.config
+        images, query_points = check_inputs(images, query_points, cfg.patch_size)
+        tokens = Aggregator(cfg, cfg.output_layers(), name="aggregator")(images)
+        preds: dict[str, Any] = {}
+        if cfg.enable_camera:
+            poses = CameraHead(cfg.camera_head, name="camera_head")(tokens[cfg.depth - 1])
+            preds["pose_enc"] = poses[-1]
+            preds["pose_enc_list"] = poses
+        if cfg.enable_depth or cfg.enable_point or cfg.enable_track:
+            _require_heads(cfg)
+        preds["images"] = images
+        return preds
+
+
+def _require_heads(cfg: VGGTConfig) -> None:
+    missing = [n for n, on, mod in (("depth", cfg.enable_depth, DPTHead), ("point", cfg.enable_point, DPTHead),
+                                    ("track", cfg.enable_track, TrackHead)) if on and mod is None]
+    if missing:
+        raise NotImplementedError(f"heads {missing} are not available in this build; disable them "
+                                  f"({', '.join('enable_' + m + '=False' for m in missing)})")
+
+
+def example_inputs(config: VGGTConfig, frames: int = 2) -> tuple[jax.ShapeDtypeStruct, Optional[jax.ShapeDtypeStruct]]:
+    """Abstract inputs (images [1, frames, img, img, 3], query points [1, 1, 2] if tracking) for init."""
+    side = config.img_size
+    images = jax.ShapeDtypeStruct((1, frames, side, side, 3), jnp.float32)
+    queries = jax.ShapeDtypeStruct((1, 1, 2), jnp.float32) if config.enable_track else None
+    return images, queries
+
+
+def abstract_params(config: VGGTConfig) -> dict:
+    """{"params": tree of jax.ShapeDtypeStruct} of VGGT(config), via jax.eval_shape (nothing allocated)."""
+    images, queries = example_inputs(config)
+    model = VGGT(config)
+    return jax.eval_shape(lambda rng, x, q: model.init(rng, x, q), jax.random.PRNGKey(0), images, queries)
