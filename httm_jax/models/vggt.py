@@ -24,17 +24,7 @@ from httm_jax.models.camera_head import CameraHead, CameraHeadConfig
 from httm_jax.models.dino import DinoConfig
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 
-try:  # DPT heads (depth / points): httm_jax/models/dpt_head.py
-    from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
-except ImportError:  # pragma: no cover - until the DPT head lands
-    DPTHead = None
-
-    @dataclasses.dataclass(frozen=True)
-    class DPTHeadConfig:  # type: ignore[no-redef]
-        dim_in: int = 2048
-        features: int = 256
-        out_channels: tuple[int, ...] = (256, 512, 1024, 1024)
-        intermediate_layer_idx: tuple[int, ...] = (4, 11, 17, 23)
+from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
 
 try:  # track head: httm_jax/models/track_head.py
     from httm_jax.models.track_head import TrackHead, TrackHeadConfig
@@ -71,6 +61,10 @@ class VGGTConfig:
     """Architecture, switches and precision of VGGT. Defaults: VGGT-1B (the released checkpoint).
 
     Architecture fields use the names of the golden config.json (`from_reference_json` reads it).
+    `dpt` holds the sizes shared by the depth and point heads (dim_in, features, out_channels,
+    intermediate_layer_idx); their output recipes are fixed as in VGGT (`depth_head_config` /
+    `point_head_config`), so dpt's output_dim / activation / feature_only / down_ratio / pos_embed are
+    not read.
     enable_*: which heads exist (their params and outputs). dtype "float32" or "bfloat16" (the official
     bf16 recipe: matmuls and attention in bf16, LayerNorms / residual stream / heads in fp32).
     dpt_frames_chunk: frames per DPT chunk. merge: None (dense), HTTMConfig or FastVGGTConfig, applied to
@@ -89,7 +83,7 @@ class VGGTConfig:
     init_values: float = 0.01
     dino: DinoConfig = dataclasses.field(default_factory=DinoConfig)
     camera_head: CameraHeadConfig = dataclasses.field(default_factory=CameraHeadConfig)
-    dpt: DPTHeadConfig = dataclasses.field(default_factory=DPTHeadConfig)
+    dpt: DPTHeadConfig = dataclasses.field(default_factory=lambda: DPTHeadConfig(dim_in=2048))
     track_head: TrackHeadConfig = dataclasses.field(default_factory=TrackHeadConfig)
     enable_camera: bool = True
     enable_depth: bool = True
@@ -123,6 +117,8 @@ class VGGTConfig:
         if self.dino.num_register_tokens != self.num_register_tokens:
             raise ValueError(f"dino.num_register_tokens={self.dino.num_register_tokens} must equal "
                              f"num_register_tokens={self.num_register_tokens}")
+        if self.dpt.patch_size != self.patch_size:
+            raise ValueError(f"dpt.patch_size={self.dpt.patch_size} must equal patch_size={self.patch_size}")
         two_c = 2 * self.embed_dim
         heads = (("camera_head", self.enable_camera, self.camera_head.dim_in),
                  ("dpt", self.enable_depth or self.enable_point, self.dpt.dim_in))
@@ -148,6 +144,16 @@ class VGGTConfig:
     @property
     def compute_dtype(self):
         return jnp.bfloat16 if self.dtype == "bfloat16" else jnp.float32
+
+    def depth_head_config(self) -> DPTHeadConfig:
+        """Depth head: 2 channels (depth, conf), exp / 1 + exp."""
+        return dataclasses.replace(self.dpt, patch_size=self.patch_size, output_dim=2, activation="exp",
+                                   conf_activation="expp1", feature_only=False, down_ratio=1, pos_embed=True)
+
+    def point_head_config(self) -> DPTHeadConfig:
+        """Point head: 4 channels (xyz, conf), sign * expm1(|x|) / 1 + exp."""
+        return dataclasses.replace(self.dpt, patch_size=self.patch_size, output_dim=4, activation="inv_log",
+                                   conf_activation="expp1", feature_only=False, down_ratio=1, pos_embed=True)
 
     def output_layers(self) -> tuple[int, ...]:
         """Aggregator layers the enabled heads read (the camera head reads the last one)."""
@@ -290,15 +296,23 @@ class VGGT(nn.Module):
             poses = CameraHead(cfg.camera_head, name="camera_head")(tokens[cfg.depth - 1])
             preds["pose_enc"] = poses[-1]
             preds["pose_enc_list"] = poses
-        if cfg.enable_depth or cfg.enable_point or cfg.enable_track:
+        psi = 1 + cfg.num_register_tokens
+        if cfg.enable_depth:
+            depth, depth_conf = DPTHead(cfg.depth_head_config(), name="depth_head")(
+                tokens, images, psi, frames_chunk=cfg.dpt_frames_chunk)
+            preds["depth"], preds["depth_conf"] = depth, depth_conf
+        if cfg.enable_point:
+            points, points_conf = DPTHead(cfg.point_head_config(), name="point_head")(
+                tokens, images, psi, frames_chunk=cfg.dpt_frames_chunk)
+            preds["world_points"], preds["world_points_conf"] = points, points_conf
+        if cfg.enable_track:
             _require_heads(cfg)
         preds["images"] = images
         return preds
 
 
 def _require_heads(cfg: VGGTConfig) -> None:
-    missing = [n for n, on, mod in (("depth", cfg.enable_depth, DPTHead), ("point", cfg.enable_point, DPTHead),
-                                    ("track", cfg.enable_track, TrackHead)) if on and mod is None]
+    missing = [n for n, on, mod in (("track", cfg.enable_track, TrackHead),) if on and mod is None]
     if missing:
         raise NotImplementedError(f"heads {missing} are not available in this build; disable them "
                                   f"({', '.join('enable_' + m + '=False' for m in missing)})")
