@@ -223,6 +223,11 @@ class TrackerPredictor(nn.Module):
     def __call__(self, query_points: jax.Array, fmaps: jax.Array, iters: int = 4):
         b, n, _ = query_points.shape
         _, s, hh, ww, _ = fmaps.shape
+        if min(hh, ww) < 2 ** (self.corr_levels - 1):
+            raise ValueError(
+                f"feature maps of {hh}x{ww} are too small for a {self.corr_levels}-level correlation pyramid "
+                f"(each level halves them; the coarsest needs >= 1 pixel): use images of at least "
+                f"{2 ** (self.corr_levels - 1) * self.stride} px per side, or fewer corr_levels")
         fmaps = self.fmap_norm(fmaps)
         query = query_points.astype(fmaps.dtype) / float(self.stride)  # [B, N, 2] feature pixels
         coords = jnp.broadcast_to(query[:, None], (b, s, n, 2))
