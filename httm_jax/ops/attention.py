@@ -1,22 +1,23 @@
-"""Dense attention that never materialises an L x L matrix at benchmark sizes."""
+"""Softmax attention that never materialises an L x L matrix at benchmark sizes.
+
+- `dense_attention` [B, H, L, E]: cuDNN flash attention on GPU in bf16/fp16; elsewhere the queries run in
+  chunks sized so that one logits tile stays under `max_logits_bytes` (f32 logits and softmax, any dtype).
+- `packed_attention`: the per-head query sets of HTTM have different lengths (centroids + a head's share
+  of the outliers); they are packed across heads into chunks of one head each, so padded capacity slots
+  cost nothing. Used off GPU.
+"""
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
 
-# Query chunk used off GPU: logits of one chunk are [B, H, chunk, L].
+# Kept for callers that pass an explicit chunk; `dense_attention` sizes chunks itself by default.
 DEFAULT_QUERY_CHUNK = 1024
-
-
-def _sdpa(q, k, v, bias=None):
-    """q [B, H, Lq, E], k/v [B, H, Lk, E], bias broadcastable to [B, H, Lq, Lk] -> [B, H, Lq, E]."""
-    # jax.nn.dot_product_attention takes [B, L, H, E].
-    out = jax.nn.dot_product_attention(
-        q.swapaxes(1, 2), k.swapaxes(1, 2), v.swapaxes(1, 2), bias=bias,
-        implementation=_implementation(q),
-    )
-    return out.swapaxes(1, 2)
+# Largest f32 logits tile [..., chunk, Lk] one step materialises.
+DEFAULT_LOGITS_BYTES = 64 * 2**20
 
 
 def _implementation(q):
@@ -25,21 +26,136 @@ def _implementation(q):
     return None
 
 
-def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = DEFAULT_QUERY_CHUNK):
+def attend(q, k, v, bias=None):
+    """Plain softmax attention, scale 1/sqrt(E), f32 logits/softmax/accumulation.
+
+    q [..., Lq, E], k/v [..., Lk, E], bias broadcastable to [..., Lq, Lk] -> [..., Lq, E] in q's dtype.
+    """
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    s = jnp.einsum("...qe,...ke->...qk", q, k, preferred_element_type=jnp.float32) * scale
+    if bias is not None:
+        s = s + bias.astype(jnp.float32)
+    m = jnp.max(s, axis=-1, keepdims=True)
+    m = jnp.where(jnp.isfinite(m), m, 0.0)
+    p = jnp.exp(s - m)
+    denom = jnp.sum(p, axis=-1, keepdims=True)
+    pv = p if v.dtype == jnp.float32 else p.astype(v.dtype)
+    o = jnp.einsum("...qk,...ke->...qe", pv, v, preferred_element_type=jnp.float32)
+    return (o / jnp.maximum(denom, 1e-30)).astype(q.dtype)
+
+
+def _cudnn(q, k, v, bias):
+    out = jax.nn.dot_product_attention(
+        q.swapaxes(1, 2), k.swapaxes(1, 2), v.swapaxes(1, 2), bias=bias, implementation="cudnn")
+    return out.swapaxes(1, 2)
+
+
+def auto_chunk(rows_per_step_factor: int, lk: int, max_logits_bytes: int = DEFAULT_LOGITS_BYTES) -> int:
+    """Largest power-of-two query chunk (8..4096) with factor * chunk * lk * 4 bytes <= the budget."""
+    c = max(1, max_logits_bytes // max(1, 4 * rows_per_step_factor * lk))
+    c = 1 << (int(c).bit_length() - 1)
+    return int(min(4096, max(8, c)))
+
+
+def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None,
+                    max_logits_bytes: int = DEFAULT_LOGITS_BYTES):
     """Softmax attention, scale 1/sqrt(E).
 
-    q [B, H, Lq, E], k, v [B, H, Lk, E]; bias: optional additive logits bias [B, H, 1, Lk] (per key).
-    Off GPU (or in fp32) the queries run in chunks of `query_chunk` under `lax.map`, so peak logits are
-    [B, H, chunk, Lk]; on GPU in bf16/fp16 cuDNN flash attention takes the whole sequence.
+    q [B, H, Lq, E], k, v [B, H, Lk, E]; bias: optional additive logits bias broadcastable to
+    [B, H, 1, Lk] (per key). On GPU in bf16/fp16: cuDNN flash attention on the whole sequence. Otherwise
+    the queries run in chunks (all heads at once) under `lax.map`: `query_chunk` rows, or by default the
+    largest chunk whose f32 logits [B, H, chunk, Lk] fit `max_logits_bytes`.
     Returns [B, H, Lq, E] in q's dtype.
     """
-    lq = q.shape[2]
-    if _implementation(q) == "cudnn" or query_chunk is None or lq <= query_chunk:
-        return _sdpa(q, k, v, bias)
+    if q.ndim != 4 or k.shape[:2] != q.shape[:2] or k.shape != v.shape or k.shape[-1] != q.shape[-1]:
+        raise ValueError(f"dense_attention needs q [B, H, Lq, E] and k, v [B, H, Lk, E]; got "
+                         f"{q.shape}, {k.shape}, {v.shape}")
+    if bias is not None:
+        bias = jnp.asarray(bias)
+        if bias.ndim == 3:
+            bias = bias[:, :, None, :]
+    if _implementation(q) == "cudnn":
+        return _cudnn(q, k, v, bias)
+    b, h, lq, e = q.shape
+    lk = k.shape[2]
+    if query_chunk is None:
+        if b * h * lq * lk * 4 <= max_logits_bytes:
+            return attend(q, k, v, bias)
+        query_chunk = auto_chunk(b * h, lk, max_logits_bytes)
+        if query_chunk < 128 and lq > 128:
+            # many heads: one head per step keeps the matmuls large
+            return _per_head(q, k, v, bias, auto_chunk(1, lk, max_logits_bytes))
+    if lq <= query_chunk:
+        return attend(q, k, v, bias)
     n = -(-lq // query_chunk)
     pad = n * query_chunk - lq
     qp = jnp.pad(q, ((0, 0), (0, 0), (0, pad), (0, 0)))
-    qc = qp.reshape(q.shape[0], q.shape[1], n, query_chunk, q.shape[3]).transpose(2, 0, 1, 3, 4)
-    out = jax.lax.map(lambda qi: _sdpa(qi, k, v, bias), qc)  # [n, B, H, chunk, E]
-    out = out.transpose(1, 2, 0, 3, 4).reshape(q.shape[0], q.shape[1], n * query_chunk, -1)
+    qc = qp.reshape(b, h, n, query_chunk, e).transpose(2, 0, 1, 3, 4)
+    out = jax.lax.map(lambda qi: attend(qi, k, v, bias), qc)                 # [n, B, H, chunk, E]
+    out = out.transpose(1, 2, 0, 3, 4).reshape(b, h, n * query_chunk, e)
     return out[:, :, :lq]
+
+
+def _per_head(q, k, v, bias, chunk):
+    """dense attention with steps of `chunk` query rows of a single (batch, head)."""
+    b, h, lq, e = q.shape
+    counts = jnp.full((b, h), lq, jnp.int32)
+    if bias is not None:
+        bias = jnp.broadcast_to(bias, (b, h, 1, k.shape[2]))[:, :, 0]
+    out, _ = packed_attention(q, counts, k, v, bias=bias, total_rows=h * lq, chunk=chunk)
+    rp = out.shape[1] // h  # every head uses all its rows: the packing is head-major and contiguous
+    return out.reshape(b, h, rp, e)[:, :, :lq]
+
+
+def unpack_rows(out, row):
+    """out [B, T, E], row [B, H, R] (from `packed_attention`) -> [B, H, R, E]."""
+    b, h, r = row.shape
+    flat = jnp.take_along_axis(out, row.reshape(b, h * r)[..., None], axis=1)
+    return flat.reshape(b, h, r, out.shape[-1])
+
+
+def packed_attention(q, counts, k, v, *, bias=None, total_rows: int, chunk: int | None = None,
+                     max_logits_bytes: int = DEFAULT_LOGITS_BYTES):
+    """Attention of per-head query sets of different lengths, packed across heads.
+
+    q [B, H, R, E]: head h of batch b uses its first counts[b, h] rows (int32 [B, H]); k, v [B, H, Lk, E];
+    bias: optional per-key bias [B, H, Lk]; total_rows: static bound on sum_h counts[b, h] per batch element.
+    Rows are grouped into chunks of `chunk` rows of one head each; the chunks run under `lax.map` (a chunk
+    past the used ones is skipped). Returns (out [B, T * chunk, E], row [B, H, R] int32): the output of query
+    row r of head h is out[b, row[b, h, r]] (rows >= counts point at unused positions).
+    """
+    b, h, r, e = q.shape
+    lk = k.shape[2]
+    if chunk is None:
+        chunk = auto_chunk(1, lk, max_logits_bytes)
+    chunk = int(max(1, min(chunk, r)))
+    rp = -(-r // chunk) * chunk
+    if rp != r:
+        q = jnp.pad(q, ((0, 0), (0, 0), (0, rp - r), (0, 0)))
+    nt = min(-(-total_rows // chunk) + h, h * (rp // chunk))                # static chunk budget per b
+    counts = jnp.minimum(counts.astype(jnp.int32), r)
+    nch = (counts + chunk - 1) // chunk                                      # [B, H]
+    end = jnp.cumsum(nch, axis=1)
+    start = end - nch
+    t = jnp.arange(nt, dtype=jnp.int32)
+    head = jnp.sum(end[:, None, :] <= t[None, :, None], axis=-1)           # [B, T]
+    active = head < h
+    head_c = jnp.minimum(head, h - 1)
+    local = t[None, :] - jnp.take_along_axis(start, head_c, axis=1)
+    bi = jnp.broadcast_to(jnp.arange(b, dtype=jnp.int32)[:, None], (b, nt))
+    if bias is None:
+        bias = jnp.zeros((b, h, lk), jnp.float32)
+
+    def body(args):
+        bb, hh, ll, act = args
+
+        def run(_):
+            qi = jax.lax.dynamic_slice_in_dim(q[bb, hh], ll * chunk, chunk, axis=0)
+            return attend(qi, k[bb, hh], v[bb, hh], bias[bb, hh][None, :])
+
+        return jax.lax.cond(act, run, lambda _: jnp.zeros((chunk, e), q.dtype), None)
+
+    xs = (bi.reshape(-1), head_c.reshape(-1), local.reshape(-1), active.reshape(-1))
+    out = jax.lax.map(body, xs).reshape(b, nt * chunk, e)
+    row = start[:, :, None] * chunk + jnp.arange(r, dtype=jnp.int32)[None, None, :]
+    return out, jnp.minimum(row, nt * chunk - 1)

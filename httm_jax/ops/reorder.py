@@ -1,0 +1,249 @@
+"""HTTM step 1: the static temporal reordering of a global-attention sequence (HTTM_SPEC.md).
+
+A sequence holds S frames of P tokens, frame-major; the first `num_special_tokens` tokens of every frame are
+special (camera, registers) and never merge. The Np = P - num_special patch tokens of a frame (row-major)
+form spatial blocks of n_s consecutive tokens (the last one shorter); frames form temporal groups of n_t
+consecutive frames (the last one shorter; n_t is clipped to S). Merging block (g, j) holds spatial block j of
+every frame of group g, frame-major inside. Blocks are numbered g-major: block = g * num_spatial + j.
+
+Everything here is numpy, computed once per (S, P, n_s, n_t, num_special) and cached:
+- `temporal_reorder_index` returns the explicit index arrays (the reference layout, used by tests and by the
+  plain-numpy reference);
+- `block_classes` splits the blocks into at most four classes of equal shape (full / last temporal group x
+  full / last spatial block). The jitted ops move tokens into and out of a class with slices, reshapes and
+  transposes only (`to_blocks`, `from_blocks`): no gather of the whole sequence and no padded slots.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class TemporalReorder(NamedTuple):
+    """The static reordering of one (num_frames, tokens_per_frame, config) shape. All arrays are numpy.
+
+    perm [L]: reordered position i holds original token perm[i]; order = the special tokens (frame-major),
+        then the real slots of blocks 0, 1, ... (each frame-major).
+    inverse [L]: inverse permutation (perm[inverse[p]] == p).
+    special [S * num_special]: original positions of the special tokens (frame-major).
+    blocks [num_blocks, n_b]: original position of every block slot; a block's real tokens fill its first
+        slots frame-major (slot = t * s_j + i for frame t of the group and token i of the spatial block),
+        padded slots hold 0.
+    valid [num_blocks, n_b]: the slot holds a real token.
+    frame0 [num_blocks, n_b]: the slot holds a token of frame 0 (only blocks of temporal group 0).
+    block_frames / block_width / block_size [num_blocks]: frames in the block's group, tokens of its
+        spatial block, and real tokens (= block_frames * block_width).
+    """
+
+    num_frames: int
+    tokens_per_frame: int
+    num_special: int
+    spatial_block: int
+    temporal_block: int
+    num_groups: int
+    num_spatial: int
+    perm: np.ndarray
+    inverse: np.ndarray
+    special: np.ndarray
+    blocks: np.ndarray
+    valid: np.ndarray
+    frame0: np.ndarray
+    block_frames: np.ndarray
+    block_width: np.ndarray
+    block_size: np.ndarray
+
+    @property
+    def num_blocks(self) -> int:
+        return self.num_groups * self.num_spatial
+
+    @property
+    def block_slots(self) -> int:
+        """n_b = n_s * n_t with n_t clipped to S (and n_s to the patch tokens of a frame)."""
+        return self.blocks.shape[1]
+
+    @property
+    def num_patch(self) -> int:
+        """Patch tokens of the whole sequence, S * (P - num_special)."""
+        return self.num_frames * (self.tokens_per_frame - self.num_special)
+
+
+class BlockClass(NamedTuple):
+    """Blocks of equal shape: frames [frame_start, frame_start + groups * frames) and patch tokens
+    [token_start, token_start + spatial * width) of every frame (patch-token units, specials excluded).
+
+    block_ids [groups * spatial]: global block numbers, in the class's own order (g-major).
+    """
+
+    frame_start: int
+    groups: int
+    frames: int
+    token_start: int
+    spatial: int
+    width: int
+    block_ids: np.ndarray
+
+    @property
+    def num_blocks(self) -> int:
+        return self.groups * self.spatial
+
+    @property
+    def size(self) -> int:
+        """Tokens per block (no padding inside a class)."""
+        return self.frames * self.width
+
+
+def _readonly(*arrays):
+    for a in arrays:
+        a.setflags(write=False)
+
+
+def _check_shape(num_frames, tokens_per_frame, num_special):
+    for name, val in (("num_frames", num_frames), ("tokens_per_frame", tokens_per_frame)):
+        if not isinstance(val, (int, np.integer)) or isinstance(val, bool) or val < 1:
+            raise ValueError(f"{name}={val!r} is invalid: it must be an integer >= 1")
+    if tokens_per_frame <= num_special:
+        raise ValueError(
+            f"tokens_per_frame={tokens_per_frame} leaves no patch token after the {num_special} special "
+            "tokens of a frame: pass the tokens per frame including the special tokens"
+        )
+
+
+@functools.lru_cache(maxsize=64)
+def _reorder(num_frames: int, tokens_per_frame: int, n_s: int, n_t: int, nsp: int) -> TemporalReorder:
+    s_, p_ = num_frames, tokens_per_frame
+    n_patch = p_ - nsp
+    n_s = min(n_s, n_patch)
+    n_t = min(n_t, s_)
+    num_spatial = -(-n_patch // n_s)
+    num_groups = -(-s_ // n_t)
+    n_b = n_s * n_t
+
+    g = np.arange(num_groups)
+    j = np.arange(num_spatial)
+    frames = np.minimum(n_t, s_ - g * n_t)                      # [G]
+    width = np.minimum(n_s, n_patch - j * n_s)                  # [J]
+    block_frames = np.repeat(frames, num_spatial)
+    block_width = np.tile(width, num_groups)
+    block_size = block_frames * block_width
+    first_frame = np.repeat(g * n_t, num_spatial)
+    first_token = np.tile(j * n_s, num_groups)
+
+    # slot p of block b: frame t = p // width_b, token i = p % width_b (frame-major, compact).
+    slot = np.arange(n_b)[None, :]
+    t = slot // block_width[:, None]
+    i = slot % block_width[:, None]
+    valid = slot < block_size[:, None]
+    frame = first_frame[:, None] + t
+    pos = frame * p_ + nsp + first_token[:, None] + i
+    blocks = np.where(valid, pos, 0).astype(np.int64)
+    frame0 = valid & (frame == 0)
+
+    special = (np.arange(s_)[:, None] * p_ + np.arange(nsp)[None, :]).reshape(-1).astype(np.int64)
+    perm = np.concatenate([special, blocks[valid]])
+    inverse = np.empty_like(perm)
+    inverse[perm] = np.arange(perm.size)
+    assert perm.size == s_ * p_
+    _readonly(perm, inverse, special, blocks, valid, frame0, block_frames, block_width, block_size)
+    return TemporalReorder(
+        num_frames=s_, tokens_per_frame=p_, num_special=nsp, spatial_block=n_s, temporal_block=n_t,
+        num_groups=num_groups, num_spatial=num_spatial, perm=perm, inverse=inverse, special=special,
+        blocks=blocks, valid=valid, frame0=frame0, block_frames=block_frames, block_width=block_width,
+        block_size=block_size,
+    )
+
+
+def temporal_reorder_index(num_frames: int, tokens_per_frame: int, config) -> TemporalReorder:
+    """The static reordering of S = num_frames frames of P = tokens_per_frame tokens (specials included).
+
+    config: an HTTMConfig (uses spatial_block, temporal_block, num_special_tokens). n_t is clipped to S and
+    n_s to the patch tokens of a frame. Cached; the returned arrays are read-only numpy.
+    """
+    nsp = config.num_special_tokens
+    _check_shape(num_frames, tokens_per_frame, nsp)
+    return _reorder(int(num_frames), int(tokens_per_frame), config.spatial_block, config.temporal_block, nsp)
+
+
+@functools.lru_cache(maxsize=64)
+def _classes(num_frames: int, n_patch: int, n_s: int, n_t: int) -> tuple[BlockClass, ...]:
+    num_spatial = -(-n_patch // n_s)
+    full_g, last_t = divmod(num_frames, n_t)
+    full_j, last_w = divmod(n_patch, n_s)
+    g_parts = [(0, full_g, n_t)] if full_g else []
+    if last_t:
+        g_parts.append((full_g, 1, last_t))
+    j_parts = [(0, full_j, n_s)] if full_j else []
+    if last_w:
+        j_parts.append((full_j, 1, last_w))
+    out = []
+    for g0, ng, t in g_parts:
+        for j0, nj, w in j_parts:
+            ids = ((g0 + np.arange(ng))[:, None] * num_spatial + (j0 + np.arange(nj))[None, :]).reshape(-1)
+            _readonly(ids)
+            out.append(BlockClass(frame_start=g0 * n_t, groups=ng, frames=t, token_start=j0 * n_s,
+                                  spatial=nj, width=w, block_ids=ids))
+    return tuple(out)
+
+
+def block_classes(ri: TemporalReorder) -> tuple[BlockClass, ...]:
+    """The blocks of `ri` split into at most 4 classes of equal block shape (no padding), g-major."""
+    return _classes(ri.num_frames, ri.tokens_per_frame - ri.num_special, ri.spatial_block, ri.temporal_block)
+
+
+# ----------------------------------------------------------------------------------------------- jitted moves
+
+
+def to_blocks(x, ri: TemporalReorder, cls: BlockClass):
+    """x [..., L, F] (original order) -> [..., cls.num_blocks, cls.size, F]: the class's blocks, frame-major.
+
+    Slices, a reshape and a transpose only.
+    """
+    lead, f = x.shape[:-2], x.shape[-1]
+    nl = len(lead)
+    x = x.reshape(*lead, ri.num_frames, ri.tokens_per_frame, f)
+    f0, nf = cls.frame_start, cls.groups * cls.frames
+    t0, nt = ri.num_special + cls.token_start, cls.spatial * cls.width
+    x = x[..., f0:f0 + nf, t0:t0 + nt, :]
+    x = x.reshape(*lead, cls.groups, cls.frames, cls.spatial, cls.width, f)
+    ax = list(range(nl))
+    x = x.transpose(*ax, nl, nl + 2, nl + 1, nl + 3, nl + 4)
+    return x.reshape(*lead, cls.num_blocks, cls.size, f)
+
+
+def specials(x, ri: TemporalReorder):
+    """x [..., L, F] -> [..., S * num_special, F] (frame-major)."""
+    lead, f = x.shape[:-2], x.shape[-1]
+    x = x.reshape(*lead, ri.num_frames, ri.tokens_per_frame, f)[..., :ri.num_special, :]
+    return x.reshape(*lead, ri.num_frames * ri.num_special, f)
+
+
+def from_blocks(parts, special, ri: TemporalReorder):
+    """Inverse of `to_blocks` + `specials`: parts = one [..., nb_c, size_c, F] array per class (in
+    `block_classes(ri)` order), special [..., S * num_special, F] -> [..., L, F] in the original order."""
+    classes = block_classes(ri)
+    lead, f = special.shape[:-2], special.shape[-1]
+    nl = len(lead)
+    grids = {}
+    for cls, y in zip(classes, parts):
+        y = y.reshape(*lead, cls.groups, cls.spatial, cls.frames, cls.width, f)
+        ax = list(range(nl))
+        y = y.transpose(*ax, nl, nl + 2, nl + 1, nl + 3, nl + 4)
+        grids[(cls.frame_start, cls.token_start)] = y.reshape(
+            *lead, cls.groups * cls.frames, cls.spatial * cls.width, f)
+    sp = special.reshape(*lead, ri.num_frames, ri.num_special, f)
+    rows = []
+    f_starts = sorted({c.frame_start for c in classes})
+    for fs in f_starts:
+        cols = [grids[(fs, ts)] for ts in sorted({c.token_start for c in classes if c.frame_start == fs})]
+        rows.append(jnp.concatenate(cols, axis=-2) if len(cols) > 1 else cols[0])
+    patches = jnp.concatenate(rows, axis=-3) if len(rows) > 1 else rows[0]
+    out = jnp.concatenate([sp, patches], axis=-2) if ri.num_special else patches
+    return out.reshape(*lead, ri.num_frames * ri.tokens_per_frame, f)
+
+
+def class_positions(ri: TemporalReorder, cls: BlockClass) -> np.ndarray:
+    """Original positions of the class's slots [nb_c, size_c] (numpy; == ri.blocks[cls.block_ids] cut to size)."""
+    return ri.blocks[cls.block_ids, :cls.size]
