@@ -3,6 +3,8 @@
 Tolerances (fp32, highest matmul precision; only float32 summation order differs from torch):
   poses: max |jax - torch| <= 1e-5 * max |torch|   (observed ~1e-6)
   dense maps (depth, points, confidences): <= 1e-4 * max |torch| (the golden README's bound; observed ~1e-6)
+  tracks, vis, conf: <= 1e-4 * max |torch| (observed 1.4e-6 on tracks in pixels, 2.8e-5 on vis: the
+    correlation lookups amplify the ~1e-6 token differences)
 """
 
 import dataclasses
@@ -45,7 +47,7 @@ def tiny_params(fixtures_dir, cfg):
 
 @pytest.fixture(scope="module")
 def tiny(fixtures_dir):
-    cfg = tiny_config(fixtures_dir, enable_track=False)
+    cfg = tiny_config(fixtures_dir)
     params = tiny_params(fixtures_dir, cfg)
     return cfg, params, jax.jit(VGGT(cfg).apply)
 
@@ -54,25 +56,29 @@ def test_crop_case_matches_golden(tiny, fixtures_dir):
     cfg, params, apply = tiny
     case = np.load(fixtures_dir / "tiny" / "case_crop.npz")
     images = np.moveaxis(case["images"], 2, -1)  # [1, 4, 140, 182, 3]
-    out = apply(params, images)
+    out = apply(params, images, case["query_points"])
     assert len(out["pose_enc_list"]) == cfg.camera_head.num_iterations == 4
     for i, pose in enumerate(out["pose_enc_list"]):
         assert rel_err(pose, case[f"pose_enc_iter{i}"]) < RTOL_POSE, i
     assert rel_err(out["pose_enc"], case["pose_enc"]) < RTOL_POSE
-    for key in ("depth", "depth_conf", "world_points", "world_points_conf"):
+    for key in ("depth", "depth_conf", "world_points", "world_points_conf", "track", "vis", "conf"):
         assert rel_err(out[key], case[key]) < RTOL_DENSE, key
+    assert out["track"].shape == (1, 4, 6, 2) and out["vis"].shape == out["conf"].shape == (1, 4, 6)
     assert out["depth"].shape == (1, 4, 140, 182, 1) and out["world_points"].shape == (1, 4, 140, 182, 3)
     np.testing.assert_array_equal(out["images"], images)
 
 
 def test_square_case_unbatched_input(tiny, fixtures_dir):
     """[S, H, W, 3] input gets B = 1 (as the reference): outputs are [1, S, ...]."""
-    cfg, params, apply = tiny
+    cfg, params, _ = tiny
+    cfg = dataclasses.replace(cfg, enable_point=False, enable_track=False)  # the golden has depth only
+    params = {"params": {k: v for k, v in params["params"].items() if k not in ("point_head", "track_head")}}
     case = np.load(fixtures_dir / "tiny" / "case_square.npz")
     images = np.moveaxis(case["images"][0], 1, -1)  # [2, 518, 518, 3]
-    out = apply(params, images)
+    out = jax.jit(VGGT(cfg).apply)(params, images)
     assert out["images"].shape == (1, 2, 518, 518, 3)
     assert out["pose_enc"].shape == (1, 2, 9)
+    assert "world_points" not in out and "track" not in out
     assert rel_err(out["depth"], case["depth"]) < RTOL_DENSE
     assert rel_err(out["depth_conf"], case["depth_conf"]) < RTOL_DENSE
 
@@ -185,7 +191,8 @@ def test_merge_routing(tiny, fixtures_dir, monkeypatch):
 
     cfg, params, _ = tiny
     merge = HTTMConfig()
-    merged = dataclasses.replace(cfg, enable_depth=False, enable_point=False, merge=merge, merge_layers=(1, 2))
+    merged = dataclasses.replace(cfg, enable_depth=False, enable_point=False, enable_track=False, merge=merge,
+                                 merge_layers=(1, 2))
     sub = {"params": {k: v for k, v in params["params"].items() if k in ("aggregator", "camera_head")}}
     case = np.load(fixtures_dir / "tiny" / "case_crop.npz")
     out = jax.jit(VGGT(merged).apply)(sub, np.moveaxis(case["images"], 2, -1))

@@ -26,22 +26,7 @@ from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
 
-try:  # track head: httm_jax/models/track_head.py
-    from httm_jax.models.track_head import TrackHead, TrackHeadConfig
-except ImportError:  # pragma: no cover - until the track head lands
-    TrackHead = None
-
-    @dataclasses.dataclass(frozen=True)
-    class TrackHeadConfig:  # type: ignore[no-redef]
-        features: int = 128
-        iters: int = 4
-        stride: int = 2
-        corr_levels: int = 7
-        corr_radius: int = 4
-        hidden_size: int = 384
-        tracker_depth: int = 6
-        out_channels: tuple[int, ...] = (256, 512, 1024, 1024)
-        intermediate_layer_idx: tuple[int, ...] = (4, 11, 17, 23)
+from httm_jax.models.track_head import TrackHead, TrackHeadConfig
 
 Array = jax.Array
 MergeConfig = Union[HTTMConfig, FastVGGTConfig, None]
@@ -117,11 +102,14 @@ class VGGTConfig:
         if self.dino.num_register_tokens != self.num_register_tokens:
             raise ValueError(f"dino.num_register_tokens={self.dino.num_register_tokens} must equal "
                              f"num_register_tokens={self.num_register_tokens}")
-        if self.dpt.patch_size != self.patch_size:
-            raise ValueError(f"dpt.patch_size={self.dpt.patch_size} must equal patch_size={self.patch_size}")
+        for name in ("dpt", "track_head"):
+            if getattr(self, name).patch_size != self.patch_size:
+                raise ValueError(f"{name}.patch_size={getattr(self, name).patch_size} must equal "
+                                 f"patch_size={self.patch_size}")
         two_c = 2 * self.embed_dim
         heads = (("camera_head", self.enable_camera, self.camera_head.dim_in),
-                 ("dpt", self.enable_depth or self.enable_point, self.dpt.dim_in))
+                 ("dpt", self.enable_depth or self.enable_point, self.dpt.dim_in),
+                 ("track_head", self.enable_track, self.track_head.dim_in))
         for name, on, dim_in in heads:
             if on and dim_in != two_c:
                 raise ValueError(f"{name}.dim_in={dim_in} must be 2 * embed_dim = {two_c}")
@@ -206,10 +194,19 @@ class VGGTConfig:
     def from_reference_json(cls, path: Union[str, os.PathLike], **overrides) -> "VGGTConfig":
         """Config from a reference constructor-arguments JSON (golden tiny/config.json format).
 
-        Missing nested sections keep their defaults; `overrides` set any other field (e.g. enable_track).
+        Missing nested sections keep their defaults, except that the heads' dim_in (2 * embed_dim) and
+        patch_size follow the top level when a section omits them (the reference derives them so);
+        `overrides` set any other field (e.g. enable_track=False).
         """
         with open(path) as fh:
             d = json.load(fh)
+        embed = d.get("embed_dim", cls.embed_dim)
+        for name in ("camera_head", "dpt", "track_head"):
+            sec = dict(d.get(name, {}))
+            sec.setdefault("dim_in", 2 * embed)
+            if name != "camera_head":
+                sec.setdefault("patch_size", d.get("patch_size", cls.patch_size))
+            d[name] = sec
         d.update(overrides)
         return cls.from_dict(d)
 
@@ -305,29 +302,19 @@ class VGGT(nn.Module):
             points, points_conf = DPTHead(cfg.point_head_config(), name="point_head")(
                 tokens, images, psi, frames_chunk=cfg.dpt_frames_chunk)
             preds["world_points"], preds["world_points_conf"] = points, points_conf
-        if cfg.enable_track:
-            _require_heads(cfg)
+        if cfg.enable_track and (query_points is not None or self.is_initializing()):
+            # init without query points still creates the track head's params (from one dummy point)
+            queries = jnp.zeros((images.shape[0], 1, 2), jnp.float32) if query_points is None else query_points
+            tracks, vis, conf = TrackHead(cfg.track_head, name="track_head")(tokens, images, psi, queries)
+            if query_points is not None:
+                preds["track"], preds["vis"], preds["conf"] = tracks[-1], vis, conf
         preds["images"] = images
         return preds
 
 
-def _require_heads(cfg: VGGTConfig) -> None:
-    missing = [n for n, on, mod in (("track", cfg.enable_track, TrackHead),) if on and mod is None]
-    if missing:
-        raise NotImplementedError(f"heads {missing} are not available in this build; disable them "
-                                  f"({', '.join('enable_' + m + '=False' for m in missing)})")
-
-
-def example_inputs(config: VGGTConfig, frames: int = 2) -> tuple[jax.ShapeDtypeStruct, Optional[jax.ShapeDtypeStruct]]:
-    """Abstract inputs (images [1, frames, img, img, 3], query points [1, 1, 2] if tracking) for init."""
-    side = config.img_size
-    images = jax.ShapeDtypeStruct((1, frames, side, side, 3), jnp.float32)
-    queries = jax.ShapeDtypeStruct((1, 1, 2), jnp.float32) if config.enable_track else None
-    return images, queries
-
-
 def abstract_params(config: VGGTConfig) -> dict:
     """{"params": tree of jax.ShapeDtypeStruct} of VGGT(config), via jax.eval_shape (nothing allocated)."""
-    images, queries = example_inputs(config)
+    side = config.img_size
+    images = jax.ShapeDtypeStruct((1, 2, side, side, 3), jnp.float32)
     model = VGGT(config)
-    return jax.eval_shape(lambda rng, x, q: model.init(rng, x, q), jax.random.PRNGKey(0), images, queries)
+    return jax.eval_shape(lambda rng, x: model.init(rng, x), jax.random.PRNGKey(0), images)
