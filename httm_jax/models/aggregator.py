@@ -55,6 +55,7 @@ class Aggregator(nn.Module):
 
     config: Any
     output_layers: tuple[int, ...]
+    collect_stats: bool = False  # also return the merging global blocks' per-call stats (see __call__)
 
     @property
     def compute_dtype(self):
@@ -64,7 +65,7 @@ class Aggregator(nn.Module):
         c = self.config
         return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=c.qk_norm, init_values=c.init_values,
                      norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=self.compute_dtype, merge=merge,
-                     parent=None)
+                     collect_stats=self.collect_stats and merge is not None, parent=None)
 
     def merged_layers(self) -> tuple[bool, ...]:
         c = self.config
@@ -74,7 +75,10 @@ class Aggregator(nn.Module):
         return tuple(i in chosen for i in range(c.depth))
 
     @nn.compact
-    def __call__(self, images: Array) -> dict[int, Array]:
+    def __call__(self, images: Array):
+        """-> {layer: [B, S, P, 2C]}; with collect_stats, (that dict, stats): stats maps each stat name of
+        the merge op to an array stacked over the merging global layers [n_merged, ...], plus "layer" [n_merged]
+        (their indices); empty when nothing merges."""
         c = self.config
         b, s, height, width, _ = images.shape
         dim, reg, p = c.embed_dim, c.num_register_tokens, c.patch_size
@@ -103,7 +107,7 @@ class Aggregator(nn.Module):
         frame_params = stacked_param(self, "frame_blocks", self.block(), c.depth, example)
         global_params = stacked_param(self, "global_blocks", self.block(), c.depth, example)
         if not self.output_layers:
-            return {}
+            return ({}, {}) if self.collect_stats else {}
 
         # One scan body per run of equal merge setting (usually one run). The layers the heads read are
         # written into a carried buffer [n_out + 1, B, S, P, 2C] in place; every other layer writes the
@@ -115,21 +119,35 @@ class Aggregator(nn.Module):
         merged = self.merged_layers()
         frame_block = self.block()
         buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), jnp.float32)
+        run_stats = []
         for start, stop in merge_runs(stop_at, merged):
             global_block = self.block(c.merge if merged[start] else None)
+            sow = global_block.collect_stats
 
-            def layer(carry, xs, global_block=global_block):
+            def layer(carry, xs, global_block=global_block, sow=sow):
                 x_in, out = carry
                 pf, pg, slot = xs
                 f = frame_block.apply({"params": pf}, x_in, pos)  # [B*S, P, C]
                 g = global_block.apply({"params": pg}, f.reshape(b, s * n_tok, dim), pos_global,
-                                       num_frames=s, patch_hw=(h, w))  # [B, S*P, C]
+                                       num_frames=s, patch_hw=(h, w), mutable=["intermediates"] if sow else False)
+                stats = None
+                if sow:  # (output, {"intermediates": {"attn": {"merge_stats": (stats,)}}})
+                    g, state = g
+                    stats = state["intermediates"]["attn"]["merge_stats"][0]
                 both = jnp.concatenate([f.reshape(b, s, n_tok, dim), g.reshape(b, s, n_tok, dim)], axis=-1)
                 out = jax.lax.dynamic_update_index_in_dim(out, both, slot, axis=0)
-                return (g.reshape(b * s, n_tok, dim), out), None
+                return (g.reshape(b * s, n_tok, dim), out), stats
 
             xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop),
                   jnp.asarray(slot_of[start:stop]))
-            (tokens, buf), _ = jax.lax.scan(layer, (tokens, buf), xs)
-        return {layer_idx: buf[i] for i, layer_idx in enumerate(wanted)}
+            (tokens, buf), ys = jax.lax.scan(layer, (tokens, buf), xs)
+            if sow:
+                run_stats.append({"layer": jnp.arange(start, stop, dtype=jnp.int32), **ys})
+        layers = {layer_idx: buf[i] for i, layer_idx in enumerate(wanted)}
+        if not self.collect_stats:
+            return layers
+        stats = {}
+        if run_stats:
+            stats = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *run_stats)
+        return layers, stats
 

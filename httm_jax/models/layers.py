@@ -69,7 +69,9 @@ class Attention(nn.Module):
 
     The attention kernel is chosen in ONE place (`attend`): `merge=None` runs dense attention; a merge
     config (HTTMConfig / FastVGGTConfig) routes the call through `httm_jax.ops.merge.merge_attention`,
-    which sees q, k, v, the block's normalised input x, the frame count and the patch grid.
+    which sees q, k, v, the block's normalised input x, the frame count and the patch grid. With
+    `collect_stats`, a merging call sows its per-call stats as intermediates `merge_stats`.
+    `qkv_only=True` returns (q, k, v) [B, H, L, E] as the kernel would see them (for merge-quality studies).
     """
 
     num_heads: int
@@ -78,10 +80,11 @@ class Attention(nn.Module):
     rope_freq: float = 100.0
     dtype: Any = jnp.float32
     merge: Any = None
+    collect_stats: bool = False
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
-                 patch_hw: Optional[tuple[int, int]] = None) -> Array:
+                 patch_hw: Optional[tuple[int, int]] = None, qkv_only: bool = False) -> Array:
         b, l, c = x.shape
         h = self.num_heads
         e = c // h
@@ -96,6 +99,8 @@ class Attention(nn.Module):
             q = apply_rope_2d(q.astype(jnp.float32), cos, sin)
             k = apply_rope_2d(k.astype(jnp.float32), cos, sin)
         q, k, v = (t.astype(self.dtype) for t in (q, k, v))
+        if qkv_only:
+            return q, k, v
         out = self.attend(q, k, v, x, num_frames=num_frames, patch_hw=patch_hw)  # [B, H, L, E]
         out = out.transpose(0, 2, 1, 3).reshape(b, l, c)
         return nn.Dense(c, dtype=self.dtype, param_dtype=jnp.float32, name="proj")(out)
@@ -107,7 +112,12 @@ class Attention(nn.Module):
             return dense_attention(q, k, v)
         from httm_jax.ops.merge import merge_attention  # noqa: PLC0415 (optional, heavier dependency)
 
-        return merge_attention(q, k, v, x, merge=self.merge, num_frames=num_frames, patch_hw=patch_hw)
+        if not self.collect_stats:
+            return merge_attention(q, k, v, x, merge=self.merge, num_frames=num_frames, patch_hw=patch_hw)
+        out, stats = merge_attention(q, k, v, x, merge=self.merge, num_frames=num_frames, patch_hw=patch_hw,
+                                     return_stats=True)
+        self.sow("intermediates", "merge_stats", {k_: jnp.asarray(v_) for k_, v_ in stats.items()})
+        return out
 
 
 class Block(nn.Module):
@@ -125,6 +135,7 @@ class Block(nn.Module):
     rope_freq: float = 100.0
     dtype: Any = jnp.float32
     merge: Any = None
+    collect_stats: bool = False
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
@@ -133,7 +144,8 @@ class Block(nn.Module):
         x = x.astype(jnp.float32)
         y = layer_norm("norm1", self.norm_eps)(x)
         y = Attention(self.num_heads, qk_norm=self.qk_norm, rope_freq=self.rope_freq, dtype=self.dtype,
-                      merge=self.merge, name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw)
+                      merge=self.merge,
+                      collect_stats=self.collect_stats, name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw)
         x = x + self._scale("ls1", y)
         y = layer_norm("norm2", self.norm_eps)(x)
         y = Mlp(int(c * self.mlp_ratio), dtype=self.dtype, name="mlp")(y)

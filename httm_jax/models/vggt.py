@@ -284,10 +284,14 @@ class VGGT(nn.Module):
     config: VGGTConfig = dataclasses.field(default_factory=VGGTConfig)
 
     @nn.compact
-    def __call__(self, images: Array, query_points: Optional[Array] = None) -> dict[str, Any]:
+    def __call__(self, images: Array, query_points: Optional[Array] = None, *, return_stats: bool = False,
+                 return_aggregator: bool = False) -> dict[str, Any]:
+        """return_stats: add `merge_stats` (per merging global layer, stacked: see Aggregator);
+        return_aggregator: add `aggregator` = {layer: [B, S, P, 2C]} (the layers the heads read)."""
         cfg = self.config
         images, query_points = check_inputs(images, query_points, cfg.patch_size)
-        tokens = Aggregator(cfg, cfg.output_layers(), name="aggregator")(images)
+        agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, name="aggregator")(images)
+        tokens, merge_stats = agg if return_stats else (agg, None)
         preds: dict[str, Any] = {}
         if cfg.enable_camera:
             poses = CameraHead(cfg.camera_head, name="camera_head")(tokens[cfg.depth - 1])
@@ -309,6 +313,10 @@ class VGGT(nn.Module):
             if query_points is not None:
                 preds["track"], preds["vis"], preds["conf"] = tracks[-1], vis, conf
         preds["images"] = images
+        if return_stats:
+            preds["merge_stats"] = merge_stats
+        if return_aggregator:
+            preds["aggregator"] = tokens
         return preds
 
 
