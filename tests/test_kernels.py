@@ -212,3 +212,58 @@ def test_bad_inputs_raise_clear_errors():
 def test_interpret_defaults_to_true_off_gpu():
     assert jax.default_backend() == "cpu"
     assert agg.default_interpret() is True
+
+
+# ----------------------------------------------------------------------------------------------------
+# Against the XLA path (httm_jax.ops.aggregate), the reference the kernels must agree with.
+
+from httm_jax.ops import aggregate as xla_agg  # noqa: E402
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+@pytest.mark.parametrize("g,n,e,k", [(4, 200, 64, 37), (2, 384, 64, 130), (3, 90, 64, 64)])
+def test_kernels_match_xla_path(dtype, g, n, e, k):
+    x, assign, valid = make_case(g + n + k, g, n, e, k, n_real=np.r_[n, n - 13, n // 3, n][:g], dtype=dtype)
+    xs, a, v = jnp.asarray(x, dtype), jnp.asarray(assign), jnp.asarray(valid)
+    rng = np.random.RandomState(1)
+    outlier = jnp.asarray(rng.rand(g, n) < 0.2)
+    r_means, r_counts = xla_agg.cluster_means(xs, a, v, k)
+    r_dev = xla_agg.deviations(xs, a, v, r_means, r_counts)
+    r2_means, r2_counts = xla_agg.centroids_without_outliers(xs, a, v, outlier, k)
+    means, counts, dev = agg.pass1(xs, a, v, k, interpret=True)
+    m2, c2 = agg.centroids_without_outliers(xs, a, v, outlier, k, interpret=True)
+    np.testing.assert_array_equal(np.asarray(counts), np.asarray(r_counts))
+    np.testing.assert_array_equal(np.asarray(c2), np.asarray(r2_counts))
+    np.testing.assert_allclose(np.asarray(means), np.asarray(r_means), atol=ATOL, rtol=0)
+    np.testing.assert_allclose(np.asarray(m2), np.asarray(r2_means), atol=ATOL, rtol=0)
+    np.testing.assert_allclose(np.asarray(dev), np.asarray(r_dev), atol=ATOL, rtol=1e-5)
+    # the kernel's deviation entry on the XLA means equals the XLA deviations
+    dev_x = agg.deviations(xs, a, v, r_means, r_counts, interpret=True)
+    np.testing.assert_allclose(np.asarray(dev_x), np.asarray(r_dev), atol=1e-6, rtol=1e-6)
+
+
+def test_dispatch_selects_the_kernels():
+    impl = xla_agg.aggregation_impl("pallas")
+    assert impl.name == "pallas" and impl.cluster_means is agg.cluster_means
+    assert xla_agg.aggregation_impl("auto").name == "xla"  # CPU backend
+
+
+def test_httm_attention_pallas_equals_xla():
+    # The whole global-attention path (matching, aggregation, outlier selection, attention, unmerge) with
+    # the kernels in interpret mode: same outliers, outputs equal to fp32 rounding.
+    from httm_jax.ops import HTTMConfig
+    from httm_jax.ops.httm import httm_attention
+
+    rng = np.random.RandomState(0)
+    b, h, s, p, e = 1, 2, 4, 5 + 40, 64
+    q, k, v = (jnp.asarray(rng.randn(b, h, s * p, e), jnp.float32) for _ in range(3))
+    outs = {}
+    for name in ("xla", "pallas"):
+        cfg = HTTMConfig(spatial_block=16, temporal_block=3, aggregation=name)
+        f = jax.jit(lambda q, k, v, cfg=cfg: httm_attention(q, k, v, num_frames=s, config=cfg,
+                                                             return_stats=True))
+        outs[name] = f(q, k, v)
+    (o_x, st_x), (o_p, st_p) = outs["xla"], outs["pallas"]
+    np.testing.assert_array_equal(np.asarray(st_p["outliers"]), np.asarray(st_x["outliers"]))
+    assert int(np.asarray(st_x["outliers"]).sum()) > 0
+    np.testing.assert_allclose(np.asarray(o_p), np.asarray(o_x), atol=1e-5, rtol=0)

@@ -5,15 +5,15 @@ The threshold tau of a batch element is chosen so that the queries with deviatio
 
 `histogram_threshold` (XLA, `HTTMConfig.quantile == "histogram"`) never sorts. Deviations are >= 0,
 so their float32 bit patterns order like the values; each pass histograms one digit of the bit
-pattern (default 11 bits, 2048 bins) among the candidates that share the digits fixed so far, and
-fixes the digit whose bin holds the rank `budget`. With digits covering all 31 bits the result is
-exact; the default two passes (bits 30..20, then 19..9) leave the last 9 mantissa bits unresolved:
-tau is then the largest float of the final bin, so
+pattern among the candidates that share the digits fixed so far (one scatter-add over the values),
+and fixes the digit whose bin holds the rank `budget`. The default digits (16, 15) cover all 31 bits
+in two passes of 65536 bins: the threshold is exact. Coarser digits (e.g. (11, 11)) leave
+31 - sum(bits) low bits unresolved: tau is then the largest float of the final bin, so
 
     count(dev > tau) <= budget  and  budget - count(dev > tau) <= (valid values in the final bin),
 
-a bin being a relative width of 2**-14 of the values. `exact_threshold` is the sort-based answer
-(for tests; httm_jax.ops holds the production exact path).
+a bin spanning a relative width of 2**-(sum(bits) - 8) of the values. `exact_threshold` is the
+sort-based answer (for tests; httm_jax.ops holds the production exact path, top_k).
 `budget` may be a Python int or a traced int32 scalar (no recompilation per budget).
 """
 
@@ -24,7 +24,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-__all__ = ["histogram_threshold", "exact_threshold", "histogram_final_bin"]
+__all__ = ["histogram_threshold", "histogram_threshold_ge", "exact_threshold", "histogram_final_bin"]
 
 _TOTAL_BITS = 31  # nonnegative float32: the sign bit is always 0
 
@@ -91,12 +91,13 @@ def _radix_select(values, valid, *, budget, bits):
     return prefix, shift, above
 
 
-def histogram_threshold(values, valid=None, *, budget: int, bits: tuple[int, ...] = (11, 11)):
+def histogram_threshold(values, valid=None, *, budget: int, bits: tuple[int, ...] = (16, 15)):
     """Per-row threshold tau [B] f32 with count(valid & values > tau) <= budget, via radix histograms.
 
     values [B, M] f32 (deviations, >= 0), valid [B, M] bool (None: all), budget = outliers per row
-    (an int, or an int32 scalar or [B] array: traced, no recompilation). Exact (== exact_threshold) when sum(bits) == 31, e.g. bits=(11, 10, 10); the default
-    two passes leave 31 - 22 = 9 low bits unresolved (see the module docstring for the rank bound).
+    (an int, or an int32 scalar or [B] array: traced, no recompilation). Exact (== exact_threshold)
+    when sum(bits) == 31, as with the default (16, 15); coarser digits leave 31 - sum(bits) low bits
+    unresolved (see the module docstring for the rank bound).
     budget == 0 gives tau = the largest valid value (no outlier); budget >= the valid count gives
     tau = -inf (every valid slot is an outlier).
     """
@@ -115,7 +116,7 @@ def _histogram_threshold(values, valid, *, budget, bits):
     return jnp.where(enough, tau, -jnp.inf)
 
 
-def histogram_final_bin(values, valid=None, *, budget: int, bits: tuple[int, ...] = (11, 11)):
+def histogram_final_bin(values, valid=None, *, budget: int, bits: tuple[int, ...] = (16, 15)):
     """Diagnostics of histogram_threshold: (count(> final bin) [B], valid values in the final bin [B])."""
     _check(values, valid, budget, "histogram_final_bin")
     _check_bits(bits)
@@ -148,3 +149,22 @@ def _exact_threshold(values, valid, *, budget):
     budget = jnp.asarray(budget, jnp.int32)
     tau = srt[:, jnp.minimum(budget, m - 1)]
     return jnp.where(budget < m, tau, -jnp.inf)
+
+
+def histogram_threshold_ge(dev, budget, *, bits: tuple[int, ...] = (16, 15)):
+    """Drop-in threshold for `httm_jax.ops.aggregate.select_outliers`' histogram branch, which selects
+    `dev >= tau`: dev [B, M] f32 with -inf (or any value <= 0) for slots that can never be outliers.
+
+    Returns tau [B] f32 with count(dev >= tau) <= budget and the same rank bound as histogram_threshold
+    (exact with sum(bits) == 31): tau is the float right above histogram_threshold's strict threshold.
+    """
+    _check(dev, None, budget, "histogram_threshold_ge")
+    _check_bits(bits)
+    return _histogram_threshold_ge(dev, budget=budget, bits=bits)
+
+
+@functools.partial(jax.jit, static_argnames=("bits",))
+def _histogram_threshold_ge(dev, *, budget, bits):
+    cand = dev > 0
+    tau = _histogram_threshold(dev, cand, budget=budget, bits=bits)
+    return jnp.nextafter(tau, jnp.float32(jnp.inf))
