@@ -75,3 +75,22 @@ def test_triton_module_uses_tensor_core_dots():
     assert sums.count("tt.dot") == 3 and "tf32" not in sums
     assert re.search(r"tt\.dot .*tensor<64x64xbf16>", sums)
     assert "tt.dot" not in dev
+
+
+def test_whole_httm_aggregate_lowers_with_the_kernels():
+    # h-ops' aggregation stage with config.aggregation="pallas", traced under the abstract H100 mesh: the
+    # kernels pick native (non-interpret) mode by themselves. Per block class three distinct kernels
+    # (q cluster sums, shared by passes 1 and 2; q deviations; k/v cluster sums, shared by k and v: jit
+    # emits a function once per signature and calls it twice).
+    from httm_jax.ops import HTTMConfig
+    from httm_jax.ops import httm
+
+    b, h, s, p, e = 1, 16, 1000, 1041, 64
+    cfg = HTTMConfig(aggregation="pallas")
+    qkv = jax.ShapeDtypeStruct((b, h, s * p, e), jnp.bfloat16)
+    matched = jax.eval_shape(lambda q, k: httm.httm_match(q, k, num_frames=s, config=cfg), qkv, qkv)
+    low = lowering.lower_for_gpu(
+        lambda q, k, v, m: httm.httm_aggregate(q, k, v, m, num_frames=s, config=cfg), qkv, qkv, qkv, matched)
+    classes = httm.httm_plan(s, p, h, cfg).classes
+    assert len(classes) == 4
+    assert lowering.triton_call_count(low.as_text()) == 3 * len(classes)
