@@ -67,12 +67,12 @@ def test_pass2_lowers_to_one_triton_call():
 
 def test_triton_module_uses_tensor_core_dots():
     # The TTIR of the sums kernel contracts the one-hot with x by tt.dot on bf16 operands (three of them
-    # for fp32 input: the exact hi/mid/lo split), never a TF32 dot.
+    # for fp32 input: the exact hi/mid/lo split; a fourth counts the members), never a TF32 dot.
     mods = lowering.triton_modules(lambda x, a, v: agg.pass1(x, a, v, 64, interpret=False),
                                    *_avals(jnp.float32, g=8, n=300))
     assert len(mods) == 2
     sums, dev = mods
-    assert sums.count("tt.dot") == 3 and "tf32" not in sums
+    assert sums.count("tt.dot") == 4 and "tf32" not in sums
     assert re.search(r"tt\.dot .*tensor<64x64xbf16>", sums)
     assert "tt.dot" not in dev
 

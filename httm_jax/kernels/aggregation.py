@@ -144,12 +144,16 @@ def _sums_kernel(x_ref, a_ref, means_ref, counts_ref, *, n, k, block_k, block_n,
         else:
             oh = hit.astype(xt.dtype)
             acc = acc + jax.lax.dot(oh, xt, preferred_element_type=jnp.float32)
-        cnt = cnt + jnp.sum(hit.astype(jnp.float32), axis=1)
+        # Counts on the tensor cores too: one-hot @ ones [TN, 16] (16 equal columns; exact in fp32). A
+        # row reduction of the one-hot instead costs cross-thread shuffles and ~100 more registers.
+        ones = jnp.ones((block_n, 16), jnp.bfloat16)
+        cnt = cnt + jax.lax.dot(hit.astype(jnp.bfloat16), ones, preferred_element_type=jnp.float32)
         return acc, cnt
 
     acc0 = jnp.zeros((block_k, ep), jnp.float32)
-    cnt0 = jnp.zeros((block_k,), jnp.float32)
+    cnt0 = jnp.zeros((block_k, 16), jnp.float32)
     acc, cnt = jax.lax.fori_loop(0, pl.cdiv(n, block_n), body, (acc0, cnt0))
+    cnt = jnp.max(cnt, axis=1)  # [TK]: the columns are equal
     means = acc / jnp.maximum(cnt, 1.0)[:, None]
     kmask = kid < k
     pltriton.store(means_ref.at[pl.ds(kt * block_k, block_k), :], means, mask=kmask[:, None])
