@@ -40,6 +40,9 @@ __all__ = [
     "centroids_without_outliers",
     "pass1",
     "pass2",
+    "cluster_means_multi",
+    "pack_cluster_means",
+    "pass2_packed",
     "default_interpret",
 ]
 
@@ -115,76 +118,117 @@ def _split_bf16(x: jax.Array):
     return hi, mid, lo
 
 
-def _sums_kernel(x_ref, a_ref, means_ref, counts_ref, *, n, k, block_k, block_n, f32_dot):
-    # x_ref [N, Ep] (x dtype), a_ref [N] int32 (-1: no member); means_ref [K, Ep] f32, counts_ref [K] f32.
+def _sums_kernel(*refs, nx, n, k, block_k, block_n, f32_dot, packed):
+    """Program (t, g): the sums of clusters [t*TK, (t+1)*TK) of block g, for nx inputs sharing one one-hot.
+
+    refs: x_1..x_nx [N, Ep] (x dtype), a [N] int32 (-1: no member), then when packed: rows [K] int32 and
+    the nx aliased buffers (inputs, never read); then outputs: means_1..means_nx ([K, Ep] f32, or the
+    packed buffers [R, Ep]) and counts [K] f32.
+    """
+    x_refs, a_ref = refs[:nx], refs[nx]
+    i = nx + 1
+    rows_ref = None
+    if packed:
+        rows_ref = refs[i]
+        i += 1 + nx
+    out_refs, counts_ref = refs[i:i + nx], refs[i + nx]
     kt = pl.program_id(0)
     kid = kt * block_k + jnp.arange(block_k, dtype=jnp.int32)  # [TK] cluster ids of this program
-    ep = x_ref.shape[-1]
-    x_is_f32 = x_ref.dtype == jnp.float32
 
     def body(t, carry):
-        acc, cnt = carry
+        accs, cnt = carry
         start = t * block_n
         rows = start + jnp.arange(block_n, dtype=jnp.int32)
         rmask = rows < n
         a = pltriton.load(a_ref.at[pl.ds(start, block_n)], mask=rmask, other=-1)  # [TN]
-        xt = pltriton.load(x_ref.at[pl.ds(start, block_n), :], mask=rmask[:, None], other=0)  # [TN, Ep]
         hit = kid[:, None] == a[None, :]  # [TK, TN]
-        if x_is_f32 and f32_dot == "ieee":
-            oh = hit.astype(jnp.float32)
-            acc = acc + jax.lax.dot(oh, xt, precision=jax.lax.Precision.HIGHEST,
-                                    preferred_element_type=jnp.float32)
-        elif x_is_f32:
-            oh = hit.astype(jnp.bfloat16)
-            hi, mid, lo = _split_bf16(xt)
-            # Smallest part first (a marginally smaller rounding error).
-            acc = acc + jax.lax.dot(oh, lo, preferred_element_type=jnp.float32)
-            acc = acc + jax.lax.dot(oh, mid, preferred_element_type=jnp.float32)
-            acc = acc + jax.lax.dot(oh, hi, preferred_element_type=jnp.float32)
-        else:
-            oh = hit.astype(xt.dtype)
-            acc = acc + jax.lax.dot(oh, xt, preferred_element_type=jnp.float32)
+        oh = hit.astype(jnp.bfloat16)  # exact
+        new_accs = []
+        for x_ref, acc in zip(x_refs, accs):
+            xt = pltriton.load(x_ref.at[pl.ds(start, block_n), :], mask=rmask[:, None], other=0)  # [TN, Ep]
+            if xt.dtype == jnp.float32 and f32_dot == "ieee":
+                acc = acc + jax.lax.dot(hit.astype(jnp.float32), xt, precision=jax.lax.Precision.HIGHEST,
+                                        preferred_element_type=jnp.float32)
+            elif xt.dtype == jnp.float32:
+                hi, mid, lo = _split_bf16(xt)
+                # Smallest part first (a marginally smaller rounding error).
+                acc = acc + jax.lax.dot(oh, lo, preferred_element_type=jnp.float32)
+                acc = acc + jax.lax.dot(oh, mid, preferred_element_type=jnp.float32)
+                acc = acc + jax.lax.dot(oh, hi, preferred_element_type=jnp.float32)
+            else:
+                acc = acc + jax.lax.dot(hit.astype(xt.dtype), xt, preferred_element_type=jnp.float32)
+            new_accs.append(acc)
         # Counts on the tensor cores too: one-hot @ ones [TN, 16] (16 equal columns; exact in fp32). A
         # row reduction of the one-hot instead costs cross-thread shuffles and ~100 more registers.
         ones = jnp.ones((block_n, 16), jnp.bfloat16)
-        cnt = cnt + jax.lax.dot(hit.astype(jnp.bfloat16), ones, preferred_element_type=jnp.float32)
-        return acc, cnt
+        cnt = cnt + jax.lax.dot(oh, ones, preferred_element_type=jnp.float32)
+        return tuple(new_accs), cnt
 
-    acc0 = jnp.zeros((block_k, ep), jnp.float32)
+    accs0 = tuple(jnp.zeros((block_k, x_ref.shape[-1]), jnp.float32) for x_ref in x_refs)
     cnt0 = jnp.zeros((block_k, 16), jnp.float32)
-    acc, cnt = jax.lax.fori_loop(0, pl.cdiv(n, block_n), body, (acc0, cnt0))
+    accs, cnt = jax.lax.fori_loop(0, pl.cdiv(n, block_n), body, (accs0, cnt0))
     cnt = jnp.max(cnt, axis=1)  # [TK]: the columns are equal
-    means = acc / jnp.maximum(cnt, 1.0)[:, None]
     kmask = kid < k
-    pltriton.store(means_ref.at[pl.ds(kt * block_k, block_k), :], means, mask=kmask[:, None])
+    inv = 1.0 / jnp.maximum(cnt, 1.0)
+    if packed:
+        dest = pltriton.load(rows_ref.at[pl.ds(kt * block_k, block_k)], mask=kmask, other=-1)
+        ok = kmask & (dest >= 0)
+    for acc, out_ref in zip(accs, out_refs):
+        means = acc * inv[:, None]
+        if packed:
+            # Pointer-indexed scatter of the centroid rows. Masked lanes point one past the buffer: the
+            # GPU skips them; Pallas' interpreter drops out-of-range scatter indices.
+            r = jnp.where(ok, dest, out_ref.shape[0])
+            cols = jnp.arange(out_ref.shape[-1], dtype=jnp.int32)
+            pltriton.store(out_ref.at[r[:, None], cols[None, :]], means.astype(out_ref.dtype),
+                           mask=ok[:, None])
+        else:
+            pltriton.store(out_ref.at[pl.ds(kt * block_k, block_k), :], means, mask=kmask[:, None])
     pltriton.store(counts_ref.at[pl.ds(kt * block_k, block_k)], cnt, mask=kmask)
 
 
-def _cluster_sums_call(xp, a_eff, num_clusters, *, block_k, block_n, num_warps, num_stages, f32_dot,
-                       interpret):
-    """xp [G, N, Ep], a_eff [G, N] int32 -> means [G, K, Ep] f32, counts [G, K] f32."""
-    g, n, ep = xp.shape
-    k = num_clusters
-    kernel = functools.partial(_sums_kernel, n=n, k=k, block_k=block_k, block_n=block_n, f32_dot=f32_dot)
-    return pl.pallas_call(
+def _cluster_sums_call(xs, a_eff, num_clusters, *, block_k, block_n, num_warps, num_stages, f32_dot,
+                       interpret, rows=None, bufs=None):
+    """xs: tuple of [G, N, Ep_i], a_eff [G, N] int32 -> (tuple of means [G, K, Ep_i] f32, counts [G, K] f32).
+
+    Packed (rows [nb, K] int32, bufs: tuple of [Rl, R, Ep_i], G = Rl * nb): the means of cluster k of
+    block g = r * nb + j go to bufs[i][r, rows[j, k]] (in the buffers' dtype; rows < 0: not written) and the
+    updated buffers are returned instead of the means (the buffers are aliased: updated in place).
+    """
+    g, n, _ = xs[0].shape
+    k, nx = num_clusters, len(xs)
+    packed = rows is not None
+    kernel = functools.partial(_sums_kernel, nx=nx, n=n, k=k, block_k=block_k, block_n=block_n,
+                               f32_dot=f32_dot, packed=packed)
+    x_specs = [pl.BlockSpec((None, n, x.shape[-1]), lambda t, i: (i, 0, 0)) for x in xs]
+    in_specs = x_specs + [pl.BlockSpec((None, n), lambda t, i: (i, 0))]
+    operands = (*xs, a_eff)
+    aliases = {}
+    if packed:
+        nb = rows.shape[0]
+        buf_specs = [pl.BlockSpec((None, *b.shape[1:]), lambda t, i: (i // nb, 0, 0)) for b in bufs]
+        in_specs += [pl.BlockSpec((None, k), lambda t, i: (i % nb, 0))] + buf_specs
+        operands += (rows, *bufs)
+        aliases = {nx + 2 + j: j for j in range(nx)}
+        out_shape = tuple(jax.ShapeDtypeStruct(b.shape, b.dtype) for b in bufs)
+        out_specs = list(buf_specs)
+    else:
+        out_shape = tuple(jax.ShapeDtypeStruct((g, k, x.shape[-1]), jnp.float32) for x in xs)
+        out_specs = [pl.BlockSpec((None, k, x.shape[-1]), lambda t, i: (i, 0, 0)) for x in xs]
+    out = pl.pallas_call(
         kernel,
-        out_shape=(jax.ShapeDtypeStruct((g, k, ep), jnp.float32),
-                   jax.ShapeDtypeStruct((g, k), jnp.float32)),
+        out_shape=(*out_shape, jax.ShapeDtypeStruct((g, k), jnp.float32)),
         # Cluster tiles vary fastest (CUDA's x): the programs of one block run side by side and share
         # its x through L2.
         grid=(pl.cdiv(k, block_k), g),
-        in_specs=[
-            pl.BlockSpec((None, n, ep), lambda t, i: (i, 0, 0)),
-            pl.BlockSpec((None, n), lambda t, i: (i, 0)),
-        ],
-        out_specs=(
-            pl.BlockSpec((None, k, ep), lambda t, i: (i, 0, 0)),
-            pl.BlockSpec((None, k), lambda t, i: (i, 0)),
-        ),
+        in_specs=in_specs,
+        out_specs=(*out_specs, pl.BlockSpec((None, k), lambda t, i: (i, 0))),
+        input_output_aliases=aliases,
         compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=num_stages),
         interpret=interpret,
         name="httm_cluster_sums",
-    )(xp, a_eff)
+    )(*operands)
+    return tuple(out[:nx]), out[nx]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -255,8 +299,8 @@ def _check_k(num_clusters, fn):
                                              "num_warps", "num_stages", "f32_dot"))
 def _means_impl(x, a_eff, *, num_clusters, interpret, block_k, block_n, num_warps, num_stages, f32_dot):
     e = x.shape[-1]
-    means, counts = _cluster_sums_call(
-        _pad_features(x), a_eff, num_clusters, block_k=block_k, block_n=block_n, num_warps=num_warps,
+    (means,), counts = _cluster_sums_call(
+        (_pad_features(x),), a_eff, num_clusters, block_k=block_k, block_n=block_n, num_warps=num_warps,
         num_stages=num_stages, f32_dot=f32_dot, interpret=interpret)
     return means[..., :e], counts
 
@@ -337,8 +381,8 @@ def _pass1_impl(x, a_eff, *, num_clusters, interpret, block_k, block_n, dev_bloc
                 num_stages, f32_dot):
     e = x.shape[-1]
     xp = _pad_features(x)
-    means, counts = _cluster_sums_call(
-        xp, a_eff, num_clusters, block_k=block_k, block_n=block_n, num_warps=num_warps,
+    (means,), counts = _cluster_sums_call(
+        (xp,), a_eff, num_clusters, block_k=block_k, block_n=block_n, num_warps=num_warps,
         num_stages=num_stages, f32_dot=f32_dot, interpret=interpret)
     dev = _deviations_call(xp, a_eff, means, counts, block_n=dev_block_n, num_warps=num_warps,
                            num_stages=2, interpret=interpret)
@@ -351,3 +395,93 @@ def pass2(x, assign, valid, outlier, num_clusters, *, interpret=None, **tiles):
     return centroids_without_outliers(x, assign, valid, outlier, num_clusters, interpret=interpret,
                                       **tiles)
 
+
+
+# ---------------------------------------------------------------------------------------------------
+# Several inputs sharing one assignment (keys and values), and the packed layout of the attention.
+
+
+def _check_many(xs, assign, valid, fn):
+    if not isinstance(xs, (tuple, list)) or not xs:
+        raise ValueError(f"{fn}: xs must be a non-empty tuple of [G, N, E] arrays")
+    for x in xs:
+        _check_inputs(x, assign, valid, fn)
+    return tuple(xs)
+
+
+@functools.partial(jax.jit, static_argnames=("num_clusters", "interpret", "block_k", "block_n",
+                                             "num_warps", "num_stages", "f32_dot"))
+def _multi_impl(xs, a_eff, *, num_clusters, interpret, block_k, block_n, num_warps, num_stages, f32_dot):
+    means, counts = _cluster_sums_call(
+        tuple(_pad_features(x) for x in xs), a_eff, num_clusters, block_k=block_k, block_n=block_n,
+        num_warps=num_warps, num_stages=num_stages, f32_dot=f32_dot, interpret=interpret)
+    return tuple(m[..., :x.shape[-1]] for m, x in zip(means, xs)), counts
+
+
+def cluster_means_multi(xs, assign, valid, num_clusters, *, interpret=None, block_k=64, block_n=64,
+                        num_warps=4, num_stages=3, f32_dot="bf16x3"):
+    """cluster_means of several inputs with one assignment (v uses k's clusters) in one kernel: the
+    one-hot of a tile is built once for all inputs.
+
+    xs: tuple of [G, N, E_i] arrays; assign, valid [G, N]. Returns (tuple of means [G, K, E_i] f32,
+    counts [G, K] f32); each mean equals cluster_means of that input bit for bit.
+    """
+    xs = _check_many(xs, assign, valid, "cluster_means_multi")
+    _check_k(num_clusters, "cluster_means_multi")
+    _check_tiles(block_k, block_n, f32_dot)
+    return _multi_impl(xs, _member_assign(assign, valid), num_clusters=num_clusters,
+                       interpret=_resolve_interpret(interpret), block_k=block_k, block_n=block_n,
+                       num_warps=num_warps, num_stages=num_stages, f32_dot=f32_dot)
+
+
+@functools.partial(jax.jit, static_argnames=("num_clusters", "interpret", "block_k", "block_n",
+                                             "num_warps", "num_stages", "f32_dot"))
+def _pack_impl(xs, a_eff, rows, bufs, *, num_clusters, interpret, block_k, block_n, num_warps,
+               num_stages, f32_dot):
+    return _cluster_sums_call(
+        xs, a_eff, num_clusters, block_k=block_k, block_n=block_n, num_warps=num_warps,
+        num_stages=num_stages, f32_dot=f32_dot, interpret=interpret, rows=rows, bufs=bufs)
+
+
+def pack_cluster_means(xs, assign, valid, num_clusters, rows, bufs, *, interpret=None, block_k=64,
+                       block_n=64, num_warps=4, num_stages=3, f32_dot="bf16x3"):
+    """Cluster means written straight into the packed sets the attention consumes.
+
+    xs: tuple of [G, N, E] inputs sharing assign / valid [G, N]; G = Rl * nb blocks, block g = r * nb + j
+    (r: the (batch, head) row, j: its block). rows [nb, K] int32: the row of cluster k of block j in its
+    set (-1: not written, e.g. a padded cluster). bufs: tuple of [Rl, R, E] sets, one per input (any float
+    dtype, e.g. [specials; centroids; outliers] of the queries with the special and outlier rows already
+    filled). Returns (tuple of the sets with every centroid row written as mean.astype(set dtype), the
+    other rows unchanged; counts [G, K] f32). The sets are aliased to the kernel outputs: XLA updates
+    them in place when the caller does not use the old value again.
+    E must be a power of two >= 16 (the set rows are written whole).
+    """
+    xs = _check_many(xs, assign, valid, "pack_cluster_means")
+    _check_k(num_clusters, "pack_cluster_means")
+    _check_tiles(block_k, block_n, f32_dot)
+    if not isinstance(bufs, (tuple, list)) or len(bufs) != len(xs):
+        raise ValueError(f"pack_cluster_means: bufs must be a tuple of {len(xs)} [Rl, R, E] sets, one per input")
+    g, _, _ = xs[0].shape
+    if rows.ndim != 2 or rows.shape[1] != num_clusters or g % rows.shape[0]:
+        raise ValueError(f"pack_cluster_means: rows must be [nb, K={num_clusters}] with nb dividing G={g}, "
+                         f"got {rows.shape}")
+    rl = g // rows.shape[0]
+    for x, b in zip(xs, bufs):
+        e = x.shape[-1]
+        if e < 16 or e & (e - 1):
+            raise ValueError(f"pack_cluster_means: E={e} must be a power of two >= 16")
+        if b.ndim != 3 or b.shape[0] != rl or b.shape[2] != e:
+            raise ValueError(f"pack_cluster_means: a set must be [Rl={rl}, R, E={e}], got {b.shape}")
+    return _pack_impl(xs, _member_assign(assign, valid), jnp.asarray(rows, jnp.int32), tuple(bufs),
+                      num_clusters=num_clusters, interpret=_resolve_interpret(interpret), block_k=block_k,
+                      block_n=block_n, num_warps=num_warps, num_stages=num_stages, f32_dot=f32_dot)
+
+
+def pass2_packed(x, assign, valid, outlier, num_clusters, rows, buf, *, interpret=None, **tiles):
+    """Pass 2 straight into the query set: the centroids without the outliers of block g = r * nb + j,
+    cluster k, written to buf[r, rows[j, k]] (see pack_cluster_means). Returns (buf, counts [G, K] f32)."""
+    if outlier.shape != valid.shape:
+        raise ValueError(f"pass2_packed: outlier must be [G, N] = {valid.shape}, got {outlier.shape}")
+    (buf,), counts = pack_cluster_means((x,), assign, valid & ~outlier, num_clusters, rows, (buf,),
+                                        interpret=interpret, **tiles)
+    return buf, counts
