@@ -7,17 +7,22 @@ HTTM_SPEC steps 3-4, per merging block g (G = batch * heads * blocks, N tokens, 
     (XLA:   the global threshold over all heads; see httm_jax.kernels.quantile and httm_jax.ops)
     pass 2: cluster means and counts without the outliers (valid & ~outlier members).
 
-The XLA path in httm_jax.ops.aggregate is the reference; the functions here have identical
-signatures and semantics. Every entry takes `interpret`: None (the default) runs the kernel
-natively on a GPU backend and in Pallas' interpreter elsewhere (CPU tests).
+The XLA path in httm_jax.ops.aggregate is the reference; `cluster_means`, `deviations` and
+`centroids_without_outliers` have its signatures and semantics (h-ops dispatches to them through
+`aggregation_impl`), `pass1` / `pass2` are the two passes. Beyond the XLA path: `cluster_means_multi`
+(k and v with one one-hot) and `pack_cluster_means` / `pass2_packed` (centroids written straight into the
+packed [specials; centroids; outliers] sets of httm_jax.ops.httm). Every entry takes `interpret`: None
+(the default) runs the kernel natively on a GPU backend (or when traced under an abstract GPU mesh) and
+in Pallas' interpreter elsewhere (CPU tests).
 
 Kernels (two `pl.pallas_call`s, both with explicit `pltriton.CompilerParams`):
 - `_sums_kernel`, grid (ceil(K / block_k), G): program (t, g) owns clusters [t*block_k, (t+1)*block_k)
   of block g and sweeps the block's tokens in tiles of block_n: one-hot [block_k, block_n] @ x tile
-  [block_n, E] on the tensor cores with fp32 accumulation. The one-hot is exact in bf16, so a bf16 x is
-  summed exactly in fp32; an fp32 x is split into three bf16 parts (hi + mid + lo == x exactly) and
-  summed with three bf16 dots (``f32_dot="bf16x3"``, fp32-exact products), or with one IEEE fp32 dot
-  (``f32_dot="ieee"``, precision HIGHEST). Never TF32.
+  [block_n, E] on the tensor cores with fp32 accumulation (member counts: one-hot @ ones). The one-hot
+  is exact in bf16, so a bf16 x is summed exactly in fp32; an fp32 x is split into three bf16 parts
+  (hi + mid + lo == x exactly) and summed with three bf16 dots (``f32_dot="bf16x3"``, fp32-exact
+  products), or with one IEEE fp32 dot (``f32_dot="ieee"``, precision HIGHEST). Never TF32. Packed:
+  the centroid rows are scattered by pointer-indexed stores into the aliased set buffers.
 - `_dev_kernel`, grid (ceil(N / block_n), G): loads a token tile, gathers its clusters' means and
   counts by pointer-indexed loads (index refs, no jnp.take) and writes the L2 deviation.
 Ragged N and K are masked (N = 3840, the paper's block size, is tiled by power-of-two tiles); E is
