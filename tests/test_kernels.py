@@ -293,42 +293,52 @@ def test_packed_sets_match_httm_aggregate():
     q, k, v = (jnp.asarray(rng.randn(b, h, s * p, e), jnp.float32) for _ in range(3))
     cfg = HTTMConfig(spatial_block=16, temporal_block=3, aggregation="xla")
     plan = httm.httm_plan(s, p, h, cfg)
-    m = httm.httm_match(q, k, num_frames=s, config=cfg)
-    merged = httm.httm_aggregate(q, k, v, m, num_frames=s, config=cfg)
-    ns, kq, kk = plan.num_special, plan.num_q_clusters, plan.num_k_clusters
+    ns, kq = plan.num_special, plan.num_q_clusters
     flat = lambda t: t.reshape(-1, *t.shape[3:])  # noqa: E731
-    # the outliers exactly as httm_aggregate selects them
-    devs = []
-    for c in range(len(plan.classes)):
-        xq, aq = flat(m.q_blocks[c]), flat(m.q_assign[c])
-        ones = jnp.ones(aq.shape, bool)
-        mc, cc = xla_agg.cluster_means(xq, aq, ones, plan.q_dst[c].max_clusters)
-        devs.append(xla_agg.deviations(xq, aq, ones, mc, cc).reshape(b, h, -1))
-    dev = jnp.concatenate(devs, axis=-1)
-    out = xla_agg.select_outliers(dev, plan.budget, plan.capacity, cfg.quantile)
-    drop = jnp.where(out.keep, out.slots, dev.shape[-1])
-    is_out = jnp.zeros(dev.shape, bool).at[jnp.arange(b)[:, None, None], jnp.arange(h)[None, :, None],
-                                           drop].set(True, mode="drop")
+
+    @jax.jit
+    def reference(q, k, v):
+        m = httm.httm_match(q, k, num_frames=s, config=cfg)
+        merged = httm.httm_aggregate(q, k, v, m, num_frames=s, config=cfg)
+        # the outliers exactly as httm_aggregate selects them
+        devs = []
+        for c in range(len(plan.classes)):
+            xq, aq = flat(m.q_blocks[c]), flat(m.q_assign[c])
+            ones = jnp.ones(aq.shape, bool)
+            mc, cc = xla_agg.cluster_means(xq, aq, ones, plan.q_dst[c].max_clusters)
+            devs.append(xla_agg.deviations(xq, aq, ones, mc, cc).reshape(b, h, -1))
+        dev = jnp.concatenate(devs, axis=-1)
+        out = xla_agg.select_outliers(dev, plan.budget, plan.capacity, cfg.quantile)
+        drop = jnp.where(out.keep, out.slots, dev.shape[-1])
+        is_out = jnp.zeros(dev.shape, bool).at[jnp.arange(b)[:, None, None], jnp.arange(h)[None, :, None],
+                                               drop].set(True, mode="drop")
+        return m, merged, is_out
+
+    @jax.jit
+    def packed(m, merged, is_out, v):
+        # sets with the centroid rows blanked, then filled by the kernels
+        q_buf = merged.q_set.at[:, :, ns:ns + kq].set(jnp.nan).reshape(b * h, -1, e)
+        k_buf = merged.k_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
+        v_buf = merged.v_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
+        for c, cls in enumerate(plan.classes):
+            nb, n = cls.num_blocks, cls.size
+            dq, dk = plan.q_dst[c].max_clusters, plan.k_dst[c].max_clusters
+            rows_q = np.where(plan.q_compact[c] >= 0, ns + plan.q_compact[c], -1).reshape(nb, dq)
+            rows_k = np.where(plan.k_compact[c] >= 0, ns + plan.k_compact[c], -1).reshape(nb, dk)
+            xq, aq = flat(m.q_blocks[c]), flat(m.q_assign[c])
+            ones = jnp.ones(aq.shape, bool)
+            off = plan.slot_offset[c]
+            o = is_out[..., off:off + nb * n].reshape(-1, n)
+            q_buf, _ = agg.pass2_packed(xq, aq, ones, o, dq, rows_q, q_buf, interpret=True)
+            xk, ak = flat(m.k_blocks[c]), flat(m.k_assign[c])
+            xv = flat(httm.ro.to_blocks(v, plan.ri, cls))
+            (k_buf, v_buf), _ = agg.pack_cluster_means((xk, xv), ak, ones, dk, rows_k, (k_buf, v_buf),
+                                                       interpret=True)
+        return q_buf, k_buf, v_buf
+
+    m, merged, is_out = reference(q, k, v)
     assert int(is_out.sum()) > 0
-    # sets with the centroid rows blanked, then filled by the kernels
-    q_buf = merged.q_set.at[:, :, ns:ns + kq].set(jnp.nan).reshape(b * h, -1, e)
-    k_buf = merged.k_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
-    v_buf = merged.v_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
-    for c, cls in enumerate(plan.classes):
-        nb, n = cls.num_blocks, cls.size
-        dq, dk = plan.q_dst[c].max_clusters, plan.k_dst[c].max_clusters
-        rows_q = np.where(plan.q_compact[c] >= 0, ns + plan.q_compact[c], -1).reshape(nb, dq)
-        rows_k = np.where(plan.k_compact[c] >= 0, ns + plan.k_compact[c], -1).reshape(nb, dk)
-        xq, aq = flat(m.q_blocks[c]), flat(m.q_assign[c])
-        ones = jnp.ones(aq.shape, bool)
-        off = plan.slot_offset[c]
-        o = is_out[..., off:off + nb * n].reshape(-1, n)
-        q_buf, _ = agg.pass2_packed(xq, aq, ones, o, dq, rows_q, q_buf, interpret=True)
-        xk, ak = flat(m.k_blocks[c]), flat(m.k_assign[c])
-        xv = flat(httm.ro.to_blocks(v, plan.ri, cls))
-        (k_buf, v_buf), _ = agg.pack_cluster_means((xk, xv), ak, ones, dk, rows_k, (k_buf, v_buf),
-                                                   interpret=True)
-    for mine, ref in ((q_buf, merged.q_set), (k_buf, merged.k_set), (v_buf, merged.v_set)):
+    for mine, ref in zip(packed(m, merged, is_out, v), (merged.q_set, merged.k_set, merged.v_set)):
         mine = np.asarray(mine).reshape(ref.shape)
         assert not np.isnan(mine).any()   # every centroid row was written
         np.testing.assert_allclose(mine, np.asarray(ref), atol=ATOL, rtol=0)
