@@ -67,6 +67,8 @@ def parse_args(argv=None):
     p.add_argument("--temporal-block", type=int, default=30)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-sweep", action="store_true", help="skip the tile sweep")
+    p.add_argument("--sweep-in-interpret", action="store_true",
+                   help="run the tile sweep off GPU too (checks the code path; the timings mean nothing)")
     p.add_argument("--time-budget", type=float, default=320.0,
                    help="seconds after which optional sections (sweep) are skipped")
     p.add_argument("--seed", type=int, default=0)
@@ -338,7 +340,7 @@ def run(args):
         print("  agreement", json.dumps(ag), flush=True)
 
     def s_sweep():
-        if args.no_sweep or rep["interpret"]:
+        if args.no_sweep or (rep["interpret"] and not args.sweep_in_interpret):
             rep["notes"].append("tile sweep skipped" + (" (interpret mode)" if rep["interpret"] else ""))
             return
         m = state["m"]
@@ -399,6 +401,10 @@ def summarize(bench):
         summary["target <= 0.05 met"] = bool(ratio <= 0.05)
     if {"aggregation[xla]", "aggregation[pallas]"} <= t.keys():
         summary["aggregation speed-up pallas vs xla"] = t["aggregation[xla]"] / t["aggregation[pallas]"]
+    timed = [r for r in rep["sweep"] if "q_ms" in r and "k_ms" in r]
+    if timed:
+        best = min(timed, key=lambda r: r["q_ms"] + r["k_ms"])
+        summary["best tiles (q + k)"] = {k_: best[k_] for k_ in ("block_k", "block_n", "num_warps", "num_stages")}
     rep["summary"] = summary
     for k_, v_ in summary.items():
         print(f"{k_}: {v_:.4f}" if isinstance(v_, float) else f"{k_}: {v_}")
