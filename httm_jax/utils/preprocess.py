@@ -1,0 +1,167 @@
+"""Image loading and preprocessing for VGGT, channels-last numpy.
+
+`load_and_preprocess_images(paths, mode)` reproduces the reference preprocessing (PIL bicubic resize of the
+8-bit image, then scaling to [0, 1]) but returns [S, H, W, 3] float32 instead of torch's [S, 3, H, W]:
+
+- mode "crop" (default): width becomes 518, height round(h * 518 / w / 14) * 14; a height above 518 is
+  centre-cropped to 518 (the top loses (h - 518) // 2 rows).
+- mode "pad": the longer side becomes 518, the other is rounded to a multiple of 14, then the image is
+  centre-padded with white (1.0) to 518 x 518 (top/left get diff // 2).
+- Frames of different sizes after this are padded with white to the largest height and width, with a
+  warning (the reference does the same).
+- Images with an alpha channel are composited onto white first.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import warnings
+from typing import Iterable, Sequence
+
+import numpy as np
+
+TARGET_SIZE = 518
+PATCH = 14
+MODES = ("crop", "pad")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
+
+
+class ImageLoadError(ValueError):
+    """An input file could not be read as an image; the message names the file."""
+
+
+def _open_rgb(path: str | os.PathLike):
+    """Open one file with PIL and return an RGB image (alpha composited on white). Raises ImageLoadError."""
+    from PIL import Image, UnidentifiedImageError
+
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise ImageLoadError(f"image file not found: {p}")
+    if p.is_dir():
+        raise ImageLoadError(f"expected an image file but got a directory: {p}")
+    try:
+        img = Image.open(p)
+        img.load()
+    except UnidentifiedImageError:
+        raise ImageLoadError(f"not an image (PIL cannot identify it): {p}") from None
+    except OSError as e:  # truncated, permission denied, ...
+        raise ImageLoadError(f"cannot read image {p}: {e}") from None
+    if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+        img = img.convert("RGBA")
+        white = Image.new("RGBA", img.size, (255, 255, 255, 255))
+        img = Image.alpha_composite(white, img)
+    return img.convert("RGB")
+
+
+def target_size_hw(width: int, height: int, mode: str = "crop") -> tuple[int, int]:
+    """Size (H, W) a (width, height) image is resized to before any crop or pad."""
+    if mode == "pad" and height > width:
+        new_h = TARGET_SIZE
+        new_w = round(width * (new_h / height) / PATCH) * PATCH
+    else:
+        new_w = TARGET_SIZE
+        new_h = round(height * (new_w / width) / PATCH) * PATCH
+    return int(new_h), int(new_w)
+
+
+def _pad_white(x: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
+    """Centre-pad [H, W, 3] with 1.0 to [out_h, out_w, 3]; top/left get diff // 2."""
+    dh, dw = out_h - x.shape[0], out_w - x.shape[1]
+    if dh <= 0 and dw <= 0:
+        return x
+    top, left = dh // 2, dw // 2
+    return np.pad(x, ((top, dh - top), (left, dw - left), (0, 0)), mode="constant", constant_values=1.0)
+
+
+def preprocess_image(img, mode: str = "crop") -> np.ndarray:
+    """One PIL RGB image -> [H, W, 3] float32 in [0, 1] (resize, then crop or pad)."""
+    from PIL import Image
+
+    if mode not in MODES:
+        raise ValueError(f"mode={mode!r} is unknown: choose 'crop' or 'pad'")
+    w, h = img.size
+    new_h, new_w = target_size_hw(w, h, mode)
+    if new_h < PATCH or new_w < PATCH:
+        raise ValueError(
+            f"image of {w}x{h} pixels is too elongated: it would be resized to {new_w}x{new_h}, "
+            f"below one {PATCH}-pixel patch"
+        )
+    img = img.resize((new_w, new_h), Image.Resampling.BICUBIC)
+    x = np.asarray(img, dtype=np.uint8).astype(np.float32) / np.float32(255.0)
+    if mode == "crop" and new_h > TARGET_SIZE:
+        top = (new_h - TARGET_SIZE) // 2
+        x = x[top: top + TARGET_SIZE]
+    if mode == "pad":
+        x = _pad_white(x, TARGET_SIZE, TARGET_SIZE)
+    return np.ascontiguousarray(x)
+
+
+def load_and_preprocess_images(paths: Sequence[str | os.PathLike], mode: str = "crop") -> np.ndarray:
+    """Load image files and preprocess them for VGGT.
+
+    Args:
+      paths: S image file paths (frame 0 is the reference frame).
+      mode: "crop" or "pad" (see the module docstring).
+    Returns:
+      [S, H, W, 3] float32 in [0, 1]; H, W multiples of 14 (518 x 518 in pad mode).
+    Raises:
+      ValueError for an empty list or an unknown mode; ImageLoadError (a ValueError) naming every file that
+      cannot be read as an image.
+    """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    paths = list(paths)
+    if len(paths) == 0:
+        raise ValueError("no images given: pass at least one image file")
+    if mode not in MODES:
+        raise ValueError(f"mode={mode!r} is unknown: choose 'crop' or 'pad'")
+
+    frames, bad = [], []
+    for p in paths:
+        try:
+            frames.append(preprocess_image(_open_rgb(p), mode))
+        except ImageLoadError as e:
+            bad.append(str(e))
+    if bad:
+        if len(bad) == 1:
+            raise ImageLoadError(bad[0])
+        raise ImageLoadError(f"{len(bad)} files cannot be read as images:\n  " + "\n  ".join(bad))
+
+    shapes = sorted({f.shape[:2] for f in frames})
+    if len(shapes) > 1:
+        max_h = max(s[0] for s in shapes)
+        max_w = max(s[1] for s in shapes)
+        warnings.warn(
+            f"images have different sizes after preprocessing {shapes}; padding them with white to "
+            f"{max_h}x{max_w}",
+            stacklevel=2,
+        )
+        frames = [_pad_white(f, max_h, max_w) for f in frames]
+    return np.stack(frames, axis=0)
+
+
+def list_images(folder: str | os.PathLike) -> list[pathlib.Path]:
+    """Image files directly inside `folder`, sorted by name (hidden files skipped).
+
+    Files whose extension is not a known image type are ignored here; pass them explicitly to get an error.
+    """
+    folder = pathlib.Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"not a directory: {folder}")
+    return sorted(
+        p for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS
+    )
+
+
+def expand_inputs(inputs: Iterable[str | os.PathLike]) -> list[pathlib.Path]:
+    """Command-line inputs (one folder, or files) -> ordered list of image paths."""
+    out: list[pathlib.Path] = []
+    for item in inputs:
+        p = pathlib.Path(item)
+        if p.is_dir():
+            out.extend(list_images(p))
+        else:
+            out.append(p)
+    return out

@@ -1,0 +1,116 @@
+"""load_and_preprocess_images against the golden outputs of the reference (tests/fixtures/preprocess.npz).
+
+The two source files are copied into tests/fixtures/preprocess_inputs/ (kitchen/00.png, room/no_overlap_1.png).
+Tolerance: exact (0.0). Both sides resize the same 8-bit image with PIL's bicubic filter and divide by 255 in
+float32, so any difference is a porting bug.
+"""
+import pathlib
+import warnings
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from httm_jax.utils.preprocess import (ImageLoadError, expand_inputs, list_images,
+                                       load_and_preprocess_images, target_size_hw)
+
+INPUTS = pathlib.Path(__file__).parent / "fixtures" / "preprocess_inputs"
+FILES = [INPUTS / "kitchen_00.png", INPUTS / "room_no_overlap_1.png"]
+
+
+@pytest.fixture(scope="module")
+def golden(fixtures_dir):
+    return np.load(fixtures_dir / "preprocess.npz")
+
+
+def test_golden_files_are_the_copies(golden):
+    assert [str(f) for f in golden["files"]] == ["kitchen/00.png", "room/no_overlap_1.png"]
+
+
+@pytest.mark.parametrize("mode", ["crop", "pad"])
+def test_matches_reference(golden, mode):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        x = load_and_preprocess_images(FILES, mode=mode)
+    ref = golden[mode].transpose(0, 2, 3, 1)  # torch [S, 3, H, W] -> [S, H, W, 3]
+    assert x.dtype == np.float32 and x.shape == ref.shape
+    np.testing.assert_array_equal(x, ref)
+    # crop: 779x520 -> 518x350 and 512x384 -> 518x392 differ, so a warning and white padding.
+    if mode == "crop":
+        assert any("different sizes" in str(w.message) for w in caught)
+        assert np.all(x[0, :21] == 1.0) and np.all(x[0, -21:] == 1.0)
+    else:
+        assert not any("different sizes" in str(w.message) for w in caught)
+
+
+def test_target_sizes():
+    assert target_size_hw(779, 520, "crop") == (350, 518)
+    assert target_size_hw(512, 384, "crop") == (392, 518)
+    assert target_size_hw(400, 800, "crop") == (1036, 518)
+    assert target_size_hw(400, 800, "pad") == (518, 252)   # 259 / 14 = 18.5 rounds half to even: 18 * 14
+    assert target_size_hw(800, 400, "pad") == (252, 518)
+
+
+def _save(path, arr, mode=None):
+    Image.fromarray(arr, mode=mode).save(path)
+    return path
+
+
+def test_portrait_crop_and_pad(tmp_path):
+    rng = np.random.default_rng(0)
+    p = _save(tmp_path / "tall.png", rng.integers(0, 256, (300, 150, 3), dtype=np.uint8))
+    crop = load_and_preprocess_images([p], mode="crop")
+    assert crop.shape == (1, 518, 518, 3)           # 1036 tall, centre-cropped
+    pad = load_and_preprocess_images([p], mode="pad")
+    assert pad.shape == (1, 518, 518, 3)
+    w = target_size_hw(150, 300, "pad")[1]
+    left = (518 - w) // 2
+    assert np.all(pad[0, :, :left] == 1.0) and np.all(pad[0, :, left + w:] == 1.0)
+    assert not np.all(pad[0, :, left] == 1.0)
+
+
+def test_rgba_is_composited_on_white(tmp_path):
+    arr = np.zeros((28, 28, 4), dtype=np.uint8)
+    arr[..., 0] = 255       # red, fully transparent except the left half
+    arr[:, :14, 3] = 255
+    p = _save(tmp_path / "a.png", arr, mode="RGBA")
+    x = load_and_preprocess_images([p])
+    assert x.shape == (1, 518, 518, 3)
+    np.testing.assert_allclose(x[0, 200, 400], [1.0, 1.0, 1.0])   # transparent -> white
+    np.testing.assert_allclose(x[0, 200, 50], [1.0, 0.0, 0.0])    # opaque red stays red
+
+
+def test_single_grayscale_frame(tmp_path):
+    p = _save(tmp_path / "g.png", np.full((70, 140), 128, dtype=np.uint8), mode="L")
+    x = load_and_preprocess_images(str(p))
+    assert x.shape == (1, 252, 518, 3)
+    np.testing.assert_allclose(x, 128 / 255, atol=1e-6)
+
+
+def test_errors(tmp_path):
+    with pytest.raises(ValueError, match="no images"):
+        load_and_preprocess_images([])
+    with pytest.raises(ValueError, match="mode='squash' is unknown"):
+        load_and_preprocess_images(FILES, mode="squash")
+    txt = tmp_path / "notes.png"
+    txt.write_text("not an image")
+    missing = tmp_path / "missing.jpg"
+    with pytest.raises(ImageLoadError, match="notes.png"):
+        load_and_preprocess_images([FILES[0], txt])
+    with pytest.raises(ImageLoadError) as e:
+        load_and_preprocess_images([txt, missing])
+    assert "notes.png" in str(e.value) and "missing.jpg" in str(e.value) and "2 files" in str(e.value)
+    trunc = tmp_path / "trunc.png"
+    trunc.write_bytes(FILES[1].read_bytes()[:2000])
+    with pytest.raises(ImageLoadError, match="trunc.png"):
+        load_and_preprocess_images([trunc])
+    with pytest.raises(ImageLoadError, match="directory"):
+        load_and_preprocess_images([tmp_path])
+
+
+def test_listing(tmp_path):
+    for name in ["b.png", "a.JPG", ".hidden.png", "readme.txt"]:
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "sub").mkdir()
+    assert [p.name for p in list_images(tmp_path)] == ["a.JPG", "b.png"]
+    assert [p.name for p in expand_inputs([tmp_path, tmp_path / "readme.txt"])] == ["a.JPG", "b.png", "readme.txt"]
