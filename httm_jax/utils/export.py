@@ -1,0 +1,294 @@
+"""Writing a reconstruction to disk: predictions.npz, points.ply, cameras.json, preview.png.
+
+`write_reconstruction(out_dir, recon, ...)` writes all four into a temporary folder beside `out_dir` and
+renames it into place only when every file is complete, so a failure never leaves a half-written `out_dir`.
+An existing non-empty `out_dir` is replaced only with `force=True` (and then only after the new one is
+complete).
+
+predictions.npz (frames S, processed image H x W; float32 unless noted):
+  depth [S, H, W, 1], depth_conf [S, H, W], world_points [S, H, W, 3] (point head), world_points_conf
+  [S, H, W], world_points_from_depth [S, H, W, 3] (depth unprojected with the predicted cameras),
+  extrinsics [S, 3, 4] (camera-from-world, OpenCV axes), intrinsics [S, 3, 3] (pixels of the processed image),
+  pose_enc [S, 9], images [S, H, W, 3] uint8 (the processed frames), frames [S] str (input file names),
+  original_size_wh [S, 2] int (input image sizes), mode str ("crop" | "pad").
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pathlib
+import shutil
+import tempfile
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+
+CONVENTION = (
+    "extrinsics: camera-from-world [R|t] in OpenCV camera axes (x right, y down, z forward), "
+    "x_cam = R @ x_world + t; intrinsics: pixels of the processed image (origin at the centre of the "
+    "top-left pixel), principal point at the image centre"
+)
+
+
+class OutputExistsError(ValueError):
+    """The output folder exists and is not empty (pass force=True / --force to replace it)."""
+
+
+def check_output_dir(out_dir: str | os.PathLike, force: bool = False) -> pathlib.Path:
+    """Fail early when out_dir cannot be written: a file, or a non-empty folder without force."""
+    out = pathlib.Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f"output path {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise OutputExistsError(
+            f"output directory {out} is not empty: choose another --out or pass --force to replace it")
+    return out
+
+
+@contextlib.contextmanager
+def atomic_output_dir(out_dir: str | os.PathLike, force: bool = False) -> Iterator[pathlib.Path]:
+    """Yield a temporary folder; on success it replaces out_dir, on any exception it is deleted."""
+    out = check_output_dir(out_dir, force).absolute()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    backup = None
+    try:
+        if out.is_dir():
+            if any(out.iterdir()):
+                check_output_dir(out, force)      # the folder may have filled up meanwhile
+                backup = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+                backup.rmdir()
+                os.rename(out, backup)
+            else:
+                out.rmdir()
+        os.rename(tmp, out)
+    except BaseException:
+        if backup is not None and backup.exists() and not out.exists():
+            os.rename(backup, out)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if backup is not None:
+        shutil.rmtree(backup, ignore_errors=True)
+
+
+# ---------------------------------------------------------------- point cloud
+
+def confidence_mask(conf: np.ndarray, percentile: float, min_conf: float = 1e-5) -> np.ndarray:
+    """Keep pixels whose confidence is at least the given percentile of all confidences (0 keeps all)."""
+    conf = np.asarray(conf)
+    if not 0.0 <= percentile < 100.0:
+        raise ValueError(f"conf threshold {percentile!r} must be a percentile in [0, 100)")
+    thr = np.percentile(conf, percentile) if percentile > 0 else -np.inf
+    return (conf >= thr) & (conf > min_conf) & np.isfinite(conf)
+
+
+def colored_points(points: np.ndarray, images: np.ndarray, mask: np.ndarray, max_points: int | None = None,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Masked [S, H, W, 3] points with their [S, H, W, 3] colours -> ([N, 3] float32, [N, 3] uint8).
+
+    images may be uint8 or float in [0, 1]. max_points subsamples uniformly (deterministic `seed`).
+    """
+    pts = np.asarray(points, np.float32)[mask]
+    img = np.asarray(images)
+    if img.dtype != np.uint8:
+        img = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+    rgb = img[mask]
+    keep = np.all(np.isfinite(pts), axis=-1)
+    pts, rgb = pts[keep], rgb[keep]
+    if max_points is not None and pts.shape[0] > max_points:
+        idx = np.sort(np.random.default_rng(seed).choice(pts.shape[0], max_points, replace=False))
+        pts, rgb = pts[idx], rgb[idx]
+    return pts, rgb
+
+
+def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY of [N, 3] float32 vertices, optionally with [N, 3] uint8 colours."""
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        colors = np.asarray(colors, np.uint8).reshape(-1, 3)
+        if colors.shape[0] != points.shape[0]:
+            raise ValueError(f"{points.shape[0]} points but {colors.shape[0]} colours")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rec = np.empty(points.shape[0], dtype=fields)
+    rec["x"], rec["y"], rec["z"] = points[:, 0], points[:, 1], points[:, 2]
+    if colors is not None:
+        rec["red"], rec["green"], rec["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {points.shape[0]}",
+              "property float x", "property float y", "property float z"]
+    if colors is not None:
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header.append("end_header")
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(rec.tobytes())
+
+
+def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read back a PLY written by write_ply -> (points [N, 3], colors [N, 3] uint8 or None)."""
+    data = pathlib.Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    if "format binary_little_endian 1.0" not in header:
+        raise ValueError(f"{path}: only binary little-endian PLY files are supported")
+    n = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
+    has_color = "property uchar red" in header
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + (
+        [("red", "u1"), ("green", "u1"), ("blue", "u1")] if has_color else [])
+    rec = np.frombuffer(data, dtype=fields, count=n, offset=end)
+    pts = np.stack([rec["x"], rec["y"], rec["z"]], -1)
+    cols = np.stack([rec["red"], rec["green"], rec["blue"]], -1) if has_color else None
+    return pts, cols
+
+
+# ---------------------------------------------------------------- cameras
+
+def cameras_dict(extrinsics: np.ndarray, intrinsics: np.ndarray, image_size_hw: Sequence[int],
+                 frame_names: Sequence[str], pose_enc: np.ndarray | None = None) -> dict[str, Any]:
+    """JSON-ready description of S cameras (see CONVENTION)."""
+    ext = np.asarray(extrinsics, np.float64)
+    intr = np.asarray(intrinsics, np.float64)
+    h, w = int(image_size_hw[0]), int(image_size_hw[1])
+    frames = []
+    for i, name in enumerate(frame_names):
+        rot, t = ext[i, :3, :3], ext[i, :3, 3]
+        fx, fy = intr[i, 0, 0], intr[i, 1, 1]
+        item = {
+            "index": i,
+            "name": str(name),
+            "extrinsics": ext[i, :3].tolist(),
+            "intrinsics": intr[i].tolist(),
+            "center": (-rot.T @ t).tolist(),
+            "fov_deg": {"h": float(np.degrees(2 * np.arctan(h / 2 / fy))),
+                        "w": float(np.degrees(2 * np.arctan(w / 2 / fx)))},
+        }
+        if pose_enc is not None:
+            item["pose_enc"] = np.asarray(pose_enc[i], np.float64).tolist()
+        frames.append(item)
+    return {"convention": CONVENTION, "image_size_hw": [h, w], "num_frames": len(frames), "frames": frames}
+
+
+# ---------------------------------------------------------------- preview
+
+def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.ndarray,
+                  images: np.ndarray | None = None, max_frames: int = 8, title: str | None = None) -> None:
+    """PNG with up to max_frames depth maps (and the frames above them) and the camera trajectory.
+
+    The trajectory is drawn from above (world x against z, OpenCV axes) with each camera's viewing direction.
+    matplotlib is imported here, without pyplot, so no GUI backend is touched.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    depth = np.asarray(depth)
+    if depth.ndim == 4:
+        depth = depth[..., 0]
+    s = depth.shape[0]
+    idx = np.unique(np.linspace(0, s - 1, min(s, max_frames)).round().astype(int))
+    n = len(idx)
+    rows = 2 if images is None else 3
+    fig = Figure(figsize=(max(2.2 * n, 6.0), 2.0 * (rows - 1) + 3.2), dpi=100)
+    FigureCanvasAgg(fig)
+    gs = fig.add_gridspec(rows, n, height_ratios=[1.0] * (rows - 1) + [1.8])
+    r = 0
+    if images is not None:
+        for k, i in enumerate(idx):
+            ax = fig.add_subplot(gs[r, k])
+            ax.imshow(np.asarray(images[i]))
+            ax.set_title(f"frame {i}", fontsize=8)
+            ax.axis("off")
+        r += 1
+    finite = depth[np.isfinite(depth)]
+    lo, hi = (np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0))
+    for k, i in enumerate(idx):
+        ax = fig.add_subplot(gs[r, k])
+        ax.imshow(depth[i], cmap="turbo", vmin=lo, vmax=hi if hi > lo else lo + 1e-6)
+        ax.set_title(f"depth {i}", fontsize=8)
+        ax.axis("off")
+    ax = fig.add_subplot(gs[rows - 1, :])
+    ext = np.asarray(extrinsics, np.float64)
+    rot, t = ext[:, :3, :3], ext[:, :3, 3]
+    centres = -np.einsum("sji,sj->si", rot, t)
+    forward = rot[:, 2, :]                       # camera z axis in world coordinates
+    span = max(float(np.ptp(centres[:, [0, 2]], axis=0).max()) if s > 1 else 0.0, 1e-3)
+    ax.plot(centres[:, 0], centres[:, 2], "-", color="0.6", lw=1)
+    ax.scatter(centres[:, 0], centres[:, 2], c=np.arange(s), cmap="viridis", s=18, zorder=3)
+    ax.quiver(centres[:, 0], centres[:, 2], forward[:, 0], forward[:, 2], angles="xy", scale_units="xy",
+              scale=1.0 / (0.15 * span), width=0.003, color="tab:red")
+    ax.annotate("0", (centres[0, 0], centres[0, 2]), fontsize=8)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x")
+    ax.set_ylabel("z")
+    ax.set_title("camera trajectory (top view; arrows: viewing direction)", fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+# ---------------------------------------------------------------- everything
+
+def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndarray], frame_names: Sequence[str],
+                         conf_threshold: float = 50.0, max_points: int | None = 2_000_000, force: bool = False,
+                         preview: bool = True, meta: Mapping[str, Any] | None = None,
+                         points_source: str = "depth") -> dict[str, Any]:
+    """Write the four outputs atomically into out_dir.
+
+    Args:
+      recon: numpy arrays with the keys listed in the module docstring (no batch axis); at least depth,
+        depth_conf, world_points, world_points_conf, extrinsics, intrinsics, pose_enc, images.
+      frame_names: S names (the input files).
+      conf_threshold: percentile of confidence below which points are left out of points.ply.
+      points_source: "depth" (depth + cameras, with depth_conf) or "pointmap" (the point head, with
+        world_points_conf) for points.ply.
+      meta: extra JSON-able fields stored in cameras.json under "run".
+    Returns:
+      {"num_points": N, "files": [...]} summary.
+    """
+    required = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics",
+                "pose_enc", "images")
+    missing = [k for k in required if k not in recon]
+    if missing:
+        raise ValueError(f"reconstruction is missing {missing}")
+    s, h, w = np.asarray(recon["depth"]).shape[:3]
+    if len(frame_names) != s:
+        raise ValueError(f"{len(frame_names)} frame names for {s} frames")
+    if points_source not in ("depth", "pointmap"):
+        raise ValueError(f"points_source={points_source!r} is unknown: choose depth or pointmap")
+    arrays = {k: np.asarray(v) for k, v in recon.items()}
+    if "world_points_from_depth" not in arrays:
+        from httm_jax.utils.geometry import unproject_depth_map_to_point_map
+
+        arrays["world_points_from_depth"] = np.asarray(unproject_depth_map_to_point_map(
+            arrays["depth"], arrays["extrinsics"], arrays["intrinsics"]), np.float32)
+    images = arrays["images"]
+    if images.dtype != np.uint8:
+        arrays["images"] = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
+    arrays["frames"] = np.asarray([str(n) for n in frame_names])
+
+    if points_source == "depth":
+        pts_map, conf = arrays["world_points_from_depth"], arrays["depth_conf"]
+    else:
+        pts_map, conf = arrays["world_points"], arrays["world_points_conf"]
+    mask = confidence_mask(conf, conf_threshold)
+    pts, rgb = colored_points(pts_map, arrays["images"], mask, max_points=max_points)
+
+    with atomic_output_dir(out_dir, force=force) as tmp:
+        np.savez(tmp / "predictions.npz", **arrays)
+        write_ply(tmp / "points.ply", pts, rgb)
+        cams = cameras_dict(arrays["extrinsics"], arrays["intrinsics"], (h, w), frame_names, arrays["pose_enc"])
+        if meta:
+            cams["run"] = dict(meta)
+        (tmp / "cameras.json").write_text(json.dumps(cams, indent=1))
+        files = ["predictions.npz", "points.ply", "cameras.json"]
+        if preview:
+            write_preview(tmp / "preview.png", arrays["depth"], arrays["extrinsics"], arrays["images"])
+            files.append("preview.png")
+    return {"num_points": int(pts.shape[0]), "files": files}
