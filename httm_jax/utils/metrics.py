@@ -135,7 +135,12 @@ def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
     """Angle in degrees of R_a^T R_b for [..., 3, 3] rotations."""
     rel = np.swapaxes(r_a, -1, -2) @ r_b
     cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    # sin from the skew part: atan2 keeps small angles exact, where arccos(cos) would turn a 1e-7 round-off
+    # of float32 inputs into ~0.03 degrees.
+    skew = np.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
+                     rel[..., 1, 0] - rel[..., 0, 1]], -1)
+    sin = 0.5 * np.linalg.norm(skew, axis=-1)
+    return np.degrees(np.arctan2(sin, cos))
 
 
 def direction_angle_deg(a: np.ndarray, b: np.ndarray, eps: float = 1e-12) -> np.ndarray:

@@ -165,3 +165,37 @@ def expand_inputs(inputs: Iterable[str | os.PathLike]) -> list[pathlib.Path]:
         else:
             out.append(p)
     return out
+
+
+def source_pixel_coords(original_size_wh: Sequence[int], mode: str, out_hw: Sequence[int]
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each pixel of a preprocessed frame comes from in its original image.
+
+    Args:
+      original_size_wh: (width, height) of the input image.
+      mode: the preprocessing mode used ("crop" or "pad").
+      out_hw: (H, W) of the preprocessed batch (after any padding of mixed sizes).
+    Returns:
+      (x [H, W], y [H, W], valid [H, W]): continuous coordinates in the original image (pixel centres at
+      integers) and False on padding.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode={mode!r} is unknown: choose 'crop' or 'pad'")
+    w0, h0 = int(original_size_wh[0]), int(original_size_wh[1])
+    out_h, out_w = int(out_hw[0]), int(out_hw[1])
+    new_h, new_w = target_size_hw(w0, h0, mode)
+    if mode == "crop":
+        frame_h, frame_w = min(new_h, TARGET_SIZE), new_w
+        off_y, off_x = -((new_h - TARGET_SIZE) // 2 if new_h > TARGET_SIZE else 0), 0
+    else:
+        frame_h = frame_w = TARGET_SIZE
+        off_y, off_x = (TARGET_SIZE - new_h) // 2, (TARGET_SIZE - new_w) // 2
+    # Batch padding of mixed sizes.
+    off_y += max(out_h - frame_h, 0) // 2
+    off_x += max(out_w - frame_w, 0) // 2
+    v, u = np.meshgrid(np.arange(out_h), np.arange(out_w), indexing="ij")
+    ur, vr = u - off_x, v - off_y
+    valid = (ur >= 0) & (ur < new_w) & (vr >= 0) & (vr < new_h)
+    x = (ur + 0.5) * (w0 / new_w) - 0.5
+    y = (vr + 0.5) * (h0 / new_h) - 0.5
+    return x, y, valid

@@ -1,0 +1,323 @@
+"""`httm-vggt eval PRED GT`: score a reconstruction against ground truth the user has locally.
+
+PRED is a folder written by `httm-vggt reconstruct` (or its predictions.npz). GT is one of:
+
+1. A folder of depth maps and camera poses (7-Scenes / NRGBD style), one of these layouts:
+
+     GT/                                   generic layout
+       intrinsics.txt                      3x3 K of the depth maps in pixels (or intrinsics/<frame>.txt per
+                                           frame, or focal.txt holding one focal length: K = [[f,0,w/2],[0,f,h/2],[0,0,1]])
+       depth/<frame>.png                   16-bit depth, value / --depth-scale = metres (default 1000: mm);
+                                           0 and 65535 are invalid. Or depth/<frame>.npy: float metres, <= 0 invalid.
+       pose/<frame>.txt                    4x4 camera-to-world matrix (or one poses.txt holding the 4x4
+                                           matrices of all frames stacked, in frame order)
+
+     GT/                                   a 7-Scenes sequence folder as downloaded, plus intrinsics.txt
+       frame-000000.depth.png              (7-Scenes: write intrinsics.txt = 585 0 320 / 0 585 240 / 0 0 1)
+       frame-000000.pose.txt
+       intrinsics.txt
+
+   Poses use OpenCV camera axes (x right, y down, z forward) unless --pose-convention opengl is given
+   (NRGBD's poses.txt is OpenGL: x right, y up, z backward).
+
+2. An .npz file with `extrinsics` [S, 3, 4] or [S, 4, 4] (camera-from-world, OpenCV), optional `frames` [S]
+   (names), and either `world_points` [S, H, W, 3] on the prediction's pixel grid (+ optional `mask`
+   [S, H, W]), or `depth` [S, h, w] in metres (<= 0 invalid) with `intrinsics` [S, 3, 3].
+
+Frames are matched by name: the input file name of each predicted frame and the GT frame name agree up to
+the first dot (frame-000020.color.png <-> frame-000020.depth.png), else by the last number in the name
+(img12.png <-> depth12.png), else, when the counts are equal, in sorted order. The GT depth is sampled at
+each predicted pixel (nearest neighbour, following the crop/pad preprocessing recorded in predictions.npz),
+giving per-pixel correspondences; a Sim(3) Umeyama fit on them aligns the prediction, then Chamfer accuracy
+and completeness are measured (see httm_jax.utils.metrics). Pose errors (RRA, RTA, AUC@30) need no alignment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import re
+import warnings
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from httm_jax.utils.metrics import pose_metrics, reconstruction_metrics
+from httm_jax.utils.preprocess import source_pixel_coords
+
+_DEPTH_EXT = (".png", ".npy")
+_GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@dataclasses.dataclass
+class Prediction:
+    """A reconstruction read from predictions.npz (no batch axis)."""
+    frames: list[str]
+    extrinsics: np.ndarray            # [S, 3, 4] camera-from-world
+    points_depth: np.ndarray          # [S, H, W, 3] depth unprojected with the predicted cameras
+    points_map: np.ndarray            # [S, H, W, 3] point head
+    depth_conf: np.ndarray            # [S, H, W]
+    points_conf: np.ndarray           # [S, H, W]
+    original_size_wh: Optional[np.ndarray]   # [S, 2]
+    mode: Optional[str]
+
+
+@dataclasses.dataclass
+class GroundTruth:
+    """Ground truth: names, camera-from-world extrinsics [S, 3, 4], and either native depth maps with
+    intrinsics or point maps already on the prediction grid."""
+    frames: list[str]
+    extrinsics: np.ndarray
+    depth: Optional[list[np.ndarray]] = None         # S arrays [h, w] metres, <= 0 invalid
+    intrinsics: Optional[np.ndarray] = None          # [S, 3, 3]
+    world_points: Optional[np.ndarray] = None        # [S, H, W, 3] on the prediction grid
+    mask: Optional[np.ndarray] = None                # [S, H, W]
+
+
+# ---------------------------------------------------------------- loading
+
+def load_prediction(path: str | os.PathLike) -> Prediction:
+    """Read a reconstruct output folder or its predictions.npz."""
+    p = pathlib.Path(path)
+    if p.is_dir():
+        p = p / "predictions.npz"
+    if not p.is_file():
+        raise ValueError(f"no predictions found at {path}: pass a folder written by `httm-vggt reconstruct` "
+                         "or its predictions.npz")
+    with np.load(p, allow_pickle=False) as d:
+        need = [k for k in ("extrinsics", "world_points") if k not in d]
+        if need:
+            raise ValueError(f"{p} lacks {need}: it was not written by `httm-vggt reconstruct`")
+        ext = d["extrinsics"]
+        s = ext.shape[0]
+        if "world_points_from_depth" in d:
+            pdepth = d["world_points_from_depth"]
+        elif all(k in d for k in ("depth", "intrinsics")):
+            pdepth = _unproject(d["depth"][..., 0] if d["depth"].ndim == 4 else d["depth"], d["intrinsics"], ext)
+        else:
+            pdepth = d["world_points"]
+        wp = d["world_points"]
+        frames = [str(f) for f in d["frames"]] if "frames" in d else [f"{i:06d}" for i in range(s)]
+        return Prediction(
+            frames=frames, extrinsics=ext, points_depth=pdepth, points_map=wp,
+            depth_conf=d["depth_conf"] if "depth_conf" in d else np.ones(wp.shape[:3], np.float32),
+            points_conf=d["world_points_conf"] if "world_points_conf" in d else np.ones(wp.shape[:3], np.float32),
+            original_size_wh=d["original_size_wh"] if "original_size_wh" in d else None,
+            mode=str(d["mode"]) if "mode" in d else None,
+        )
+
+
+def _read_matrix(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        m = np.loadtxt(path, dtype=np.float64)
+    except ValueError as e:
+        raise ValueError(f"cannot parse the matrix in {path}: {e}") from None
+    if m.size != shape[0] * shape[1]:
+        raise ValueError(f"{path} holds {m.size} numbers; expected a {shape[0]}x{shape[1]} matrix")
+    return m.reshape(shape)
+
+
+def _read_depth(path: pathlib.Path, depth_scale: float) -> np.ndarray:
+    if path.suffix == ".npy":
+        d = np.load(path).astype(np.float64)
+        if d.ndim == 3 and d.shape[-1] == 1:
+            d = d[..., 0]
+        return np.where(np.isfinite(d) & (d > 0), d, 0.0)
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            raw = np.asarray(im)
+    except OSError as e:
+        raise ValueError(f"cannot read depth map {path}: {e}") from None
+    if raw.ndim != 2:
+        raise ValueError(f"depth map {path} has shape {raw.shape}: expected a single-channel (16-bit) image")
+    raw = raw.astype(np.float64)
+    return np.where((raw > 0) & (raw < 65535), raw / depth_scale, 0.0)
+
+
+def _frame_key(name: str) -> str:
+    return pathlib.Path(name).name.split(".")[0]
+
+
+def _frame_number(name: str) -> Optional[int]:
+    nums = re.findall(r"\d+", _frame_key(name))
+    return int(nums[-1]) if nums else None
+
+
+def _natural(names: Sequence[str]) -> list[str]:
+    return sorted(names, key=lambda n: (_frame_number(n) is None, _frame_number(n) or 0, n))
+
+
+def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
+                      pose_convention: str = "opencv") -> GroundTruth:
+    """Read ground truth in one of the layouts of the module docstring."""
+    if pose_convention not in ("opencv", "opengl"):
+        raise ValueError(f"pose convention {pose_convention!r} is unknown: choose opencv or opengl")
+    p = pathlib.Path(path)
+    if p.is_file() and p.suffix == ".npz":
+        return _load_gt_npz(p)
+    if not p.is_dir():
+        raise ValueError(f"ground truth {path} is neither a folder nor an .npz file")
+
+    if (p / "depth").is_dir():
+        depth_files = {f.stem.split(".")[0]: f for f in (p / "depth").iterdir() if f.suffix in _DEPTH_EXT}
+        layout = "generic"
+    else:
+        depth_files = {f.name.split(".")[0]: f for f in p.iterdir() if f.name.endswith(tuple(
+            ".depth" + e for e in _DEPTH_EXT))}
+        layout = "7scenes"
+    if not depth_files:
+        raise ValueError(f"no depth maps in {p}: expected depth/<frame>.png|.npy or <frame>.depth.png "
+                         "(see `httm-vggt eval --help` for the layout)")
+    names = _natural(list(depth_files))
+
+    # Poses (camera-to-world).
+    c2w = []
+    stacked = p / "poses.txt"
+    if layout == "generic" and not (p / "pose").is_dir() and stacked.is_file():
+        allm = np.loadtxt(stacked, dtype=np.float64).reshape(-1, 4, 4)
+        if allm.shape[0] != len(names):
+            raise ValueError(f"{stacked} holds {allm.shape[0]} poses but there are {len(names)} depth maps")
+        c2w = list(allm)
+    else:
+        for n in names:
+            cand = [p / "pose" / f"{n}.txt", p / f"{n}.pose.txt"]
+            f = next((c for c in cand if c.is_file()), None)
+            if f is None:
+                raise ValueError(f"no pose for frame {n}: expected {cand[0]} or {cand[1]}")
+            c2w.append(_read_matrix(f, (4, 4)))
+    c2w = np.stack(c2w)
+    if not np.all(np.isfinite(c2w)):
+        bad = [names[i] for i in np.where(~np.all(np.isfinite(c2w), axis=(1, 2)))[0]]
+        raise ValueError(f"ground-truth poses of frames {bad[:10]} are not finite (invalid frames): leave them out")
+    if pose_convention == "opengl":
+        c2w = c2w @ _GL_TO_CV
+    ext = np.linalg.inv(c2w)[:, :3, :]
+
+    depth = [_read_depth(depth_files[n], depth_scale) for n in names]
+
+    # Intrinsics.
+    if (p / "intrinsics").is_dir():
+        intr = np.stack([_read_matrix(p / "intrinsics" / f"{n}.txt", (3, 3)) for n in names])
+    elif (p / "intrinsics.txt").is_file():
+        intr = np.broadcast_to(_read_matrix(p / "intrinsics.txt", (3, 3)), (len(names), 3, 3)).copy()
+    elif (p / "focal.txt").is_file():
+        f = float(np.loadtxt(p / "focal.txt").reshape(-1)[0])
+        intr = np.stack([np.array([[f, 0, d.shape[1] / 2], [0, f, d.shape[0] / 2], [0, 0, 1.0]]) for d in depth])
+    else:
+        raise ValueError(f"no intrinsics in {p}: write intrinsics.txt (3x3 K of the depth maps in pixels; "
+                         "for 7-Scenes: 585 0 320 / 0 585 240 / 0 0 1)")
+    return GroundTruth(frames=names, extrinsics=ext, depth=depth, intrinsics=intr)
+
+
+def _load_gt_npz(p: pathlib.Path) -> GroundTruth:
+    with np.load(p, allow_pickle=False) as d:
+        if "extrinsics" not in d:
+            raise ValueError(f"{p} lacks `extrinsics` [S, 3, 4] (camera-from-world)")
+        ext = np.asarray(d["extrinsics"], np.float64)[:, :3, :]
+        s = ext.shape[0]
+        frames = [str(f) for f in d["frames"]] if "frames" in d else [f"{i:06d}" for i in range(s)]
+        if "world_points" in d:
+            wp = np.asarray(d["world_points"], np.float64)
+            mask = np.asarray(d["mask"], bool) if "mask" in d else np.ones(wp.shape[:-1], bool)
+            return GroundTruth(frames=frames, extrinsics=ext, world_points=wp, mask=mask)
+        if "depth" in d and "intrinsics" in d:
+            dep = np.asarray(d["depth"], np.float64)
+            if dep.ndim == 4:
+                dep = dep[..., 0]
+            return GroundTruth(frames=frames, extrinsics=ext, depth=list(np.where(dep > 0, dep, 0.0)),
+                               intrinsics=np.asarray(d["intrinsics"], np.float64))
+        raise ValueError(f"{p} needs `world_points` (+ `mask`) or `depth` + `intrinsics` beside `extrinsics`")
+
+
+# ---------------------------------------------------------------- matching and sampling
+
+def match_frames(pred_names: Sequence[str], gt_names: Sequence[str]) -> list[int]:
+    """For each predicted frame, the index of its GT frame (see the module docstring for the rules)."""
+    keys = {_frame_key(n): i for i, n in enumerate(gt_names)}
+    if all(_frame_key(n) in keys for n in pred_names):
+        return [keys[_frame_key(n)] for n in pred_names]
+    nums = {}
+    for i, n in enumerate(gt_names):
+        nums.setdefault(_frame_number(n), i)
+    if None not in nums and all(_frame_number(n) in nums for n in pred_names) and \
+            len({_frame_number(n) for n in pred_names}) == len(pred_names):
+        return [nums[_frame_number(n)] for n in pred_names]
+    if len(pred_names) == len(gt_names):
+        warnings.warn("frame names of the prediction and the ground truth do not match; pairing them in order",
+                      stacklevel=2)
+        return list(range(len(gt_names)))
+    missing = [n for n in pred_names if _frame_key(n) not in keys][:5]
+    raise ValueError(f"cannot pair the {len(pred_names)} predicted frames with the {len(gt_names)} ground-truth "
+                     f"frames: no ground truth for {missing} (names must agree up to the first dot or by "
+                     "frame number)")
+
+
+def _unproject(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    """numpy float64 [..., h, w] depth -> [..., h, w, 3] world points (camera-from-world extrinsics)."""
+    depth = np.asarray(depth, np.float64)
+    k = np.asarray(intrinsics, np.float64)
+    e = np.asarray(extrinsics, np.float64)
+    h, w = depth.shape[-2:]
+    v, u = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    fx, fy = k[..., 0, 0, None, None], k[..., 1, 1, None, None]
+    cx, cy = k[..., 0, 2, None, None], k[..., 1, 2, None, None]
+    cam = np.stack([(u - cx) * depth / fx, (v - cy) * depth / fy, depth], -1)
+    rot, t = e[..., :3, :3], e[..., :3, 3]
+    return np.einsum("...ji,...hwj->...hwi", rot, cam - t[..., None, None, :])
+
+
+def gt_on_prediction_grid(gt: GroundTruth, pred: Prediction, index: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """GT world points [S, H, W, 3] and validity [S, H, W] at each predicted pixel."""
+    s, h, w = pred.points_map.shape[:3]
+    if gt.world_points is not None:
+        wp, mask = gt.world_points[list(index)], gt.mask[list(index)]
+        if wp.shape[:3] != (s, h, w):
+            raise ValueError(f"ground-truth world_points have shape {wp.shape[:3]} but the prediction grid is "
+                             f"{(s, h, w)}; give depth + intrinsics instead to have them resampled")
+        return wp, mask & np.all(np.isfinite(wp), -1)
+    if pred.original_size_wh is None or pred.mode is None:
+        raise ValueError("predictions.npz lacks original_size_wh / mode (written by `httm-vggt reconstruct`): "
+                         "cannot map the ground-truth depth onto the predicted pixels")
+    pts = np.zeros((s, h, w, 3))
+    valid = np.zeros((s, h, w), bool)
+    for i, g in enumerate(index):
+        dep = gt.depth[g]
+        dh, dw = dep.shape
+        x, y, inside = source_pixel_coords(pred.original_size_wh[i], pred.mode, (h, w))
+        w0, h0 = pred.original_size_wh[i]
+        xs = np.clip(np.round((x + 0.5) * dw / w0 - 0.5).astype(int), 0, dw - 1)
+        ys = np.clip(np.round((y + 0.5) * dh / h0 - 0.5).astype(int), 0, dh - 1)
+        world = _unproject(dep, gt.intrinsics[g], gt.extrinsics[g])
+        pts[i] = world[ys, xs]
+        valid[i] = inside & (dep[ys, xs] > 0)
+    return pts, valid
+
+
+# ---------------------------------------------------------------- evaluation
+
+def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align: str = "sim3",
+             points: str = "depth", conf_threshold: float = 0.0, max_points: Optional[int] = 200_000,
+             depth_scale: float = 1000.0, pose_convention: str = "opencv", seed: int = 0) -> dict[str, Any]:
+    """Chamfer metrics after alignment and pose metrics of a reconstruction. See the module docstring.
+
+    points: "depth" (depth unprojected with the predicted cameras) or "pointmap" (the point head).
+    conf_threshold: percentile of the prediction's confidence below which pixels are ignored (0: none).
+    """
+    from httm_jax.utils.export import confidence_mask
+
+    pred = load_prediction(pred_path)
+    gt = load_ground_truth(gt_path, depth_scale=depth_scale, pose_convention=pose_convention)
+    index = match_frames(pred.frames, gt.frames)
+    if points not in ("depth", "pointmap"):
+        raise ValueError(f"points={points!r} is unknown: choose depth or pointmap")
+    p_pts, p_conf = (pred.points_depth, pred.depth_conf) if points == "depth" else (pred.points_map, pred.points_conf)
+    g_pts, g_valid = gt_on_prediction_grid(gt, pred, index)
+    mask = g_valid & confidence_mask(p_conf, conf_threshold)
+    rec = reconstruction_metrics(p_pts, g_pts, mask, align=align, max_points=max_points, seed=seed)
+    out: dict[str, Any] = {"num_frames": len(index), **rec}
+    if len(index) >= 2:
+        out.update(pose_metrics(pred.extrinsics, gt.extrinsics[list(index)]))
+    return out
