@@ -69,6 +69,9 @@ def atomic_output_dir(out_dir: str | os.PathLike, force: bool = False) -> Iterat
             else:
                 out.rmdir()
         os.rename(tmp, out)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(out, 0o777 & ~umask)            # mkdtemp made it private
     except BaseException:
         if backup is not None and backup.exists() and not out.exists():
             os.rename(backup, out)
@@ -223,6 +226,12 @@ def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.nda
     ax.quiver(centres[:, 0], centres[:, 2], forward[:, 0], forward[:, 2], angles="xy", scale_units="xy",
               scale=1.0 / (0.15 * span), width=0.003, color="tab:red")
     ax.annotate("0", (centres[0, 0], centres[0, 2]), fontsize=8)
+    tips = centres[:, [0, 2]] + 0.15 * span * forward[:, [0, 2]]
+    both = np.concatenate([centres[:, [0, 2]], tips])
+    lo_xy, hi_xy = both.min(0), both.max(0)
+    pad = 0.1 * max(float((hi_xy - lo_xy).max()), 1e-3)
+    ax.set_xlim(lo_xy[0] - pad, hi_xy[0] + pad)
+    ax.set_ylim(lo_xy[1] - pad, hi_xy[1] + pad)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x")
     ax.set_ylabel("z")

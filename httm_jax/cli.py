@@ -1,0 +1,516 @@
+"""`httm-vggt`: reconstruct a folder of frames with VGGT (+ HTTM), evaluate a reconstruction, benchmark.
+
+    httm-vggt reconstruct [IMAGES_DIR | FILES ...] --out DIR [--checkpoint CKPT] [--merge httm|fastvggt|none]
+    httm-vggt eval PRED GT
+    httm-vggt bench [--frames 8,16,32]
+
+`reconstruct` without images uses the sample frames bundled in the package; without --checkpoint it runs the
+VGGT-1B architecture with random weights (the geometry is meaningless, the timings are real).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import time
+import warnings
+from typing import Any, Optional, Sequence
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
+MERGES = ("httm", "fastvggt", "none")
+DTYPES = ("float32", "bfloat16")
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as one message, exit code 1."""
+
+
+# ---------------------------------------------------------------- output helpers
+
+def _consoles(quiet: bool):
+    from rich.console import Console
+
+    return Console(file=sys.stdout, highlight=False), Console(file=sys.stderr, highlight=False, quiet=quiet)
+
+
+class _Stages:
+    """A rich progress bar over named stages, recording each stage's wall time."""
+
+    def __init__(self, names: Sequence[str], console):
+        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.times: dict[str, float] = {}
+        self._progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description:<22}"), BarColumn(),
+                                  TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+                                  console=console, transient=False)
+        self._task = self._progress.add_task("starting", total=len(names))
+
+    def __enter__(self):
+        self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self._progress.__exit__(*exc)
+
+    def run(self, name: str, fn, *args, **kwargs):
+        self._progress.update(self._task, description=name)
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+        self._progress.advance(self._task)
+        return out
+
+    def log(self, msg: str) -> None:
+        self._progress.console.print(msg)
+
+
+# ---------------------------------------------------------------- reconstruct
+
+def sample_frames_dir() -> pathlib.Path:
+    """Folder of the sample frames bundled with the package (kitchen, Mip-NeRF 360; see assets/README.md)."""
+    from importlib.resources import files
+
+    return pathlib.Path(str(files("httm_jax") / "assets" / "sample_frames"))
+
+
+def _collect_images(inputs: Sequence[str]) -> tuple[list[pathlib.Path], bool]:
+    """CLI inputs -> (image paths, used the bundled samples)."""
+    from httm_jax.utils.preprocess import IMAGE_EXTENSIONS, list_images
+
+    if not inputs:
+        paths = list_images(sample_frames_dir())
+        if not paths:
+            raise CLIError(f"the bundled sample frames are missing from {sample_frames_dir()} (broken install?)")
+        return paths, True
+    paths: list[pathlib.Path] = []
+    for item in inputs:
+        p = pathlib.Path(item)
+        if p.is_dir():
+            found = list_images(p)
+            if not found:
+                others = sorted(f.name for f in p.iterdir() if f.is_file())[:5]
+                hint = f" (it holds {', '.join(others)})" if others else " (it is empty)"
+                raise CLIError(f"no image files in {p}{hint}; expected {', '.join(IMAGE_EXTENSIONS)}")
+            paths.extend(found)
+        elif p.exists():
+            paths.append(p)
+        else:
+            raise CLIError(f"input not found: {p}")
+    return paths, False
+
+
+def _merge_config(name: str):
+    from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
+
+    return {"httm": HTTMConfig, "fastvggt": FastVGGTConfig}.get(name, lambda: None)()
+
+
+def _load_model(args, log):
+    """-> (config, params, random_weights: bool). Honours --checkpoint, hidden --config / --weights."""
+    import jax
+    import numpy as np
+
+    from httm_jax.models.vggt import VGGTConfig
+
+    overrides = dict(enable_track=False, dtype=args.dtype)
+    if args.frames_chunk is not None:
+        overrides["dpt_frames_chunk"] = args.frames_chunk
+    if args.checkpoint:
+        ckpt = pathlib.Path(args.checkpoint)
+        if not ckpt.exists():
+            raise CLIError(f"checkpoint not found: {ckpt}")
+        from httm_jax import load_pretrained
+
+        try:
+            model, params = load_pretrained(str(ckpt), dtype=None)
+        except FileNotFoundError as e:
+            raise CLIError(f"cannot load checkpoint {ckpt}: {e}") from None
+        except (ValueError, KeyError, TypeError) as e:
+            raise CLIError(f"checkpoint {ckpt} does not match its config (or is not a checkpoint written by "
+                           f"httm-vggt-convert):\n{e}") from None
+        config = dataclasses.replace(model.config, **overrides)
+        if args.config:
+            want = VGGTConfig.from_reference_json(args.config, **overrides)
+            if dataclasses.replace(want, merge=None) != dataclasses.replace(config, merge=None):
+                raise CLIError(f"--config {args.config} does not match the config stored in checkpoint {ckpt}")
+        params = _drop_track(params)
+        return config, params, False
+
+    config = (VGGTConfig.from_reference_json(args.config, **overrides) if args.config
+              else VGGTConfig(**overrides))
+    if args.weights:
+        from safetensors.numpy import load_file
+
+        from httm_jax.weights import from_torch_state_dict
+
+        state = {k: v for k, v in load_file(args.weights).items() if not k.startswith("track_head.")}
+        try:
+            params = from_torch_state_dict(state, config)
+        except ValueError as e:
+            raise CLIError(f"weights {args.weights} do not match the config:\n{e}") from None
+        return config, jax.tree_util.tree_map(np.asarray, params), False
+
+    from httm_jax.models.vggt import VGGT
+
+    arch = "VGGT-1B" if not args.config else f"the architecture of {args.config}"
+    log(f"[bold yellow]No --checkpoint: running {arch} with RANDOM weights.[/] Depth, cameras and points "
+        "are meaningless; the timings are real. Convert the released weights with httm-vggt-convert and pass "
+        "--checkpoint for real reconstructions.")
+    p = config.patch_size
+    dummy = jax.numpy.zeros((1, 1, 2 * p, 2 * p, 3), jax.numpy.float32)
+    params = jax.jit(VGGT(config).init)(jax.random.PRNGKey(args.seed), dummy)
+    return config, params, True
+
+
+def _drop_track(params):
+    inner = params.get("params", params) if hasattr(params, "get") else params
+    if hasattr(inner, "items") and "track_head" in inner:
+        inner = {k: v for k, v in inner.items() if k != "track_head"}
+        return {"params": inner} if "params" in params else inner
+    return params
+
+
+def _compile(config, params, images):
+    import jax
+
+    from httm_jax.models.vggt import VGGT
+
+    model = VGGT(config)
+    return jax.jit(model.apply).lower(params, images).compile()
+
+
+def _infer(compiled, params, images):
+    import jax
+
+    out = compiled(params, images)
+    return jax.block_until_ready(out)
+
+
+def _to_numpy_recon(out, images_np):
+    """Model outputs (batch 1) -> numpy dict of export.write_reconstruction, cameras decoded."""
+    import numpy as np
+
+    from httm_jax.utils.geometry import unproject_depth_map_to_point_map
+    from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
+
+    f32 = lambda x: np.asarray(x, dtype=np.float32)[0]  # noqa: E731
+    h, w = images_np.shape[1:3]
+    pose_enc = f32(out["pose_enc"])
+    ext, intr = pose_encoding_to_extri_intri(pose_enc, (h, w))
+    recon = {
+        "depth": f32(out["depth"]), "depth_conf": f32(out["depth_conf"]),
+        "world_points": f32(out["world_points"]), "world_points_conf": f32(out["world_points_conf"]),
+        "extrinsics": np.asarray(ext, np.float32), "intrinsics": np.asarray(intr, np.float32),
+        "pose_enc": pose_enc, "images": images_np,
+    }
+    recon["world_points_from_depth"] = np.asarray(
+        unproject_depth_map_to_point_map(recon["depth"], recon["extrinsics"], recon["intrinsics"]), np.float32)
+    return recon
+
+
+def cmd_reconstruct(args) -> int:
+    out_console, err_console = _consoles(args.quiet)
+    import numpy as np
+
+    from httm_jax.utils.export import check_output_dir, write_reconstruction
+    from httm_jax.utils.preprocess import load_and_preprocess_images
+
+    if not 0.0 <= args.conf_threshold < 100.0:
+        raise CLIError(f"--conf-threshold {args.conf_threshold} must be a percentile in [0, 100)")
+    if args.frames_chunk is not None and args.frames_chunk < 1:
+        raise CLIError(f"--frames-chunk {args.frames_chunk} must be >= 1")
+    check_output_dir(args.out, force=args.force)
+    paths, bundled = _collect_images(args.images)
+    if bundled:
+        err_console.print(f"No images given: using the {len(paths)} bundled sample frames in "
+                          f"{sample_frames_dir()} (kitchen scene, Mip-NeRF 360).")
+
+    stages = ["preprocess", "load model", "compile", "inference"]
+    if args.compare and args.merge != "none":
+        stages += ["compile (dense)", "inference (dense)"]
+    stages.append("export")
+    with _Stages(stages, err_console) as st:
+        def _load():
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                imgs = load_and_preprocess_images(paths, mode=args.mode)
+            for wmsg in caught:
+                st.log(f"[yellow]warning:[/] {wmsg.message}")
+            return imgs
+
+        images = st.run("preprocess", _load)
+        original_wh = []
+        from PIL import Image
+
+        for p in paths:
+            with Image.open(p) as im:
+                original_wh.append(im.size)
+        config, params, random_weights = st.run("load model", _load_model, args, st.log)
+        merged_cfg = dataclasses.replace(config, merge=_merge_config(args.merge))
+        if args.merge == "httm" and len(paths) < merged_cfg.merge.temporal_block:
+            st.log(f"note: {len(paths)} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
+                   "the block is clipped to the sequence.")
+        batch = images[None]
+        compiled = st.run("compile", _compile, merged_cfg, params, batch)
+        out = st.run("inference", _infer, compiled, params, batch)
+        if args.compare and args.merge != "none":
+            dense = st.run("compile (dense)", _compile, dataclasses.replace(config, merge=None), params, batch)
+            st.run("inference (dense)", _infer, dense, params, batch)
+            del dense
+        images_u8 = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
+        recon = _to_numpy_recon(out, images_u8)
+        recon["original_size_wh"] = np.asarray(original_wh, np.int64)
+        recon["mode"] = np.asarray(args.mode)
+        meta = {
+            "merge": args.merge, "merge_config": config_dict(merged_cfg.merge), "dtype": args.dtype,
+            "mode": args.mode, "checkpoint": args.checkpoint, "random_weights": random_weights,
+            "num_frames": len(paths), "image_size_hw": list(images.shape[1:3]),
+            "conf_threshold_percentile": args.conf_threshold,
+            "timings_s": dict(st.times),
+        }
+        info = st.run("export", write_reconstruction, args.out, recon, [p.name for p in paths],
+                      conf_threshold=args.conf_threshold, max_points=args.max_points, force=args.force,
+                      preview=not args.no_preview, meta=meta)
+
+    _print_summary(out_console, args, st.times, info, len(paths), images.shape[1:3], random_weights)
+    return EXIT_OK
+
+
+def config_dict(merge) -> Optional[dict]:
+    if merge is None:
+        return None
+    return {"type": type(merge).__name__, **{k: (list(v) if isinstance(v, tuple) else v)
+                                               for k, v in dataclasses.asdict(merge).items()}}
+
+
+def _print_summary(console, args, times, info, n_frames, hw, random_weights) -> None:
+    from rich.table import Table
+
+    table = Table(title="httm-vggt reconstruct",
+                  caption=f"{n_frames} frame(s) at {hw[0]}x{hw[1]}, merge={args.merge}, dtype={args.dtype}")
+    table.add_column("stage")
+    table.add_column("time (s)", justify="right")
+    for name, t in times.items():
+        table.add_row(name, f"{t:.2f}")
+    table.add_row("total", f"{sum(times.values()):.2f}", style="bold")
+    console.print(table)
+    if "inference (dense)" in times:
+        speedup = times["inference (dense)"] / max(times["inference"], 1e-9)
+        console.print(f"speed-up of {args.merge} over dense attention (inference, compile excluded): "
+                      f"[bold]{speedup:.2f}x[/] ({times['inference (dense)']:.2f} s -> {times['inference']:.2f} s)")
+    elif args.compare:
+        console.print("--compare: --merge none is the dense baseline itself; nothing to compare.")
+    console.print(f"wrote {', '.join(info['files'])} ({info['num_points']:,} points) to {args.out}")
+    if random_weights:
+        console.print("[yellow]random weights: the geometry above is meaningless (pass --checkpoint).[/]")
+
+
+# ---------------------------------------------------------------- eval
+
+def cmd_eval(args) -> int:
+    out_console, err_console = _consoles(args.quiet)
+    from rich.table import Table
+
+    from httm_jax.utils.evaluation import evaluate
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = evaluate(args.pred, args.gt, align=args.align, points=args.points,
+                       conf_threshold=args.conf_threshold, max_points=args.max_points or None,
+                       depth_scale=args.depth_scale, pose_convention=args.pose_convention)
+    for w in caught:
+        err_console.print(f"[yellow]warning:[/] {w.message}")
+    table = Table(title="httm-vggt eval",
+                  caption=f"{res['num_frames']} frames, {int(res['num_points']):,} points, align={args.align}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in res.items():
+        if k in ("num_frames", "num_points", "num_pairs"):
+            continue
+        table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
+    out_console.print(table)
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(res, indent=1))
+        out_console.print(f"wrote {args.json}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------- bench
+
+def _load_latency_module():
+    """benchmarks/latency.py of a source checkout (it is not part of the installed package)."""
+    import importlib
+    import importlib.util
+
+    try:
+        return importlib.import_module("benchmarks.latency")
+    except ImportError:
+        pass
+    for root in (pathlib.Path.cwd(), pathlib.Path(__file__).resolve().parents[1]):
+        f = root / "benchmarks" / "latency.py"
+        if f.is_file():
+            spec = importlib.util.spec_from_file_location("httm_benchmarks_latency", f)
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            return mod
+    raise CLIError("the latency benchmark (benchmarks/latency.py) is not available: it ships with the source "
+                   "repository, not with the installed package; run `httm-vggt bench` from a checkout")
+
+
+def cmd_bench(args) -> int:
+    import inspect
+
+    out_console, _ = _consoles(args.quiet)
+    try:
+        frames = [int(x) for x in args.frames.split(",") if x.strip()]
+    except ValueError:
+        raise CLIError(f"--frames {args.frames!r} must be a comma-separated list of integers, e.g. 8,16,32") from None
+    if not frames or min(frames) < 1:
+        raise CLIError(f"--frames {args.frames!r} must list frame counts >= 1")
+    mod = _load_latency_module()
+    run = getattr(mod, "run", None)
+    if run is None:
+        raise CLIError(f"{mod.__file__} has no run(frames_list, ...) function")
+    options = {"merge": args.merge, "dtype": args.dtype, "checkpoint": args.checkpoint, "repeats": args.repeats,
+               "json_path": args.json, "config": args.config}
+    params = inspect.signature(run).parameters
+    takes_kwargs = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    kwargs = {k: v for k, v in options.items() if v is not None and (takes_kwargs or k in params)}
+    result = run(frames, **kwargs)
+    _print_bench_result(out_console, result)
+    return EXIT_OK
+
+
+def _print_bench_result(console, result) -> None:
+    from rich.table import Table
+
+    if result is None:
+        return
+    if isinstance(result, str):
+        console.print(result, markup=False)
+        return
+    if isinstance(result, dict) and "table" in result and isinstance(result["table"], str):
+        console.print(result["table"], markup=False)
+        return
+    rows = result.get("rows") if isinstance(result, dict) else result
+    if isinstance(rows, (list, tuple)) and rows and all(isinstance(r, dict) for r in rows):
+        cols = list(dict.fromkeys(k for r in rows for k in r))
+        table = Table(title="httm-vggt bench")
+        for c in cols:
+            table.add_column(str(c), justify="right")
+        for r in rows:
+            table.add_row(*[(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, ""))) for c in cols])
+        console.print(table)
+        return
+    console.print(repr(result), markup=False)
+
+
+# ---------------------------------------------------------------- parser
+
+def _eval_epilog() -> str:
+    from httm_jax.utils import evaluation
+
+    doc = evaluation.__doc__ or ""
+    return doc[doc.index("GT is one of"):] if "GT is one of" in doc else doc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from httm_jax import __version__
+
+    parser = argparse.ArgumentParser(prog="httm-vggt", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"httm-vggt {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="{reconstruct,eval,bench}")
+
+    r = sub.add_parser(
+        "reconstruct", help="reconstruct frames: depth, cameras, points (writes predictions.npz, points.ply, "
+                            "cameras.json, preview.png)",
+        description="Reconstruct a set of frames with VGGT. Frame 0 (the first file in name order) is the "
+                    "reference frame. Without images the bundled sample frames are used; without "
+                    "--checkpoint the VGGT-1B architecture runs with random weights.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r.add_argument("images", nargs="*", metavar="IMAGES_DIR | FILES",
+                   help="a folder of frames (read in name order) or image files; none: bundled samples")
+    r.add_argument("--out", required=True, metavar="DIR", help="output folder (must be empty or new)")
+    r.add_argument("--checkpoint", metavar="DIR", help="converted checkpoint (httm-vggt-convert)")
+    r.add_argument("--merge", choices=MERGES, default="httm",
+                   help="token merging in global attention: HTTM, FastVGGT, or none (dense)")
+    r.add_argument("--dtype", choices=DTYPES, default="float32",
+                   help="bfloat16: the official mixed-precision recipe")
+    r.add_argument("--mode", choices=("crop", "pad"), default="crop",
+                   help="crop: width 518, centre-crop height > 518; pad: longer side 518, pad to 518x518")
+    r.add_argument("--conf-threshold", type=float, default=50.0, metavar="P",
+                   help="leave the P%% least confident pixels out of points.ply")
+    r.add_argument("--frames-chunk", type=int, default=None, metavar="N",
+                   help="frames per DPT-head chunk (lower: less memory; default: the model's, 8)")
+    r.add_argument("--compare", action="store_true",
+                   help="also run dense attention and report the speed-up of --merge over it")
+    r.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
+    r.add_argument("--max-points", type=int, default=2_000_000, metavar="N",
+                   help="subsample points.ply to at most N points")
+    r.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    r.add_argument("--seed", type=int, default=0, help="PRNG seed of the random weights")
+    r.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
+    r.add_argument("--config", help=argparse.SUPPRESS)      # tests: architecture JSON (reference format)
+    r.add_argument("--weights", help=argparse.SUPPRESS)     # tests: torch-named safetensors for --config
+    r.set_defaults(func=cmd_reconstruct)
+
+    e = sub.add_parser(
+        "eval", help="score a reconstruction: Chamfer accuracy/completeness after Sim(3), RRA/RTA/AUC@30",
+        description="Evaluate PRED (a reconstruct output folder or its predictions.npz) against GT.\n\n"
+                    + _eval_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    e.add_argument("pred", metavar="PRED")
+    e.add_argument("gt", metavar="GT")
+    e.add_argument("--align", choices=("sim3", "se3", "none"), default="sim3",
+                   help="alignment of the prediction onto the ground truth before Chamfer (default sim3)")
+    e.add_argument("--points", choices=("depth", "pointmap"), default="depth",
+                   help="predicted points: depth + cameras (default) or the point head")
+    e.add_argument("--conf-threshold", type=float, default=0.0, metavar="P",
+                   help="ignore the P%% least confident predicted pixels (default 0: none)")
+    e.add_argument("--max-points", type=int, default=200_000, metavar="N",
+                   help="subsample to N corresponding points (0: all; default 200000)")
+    e.add_argument("--depth-scale", type=float, default=1000.0,
+                   help="16-bit depth PNG value per metre (default 1000: millimetres)")
+    e.add_argument("--pose-convention", choices=("opencv", "opengl"), default="opencv",
+                   help="camera axes of the GT camera-to-world poses (NRGBD: opengl)")
+    e.add_argument("--json", metavar="FILE", help="also write the metrics as JSON")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=cmd_eval)
+
+    b = sub.add_parser("bench", help="latency benchmark (benchmarks/latency.py of a source checkout)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    b.add_argument("--frames", default="8,16,32", help="comma-separated frame counts")
+    b.add_argument("--merge", default=None, help="merges to time, e.g. none,httm,fastvggt (benchmark default)")
+    b.add_argument("--dtype", choices=DTYPES, default=None)
+    b.add_argument("--checkpoint", default=None)
+    b.add_argument("--repeats", type=int, default=None)
+    b.add_argument("--json", default=None, metavar="FILE", help="where the benchmark writes its JSON")
+    b.add_argument("--quiet", action="store_true")
+    b.add_argument("--config", help=argparse.SUPPRESS)
+    b.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.func(args)
+    except (CLIError, ValueError, FileNotFoundError, NotImplementedError) as e:
+        print(f"httm-vggt {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(f"httm-vggt {args.command}: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
