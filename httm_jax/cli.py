@@ -162,7 +162,10 @@ def _load_model(args, log):
         "--checkpoint for real reconstructions.")
     p = config.patch_size
     dummy = jax.numpy.zeros((1, 1, 2 * p, 2 * p, 3), jax.numpy.float32)
-    params = jax.jit(VGGT(config).init)(jax.random.PRNGKey(args.seed), dummy)
+    # XLA's RngBitGenerator ("unsafe_rbg") instead of threefry: the init compiles ~4x faster, and the weights
+    # only need to be random, not of cryptographic quality.
+    key = jax.random.key(args.seed, impl="unsafe_rbg")
+    params = jax.jit(VGGT(config).init)(key, dummy)
     return config, params, True
 
 

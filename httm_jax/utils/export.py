@@ -230,9 +230,9 @@ def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.nda
     both = np.concatenate([centres[:, [0, 2]], tips])
     lo_xy, hi_xy = both.min(0), both.max(0)
     pad = 0.1 * max(float((hi_xy - lo_xy).max()), 1e-3)
-    ax.set_xlim(lo_xy[0] - pad, hi_xy[0] + pad)
-    ax.set_ylim(lo_xy[1] - pad, hi_xy[1] + pad)
+    ax.update_datalim([lo_xy - pad, hi_xy + pad])     # make room for the arrows
     ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
     ax.set_xlabel("x")
     ax.set_ylabel("z")
     ax.set_title("camera trajectory (top view; arrows: viewing direction)", fontsize=9)
