@@ -211,7 +211,9 @@ def convert_tensors(
         x = _to_flax_layout(arr, t.transform)
         dt = np.dtype(dtype) if dtype is not None else x.dtype
         if t.index is None:
-            out[t.path] = np.array(x, dtype=dt, copy=True)
+            # C order: a transposed kernel would otherwise stay a Fortran-ordered copy, which orbax /
+            # tensorstore copy once more when writing it.
+            out[t.path] = np.array(x, dtype=dt, copy=True, order="C")
         else:
             buf = out.get(t.path)
             if buf is None:

@@ -1,0 +1,165 @@
+"""`httm-vggt-convert SRC DST`: a torch VGGT checkpoint (.safetensors or .pt) -> httm_jax checkpoint folder.
+
+Exit codes: 0 success; 1 error (unreadable / truncated / corrupt source, bad config, existing DST, write
+failure); 2 usage; 3 the checkpoint does not fit the model config (every missing, unexpected and mis-shaped
+key is listed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from typing import Sequence
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_MISMATCH = 0, 1, 2, 3
+
+_EPILOG = """\
+examples:
+  httm-vggt-convert model.safetensors vggt_1b                 # VGGT-1B, float32
+  httm-vggt-convert model.safetensors vggt_1b_bf16 --dtype bfloat16
+  httm-vggt-convert model.safetensors --check                 # coverage from the header only
+  httm-vggt-convert tiny.safetensors tiny --config config.json
+
+then: model, params = httm_jax.load_pretrained("vggt_1b")
+
+exit codes: 0 ok, 1 error, 2 usage, 3 checkpoint does not fit the config.
+.pt files need PyTorch: pip install "httm-jax[torch]".
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="httm-vggt-convert",
+        description="Convert a PyTorch VGGT checkpoint (model.safetensors or model.pt) into an orbax checkpoint "
+                    "folder (params + config) for httm_jax.load_pretrained.",
+        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("src", metavar="SRC", help="torch checkpoint: .safetensors (no torch needed) or .pt/.pth")
+    p.add_argument("dst", metavar="DST", nargs="?", help="output folder (created; must not exist unless --force)")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                   help="dtype of the stored params (default: float32)")
+    p.add_argument("--force", action="store_true", help="replace an existing DST (only once the new one is complete)")
+    p.add_argument("--config", metavar="JSON",
+                   help="model config: a VGGTConfig.to_dict() JSON or a reference constructor-arguments JSON "
+                        "(default: VGGT-1B)")
+    p.add_argument("--check", action="store_true",
+                   help="read only SRC's header (names, shapes, dtypes) and report coverage; write nothing")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:,.0f} {unit}" if unit == "B" else f"{n:,.2f} {unit}"
+        n /= 1000
+    return f"{n} B"  # pragma: no cover
+
+
+def _console(stderr: bool = False):
+    from rich.console import Console
+
+    return Console(stderr=stderr, highlight=False, soft_wrap=True)
+
+
+def _run_check(args, config, out) -> int:
+    from convert.core import check_checkpoint
+
+    r = check_checkpoint(args.src, config)
+    dtypes = ", ".join(f"{k} x{v}" for k, v in sorted(r.dtypes.items()))
+    out.print(f"{r.source}: {r.format}, {r.tensors:,} tensors, {r.parameters:,} parameters, "
+              f"{_human_bytes(r.nbytes)} ({dtypes})")
+    out.print(f"model: {r.expected_tensors:,} tensors, {r.expected_parameters:,} parameters")
+    for msg in r.problems:
+        out.print(f"note: {msg}")
+    if r.ok:
+        out.print(f"coverage: complete: all {r.tensors:,} tensors map onto the model and fill all of its "
+                  f"{r.expected_parameters:,} parameters")
+        return EXIT_OK
+    err = r.error
+    out.print(f"coverage: INCOMPLETE: {len(err.missing)} missing, {len(err.unexpected)} unexpected, "
+              f"{len(err.misshaped)} mis-shaped, {len(err.duplicated)} duplicated")
+    print(str(err), file=sys.stderr)
+    return EXIT_MISMATCH
+
+
+def _run_convert(args, config, out) -> int:
+    from rich.progress import (BarColumn, DownloadColumn, MofNCompleteColumn, Progress, TextColumn,
+                               TimeElapsedColumn)
+
+    from convert.core import convert_checkpoint
+
+    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TextColumn("tensors"), DownloadColumn(), TimeElapsedColumn(),
+                        console=_console(stderr=True), disable=args.quiet, transient=False)
+    task = None
+
+    def on_start(n, nbytes):
+        nonlocal task
+        task = progress.add_task("converting", total=n)
+        progress.start()
+
+    def on_tensor(key, arr):
+        progress.update(task, advance=1)
+
+    def on_save():
+        progress.update(task, description="converted")
+        progress.stop()
+        if not args.quiet:
+            _console(stderr=True).print(f"writing the orbax checkpoint to {args.dst} ...")
+
+    try:
+        s = convert_checkpoint(args.src, args.dst, config=config, dtype=args.dtype, force=args.force,
+                               on_start=on_start, on_tensor=on_tensor, on_save=on_save)
+    finally:
+        progress.stop()
+    out.print(f"wrote {s.destination}: {s.tensors:,} tensors, {s.parameters:,} parameters, "
+              f"{_human_bytes(s.bytes_written)} ({s.dtype}) from {_human_bytes(s.bytes_read)} read, "
+              f"in {s.seconds:.1f} s (peak RSS {_human_bytes(s.peak_rss_bytes)})")
+    out.print(f"load it with: model, params = httm_jax.load_pretrained({os.fspath(s.destination)!r})")
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse prints its own message
+        return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
+    if not args.check and not args.dst:
+        parser.print_usage(sys.stderr)
+        print("httm-vggt-convert: error: DST is required (or pass --check to only inspect SRC)", file=sys.stderr)
+        return EXIT_USAGE
+    if args.check and args.dst:
+        print("httm-vggt-convert: note: --check writes nothing; DST is ignored", file=sys.stderr)
+
+    from convert.core import ConfigError, SourceError
+    from httm_jax.weights import CheckpointMismatchError
+
+    out = _console()
+    t0 = time.perf_counter()
+    try:
+        from convert.core import load_config
+
+        config = load_config(args.config)
+        if args.check:
+            return _run_check(args, config, out)
+        return _run_convert(args, config, out)
+    except CheckpointMismatchError as e:
+        print(f"httm-vggt-convert: {args.src}: {e}", file=sys.stderr)
+        return EXIT_MISMATCH
+    except (SourceError, ConfigError, FileExistsError, FileNotFoundError) as e:
+        print(f"httm-vggt-convert: error: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    except OSError as e:
+        print(f"httm-vggt-convert: error: {e.filename or args.dst}: {e.strerror or e} "
+              f"(after {time.perf_counter() - t0:.1f} s; nothing was written to {args.dst})", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("httm-vggt-convert: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""Torch VGGT checkpoint -> httm_jax checkpoint folder (orbax params + config), streaming, atomic.
+
+    from convert import convert_checkpoint, check_checkpoint
+    report = check_checkpoint("model.safetensors")                  # header only
+    summary = convert_checkpoint("model.safetensors", "vggt_1b", dtype="bfloat16")
+
+Peak memory is about the output's size: tensors are read one at a time, each laid out and cast into its
+place in the output tree right away, and the tree is written without further copies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import time
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from convert.sources import Source, SourceError, open_source
+from httm_jax import checkpoint as ckpt
+from httm_jax import weights
+
+_OWN_KEYS = ("enable_camera", "enable_depth", "enable_point", "enable_track", "dtype", "dpt_frames_chunk",
+             "merge", "merge_layers")
+
+
+class ConfigError(ValueError):
+    """A --config file that cannot be read as a VGGT config; names the file."""
+
+
+def load_config(path: str | os.PathLike | None = None):
+    """VGGTConfig from a JSON file: our `VGGTConfig.to_dict()` format, or the reference constructor-arguments
+    format (golden tiny/config.json), detected by its keys. None: the VGGT-1B default."""
+    from httm_jax.models.vggt import VGGTConfig
+
+    if path is None:
+        return VGGTConfig()
+    p = pathlib.Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such config file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{p}: not a JSON file ({e})") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"{p}: a JSON object of VGGTConfig fields was expected, got {type(d).__name__}")
+    try:
+        if any(k in d for k in _OWN_KEYS):  # written by VGGTConfig.to_dict()
+            return VGGTConfig.from_dict(d)
+        return VGGTConfig.from_reference_json(p)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{p}: not a valid VGGT config: {e}") from None
+
+
+@dataclasses.dataclass
+class CheckReport:
+    """Coverage of a source checkpoint against a model config (from the header alone)."""
+
+    source: str
+    format: str
+    tensors: int
+    parameters: int
+    nbytes: int
+    dtypes: dict[str, int]
+    expected_tensors: int
+    expected_parameters: int
+    error: weights.CheckpointMismatchError | None
+    problems: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def expected_counts(target: Mapping[str, Any]) -> tuple[int, int]:
+    """(torch tensors, parameters) that a target params tree needs; a stacked leaf counts once per block."""
+    import jax
+
+    n_params = sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(target))
+    try:
+        weights.plan(target, {})
+    except weights.CheckpointMismatchError as e:  # with no tensors, every slot is reported missing
+        return len(e.missing), n_params
+    return 0, n_params
+
+
+def check_checkpoint(src: str | os.PathLike | Source, config: Any = None) -> CheckReport:
+    """Read only the header of `src` and map every key onto VGGT(config)'s params (default VGGT-1B)."""
+    from httm_jax.models.vggt import VGGTConfig, abstract_params
+
+    source = src if isinstance(src, Source) else open_source(src)
+    config = VGGTConfig() if config is None else config
+    target = abstract_params(config)
+    error = None
+    try:
+        weights.plan(target, source.shapes())
+    except weights.CheckpointMismatchError as e:
+        error = e
+    n_tensors, n_params = expected_counts(target)
+    return CheckReport(str(source.path), source.format, len(source.tensors), source.num_parameters, source.nbytes,
+                       source.dtype_counts(), n_tensors, n_params, error, source.problems())
+
+
+@dataclasses.dataclass
+class Summary:
+    source: str
+    destination: str
+    tensors: int
+    parameters: int
+    bytes_read: int
+    bytes_written: int
+    dtype: str
+    seconds: float
+    peak_rss_bytes: int
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _peak_rss() -> int:
+    try:
+        import resource
+
+        return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    except (ImportError, OSError):  # pragma: no cover - non-POSIX
+        return 0
+
+
+def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config: Any = None,
+                       dtype: str = "float32", force: bool = False,
+                       on_start: Callable[[int, int], None] | None = None,
+                       on_tensor: Callable[[str, np.ndarray], None] | None = None,
+                       on_save: Callable[[], None] | None = None) -> Summary:
+    """Convert a torch checkpoint file into a checkpoint folder at dst (see httm_jax.checkpoint).
+
+    config: VGGTConfig (default VGGT-1B); dtype: "float32" | "bfloat16" for the stored params.
+    Callbacks: on_start(n_tensors, n_bytes), on_tensor(key, array) after each tensor, on_save() before the
+    orbax write. Raises SourceError (unreadable / truncated / corrupt source), CheckpointMismatchError (keys
+    or shapes that do not fit the config, all listed), FileExistsError (dst exists without force). On any
+    error nothing is left at dst (an existing dst is only replaced once the new checkpoint is complete).
+    """
+    from httm_jax.models.vggt import VGGTConfig, abstract_params
+
+    t0 = time.perf_counter()
+    config = VGGTConfig() if config is None else config
+    out_dtype = ckpt.resolve_dtype(dtype)
+    if out_dtype is None or out_dtype.name not in ("float32", "bfloat16"):
+        raise ValueError(f"dtype {dtype!r}: choose float32 or bfloat16")
+    dst = pathlib.Path(dst)
+    if (dst.exists() or dst.is_symlink()) and not force:
+        raise FileExistsError(f"{dst} already exists: pass --force to replace it, or choose another destination")
+    source = open_source(src)
+    source.require_complete()
+    leaf_plan = weights.plan(abstract_params(config), source.shapes())
+    if on_start is not None:
+        on_start(len(source.tensors), source.nbytes)
+    with ckpt.atomic_folder(dst, force=force) as tmp:
+        tree = weights.convert_tensors(source.iter_tensors(), leaf_plan, dtype=out_dtype, on_tensor=on_tensor)
+        variables = {"params": tree}
+        n_params = sum(math.prod(np.shape(v)) for v in _leaves(tree))
+        n_bytes = sum(v.nbytes for v in _leaves(tree))
+        if on_save is not None:
+            on_save()
+        extra = {"source": {"file": os.path.basename(str(src)), "format": source.format,
+                            "tensors": len(source.tensors), "bytes": source.nbytes},
+                 "converter": "httm-vggt-convert"}
+        ckpt.write_checkpoint_folder(tmp, variables, config, extra=extra)
+        del variables, tree
+    return Summary(str(src), str(dst), len(source.tensors), n_params, source.nbytes, n_bytes, out_dtype.name,
+                   time.perf_counter() - t0, _peak_rss())
+
+
+def _leaves(tree: Mapping[str, Any]):
+    for v in tree.values():
+        if isinstance(v, Mapping):
+            yield from _leaves(v)
+        else:
+            yield v
+
+
+__all__ = ["ConfigError", "CheckReport", "Summary", "SourceError", "load_config", "check_checkpoint",
+           "convert_checkpoint"]

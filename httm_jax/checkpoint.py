@@ -1,0 +1,388 @@
+"""Saving and loading converted VGGT checkpoints (orbax), with the model config stored beside the params.
+
+A checkpoint is a folder:
+
+    DST/
+      config.json           VGGTConfig.to_dict()
+      httm_checkpoint.json  format tag, every leaf's path / shape / dtype, parameter count, provenance
+      params/               an orbax PyTree checkpoint of {"params": ...} (one zarr array per leaf)
+
+    model, params = httm_jax.load_pretrained("vggt_1b")     # params on CPU, in the stored dtype
+    out = jax.jit(model.apply)(params, images)
+
+`save_pretrained` writes such a folder atomically (a temporary folder next to DST, renamed at the end);
+`load_pretrained` rebuilds the target tree from the saved config (`abstract_params`), checks it against the
+stored leaf list and restores every leaf onto the requested sharding and dtype.
+
+Memory: saving writes numpy leaves without a copy (orbax's NumpyHandler with deepcopy_host_arrays=False) and
+without OCDBT (which buffers a whole checkpoint in memory before it commits), so a save needs little more
+than the params themselves.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import pathlib
+import shutil
+import uuid
+from typing import Any, Mapping
+
+import numpy as np
+
+FORMAT = "httm-jax-vggt-checkpoint/1"
+CONFIG_FILE = "config.json"
+MANIFEST_FILE = "httm_checkpoint.json"
+PARAMS_DIR = "params"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be loaded (missing parts, corrupt data, or a tree that does not fit
+    its config); the message names the folder and the fix."""
+
+
+# ------------------------------------------------------------------------------------------------ trees
+def _flatten(tree: Mapping[str, Any], prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, prefix + (str(k),)))
+        else:
+            out[prefix + (str(k),)] = v
+    return out
+
+
+def _unflatten(flat: Mapping[tuple[str, ...], Any]) -> dict:
+    out: dict = {}
+    for path, v in flat.items():
+        node = out
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+        node[path[-1]] = v
+    return out
+
+
+def _as_variables(tree: Mapping[str, Any]) -> dict:
+    """Accept {"params": tree} or the bare params tree; return {"params": tree}."""
+    if set(tree) == {"params"}:
+        return dict(tree)
+    return {"params": tree}
+
+
+def _dtype_name(dt: Any) -> str:
+    return np.dtype(dt).name
+
+
+def resolve_dtype(dtype: Any) -> np.dtype | None:
+    """None | "float32" | "bfloat16" | "float16" | a numpy/jax dtype -> numpy dtype (None stays None)."""
+    if dtype is None:
+        return None
+    import ml_dtypes
+
+    names = {"float32": np.float32, "fp32": np.float32, "bfloat16": ml_dtypes.bfloat16, "bf16": ml_dtypes.bfloat16,
+             "float16": np.float16, "fp16": np.float16}
+    if isinstance(dtype, str):
+        if dtype not in names:
+            raise ValueError(f"dtype {dtype!r} is not supported: choose float32, bfloat16 or float16")
+        return np.dtype(names[dtype])
+    dt = np.dtype(dtype)
+    if dt not in {np.dtype(v) for v in names.values()}:
+        raise ValueError(f"dtype {dt} is not supported: choose float32, bfloat16 or float16")
+    return dt
+
+
+# ------------------------------------------------------------------------------------------------ orbax
+@contextlib.contextmanager
+def _quiet_absl():
+    """Silence orbax's absl INFO/WARNING chatter for the duration of a save or restore."""
+    try:
+        from absl import logging as absl_logging
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    old = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.ERROR)
+    py_old = logging.getLogger("absl").level
+    logging.getLogger("absl").setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        absl_logging.set_verbosity(old)
+        logging.getLogger("absl").setLevel(py_old)
+
+
+def _save_handler():
+    """A PyTreeCheckpointHandler that writes numpy leaves without copying them and without OCDBT.
+
+    Falls back to orbax's defaults (more memory, same format) where an orbax version lacks an option.
+    """
+    import orbax.checkpoint as ocp
+
+    kwargs: dict[str, Any] = {"use_ocdbt": False}
+    try:
+        from orbax.checkpoint import type_handlers as th
+
+        registry = th.create_type_handler_registry((np.ndarray, th.NumpyHandler(deepcopy_host_arrays=False)))
+        return ocp.PyTreeCheckpointHandler(type_handler_registry=registry, **kwargs)
+    except (TypeError, AttributeError):
+        return ocp.PyTreeCheckpointHandler(**kwargs)
+
+
+def _orbax_save(directory: pathlib.Path, variables: Mapping[str, Any]) -> None:
+    import orbax.checkpoint as ocp
+
+    with _quiet_absl():
+        ckptr = ocp.Checkpointer(_save_handler())
+        try:
+            ckptr.save(directory, args=ocp.args.PyTreeSave(variables))
+        finally:
+            if hasattr(ckptr, "close"):
+                ckptr.close()
+
+
+def _orbax_restore(directory: pathlib.Path, target: Any, restore_args: Any) -> Any:
+    import orbax.checkpoint as ocp
+
+    with _quiet_absl():
+        ckptr = ocp.Checkpointer(ocp.PyTreeCheckpointHandler())
+        try:
+            return ckptr.restore(directory, args=ocp.args.PyTreeRestore(item=target, restore_args=restore_args))
+        finally:
+            if hasattr(ckptr, "close"):
+                ckptr.close()
+
+
+# ------------------------------------------------------------------------------------------------ save
+def manifest_of(variables: Mapping[str, Any]) -> dict[str, list]:
+    """{"params/a/b/kernel": [shape, dtype name]} for every leaf (leaves with .shape and .dtype)."""
+    return {"/".join(p): [list(map(int, v.shape)), _dtype_name(v.dtype)]
+            for p, v in sorted(_flatten(_as_variables(variables)).items())}
+
+
+def temp_path_for(dst: pathlib.Path) -> pathlib.Path:
+    """A fresh hidden sibling of dst, on the same filesystem so the final rename is atomic."""
+    return dst.parent / f".{dst.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, Any], config: Any,
+                            *, extra: Mapping[str, Any] | None = None) -> None:
+    """Write params, config and manifest into an empty or absent folder (not atomic: see save_pretrained)."""
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    variables = _as_variables(variables)
+    variables = {"params": _unflatten({p: np.asarray(v) if not _is_jax_array(v) else v
+                                       for p, v in _flatten(variables["params"]).items()})}
+    leaves = manifest_of(variables)
+    n_params = sum(math.prod(s) for s, _ in leaves.values())
+    dtypes = sorted({d for _, d in leaves.values()})
+    _orbax_save((folder / PARAMS_DIR).absolute(), variables)
+    (folder / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1) + "\n")
+    manifest = {"format": FORMAT, "parameters": n_params, "dtype": dtypes[0] if len(dtypes) == 1 else dtypes,
+                "leaves": leaves, **dict(extra or {})}
+    (folder / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1) + "\n")
+
+
+def _is_jax_array(v: Any) -> bool:
+    return type(v).__module__.startswith("jax")
+
+
+def save_pretrained(path: str | os.PathLike, variables: Mapping[str, Any], config: Any, *, force: bool = False,
+                    extra: Mapping[str, Any] | None = None) -> pathlib.Path:
+    """Write `variables` ({"params": ...} of VGGT(config)) and `config` as a checkpoint folder at `path`.
+
+    Atomic: everything goes to a temporary sibling folder, renamed to `path` at the end; on any error the
+    temporary folder is removed and `path` is untouched. An existing `path` is refused unless force=True
+    (then it is replaced only once the new checkpoint is complete).
+    """
+    dst = pathlib.Path(path)
+    if dst.exists() and not force:
+        raise FileExistsError(f"{dst} already exists: pass force=True (--force) to replace it, or choose "
+                              "another destination")
+    with atomic_folder(dst, force=force) as tmp:
+        write_checkpoint_folder(tmp, variables, config, extra=extra)
+    return dst
+
+
+@contextlib.contextmanager
+def atomic_folder(dst: pathlib.Path, *, force: bool = False):
+    """Yield a temporary folder next to dst; on success it replaces dst, on error it is deleted."""
+    dst = pathlib.Path(dst)
+    if not dst.parent.is_dir():
+        raise FileNotFoundError(f"the folder {dst.parent} that should hold {dst.name} does not exist")
+    tmp = temp_path_for(dst)
+    tmp.mkdir()
+    try:
+        yield tmp
+        if dst.exists() or dst.is_symlink():
+            if not force:
+                raise FileExistsError(f"{dst} appeared while writing; pass --force to replace it")
+            old = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:8]}"
+            os.rename(dst, old)
+            try:
+                os.rename(tmp, dst)
+            except BaseException:
+                os.rename(old, dst)
+                raise
+            _remove(old)
+        else:
+            os.rename(tmp, dst)
+    except BaseException:
+        _remove(tmp)
+        raise
+
+
+def _remove(p: pathlib.Path) -> None:
+    if p.is_symlink() or p.is_file():
+        p.unlink(missing_ok=True)
+    elif p.exists():
+        shutil.rmtree(p, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------------ load
+def read_config(path: str | os.PathLike):
+    """The VGGTConfig stored in a checkpoint folder."""
+    from httm_jax.models.vggt import VGGTConfig
+
+    folder = pathlib.Path(path)
+    _require_folder(folder)
+    f = folder / CONFIG_FILE
+    if not f.is_file():
+        raise CheckpointError(f"{folder}: no {CONFIG_FILE}: not a checkpoint written by httm-vggt-convert "
+                              "(convert the torch checkpoint with `httm-vggt-convert SRC DST`)")
+    try:
+        return VGGTConfig.from_dict(json.loads(f.read_text()))
+    except (json.JSONDecodeError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{f}: not a valid VGGT config: {e}") from None
+
+
+def read_manifest(path: str | os.PathLike) -> dict:
+    folder = pathlib.Path(path)
+    f = folder / MANIFEST_FILE
+    if not f.is_file():
+        raise CheckpointError(f"{folder}: no {MANIFEST_FILE}: not a checkpoint written by httm-vggt-convert, "
+                              "or an incomplete copy of one")
+    try:
+        m = json.loads(f.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{f}: corrupt ({e})") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT or not isinstance(m.get("leaves"), dict):
+        raise CheckpointError(f"{f}: unknown checkpoint format {m.get('format') if isinstance(m, dict) else m!r}; "
+                              f"this version reads {FORMAT!r}")
+    return m
+
+
+def _require_folder(folder: pathlib.Path) -> None:
+    if not folder.exists():
+        raise FileNotFoundError(f"no checkpoint at {folder}: convert one with `httm-vggt-convert SRC {folder}`")
+    if not folder.is_dir():
+        hint = ""
+        if folder.suffix in (".safetensors", ".pt", ".pth", ".bin"):
+            hint = f": this is a torch checkpoint; convert it first with `httm-vggt-convert {folder} DST`"
+        raise CheckpointError(f"{folder} is a file, not a checkpoint folder{hint}")
+
+
+def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str, Any]) -> None:
+    """Raise CheckpointError listing every leaf missing from, unexpected in, or mis-shaped in the stored tree."""
+    want = {"/".join(p): tuple(v.shape) for p, v in _flatten(abstract).items()}
+    have = {k: tuple(v[0]) for k, v in stored.items()}
+    missing = sorted(set(want) - set(have))
+    unexpected = sorted(set(have) - set(want))
+    misshaped = sorted(f"{k}: stored {list(have[k])} vs model {list(want[k])}"
+                       for k in set(want) & set(have) if want[k] != have[k])
+    if missing or unexpected or misshaped:
+        lines = [f"{folder}: the stored params do not fit the stored config:"]
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
+            if items:
+                lines.append(f"  {len(items)} {title}:")
+                lines.extend(f"    {k}" for k in items)
+        lines.append("  fix: re-convert the checkpoint with this version of httm_jax (httm-vggt-convert --force)")
+        raise CheckpointError("\n".join(lines))
+
+
+def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str, ...], Any]:
+    import jax
+
+    flat = _flatten(abstract)
+    if sharding is None:
+        s = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+        return {p: s for p in flat}
+    if isinstance(sharding, jax.sharding.Sharding):
+        return {p: sharding for p in flat}
+    if callable(sharding) and not isinstance(sharding, Mapping):
+        return {p: sharding("/".join(p), v) for p, v in flat.items()}
+    if isinstance(sharding, Mapping):
+        given = _flatten(_as_variables(sharding))
+        missing = sorted("/".join(p) for p in flat if p not in given)
+        if missing:
+            raise ValueError(f"the sharding tree lacks {len(missing)} leaves of the params tree, e.g. "
+                             f"{missing[:5]}; pass one Sharding for all leaves, or a tree matching the params")
+        return {p: given[p] for p in flat}
+    raise ValueError(f"sharding must be None, a jax.sharding.Sharding, a tree of them matching the params, or a "
+                     f"callable (path, ShapeDtypeStruct) -> Sharding; got {type(sharding).__name__}")
+
+
+def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
+                    sharding: Any = None) -> tuple[Any, dict]:
+    """Load a converted checkpoint folder -> (VGGT(config), {"params": ...}) ready for `jax.jit(model.apply)`.
+
+    dtype: None keeps the stored dtype; "float32" / "bfloat16" / a dtype casts every floating leaf while
+      restoring (the model's compute dtype stays the config's: see VGGTConfig.dtype).
+    sharding: None puts every leaf on the first CPU device; a jax.sharding.Sharding is used for every leaf;
+      or a tree of Shardings matching the params, or a callable (leaf path "params/a/b", ShapeDtypeStruct)
+      -> Sharding.
+    Raises FileNotFoundError (no folder), CheckpointError (not a checkpoint, corrupt data, stored tree that
+    does not fit its config).
+    """
+    import jax
+    import jax.numpy as jnp
+    import orbax.checkpoint as ocp
+
+    from httm_jax.models.vggt import VGGT, abstract_params
+
+    folder = pathlib.Path(path)
+    config = read_config(folder)
+    manifest = read_manifest(folder)
+    params_dir = (folder / PARAMS_DIR).absolute()
+    if not params_dir.is_dir():
+        raise CheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
+    abstract = _as_variables(abstract_params(config))
+    check_leaves(folder, manifest["leaves"], abstract)
+    want_dtype = resolve_dtype(dtype)
+    shardings = _shardings_for(abstract, sharding)
+    flat = _flatten(abstract)
+    target, restore_args = {}, {}
+    for p, leaf in flat.items():
+        stored_dt = np.dtype(_stored_dtype(manifest["leaves"]["/".join(p)][1]))
+        dt = want_dtype if want_dtype is not None and jnp.issubdtype(stored_dt, jnp.floating) else stored_dt
+        target[p] = jax.ShapeDtypeStruct(tuple(leaf.shape), dt, sharding=shardings[p])
+        restore_args[p] = ocp.ArrayRestoreArgs(sharding=shardings[p], global_shape=tuple(leaf.shape), dtype=dt)
+    try:
+        restored = _orbax_restore(params_dir, _unflatten(target), _unflatten(restore_args))
+    except Exception as e:  # orbax / tensorstore raise many types; name the folder and keep the cause
+        raise CheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: {_first_line(e)}); the "
+                              "checkpoint is corrupt or incomplete: re-convert it with httm-vggt-convert") from e
+    got = _flatten(_as_variables(restored))
+    for p, t in target.items():
+        v = got.get(p)
+        if v is None or tuple(v.shape) != t.shape or v.dtype != t.dtype:
+            raise CheckpointError(f"{folder}: restored leaf {'/'.join(p)} is "
+                                  f"{None if v is None else (v.dtype, tuple(v.shape))}, expected {t.dtype}{t.shape}")
+    return VGGT(config), {"params": _unflatten(got)["params"]}
+
+
+def _stored_dtype(name: str) -> Any:
+    if name == "bfloat16":
+        import ml_dtypes
+
+        return ml_dtypes.bfloat16
+    return name
+
+
+def _first_line(e: BaseException, limit: int = 300) -> str:
+    s = str(e).strip().splitlines()
+    s = s[0] if s else ""
+    return s[:limit]
+
