@@ -70,7 +70,7 @@ def _run_check(args, config, out) -> int:
     dtypes = ", ".join(f"{k} x{v}" for k, v in sorted(r.dtypes.items()))
     out.print(f"{r.source}: {r.format}, {r.tensors:,} tensors, {r.parameters:,} parameters, "
               f"{_human_bytes(r.nbytes)} ({dtypes})")
-    out.print(f"model: {r.expected_tensors:,} tensors, {r.expected_parameters:,} parameters")
+    out.print(f"model: {r.expected_parameters:,} parameters in {r.expected_leaves:,} leaves")
     for msg in r.problems:
         out.print(f"note: {msg}")
     if r.ok:
@@ -85,23 +85,23 @@ def _run_check(args, config, out) -> int:
 
 
 def _run_convert(args, config, out) -> int:
-    from rich.progress import (BarColumn, DownloadColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn)
+    from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeElapsedColumn
 
     from convert.core import convert_checkpoint
 
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                        TextColumn("tensors"), DownloadColumn(), TimeElapsedColumn(),
-                        console=_console(stderr=True), disable=args.quiet, transient=False)
+    progress = Progress(TextColumn("{task.description}"), BarColumn(),
+                        TextColumn("{task.fields[done]:,}/{task.fields[count]:,} tensors"), DownloadColumn(),
+                        TimeElapsedColumn(), console=_console(stderr=True), disable=args.quiet)
     task = None
 
     def on_start(n, nbytes):
         nonlocal task
-        task = progress.add_task("converting", total=n)
+        task = progress.add_task("converting", total=max(nbytes, 1), done=0, count=n)
         progress.start()
 
     def on_tensor(key, arr):
-        progress.update(task, advance=1)
+        t = progress.tasks[0]
+        progress.update(task, advance=arr.nbytes, done=t.fields["done"] + 1)
 
     def on_save():
         progress.update(task, description="converted")

@@ -11,6 +11,7 @@ place in the output tree right away, and the tree is written without further cop
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -66,7 +67,7 @@ class CheckReport:
     parameters: int
     nbytes: int
     dtypes: dict[str, int]
-    expected_tensors: int
+    expected_leaves: int
     expected_parameters: int
     error: weights.CheckpointMismatchError | None
     problems: list[str]
@@ -76,33 +77,37 @@ class CheckReport:
         return self.error is None
 
 
+@functools.lru_cache(maxsize=4)
+def abstract_target(config) -> dict:
+    """abstract_params(config), cached: configs are frozen (hashable) and the tree is never mutated."""
+    from httm_jax.models.vggt import abstract_params
+
+    return abstract_params(config)
+
+
 def expected_counts(target: Mapping[str, Any]) -> tuple[int, int]:
-    """(torch tensors, parameters) that a target params tree needs; a stacked leaf counts once per block."""
+    """(leaves, parameters) of a target params tree (a stacked leaf holds several torch tensors)."""
     import jax
 
-    n_params = sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(target))
-    try:
-        weights.plan(target, {})
-    except weights.CheckpointMismatchError as e:  # with no tensors, every slot is reported missing
-        return len(e.missing), n_params
-    return 0, n_params
+    leaves = jax.tree_util.tree_leaves(target)
+    return len(leaves), sum(math.prod(leaf.shape) for leaf in leaves)
 
 
 def check_checkpoint(src: str | os.PathLike | Source, config: Any = None) -> CheckReport:
     """Read only the header of `src` and map every key onto VGGT(config)'s params (default VGGT-1B)."""
-    from httm_jax.models.vggt import VGGTConfig, abstract_params
+    from httm_jax.models.vggt import VGGTConfig
 
     source = src if isinstance(src, Source) else open_source(src)
     config = VGGTConfig() if config is None else config
-    target = abstract_params(config)
+    target = abstract_target(config)
     error = None
     try:
         weights.plan(target, source.shapes())
     except weights.CheckpointMismatchError as e:
         error = e
-    n_tensors, n_params = expected_counts(target)
+    n_leaves, n_params = expected_counts(target)
     return CheckReport(str(source.path), source.format, len(source.tensors), source.num_parameters, source.nbytes,
-                       source.dtype_counts(), n_tensors, n_params, error, source.problems())
+                       source.dtype_counts(), n_leaves, n_params, error, source.problems())
 
 
 @dataclasses.dataclass
@@ -143,7 +148,7 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
     or shapes that do not fit the config, all listed), FileExistsError (dst exists without force). On any
     error nothing is left at dst (an existing dst is only replaced once the new checkpoint is complete).
     """
-    from httm_jax.models.vggt import VGGTConfig, abstract_params
+    from httm_jax.models.vggt import VGGTConfig
 
     t0 = time.perf_counter()
     config = VGGTConfig() if config is None else config
@@ -155,7 +160,7 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
         raise FileExistsError(f"{dst} already exists: pass --force to replace it, or choose another destination")
     source = open_source(src)
     source.require_complete()
-    leaf_plan = weights.plan(abstract_params(config), source.shapes())
+    leaf_plan = weights.plan(abstract_target(config), source.shapes())
     if on_start is not None:
         on_start(len(source.tensors), source.nbytes)
     with ckpt.atomic_folder(dst, force=force) as tmp:

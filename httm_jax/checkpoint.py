@@ -182,7 +182,20 @@ def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, A
     (folder / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1) + "\n")
     manifest = {"format": FORMAT, "parameters": n_params, "dtype": dtypes[0] if len(dtypes) == 1 else dtypes,
                 "leaves": leaves, **dict(extra or {})}
-    (folder / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1) + "\n")
+    (folder / MANIFEST_FILE).write_text(_dump_manifest(manifest))
+
+
+def _dump_manifest(manifest: Mapping[str, Any]) -> str:
+    """JSON with one line per leaf (readable, diffable)."""
+    head = {k: v for k, v in manifest.items() if k != "leaves"}
+    lines = ["{"]
+    lines += [f" {json.dumps(k)}: {json.dumps(v)}," for k, v in head.items()]
+    leaves = list(manifest["leaves"].items())
+    lines.append(' "leaves": {')
+    lines += [f"  {json.dumps(k)}: {json.dumps(v)}{',' if i < len(leaves) - 1 else ''}"
+              for i, (k, v) in enumerate(leaves)]
+    lines += [" }", "}", ""]
+    return "\n".join(lines)
 
 
 def _is_jax_array(v: Any) -> bool:

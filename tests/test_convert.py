@@ -1,0 +1,386 @@
+"""httm-vggt-convert and load_pretrained: tiny golden round trip, .pt path, header-only coverage of VGGT-1B,
+refusal to overwrite, atomicity on failure, bf16 output, errors that name the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import struct
+
+import jax
+import jax.numpy as jnp
+import ml_dtypes
+import numpy as np
+import pytest
+
+import httm_jax
+from convert import cli, core
+from convert.sources import SourceError, open_source
+from httm_jax import checkpoint as ckpt
+from httm_jax import safetensors_io as st
+from httm_jax import weights
+from httm_jax.models.vggt import VGGTConfig
+
+N_1B_KEYS = 1797
+N_1B_PARAMS = 1_256_537_516
+
+
+# ---------------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def tiny(fixtures_dir, tmp_path_factory):
+    """The tiny golden checkpoint and its config, as the CLI gets them.
+
+    The whole state dict (track head included) with the golden config.json (reference format) when the model
+    builds the track head; otherwise the state dict without `track_head.*` and a to_dict() config with
+    enable_track=False (the converter is the same; only the model lacks that head).
+    """
+    src = fixtures_dir / "tiny" / "weights.safetensors"
+    cfg_json = fixtures_dir / "tiny" / "config.json"
+    config = VGGTConfig.from_reference_json(cfg_json)
+    full = True
+    try:
+        core.abstract_target(config)
+    except NotImplementedError:
+        full = False
+    state = dict(st.iter_tensors(st.read_header(src)))
+    if not full:
+        work = tmp_path_factory.mktemp("tiny_src")
+        config = VGGTConfig.from_reference_json(cfg_json, enable_track=False)
+        state = {k: v for k, v in state.items() if not k.startswith("track_head.")}
+        src = work / "weights.safetensors"
+        st.write_safetensors(src, state)
+        cfg_json = work / "config.json"
+        cfg_json.write_text(json.dumps(config.to_dict()))
+    return dict(src=src, cfg_json=cfg_json, config=config, state=state, full=full)
+
+
+@pytest.fixture(scope="module")
+def converted(tiny, tmp_path_factory):
+    dst = tmp_path_factory.mktemp("out") / "tiny_ckpt"
+    rc = cli.main([str(tiny["src"]), str(dst), "--config", str(tiny["cfg_json"]), "-q"])
+    assert rc == 0
+    return dst
+
+
+def _flat(tree, prefix=()):
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, prefix + (k,)))
+        else:
+            out[prefix + (k,)] = v
+    return out
+
+
+def _siblings(folder: pathlib.Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------- round trip
+def test_convert_writes_orbax_params_config_and_manifest(converted, tiny):
+    assert sorted(os.listdir(converted)) == ["config.json", "httm_checkpoint.json", "params"]
+    assert VGGTConfig.from_dict(json.loads((converted / "config.json").read_text())) == tiny["config"]
+    m = json.loads((converted / "httm_checkpoint.json").read_text())
+    assert m["format"] == ckpt.FORMAT and m["dtype"] == "float32"
+    assert m["parameters"] == sum(v.size for v in tiny["state"].values())
+    assert not [p for p in converted.parent.iterdir() if p.name.startswith(".")]  # no temp folder left
+
+
+def test_loaded_params_equal_the_reference_mapping(converted, tiny):
+    model, params = httm_jax.load_pretrained(converted)
+    assert model.config == tiny["config"]
+    ref = weights.from_torch_state_dict(tiny["state"], tiny["config"])
+    got, want = _flat(params), _flat(ref)
+    assert got.keys() == want.keys()
+    cpu = jax.devices("cpu")[0]
+    for k in want:  # exact: conversion only moves and transposes values
+        assert isinstance(got[k], jax.Array) and got[k].devices() == {cpu}
+        np.testing.assert_array_equal(np.asarray(got[k]), want[k], err_msg="/".join(k))
+
+
+def test_loaded_model_matches_golden(converted, tiny, fixtures_dir):
+    model, params = httm_jax.load_pretrained(converted)
+    case = np.load(fixtures_dir / "tiny" / "case_crop.npz")
+    images = jnp.asarray(case["images"].transpose(0, 1, 3, 4, 2))  # torch [B,S,3,H,W] -> [B,S,H,W,3]
+    if tiny["full"]:
+        out = jax.jit(model.apply)(params, images, jnp.asarray(case["query_points"]))
+    else:
+        out = jax.jit(model.apply)(params, images)
+    # Tolerances (fp32, highest matmul precision): the golden README's ~1e-5 relative on poses and ~1e-4 on
+    # dense maps; measured ~1e-6 here. Loading adds nothing: params are bit-equal to the direct mapping.
+    tol = {"pose_enc": 1e-5, "depth": 1e-4, "depth_conf": 1e-4, "world_points": 1e-4, "world_points_conf": 1e-4}
+    if tiny["full"]:
+        tol.update(track=1e-4, vis=1e-4, conf=1e-4)
+    for name, rtol in tol.items():
+        got, want = np.asarray(out[name]), case[name]
+        assert got.shape == want.shape, name
+        scale = float(np.abs(want).max())
+        np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * scale, err_msg=name)
+
+
+def test_same_through_a_pt_file(tiny, converted, tmp_path):
+    torch = pytest.importorskip("torch", reason="torch is not installed: the .pt path needs httm-jax[torch]")
+    pt = tmp_path / "model.pt"
+    torch.save({k: torch.from_numpy(np.array(v)) for k, v in tiny["state"].items()}, pt)
+    dst = tmp_path / "from_pt"
+    assert cli.main([str(pt), str(dst), "--config", str(tiny["cfg_json"]), "-q"]) == 0
+    _, a = httm_jax.load_pretrained(dst)
+    _, b = httm_jax.load_pretrained(converted)
+    fa, fb = _flat(a), _flat(b)
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        np.testing.assert_array_equal(np.asarray(fa[k]), np.asarray(fb[k]), err_msg="/".join(k))
+
+
+def test_pt_without_torch_names_the_extra(tmp_path, monkeypatch, capsys):
+    pt = tmp_path / "model.pt"
+    pt.write_bytes(b"PK\x03\x04 not really")
+    monkeypatch.setitem(__import__("sys").modules, "torch", None)  # import torch -> ImportError
+    with pytest.raises(SourceError, match=r'pip install "httm-jax\[torch\]"'):
+        open_source(pt)
+    assert cli.main([str(pt), str(tmp_path / "dst"), "-q"]) == cli.EXIT_ERROR
+    assert "httm-jax[torch]" in capsys.readouterr().err
+    assert not (tmp_path / "dst").exists()
+
+
+def test_bf16_output(tiny, converted, tmp_path):
+    dst = tmp_path / "bf16"
+    assert cli.main([str(tiny["src"]), str(dst), "--config", str(tiny["cfg_json"]), "--dtype", "bfloat16", "-q"]) == 0
+    assert json.loads((dst / "httm_checkpoint.json").read_text())["dtype"] == "bfloat16"
+    _, p16 = httm_jax.load_pretrained(dst)
+    _, p32 = httm_jax.load_pretrained(converted)
+    f16, f32 = _flat(p16), _flat(p32)
+    for k in f32:
+        assert f16[k].dtype == jnp.bfloat16, k
+        np.testing.assert_array_equal(np.asarray(f16[k]), np.asarray(f32[k]).astype(ml_dtypes.bfloat16))
+    _, up = httm_jax.load_pretrained(dst, dtype="float32")  # cast while restoring
+    assert all(v.dtype == jnp.float32 for v in _flat(up).values())
+    # the stored bf16 checkpoint is half the size of the fp32 one
+    size = lambda d: sum(f.stat().st_size for f in (d / "params").rglob("*") if f.is_file())  # noqa: E731
+    assert size(dst) < 0.6 * size(converted)
+
+
+def test_load_onto_a_given_sharding(converted):
+    dev = jax.devices()[0]
+    s = jax.sharding.SingleDeviceSharding(dev)
+    _, params = httm_jax.load_pretrained(converted, sharding=s, dtype=jnp.bfloat16)
+    leaves = jax.tree_util.tree_leaves(params)
+    assert all(x.sharding == s and x.dtype == jnp.bfloat16 for x in leaves)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("frames",))
+    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    _, params = httm_jax.load_pretrained(converted, sharding=lambda path, leaf: rep)
+    assert all(x.sharding == rep for x in jax.tree_util.tree_leaves(params))
+
+
+# ---------------------------------------------------------------------------------------------- --check on 1B
+def _header_only(path: pathlib.Path, shapes: dict) -> pathlib.Path:
+    """A safetensors file with a real header (F32, offsets of the real sizes) and no data section."""
+    header, pos = {}, 0
+    for k, shape in sorted(shapes.items()):
+        n = int(np.prod(shape)) * 4
+        header[k] = {"dtype": "F32", "shape": list(shape), "data_offsets": [pos, pos + n]}
+        pos += n
+    raw = json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(raw)) + raw)
+    return path
+
+
+@pytest.fixture(scope="module")
+def vggt_1b(fixtures_dir):
+    """(config, keys, full): the 1,797 keys of VGGT-1B with the default config, or, while the model does not
+    build the track head yet, the keys without `track_head.*` and enable_track=False (full=False)."""
+    keys = json.loads((fixtures_dir / "vggt_1b_keys.json").read_text())
+    assert len(keys) == N_1B_KEYS
+    try:
+        core.abstract_target(VGGTConfig())
+        return VGGTConfig(), keys, True
+    except NotImplementedError:
+        return (VGGTConfig(enable_track=False), {k: v for k, v in keys.items() if not k.startswith("track_head.")},
+                False)
+
+
+def _config_args(config: VGGTConfig, tmp_path: pathlib.Path) -> list[str]:
+    if config == VGGTConfig():
+        return []
+    f = tmp_path / "config.json"
+    f.write_text(json.dumps(config.to_dict()))
+    return ["--config", str(f)]
+
+
+def test_check_1b_header_only_full_coverage(vggt_1b, tmp_path, capsys):
+    config, keys, full = vggt_1b
+    f = _header_only(tmp_path / "model.safetensors", keys)
+    assert f.stat().st_size < 1_000_000  # header only: the 5 GB of data are absent
+    assert cli.main([str(f), "--check", *_config_args(config, tmp_path)]) == cli.EXIT_OK
+    out = capsys.readouterr().out
+    assert f"{len(keys):,} tensors" in out and "coverage: complete" in out
+    assert "truncated" in out  # and it says that converting this file would fail
+    if not full:
+        pytest.skip("VGGT does not build its track head yet: covered the 1,403 non-track keys; the 394 "
+                    "track_head keys of the 1,797 wait for the model")
+    assert f"{N_1B_KEYS:,} tensors" in out and f"{N_1B_PARAMS:,} parameters" in out
+
+
+@pytest.mark.parametrize("fault", ["removed", "extra", "wrong_shape"])
+def test_check_1b_names_the_faulty_key(vggt_1b, tmp_path, capsys, fault):
+    config, keys, _ = vggt_1b
+    keys = dict(keys)
+    key = "aggregator.global_blocks.7.mlp.fc1.weight"
+    if fault == "removed":
+        del keys[key]
+    elif fault == "extra":
+        key = "aggregator.global_blocks.7.mlp.fc3.weight"
+        keys[key] = [16, 16]
+    else:
+        keys[key] = [4096, 1000]
+    f = _header_only(tmp_path / "model.safetensors", keys)
+    assert cli.main([str(f), "--check", *_config_args(config, tmp_path)]) == cli.EXIT_MISMATCH
+    err = capsys.readouterr().err
+    assert key in err or (fault == "removed" and "aggregator.global_blocks.mlp.fc1.kernel[7]" in err), err
+
+
+def test_check_lists_every_fault_at_once(vggt_1b, tmp_path):
+    config, keys, _ = vggt_1b
+    keys = dict(keys)
+    del keys["camera_head.pose_branch.fc1.weight"]
+    keys["camera_head.unknown.bias"] = [3]
+    keys["depth_head.scratch.output_conv1.weight"] = [1, 2, 3, 3]
+    report = core.check_checkpoint(_header_only(tmp_path / "m.safetensors", keys), config)
+    assert not report.ok
+    msg = str(report.error)
+    for k in ("camera_head.pose_branch.fc1.kernel", "camera_head.unknown.bias", "depth_head.scratch.output_conv1"):
+        assert k in msg, k
+
+
+# ---------------------------------------------------------------------------------------------- safety
+def test_refuses_to_overwrite_without_force(tiny, tmp_path, capsys):
+    dst = tmp_path / "out"
+    dst.mkdir()
+    (dst / "keep.txt").write_text("mine")
+    args = [str(tiny["src"]), str(dst), "--config", str(tiny["cfg_json"]), "-q"]
+    assert cli.main(args) == cli.EXIT_ERROR
+    err = capsys.readouterr().err
+    assert "already exists" in err and "--force" in err
+    assert _siblings(dst) == ["keep.txt"]
+    assert cli.main(args + ["--force"]) == cli.EXIT_OK
+    assert sorted(os.listdir(dst)) == ["config.json", "httm_checkpoint.json", "params"]
+    assert _siblings(tmp_path) == ["out"]  # neither the temp folder nor the old one is left behind
+
+
+def test_truncated_file_names_the_file_and_leaves_nothing(tiny, tmp_path, capsys):
+    bad = tmp_path / "cut.safetensors"
+    data = pathlib.Path(tiny["src"]).read_bytes()
+    bad.write_bytes(data[: len(data) - 1000])
+    rc = cli.main([str(bad), str(tmp_path / "out"), "--config", str(tiny["cfg_json"]), "-q"])
+    assert rc == cli.EXIT_ERROR
+    err = capsys.readouterr().err
+    assert str(bad) in err and "truncated" in err and "Traceback" not in err
+    assert _siblings(tmp_path) == ["cut.safetensors"]
+
+
+@pytest.mark.parametrize("damage", ["header_length", "json", "overlap"])
+def test_corrupt_header_names_the_file(tmp_path, damage):
+    f = tmp_path / "bad.safetensors"
+    st.write_safetensors(f, {"a": np.zeros((2, 3), np.float32), "b": np.ones(4, np.float32)})
+    raw = bytearray(f.read_bytes())
+    (n,) = struct.unpack("<Q", raw[:8])
+    if damage == "header_length":
+        raw[:8] = struct.pack("<Q", 2**40)
+    elif damage == "json":
+        raw[8:12] = b"@@@@"
+    else:
+        h = json.loads(raw[8:8 + n])
+        h["b"]["data_offsets"] = [8, 24]
+        enc = json.dumps(h).encode().ljust(n)
+        raw[8:8 + n] = enc[:n] if len(enc) == n else enc
+        raw[:8] = struct.pack("<Q", len(enc))
+    f.write_bytes(bytes(raw))
+    with pytest.raises(st.SafetensorsError, match=str(f)):
+        st.read_header(f)
+
+
+def test_failure_while_writing_leaves_nothing(tiny, tmp_path, monkeypatch):
+    def boom(directory, variables):
+        pathlib.Path(directory).mkdir(parents=True)
+        (pathlib.Path(directory) / "partial").write_text("x")
+        raise OSError(28, "No space left on device", str(directory))
+
+    monkeypatch.setattr(ckpt, "_orbax_save", boom)
+    args = [str(tiny["src"]), str(tmp_path / "out"), "--config", str(tiny["cfg_json"]), "-q"]
+    assert cli.main(args) == cli.EXIT_ERROR
+    assert _siblings(tmp_path) == []
+    old = tmp_path / "out"  # with --force, a failed conversion keeps the old destination
+    old.mkdir()
+    (old / "keep.txt").write_text("mine")
+    assert cli.main(args + ["--force"]) == cli.EXIT_ERROR
+    assert _siblings(tmp_path) == ["out"] and _siblings(old) == ["keep.txt"]
+
+
+def test_mismatched_config_fails_before_writing(tiny, tmp_path, capsys):
+    cfg = dict(json.loads(pathlib.Path(tiny["cfg_json"]).read_text()))
+    cfg["camera_head"] = dict(cfg["camera_head"], trunk_depth=3)
+    bad_cfg = tmp_path / "cfg.json"
+    bad_cfg.write_text(json.dumps(cfg))
+    out = tmp_path / "out"
+    assert cli.main([str(tiny["src"]), str(out), "--config", str(bad_cfg), "-q"]) == cli.EXIT_MISMATCH
+    assert "camera_head.trunk" in capsys.readouterr().err
+    assert _siblings(tmp_path) == ["cfg.json"]
+
+
+def test_usage_errors(tiny, tmp_path, capsys):
+    assert cli.main([str(tiny["src"])]) == cli.EXIT_USAGE  # no DST without --check
+    assert cli.main([str(tmp_path / "nope.safetensors"), str(tmp_path / "o")]) == cli.EXIT_ERROR
+    assert "no such file" in capsys.readouterr().err
+    assert cli.main([str(tiny["src"]), str(tmp_path / "o"), "--config", str(tmp_path / "c.json")]) == cli.EXIT_ERROR
+    assert cli.main([str(tiny["src"]), str(tmp_path / "o"), "--dtype", "int8"]) == cli.EXIT_USAGE
+    assert _siblings(tmp_path) == []
+
+
+def test_config_formats_are_detected(fixtures_dir, tmp_path):
+    ref = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json")
+    assert core.load_config(fixtures_dir / "tiny" / "config.json") == ref
+    ours = tmp_path / "ours.json"
+    ours.write_text(json.dumps(ref.to_dict()))
+    assert core.load_config(ours) == ref
+    assert core.load_config(None) == VGGTConfig()
+
+
+# ---------------------------------------------------------------------------------------------- load errors
+def test_load_errors_are_clear(converted, tmp_path):
+    with pytest.raises(FileNotFoundError, match="httm-vggt-convert"):
+        httm_jax.load_pretrained(tmp_path / "absent")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ckpt.CheckpointError, match="config.json"):
+        httm_jax.load_pretrained(tmp_path / "empty")
+    f = tmp_path / "model.safetensors"
+    f.write_bytes(b"x")
+    with pytest.raises(ckpt.CheckpointError, match="convert it first"):
+        httm_jax.load_pretrained(f)
+
+
+def _copy(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_load_detects_config_that_does_not_fit(converted, tmp_path):
+    bad = _copy(converted, tmp_path / "c")
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["camera_head"]["trunk_depth"] += 1
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ckpt.CheckpointError, match=r"mis-shaped[\s\S]*camera_head/trunk"):
+        httm_jax.load_pretrained(bad)
+
+
+def test_load_detects_corrupt_data(converted, tmp_path):
+    bad = _copy(converted, tmp_path / "c")
+    leaf = next(p for p in sorted((bad / "params").iterdir()) if p.is_dir() and "camera_token" in p.name)
+    import shutil
+
+    shutil.rmtree(leaf)
+    with pytest.raises(ckpt.CheckpointError, match=str(bad)):
+        httm_jax.load_pretrained(bad)
