@@ -110,7 +110,7 @@ def _merge_config(name: str):
 
 
 def _load_model(args, log):
-    """-> (config, params, random_weights: bool). Honours --checkpoint, hidden --config / --weights."""
+    """-> (config, params, random_weights: bool), from --checkpoint or random (hidden --config: architecture)."""
     import jax
     import numpy as np
 
@@ -142,18 +142,6 @@ def _load_model(args, log):
 
     config = (VGGTConfig.from_reference_json(args.config, **overrides) if args.config
               else VGGTConfig(**overrides))
-    if args.weights:
-        from safetensors.numpy import load_file
-
-        from httm_jax.weights import from_torch_state_dict
-
-        state = {k: v for k, v in load_file(args.weights).items() if not k.startswith("track_head.")}
-        try:
-            params = from_torch_state_dict(state, config)
-        except ValueError as e:
-            raise CLIError(f"weights {args.weights} do not match the config:\n{e}") from None
-        return config, jax.tree_util.tree_map(np.asarray, params), False
-
     from httm_jax.models.vggt import VGGT
 
     arch = "VGGT-1B" if not args.config else f"the architecture of {args.config}"
@@ -459,7 +447,6 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="PRNG seed of the random weights")
     r.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
     r.add_argument("--config", help=argparse.SUPPRESS)      # tests: architecture JSON (reference format)
-    r.add_argument("--weights", help=argparse.SUPPRESS)     # tests: torch-named safetensors for --config
     r.set_defaults(func=cmd_reconstruct)
 
     e = sub.add_parser(

@@ -1,8 +1,8 @@
 """`httm-vggt` end to end with the tiny model (tests/fixtures/tiny) on the bundled sample frames, every bad
 input of issue 7, eval on a reconstruction's own geometry, and the bench glue.
 
-Cost control: the model runs go through the hidden --config/--weights options (torch-named safetensors of
-the tiny golden model, no init compile); one small run uses random weights to check the warning. Frames of
+Cost control: the model runs use a checkpoint converted (httm-vggt-convert) from the tiny golden weights, so
+nothing compiles an init; one small run uses random weights (hidden --config) to check the warning. Frames of
 the bad-input cases are 1036 pixels wide and short, so they preprocess to 518 x 28..42.
 """
 import json
@@ -19,8 +19,29 @@ from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
 
 FIX = pathlib.Path(__file__).parent / "fixtures" / "tiny"
-TINY = ["--config", str(FIX / "config.json"), "--weights", str(FIX / "weights.safetensors")]
-MERGE = "none"   # TODO(h-ops merge.py): "httm"
+MERGE = "httm"
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    """The tiny golden model converted with the real converter (track head left out: the CLI never uses it)."""
+    from safetensors.numpy import load_file, save_file
+
+    from convert.cli import main as convert_main
+    from httm_jax.models.vggt import VGGTConfig
+
+    d = tmp_path_factory.mktemp("ckpt")
+    state = {k: v for k, v in load_file(FIX / "weights.safetensors").items() if not k.startswith("track_head.")}
+    save_file(state, d / "tiny.safetensors")
+    cfg = VGGTConfig.from_reference_json(FIX / "config.json", enable_track=False)
+    (d / "config.json").write_text(json.dumps(cfg.to_dict()))
+    assert convert_main([str(d / "tiny.safetensors"), str(d / "tiny"), "--config", str(d / "config.json"), "-q"]) == 0
+    return d / "tiny"
+
+
+@pytest.fixture(scope="module")
+def TINY(ckpt):
+    return ["--checkpoint", str(ckpt)]
 
 
 def _strip(s):
@@ -34,7 +55,7 @@ def _frame(path, w, h, seed=0):
 
 
 @pytest.fixture(scope="module")
-def recon(tmp_path_factory):
+def recon(tmp_path_factory, TINY):
     """One reconstruction of the bundled frames with --merge httm --compare --force into a non-empty DIR."""
     out = tmp_path_factory.mktemp("cli") / "recon"
     out.mkdir()
@@ -103,7 +124,7 @@ def test_eval_of_a_reconstruction_against_its_own_geometry(recon, tmp_path, caps
     assert "accuracy" in capsys.readouterr().out
 
 
-def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys):
+def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys, TINY):
     frames = tmp_path / "frames"
     frames.mkdir()
     _frame(frames / "a.png", 1036, 56, 0)       # -> 518 x 28
@@ -140,7 +161,7 @@ def _fails(argv, capsys, *needles):
     return err
 
 
-def test_bad_inputs_fail_cleanly(tmp_path, capsys):
+def test_bad_inputs_fail_cleanly(tmp_path, capsys, TINY):
     out = tmp_path / "out"
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -171,13 +192,19 @@ def test_bad_inputs_fail_cleanly(tmp_path, capsys):
     assert cli.main([]) == 2
 
 
-def test_weights_that_do_not_match_the_config(tmp_path, capsys):
-    cfg = json.loads((FIX / "config.json").read_text())
-    cfg["camera_head"]["trunk_depth"] = 3                  # the weights have 2 trunk blocks
-    (tmp_path / "config.json").write_text(json.dumps(cfg))
+def test_checkpoint_whose_config_does_not_match(ckpt, tmp_path, capsys):
+    import shutil
+
+    bad = tmp_path / "bad_ckpt"
+    shutil.copytree(ckpt, bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["camera_head"]["trunk_depth"] = 3                  # the stored params have 2 trunk blocks
+    (bad / "config.json").write_text(json.dumps(cfg))
     out = tmp_path / "out"
-    _fails(["reconstruct", "--out", str(out), "--config", str(tmp_path / "config.json"),
-            "--weights", str(FIX / "weights.safetensors")], capsys, "do not match", "missing")
+    _fails(["reconstruct", "--out", str(out), "--checkpoint", str(bad)], capsys, "does not match", str(bad))
+    assert not out.exists()
+    (bad / "config.json").unlink()
+    _fails(["reconstruct", "--out", str(out), "--checkpoint", str(bad)], capsys, str(bad))
     assert not out.exists()
 
 
@@ -203,8 +230,6 @@ def test_bench_glue(monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "ms" in out and "6" in out
     assert cli.main(["bench", "--frames", "two"]) == 1
-    monkeypatch.undo()
-    monkeypatch.setattr(cli.importlib if hasattr(cli, "importlib") else cli, "__name__", cli.__name__)
 
 
 def test_bench_without_the_benchmark(monkeypatch, tmp_path, capsys):
