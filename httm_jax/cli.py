@@ -247,10 +247,21 @@ def cmd_reconstruct(args) -> int:
                    "the block is clipped to the sequence.")
         batch = images[None]
         compiled = st.run("compile", _compile, merged_cfg, params, batch)
-        out = st.run("inference", _infer, compiled, params, batch)
-        if args.compare and args.merge != "none":
+        comparing = args.compare and args.merge != "none"
+        runs: dict[str, list[float]] = {"merged": [], "dense": []}
+
+        def _timed(fn, key):
+            t0 = time.perf_counter()
+            res = _infer(fn, params, batch)
+            runs[key].append(time.perf_counter() - t0)
+            return res
+
+        # With --compare each variant runs twice and the faster run counts (the first run of an executable
+        # can carry one-time costs); the first merged run's outputs are the ones written.
+        out = st.run("inference", lambda: [_timed(compiled, "merged") for _ in range(1 + comparing)][0])
+        if comparing:
             dense = st.run("compile (dense)", _compile, dataclasses.replace(config, merge=None), params, batch)
-            st.run("inference (dense)", _infer, dense, params, batch)
+            st.run("inference (dense)", lambda: [_timed(dense, "dense") for _ in range(2)] and None)
             del dense
         images_u8 = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
         recon = _to_numpy_recon(out, images_u8)
@@ -261,13 +272,13 @@ def cmd_reconstruct(args) -> int:
             "mode": args.mode, "checkpoint": args.checkpoint, "random_weights": random_weights,
             "num_frames": len(paths), "image_size_hw": list(images.shape[1:3]),
             "conf_threshold_percentile": args.conf_threshold,
-            "timings_s": dict(st.times),
+            "timings_s": dict(st.times), "inference_runs_s": runs,
         }
         info = st.run("export", write_reconstruction, args.out, recon, [p.name for p in paths],
                       conf_threshold=args.conf_threshold, max_points=args.max_points, force=args.force,
                       preview=not args.no_preview, meta=meta)
 
-    _print_summary(out_console, args, st.times, info, len(paths), images.shape[1:3], random_weights)
+    _print_summary(out_console, args, st.times, runs, info, len(paths), images.shape[1:3], random_weights)
     return EXIT_OK
 
 
@@ -278,7 +289,7 @@ def config_dict(merge) -> Optional[dict]:
                                                for k, v in dataclasses.asdict(merge).items()}}
 
 
-def _print_summary(console, args, times, info, n_frames, hw, random_weights) -> None:
+def _print_summary(console, args, times, runs, info, n_frames, hw, random_weights) -> None:
     from rich.table import Table
 
     table = Table(title="httm-vggt reconstruct",
@@ -289,10 +300,10 @@ def _print_summary(console, args, times, info, n_frames, hw, random_weights) -> 
         table.add_row(name, f"{t:.2f}")
     table.add_row("total", f"{sum(times.values()):.2f}", style="bold")
     console.print(table)
-    if "inference (dense)" in times:
-        speedup = times["inference (dense)"] / max(times["inference"], 1e-9)
-        console.print(f"speed-up of {args.merge} over dense attention (inference, compile excluded): "
-                      f"[bold]{speedup:.2f}x[/] ({times['inference (dense)']:.2f} s -> {times['inference']:.2f} s)")
+    if runs["dense"]:
+        t_dense, t_merged = min(runs["dense"]), min(runs["merged"])
+        console.print(f"speed-up of {args.merge} over dense attention: [bold]{t_dense / max(t_merged, 1e-9):.2f}x[/] "
+                      f"({t_dense:.2f} s -> {t_merged:.2f} s per forward pass, best of 2, compile excluded)")
     elif args.compare:
         console.print("--compare: --merge none is the dense baseline itself; nothing to compare.")
     console.print(f"wrote {', '.join(info['files'])} ({info['num_points']:,} points) to {args.out}")
@@ -439,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frames-chunk", type=int, default=None, metavar="N",
                    help="frames per DPT-head chunk (lower: less memory; default: the model's, 8)")
     r.add_argument("--compare", action="store_true",
-                   help="also run dense attention and report the speed-up of --merge over it")
+                   help="also run dense attention and report the speed-up of --merge over it (best of 2 runs each)")
     r.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
     r.add_argument("--max-points", type=int, default=2_000_000, metavar="N",
                    help="subsample points.ply to at most N points")
@@ -494,7 +505,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return EXIT_USAGE
     try:
         return args.func(args)
-    except (CLIError, ValueError, FileNotFoundError, NotImplementedError) as e:
+    except (CLIError, ValueError, OSError, NotImplementedError) as e:
         print(f"httm-vggt {args.command}: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:

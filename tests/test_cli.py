@@ -124,19 +124,35 @@ def test_eval_of_a_reconstruction_against_its_own_geometry(recon, tmp_path, caps
     assert "accuracy" in capsys.readouterr().out
 
 
-def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys, TINY):
+def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys, monkeypatch, TINY):
     frames = tmp_path / "frames"
     frames.mkdir()
     _frame(frames / "a.png", 1036, 56, 0)       # -> 518 x 28
     _frame(frames / "b.png", 1036, 84, 1)       # -> 518 x 42: padded with white, with a warning
     out = tmp_path / "out"
-    rc = cli.main(["reconstruct", str(frames), "--out", str(out), "--merge", MERGE, *TINY])
+    argv = ["reconstruct", str(frames), "--out", str(out), "--merge", MERGE, "--dtype", "bfloat16",
+            "--frames-chunk", "1", *TINY]
+    # A failure while writing (here: a full disk) leaves nothing behind.
+    import httm_jax.utils.export as export
+
+    def disk_full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(export, "write_ply", disk_full)
+    assert cli.main(argv) == 1
+    assert "No space left" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]
+    monkeypatch.undo()
+
+    rc = cli.main(argv)
     err = _strip(capsys.readouterr().err)
     assert rc == 0, err
     assert "different sizes" in err and "temporal block" in err
     pred = np.load(out / "predictions.npz")
-    assert pred["depth"].shape == (2, 42, 518, 1)
+    assert pred["depth"].shape == (2, 42, 518, 1) and pred["depth"].dtype == np.float32
+    assert np.all(np.isfinite(pred["depth"]))
     assert (pred["images"][0, :7] == 255).all()     # white padding on top of the shorter frame
+    assert json.loads((out / "cameras.json").read_text())["run"]["dtype"] == "bfloat16"
 
 
 def test_single_frame_random_weights(tmp_path, capsys):
