@@ -260,7 +260,12 @@ def test_bench_without_the_benchmark(monkeypatch, tmp_path, capsys):
         return real(name, *a, **k)
 
     monkeypatch.setattr(importlib, "import_module", fake)
-    root = pathlib.Path(cli.__file__).resolve().parents[1]
-    if (root / "benchmarks" / "latency.py").exists():
-        pytest.skip("benchmarks/latency.py exists in this checkout: the missing-benchmark error cannot occur")
+    # An installed package: no benchmarks/ beside it (nor in the working directory).
+    monkeypatch.setattr(cli, "__file__", str(tmp_path / "site-packages" / "httm_jax" / "cli.py"))
     _fails(["bench", "--frames", "2"], capsys, "benchmarks/latency.py", "not available")
+    # A checkout with the benchmark: it is found by path and its run() is called.
+    (tmp_path / "benchmarks").mkdir()
+    (tmp_path / "benchmarks" / "latency.py").write_text(
+        "def run(frames_list, **kw):\n    return 'TABLE frames=' + ','.join(map(str, frames_list))\n")
+    assert cli.main(["bench", "--frames", "3,5"]) == 0
+    assert "TABLE frames=3,5" in capsys.readouterr().out
