@@ -18,7 +18,10 @@ import dataclasses
 
 import numpy as np
 
-from _common import FRAMES, ROOT, machine, print_table, setup_jax, write_json
+try:
+    from benchmarks._common import FRAMES, ROOT, machine, print_table, setup_jax, write_json
+except ImportError:  # run as a script: benchmarks/ is sys.path[0]
+    from _common import FRAMES, ROOT, machine, print_table, setup_jax, write_json
 
 SCENES = {"kitchen": 25, "llff_fern": 20, "room": 8}
 TINY = ROOT / "tests" / "fixtures" / "tiny"
@@ -37,11 +40,9 @@ def methods():
 
 def load_model(name: str, args):
     """(base VGGTConfig without merging, params, width) of a named model."""
-    import jax
-    import jax.numpy as jnp
     from safetensors.numpy import load_file
 
-    from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.models.vggt import VGGTConfig, random_params
     from httm_jax.weights import from_torch_state_dict
 
     if name == "tiny":
@@ -51,9 +52,7 @@ def load_model(name: str, args):
             cfg)
         return cfg, params, args.tiny_width
     cfg = VGGTConfig(enable_track=False)
-    tiny = jnp.zeros((1, 1, cfg.patch_size, cfg.patch_size, 3), jnp.float32)
-    params = jax.jit(VGGT(cfg).init)(jax.random.PRNGKey(0), tiny)
-    return cfg, params, args.width
+    return cfg, random_params(cfg, seed=0), args.width
 
 
 def load_frames(scene: str, frames: int, width: int) -> np.ndarray:

@@ -20,37 +20,6 @@ import statistics
 import time
 
 
-def random_params(abstract, seed: int = 0):
-    """Random weights of the right shapes without compiling `model.init` (numpy, float32).
-
-    Kernels N(0, 1/fan_in), norm scales 1, biases 0, LayerScale gammas 0.1, tokens / embeddings N(0, 0.02):
-    finite activations of a realistic scale (timing does not depend on the values).
-    """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, x):
-        name = str(getattr(path[-1], "key", path[-1]))
-        shape = tuple(x.shape)
-        if name == "scale":
-            v = np.ones(shape, np.float32)
-        elif name == "bias":
-            v = np.zeros(shape, np.float32)
-        elif name == "gamma":
-            v = np.full(shape, 0.1, np.float32)
-        elif name in ("kernel", "weight") and len(shape) >= 2:
-            fan_in = int(np.prod(shape[-4:-1])) if len(shape) >= 4 and name == "kernel" else shape[-2]
-            v = rng.standard_normal(shape, dtype=np.float32) * np.float32(fan_in ** -0.5)
-        else:
-            v = rng.standard_normal(shape, dtype=np.float32) * np.float32(0.02)
-        return jnp.asarray(v)
-
-    return jax.tree_util.tree_map_with_path(leaf, abstract)
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=2)
@@ -68,14 +37,14 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
+    from httm_jax.models.vggt import VGGT, VGGTConfig, random_params
 
     cfg = VGGTConfig(dtype=args.dtype) if args.config is None else VGGTConfig.from_reference_json(
         args.config, dtype=args.dtype)
     model = VGGT(cfg)
 
     t0 = time.perf_counter()
-    params = random_params(abstract_params(cfg), seed=0)
+    params = random_params(cfg, seed=0)
     init_s = time.perf_counter() - t0
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
 

@@ -18,7 +18,10 @@ import argparse
 import dataclasses
 import time
 
-from _common import machine, print_table, setup_jax, time_fn, write_json
+try:
+    from benchmarks._common import machine, print_table, setup_jax, time_fn, write_json
+except ImportError:  # run as a script: benchmarks/ is sys.path[0]
+    from _common import machine, print_table, setup_jax, time_fn, write_json
 
 METHODS = ("dense", "fastvggt", "httm")
 
@@ -66,20 +69,16 @@ def keep_fractions(method: str, args) -> tuple[float, float]:
 
 
 def build(args):
-    import jax
-    import jax.numpy as jnp
+    from httm_jax.models.vggt import VGGTConfig, random_params
 
-    from httm_jax.models.vggt import VGGT, VGGTConfig
-
-    base = VGGTConfig(enable_track=False, dtype=args.dtype, dpt_frames_chunk=args.frames_chunk)
+    common = dict(enable_track=False, dtype=args.dtype, dpt_frames_chunk=args.frames_chunk)
+    base = (VGGTConfig.from_reference_json(args.config, **common) if args.config else VGGTConfig(**common))
     if args.scale_depth:
         base = dataclasses.replace(base, depth=args.scale_depth,
                                    dpt=dataclasses.replace(base.dpt, intermediate_layer_idx=tuple(
                                        min(i, args.scale_depth - 1) for i in base.dpt.intermediate_layer_idx)))
     t0 = time.perf_counter()
-    tiny = jnp.zeros((1, 1, base.patch_size, base.patch_size, 3), jnp.float32)
-    params = jax.jit(VGGT(base).init)(jax.random.PRNGKey(0), tiny)  # params do not depend on image size
-    jax.block_until_ready(params)
+    params = random_params(base, seed=0)  # the same weights for every method
     print(f"random params initialised in {time.perf_counter() - t0:.1f} s")
     return base, params
 
@@ -104,16 +103,16 @@ def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
 
 
 def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32", repeats=2, out=None,
-        estimate_dense_above=None, **kw):
-    """Programmatic entry (used by `httm-vggt bench`): returns the result dict."""
+        estimate_dense_above=None, config=None):
+    """Programmatic entry (`httm-vggt bench`): the same as the command line; returns the result dict."""
     argv = ["--frames", *map(str, frames_list), "--methods", *methods, "--height", str(height),
             "--width", str(width), "--dtype", dtype, "--repeats", str(repeats)]
+    if config:
+        argv += ["--config", str(config)]
     if out:
         argv += ["--out", str(out)]
     if estimate_dense_above:
         argv += ["--estimate-dense-above", str(estimate_dense_above)]
-    for k, v in kw.items():
-        argv += [f"--{k.replace('_', '-')}", str(v)]
     return main(argv)
 
 
@@ -135,6 +134,7 @@ def main(argv=None):
     ap.add_argument("--estimate-dense-above", type=int, default=None,
                     help="above this many frames, dense = rest of model + 24 x one timed dense global attention")
     ap.add_argument("--scale-depth", type=int, default=None, help="fewer aggregator layers (CPU smoke runs)")
+    ap.add_argument("--config", default=None, help="architecture JSON (reference format; default VGGT-1B)")
     ap.add_argument("--out", default=None, help="JSON file or folder")
     args = ap.parse_args(argv)
     for name, v in (("height", args.height), ("width", args.width)):
@@ -191,7 +191,7 @@ def main(argv=None):
     cols = ["frames", "tokens"] + [f"{m}_s" for m in args.methods] + [
         c for c in ("fastvggt_speedup", "httm_speedup", "httm_flop_bound", "dense_attention_flop_share")
         if any(c in r for r in rows)]
-    print_table(rows, cols, title=f"VGGT-1B latency at {args.height}x{args.width}, {args.dtype}")
+    print_table(rows, cols, title=f"{args.config or 'VGGT-1B'} latency at {args.height}x{args.width}, {args.dtype}")
     result = {"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows}
     write_json(result, args.out, "latency.json")
     return result

@@ -142,19 +142,13 @@ def _load_model(args, log):
 
     config = (VGGTConfig.from_reference_json(args.config, **overrides) if args.config
               else VGGTConfig(**overrides))
-    from httm_jax.models.vggt import VGGT
+    from httm_jax.models.vggt import random_params
 
     arch = "VGGT-1B" if not args.config else f"the architecture of {args.config}"
     log(f"[bold yellow]No --checkpoint: running {arch} with RANDOM weights.[/] Depth, cameras and points "
         "are meaningless; the timings are real. Convert the released weights with httm-vggt-convert and pass "
         "--checkpoint for real reconstructions.")
-    p = config.patch_size
-    dummy = jax.numpy.zeros((1, 1, 2 * p, 2 * p, 3), jax.numpy.float32)
-    # XLA's RngBitGenerator ("unsafe_rbg") instead of threefry: the init compiles ~4x faster, and the weights
-    # only need to be random, not of cryptographic quality.
-    key = jax.random.key(args.seed, impl="unsafe_rbg")
-    params = jax.jit(VGGT(config).init)(key, dummy)
-    return config, params, True
+    return config, random_params(config, seed=args.seed), True
 
 
 def _drop_track(params):
@@ -364,8 +358,6 @@ def _load_latency_module():
 
 
 def cmd_bench(args) -> int:
-    import inspect
-
     out_console, _ = _consoles(args.quiet)
     try:
         frames = [int(x) for x in args.frames.split(",") if x.strip()]
@@ -373,16 +365,18 @@ def cmd_bench(args) -> int:
         raise CLIError(f"--frames {args.frames!r} must be a comma-separated list of integers, e.g. 8,16,32") from None
     if not frames or min(frames) < 1:
         raise CLIError(f"--frames {args.frames!r} must list frame counts >= 1")
+    names = {"none": "dense", "dense": "dense", "httm": "httm", "fastvggt": "fastvggt"}
+    methods = [m.strip() for m in args.merge.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in names]
+    if unknown or not methods:
+        raise CLIError(f"--merge {args.merge!r}: unknown merge {unknown}; choose from none, httm, fastvggt "
+                       "(comma-separated)")
+    for name, v in (("height", args.height), ("width", args.width)):
+        if v % 14:
+            raise CLIError(f"--{name} {v} must be a multiple of 14 (the patch size)")
     mod = _load_latency_module()
-    run = getattr(mod, "run", None)
-    if run is None:
-        raise CLIError(f"{mod.__file__} has no run(frames_list, ...) function")
-    options = {"merge": args.merge, "dtype": args.dtype, "checkpoint": args.checkpoint, "repeats": args.repeats,
-               "json_path": args.json, "config": args.config}
-    params = inspect.signature(run).parameters
-    takes_kwargs = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-    kwargs = {k: v for k, v in options.items() if v is not None and (takes_kwargs or k in params)}
-    result = run(frames, **kwargs)
+    result = mod.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
+                     dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config)
     _print_bench_result(out_console, result)
     return EXIT_OK
 
@@ -485,14 +479,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="latency benchmark (benchmarks/latency.py of a source checkout)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    b.add_argument("--frames", default="8,16,32", help="comma-separated frame counts")
-    b.add_argument("--merge", default=None, help="merges to time, e.g. none,httm,fastvggt (benchmark default)")
-    b.add_argument("--dtype", choices=DTYPES, default=None)
-    b.add_argument("--checkpoint", default=None)
-    b.add_argument("--repeats", type=int, default=None)
+    b.add_argument("--frames", default="2,4,8", help="comma-separated frame counts")
+    b.add_argument("--merge", default="none,fastvggt,httm", help="merges to time, comma-separated")
+    b.add_argument("--dtype", choices=DTYPES, default="float32")
+    b.add_argument("--height", type=int, default=112, help="image height (multiple of 14)")
+    b.add_argument("--width", type=int, default=154, help="image width (multiple of 14)")
+    b.add_argument("--repeats", type=int, default=2)
     b.add_argument("--json", default=None, metavar="FILE", help="where the benchmark writes its JSON")
     b.add_argument("--quiet", action="store_true")
-    b.add_argument("--config", help=argparse.SUPPRESS)
+    b.add_argument("--config", default=None, help="architecture JSON (default: VGGT-1B), random weights")
     b.set_defaults(func=cmd_bench)
     return parser
 

@@ -233,19 +233,19 @@ def test_help_documents_the_eval_layout(capsys):
         assert needle in text, needle
 
 
-def test_bench_glue(monkeypatch, capsys):
-    calls = {}
-
-    def run(frames_list, merge=None, dtype=None):
-        calls.update(frames=frames_list, merge=merge, dtype=dtype)
-        return [{"frames": f, "merge": merge, "ms": 1.5 * f} for f in frames_list]
-
-    monkeypatch.setattr(cli, "_load_latency_module", lambda: types.SimpleNamespace(run=run, __file__="x"))
-    assert cli.main(["bench", "--frames", "2,4", "--merge", "httm", "--repeats", "3"]) == 0
-    assert calls == {"frames": [2, 4], "merge": "httm", "dtype": None}     # repeats: not in run's signature
-    out = capsys.readouterr().out
-    assert "ms" in out and "6" in out
+def test_bench_runs_the_latency_benchmark(tmp_path, capsys, fixtures_dir):
+    # the real benchmark, on the tiny architecture at one small shape: rows for every method, a JSON file
+    out = tmp_path / "lat.json"
+    assert cli.main(["bench", "--frames", "2", "--merge", "none,httm", "--height", "28", "--width", "42",
+                     "--repeats", "1", "--json", str(out), "--config",
+                     str(fixtures_dir / "tiny" / "config.json")]) == 0
+    result = json.loads(out.read_text())
+    (row,) = result["rows"]
+    assert row["frames"] == 2 and row["dense_s"] > 0 and row["httm_s"] > 0 and "httm_speedup" in row
+    assert "httm_speedup" in capsys.readouterr().out
     assert cli.main(["bench", "--frames", "two"]) == 1
+    assert cli.main(["bench", "--merge", "tome"]) == 1
+    assert cli.main(["bench", "--height", "30"]) == 1
 
 
 def test_bench_without_the_benchmark(monkeypatch, tmp_path, capsys):

@@ -326,3 +326,35 @@ def abstract_params(config: VGGTConfig) -> dict:
     images = jax.ShapeDtypeStruct((1, 2, side, side, 3), jnp.float32)
     model = VGGT(config)
     return jax.eval_shape(lambda rng, x: model.init(rng, x), jax.random.PRNGKey(0), images)
+
+
+def random_params(config: VGGTConfig, seed: int = 0) -> dict:
+    """Random weights of VGGT(config) without compiling `model.init` (numpy, float32; seconds for VGGT-1B).
+
+    Speed does not depend on the weights' values, but merging and the heads need activations of a realistic
+    scale: kernels N(0, 1/fan_in), norm scales 1, biases 0, LayerScale gammas 0.1, tokens and embeddings
+    N(0, 0.02). Returns {"params": ...} with jax arrays, the tree of `abstract_params(config)`.
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, x):
+        name = str(getattr(path[-1], "key", path[-1]))
+        shape = tuple(x.shape)
+        if name == "scale":
+            v = np.ones(shape, np.float32)
+        elif name in ("bias", "in_proj_bias"):
+            v = np.zeros(shape, np.float32)
+        elif name == "gamma":
+            v = np.full(shape, 0.1, np.float32)
+        elif name == "kernel" and len(shape) >= 2:  # Dense [.., in, out], Conv [kh, kw, in, out]
+            fan_in = int(np.prod(shape[-4:-1])) if len(shape) == 4 else shape[-2]
+            v = rng.standard_normal(shape, dtype=np.float32) * np.float32(fan_in ** -0.5)
+        elif name in ("weight", "in_proj_weight") and len(shape) >= 2:  # torch layout [out | in, ...]
+            v = rng.standard_normal(shape, dtype=np.float32) * np.float32(int(np.prod(shape[1:])) ** -0.5)
+        else:
+            v = rng.standard_normal(shape, dtype=np.float32) * np.float32(0.02)
+        return jnp.asarray(v)
+
+    return jax.tree_util.tree_map_with_path(leaf, abstract_params(config))
