@@ -119,14 +119,15 @@ def main(argv=None):
                                                     for i in layers]))
                 for key in ("depth", "world_points", "pose_enc", "depth_conf"):
                     row[key] = relative_error(out[key], ref[key])
-                stats = out.get("merge_stats")
-                if stats is not None and "merge_quality_q" in stats:
-                    row["quality_q"] = float(np.mean(stats["merge_quality_q"]))
-                    row["quality_k"] = float(np.mean(stats["merge_quality_k"]))
-                    for li, (qq, qk) in enumerate(zip(np.ravel(stats["merge_quality_q"]),
-                                                      np.ravel(stats["merge_quality_k"]))):
-                        per_layer.append({"model": model_name, "scene": scene, "method": name, "layer": li,
-                                          "quality_q": float(qq), "quality_k": float(qk)})
+                stats = out.get("merge_stats") or {}
+                q_key = "q_merge_quality" if "q_merge_quality" in stats else "merge_quality"
+                k_key = "k_merge_quality" if "k_merge_quality" in stats else "merge_quality"
+                if q_key in stats:
+                    qq, qk = np.asarray(stats[q_key]).mean(-1), np.asarray(stats[k_key]).mean(-1)  # [layers]
+                    row["quality_q"], row["quality_k"] = float(np.nanmean(qq)), float(np.nanmean(qk))
+                    for li, a, b in zip(np.asarray(stats["layer"]), qq, qk):
+                        per_layer.append({"model": model_name, "scene": scene, "method": name, "layer": int(li),
+                                          "quality_q": float(a), "quality_k": float(b)})
                 rows.append(row)
                 print_table([row], list(row), title="")
     cols = ["model", "scene", "frames", "hw", "method", "tokens_last", "tokens_mean", "depth", "world_points",
