@@ -14,9 +14,8 @@ A checkpoint is a folder:
 `load_pretrained` rebuilds the target tree from the saved config (`abstract_params`), checks it against the
 stored leaf list and restores every leaf onto the requested sharding and dtype.
 
-Memory: saving writes numpy leaves without a copy (orbax's NumpyHandler with deepcopy_host_arrays=False) and
-without OCDBT (which buffers a whole checkpoint in memory before it commits), so a save needs little more
-than the params themselves.
+Memory: saving writes numpy leaves in place (no deepcopy), without OCDBT and without compression (both
+buffer data in memory), so a save needs little more than the params themselves (see `_save_handler`).
 """
 
 from __future__ import annotations
@@ -115,20 +114,32 @@ def _quiet_absl():
 
 
 def _save_handler():
-    """A PyTreeCheckpointHandler that writes numpy leaves without copying them and without OCDBT.
+    """A PyTreeCheckpointHandler that writes each numpy leaf as its own uncompressed zarr array, in place.
 
-    Falls back to orbax's defaults (more memory, same format) where an orbax version lacks an option.
+    deepcopy_host_arrays=False: orbax would otherwise copy every leaf before writing (2x memory);
+    use_ocdbt=False: OCDBT buffers the whole checkpoint in memory until it commits;
+    use_compression=False: compressing large leaves concurrently holds big buffers (measured +0.2..0.5x of the
+    params) for ~8% less disk on fp32 weights, and is ~5x slower.
+    Options an orbax version lacks are dropped one by one (same format, more memory).
     """
     import orbax.checkpoint as ocp
 
-    kwargs: dict[str, Any] = {"use_ocdbt": False}
+    registry = None
     try:
         from orbax.checkpoint import type_handlers as th
 
         registry = th.create_type_handler_registry((np.ndarray, th.NumpyHandler(deepcopy_host_arrays=False)))
-        return ocp.PyTreeCheckpointHandler(type_handler_registry=registry, **kwargs)
-    except (TypeError, AttributeError):
-        return ocp.PyTreeCheckpointHandler(**kwargs)
+    except (TypeError, AttributeError, ImportError):
+        pass
+    options = {"type_handler_registry": registry, "use_ocdbt": False, "use_compression": False}
+    if registry is None:
+        del options["type_handler_registry"]
+    for drop in ((), ("use_compression",), ("use_compression", "type_handler_registry")):
+        try:
+            return ocp.PyTreeCheckpointHandler(**{k: v for k, v in options.items() if k not in drop})
+        except TypeError:
+            continue
+    return ocp.PyTreeCheckpointHandler()
 
 
 def _orbax_save(directory: pathlib.Path, variables: Mapping[str, Any]) -> None:
