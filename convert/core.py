@@ -11,7 +11,6 @@ place in the output tree right away, and the tree is written without further cop
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -77,12 +76,7 @@ class CheckReport:
         return self.error is None
 
 
-@functools.lru_cache(maxsize=4)
-def abstract_target(config) -> dict:
-    """abstract_params(config), cached: configs are frozen (hashable) and the tree is never mutated."""
-    from httm_jax.models.vggt import abstract_params
-
-    return abstract_params(config)
+abstract_target = ckpt.abstract_target
 
 
 def expected_counts(target: Mapping[str, Any]) -> tuple[int, int]:

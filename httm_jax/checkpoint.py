@@ -21,6 +21,7 @@ buffer data in memory), so a save needs little more than the params themselves (
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -308,6 +309,14 @@ def _require_folder(folder: pathlib.Path) -> None:
         raise CheckpointError(f"{folder} is a file, not a checkpoint folder{hint}")
 
 
+@functools.lru_cache(maxsize=4)
+def abstract_target(config: Any) -> dict:
+    """abstract_params(config), cached: configs are frozen (hashable) and the tree is never mutated."""
+    from httm_jax.models.vggt import abstract_params
+
+    return abstract_params(config)
+
+
 def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str, Any]) -> None:
     """Raise CheckpointError listing every leaf missing from, unexpected in, or mis-shaped in the stored tree."""
     want = {"/".join(p): tuple(v.shape) for p, v in _flatten(abstract).items()}
@@ -364,7 +373,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
     import jax.numpy as jnp
     import orbax.checkpoint as ocp
 
-    from httm_jax.models.vggt import VGGT, abstract_params
+    from httm_jax.models.vggt import VGGT
 
     folder = pathlib.Path(path)
     config = read_config(folder)
@@ -372,7 +381,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
     params_dir = (folder / PARAMS_DIR).absolute()
     if not params_dir.is_dir():
         raise CheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
-    abstract = _as_variables(abstract_params(config))
+    abstract = _as_variables(abstract_target(config))
     check_leaves(folder, manifest["leaves"], abstract)
     want_dtype = resolve_dtype(dtype)
     shardings = _shardings_for(abstract, sharding)

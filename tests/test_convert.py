@@ -29,31 +29,13 @@ N_1B_PARAMS = 1_256_537_516
 
 # ---------------------------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
-def tiny(fixtures_dir, tmp_path_factory):
-    """The tiny golden checkpoint and its config, as the CLI gets them.
-
-    The whole state dict (track head included) with the golden config.json (reference format) when the model
-    builds the track head; otherwise the state dict without `track_head.*` and a to_dict() config with
-    enable_track=False (the converter is the same; only the model lacks that head).
-    """
+def tiny(fixtures_dir):
+    """The tiny golden checkpoint and its config.json (reference format), as the CLI gets them."""
     src = fixtures_dir / "tiny" / "weights.safetensors"
     cfg_json = fixtures_dir / "tiny" / "config.json"
     config = VGGTConfig.from_reference_json(cfg_json)
-    full = True
-    try:
-        core.abstract_target(config)
-    except NotImplementedError:
-        full = False
     state = dict(st.iter_tensors(st.read_header(src)))
-    if not full:
-        work = tmp_path_factory.mktemp("tiny_src")
-        config = VGGTConfig.from_reference_json(cfg_json, enable_track=False)
-        state = {k: v for k, v in state.items() if not k.startswith("track_head.")}
-        src = work / "weights.safetensors"
-        st.write_safetensors(src, state)
-        cfg_json = work / "config.json"
-        cfg_json.write_text(json.dumps(config.to_dict()))
-    return dict(src=src, cfg_json=cfg_json, config=config, state=state, full=full)
+    return dict(src=src, cfg_json=cfg_json, config=config, state=state)
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +44,11 @@ def converted(tiny, tmp_path_factory):
     rc = cli.main([str(tiny["src"]), str(dst), "--config", str(tiny["cfg_json"]), "-q"])
     assert rc == 0
     return dst
+
+
+@pytest.fixture(scope="module")
+def loaded(converted):
+    return httm_jax.load_pretrained(converted)
 
 
 def _flat(tree, prefix=()):
@@ -88,10 +75,10 @@ def test_convert_writes_orbax_params_config_and_manifest(converted, tiny):
     assert not [p for p in converted.parent.iterdir() if p.name.startswith(".")]  # no temp folder left
 
 
-def test_loaded_params_equal_the_reference_mapping(converted, tiny):
-    model, params = httm_jax.load_pretrained(converted)
+def test_loaded_params_equal_the_reference_mapping(loaded, tiny):
+    model, params = loaded
     assert model.config == tiny["config"]
-    ref = weights.from_torch_state_dict(tiny["state"], tiny["config"])
+    ref = weights.from_torch_state_dict(tiny["state"], target=ckpt.abstract_target(tiny["config"]))
     got, want = _flat(params), _flat(ref)
     assert got.keys() == want.keys()
     cpu = jax.devices("cpu")[0]
@@ -100,19 +87,15 @@ def test_loaded_params_equal_the_reference_mapping(converted, tiny):
         np.testing.assert_array_equal(np.asarray(got[k]), want[k], err_msg="/".join(k))
 
 
-def test_loaded_model_matches_golden(converted, tiny, fixtures_dir):
-    model, params = httm_jax.load_pretrained(converted)
+def test_loaded_model_matches_golden(loaded, tiny, fixtures_dir):
+    model, params = loaded
     case = np.load(fixtures_dir / "tiny" / "case_crop.npz")
     images = jnp.asarray(case["images"].transpose(0, 1, 3, 4, 2))  # torch [B,S,3,H,W] -> [B,S,H,W,3]
-    if tiny["full"]:
-        out = jax.jit(model.apply)(params, images, jnp.asarray(case["query_points"]))
-    else:
-        out = jax.jit(model.apply)(params, images)
+    out = jax.jit(model.apply)(params, images, jnp.asarray(case["query_points"]))
     # Tolerances (fp32, highest matmul precision): the golden README's ~1e-5 relative on poses and ~1e-4 on
     # dense maps; measured ~1e-6 here. Loading adds nothing: params are bit-equal to the direct mapping.
-    tol = {"pose_enc": 1e-5, "depth": 1e-4, "depth_conf": 1e-4, "world_points": 1e-4, "world_points_conf": 1e-4}
-    if tiny["full"]:
-        tol.update(track=1e-4, vis=1e-4, conf=1e-4)
+    tol = {"pose_enc": 1e-5, "depth": 1e-4, "depth_conf": 1e-4, "world_points": 1e-4, "world_points_conf": 1e-4,
+           "track": 1e-4, "vis": 1e-4, "conf": 1e-4}
     for name, rtol in tol.items():
         got, want = np.asarray(out[name]), case[name]
         assert got.shape == want.shape, name
@@ -120,14 +103,14 @@ def test_loaded_model_matches_golden(converted, tiny, fixtures_dir):
         np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * scale, err_msg=name)
 
 
-def test_same_through_a_pt_file(tiny, converted, tmp_path):
+def test_same_through_a_pt_file(tiny, loaded, tmp_path):
     torch = pytest.importorskip("torch", reason="torch is not installed: the .pt path needs httm-jax[torch]")
     pt = tmp_path / "model.pt"
     torch.save({k: torch.from_numpy(np.array(v)) for k, v in tiny["state"].items()}, pt)
     dst = tmp_path / "from_pt"
     assert cli.main([str(pt), str(dst), "--config", str(tiny["cfg_json"]), "-q"]) == 0
     _, a = httm_jax.load_pretrained(dst)
-    _, b = httm_jax.load_pretrained(converted)
+    _, b = loaded
     fa, fb = _flat(a), _flat(b)
     assert fa.keys() == fb.keys()
     for k in fa:
@@ -145,33 +128,38 @@ def test_pt_without_torch_names_the_extra(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "dst").exists()
 
 
-def test_bf16_output(tiny, converted, tmp_path):
+def test_bf16_output(tiny, converted, loaded, tmp_path):
     dst = tmp_path / "bf16"
     assert cli.main([str(tiny["src"]), str(dst), "--config", str(tiny["cfg_json"]), "--dtype", "bfloat16", "-q"]) == 0
     assert json.loads((dst / "httm_checkpoint.json").read_text())["dtype"] == "bfloat16"
     _, p16 = httm_jax.load_pretrained(dst)
-    _, p32 = httm_jax.load_pretrained(converted)
+    _, p32 = loaded
     f16, f32 = _flat(p16), _flat(p32)
     for k in f32:
         assert f16[k].dtype == jnp.bfloat16, k
         np.testing.assert_array_equal(np.asarray(f16[k]), np.asarray(f32[k]).astype(ml_dtypes.bfloat16))
-    _, up = httm_jax.load_pretrained(dst, dtype="float32")  # cast while restoring
-    assert all(v.dtype == jnp.float32 for v in _flat(up).values())
     # the stored bf16 checkpoint is half the size of the fp32 one
     size = lambda d: sum(f.stat().st_size for f in (d / "params").rglob("*") if f.is_file())  # noqa: E731
     assert size(dst) < 0.6 * size(converted)
 
 
-def test_load_onto_a_given_sharding(converted):
-    dev = jax.devices()[0]
-    s = jax.sharding.SingleDeviceSharding(dev)
-    _, params = httm_jax.load_pretrained(converted, sharding=s, dtype=jnp.bfloat16)
-    leaves = jax.tree_util.tree_leaves(params)
-    assert all(x.sharding == s and x.dtype == jnp.bfloat16 for x in leaves)
+def test_load_casts_and_places_on_a_given_sharding(converted, loaded):
     mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("frames",))
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    _, params = httm_jax.load_pretrained(converted, sharding=lambda path, leaf: rep)
-    assert all(x.sharding == rep for x in jax.tree_util.tree_leaves(params))
+    seen = []
+
+    def place(path, leaf):
+        seen.append(path)
+        return rep
+
+    _, params = httm_jax.load_pretrained(converted, sharding=place, dtype="bfloat16")
+    got, ref = _flat(params), _flat(loaded[1])
+    assert len(seen) == len(ref) and all(p.startswith("params/") for p in seen)
+    for k, v in got.items():  # cast while restoring, onto the requested sharding
+        assert v.sharding == rep and v.dtype == jnp.bfloat16, k
+        np.testing.assert_array_equal(np.asarray(v), np.asarray(ref[k]).astype(ml_dtypes.bfloat16))
+    with pytest.raises(ValueError, match="sharding must be"):
+        httm_jax.load_pretrained(converted, sharding="cpu")
 
 
 # ---------------------------------------------------------------------------------------------- --check on 1B
@@ -188,45 +176,26 @@ def _header_only(path: pathlib.Path, shapes: dict) -> pathlib.Path:
 
 
 @pytest.fixture(scope="module")
-def vggt_1b(fixtures_dir):
-    """(config, keys, full): the 1,797 keys of VGGT-1B with the default config, or, while the model does not
-    build the track head yet, the keys without `track_head.*` and enable_track=False (full=False)."""
+def keys_1b(fixtures_dir):
     keys = json.loads((fixtures_dir / "vggt_1b_keys.json").read_text())
     assert len(keys) == N_1B_KEYS
-    try:
-        core.abstract_target(VGGTConfig())
-        return VGGTConfig(), keys, True
-    except NotImplementedError:
-        return (VGGTConfig(enable_track=False), {k: v for k, v in keys.items() if not k.startswith("track_head.")},
-                False)
+    core.abstract_target(VGGTConfig())  # built once for the module (the default config is VGGT-1B)
+    return keys
 
 
-def _config_args(config: VGGTConfig, tmp_path: pathlib.Path) -> list[str]:
-    if config == VGGTConfig():
-        return []
-    f = tmp_path / "config.json"
-    f.write_text(json.dumps(config.to_dict()))
-    return ["--config", str(f)]
-
-
-def test_check_1b_header_only_full_coverage(vggt_1b, tmp_path, capsys):
-    config, keys, full = vggt_1b
-    f = _header_only(tmp_path / "model.safetensors", keys)
+def test_check_1b_header_only_full_coverage(keys_1b, tmp_path, capsys):
+    f = _header_only(tmp_path / "model.safetensors", keys_1b)
     assert f.stat().st_size < 1_000_000  # header only: the 5 GB of data are absent
-    assert cli.main([str(f), "--check", *_config_args(config, tmp_path)]) == cli.EXIT_OK
+    assert cli.main([str(f), "--check"]) == cli.EXIT_OK
     out = capsys.readouterr().out
-    assert f"{len(keys):,} tensors" in out and "coverage: complete" in out
-    assert "truncated" in out  # and it says that converting this file would fail
-    if not full:
-        pytest.skip("VGGT does not build its track head yet: covered the 1,403 non-track keys; the 394 "
-                    "track_head keys of the 1,797 wait for the model")
     assert f"{N_1B_KEYS:,} tensors" in out and f"{N_1B_PARAMS:,} parameters" in out
+    assert "coverage: complete" in out
+    assert "truncated" in out  # and it says that converting this file would fail
 
 
 @pytest.mark.parametrize("fault", ["removed", "extra", "wrong_shape"])
-def test_check_1b_names_the_faulty_key(vggt_1b, tmp_path, capsys, fault):
-    config, keys, _ = vggt_1b
-    keys = dict(keys)
+def test_check_1b_names_the_faulty_key(keys_1b, tmp_path, capsys, fault):
+    keys = dict(keys_1b)
     key = "aggregator.global_blocks.7.mlp.fc1.weight"
     if fault == "removed":
         del keys[key]
@@ -236,18 +205,17 @@ def test_check_1b_names_the_faulty_key(vggt_1b, tmp_path, capsys, fault):
     else:
         keys[key] = [4096, 1000]
     f = _header_only(tmp_path / "model.safetensors", keys)
-    assert cli.main([str(f), "--check", *_config_args(config, tmp_path)]) == cli.EXIT_MISMATCH
+    assert cli.main([str(f), "--check"]) == cli.EXIT_MISMATCH
     err = capsys.readouterr().err
     assert key in err or (fault == "removed" and "aggregator.global_blocks.mlp.fc1.kernel[7]" in err), err
 
 
-def test_check_lists_every_fault_at_once(vggt_1b, tmp_path):
-    config, keys, _ = vggt_1b
-    keys = dict(keys)
+def test_check_lists_every_fault_at_once(keys_1b, tmp_path):
+    keys = dict(keys_1b)
     del keys["camera_head.pose_branch.fc1.weight"]
     keys["camera_head.unknown.bias"] = [3]
     keys["depth_head.scratch.output_conv1.weight"] = [1, 2, 3, 3]
-    report = core.check_checkpoint(_header_only(tmp_path / "m.safetensors", keys), config)
+    report = core.check_checkpoint(_header_only(tmp_path / "m.safetensors", keys), VGGTConfig())
     assert not report.ok
     msg = str(report.error)
     for k in ("camera_head.pose_branch.fc1.kernel", "camera_head.unknown.bias", "depth_head.scratch.output_conv1"):
