@@ -155,16 +155,45 @@ def _orbax_save(directory: pathlib.Path, variables: Mapping[str, Any]) -> None:
                 ckptr.close()
 
 
-def _orbax_restore(directory: pathlib.Path, target: Any, restore_args: Any) -> Any:
+_RESTORE_GROUP_BYTES = 256 * 2**20
+
+
+def _orbax_restore(directory: pathlib.Path, target: Mapping[tuple[str, ...], Any],
+                   restore_args: Mapping[tuple[str, ...], Any]) -> dict[tuple[str, ...], Any]:
+    """Restore the leaves of a flat target, a group of ~_RESTORE_GROUP_BYTES at a time.
+
+    One restore of the whole tree reads every leaf into host buffers before they become jax.Arrays
+    (measured peak ~1.5x the params on CPU); partial restores bound that overhead to about one group.
+    """
+    import inspect
+
     import orbax.checkpoint as ocp
 
+    partial = ({"partial_restore": True} if "partial_restore" in inspect.signature(ocp.args.PyTreeRestore).parameters
+               else {"transforms": {}})  # orbax < 0.11: an empty transforms dict restores a subset
+    groups: list[list[tuple[str, ...]]] = [[]]
+    size = 0
+    for p, leaf in target.items():
+        n = math.prod(leaf.shape) * np.dtype(leaf.dtype).itemsize
+        if groups[-1] and size + n > _RESTORE_GROUP_BYTES:
+            groups.append([])
+            size = 0
+        groups[-1].append(p)
+        size += n
+    out: dict[tuple[str, ...], Any] = {}
     with _quiet_absl():
         ckptr = ocp.Checkpointer(ocp.PyTreeCheckpointHandler())
         try:
-            return ckptr.restore(directory, args=ocp.args.PyTreeRestore(item=target, restore_args=restore_args))
+            for group in groups:
+                item = _unflatten({p: target[p] for p in group})
+                args = _unflatten({p: restore_args[p] for p in group})
+                got = ckptr.restore(directory, args=ocp.args.PyTreeRestore(item=item, restore_args=args, **partial))
+                out.update(_flatten(got))
+                del got
         finally:
             if hasattr(ckptr, "close"):
                 ckptr.close()
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ save
@@ -393,11 +422,10 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
         target[p] = jax.ShapeDtypeStruct(tuple(leaf.shape), dt, sharding=shardings[p])
         restore_args[p] = ocp.ArrayRestoreArgs(sharding=shardings[p], global_shape=tuple(leaf.shape), dtype=dt)
     try:
-        restored = _orbax_restore(params_dir, _unflatten(target), _unflatten(restore_args))
+        got = _orbax_restore(params_dir, target, restore_args)
     except Exception as e:  # orbax / tensorstore raise many types; name the folder and keep the cause
         raise CheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: {_first_line(e)}); the "
                               "checkpoint is corrupt or incomplete: re-convert it with httm-vggt-convert") from e
-    got = _flatten(_as_variables(restored))
     for p, t in target.items():
         v = got.get(p)
         if v is None or tuple(v.shape) != t.shape or v.dtype != t.dtype:
