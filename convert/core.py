@@ -158,7 +158,9 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
     if on_start is not None:
         on_start(len(source.tensors), source.nbytes)
     with ckpt.atomic_folder(dst, force=force) as tmp:
-        tree = weights.convert_tensors(source.iter_tensors(), leaf_plan, dtype=out_dtype, on_tensor=on_tensor)
+        # convert_tensors copies each tensor into its output leaf at once, so one read buffer serves all
+        tree = weights.convert_tensors(source.iter_tensors(reuse_buffer=True), leaf_plan, dtype=out_dtype,
+                                       on_tensor=on_tensor)
         variables = {"params": tree}
         n_params = sum(math.prod(np.shape(v)) for v in _leaves(tree))
         n_bytes = sum(v.nbytes for v in _leaves(tree))

@@ -65,7 +65,8 @@ class Source:
     def require_complete(self) -> None:
         pass
 
-    def iter_tensors(self) -> Iterator[tuple[str, np.ndarray]]:
+    def iter_tensors(self, *, reuse_buffer: bool = False) -> Iterator[tuple[str, np.ndarray]]:
+        """(key, array) one at a time; reuse_buffer=True: each array is valid only until the next."""
         raise NotImplementedError
 
 
@@ -96,9 +97,9 @@ class SafetensorsSource(Source):
         except st.SafetensorsError as e:
             raise SourceError(str(e)) from None
 
-    def iter_tensors(self) -> Iterator[tuple[str, np.ndarray]]:
+    def iter_tensors(self, *, reuse_buffer: bool = False) -> Iterator[tuple[str, np.ndarray]]:
         try:
-            yield from st.iter_tensors(self.header)
+            yield from st.iter_tensors(self.header, reuse_buffer=reuse_buffer)
         except st.SafetensorsError as e:
             raise SourceError(str(e)) from None
 
@@ -142,7 +143,7 @@ class TorchSource(Source):
     def nbytes(self) -> int:
         return sum(v.numel() * v.element_size() for v in self._sd.values())
 
-    def iter_tensors(self) -> Iterator[tuple[str, np.ndarray]]:
+    def iter_tensors(self, *, reuse_buffer: bool = False) -> Iterator[tuple[str, np.ndarray]]:
         """Views of the memory-mapped tensors (the converter copies each into the output)."""
         torch = _import_torch()
         for k, v in self._sd.items():

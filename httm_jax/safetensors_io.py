@@ -167,19 +167,27 @@ def _parse_entry(path: str, name: str, entry) -> TensorInfo:
     return info
 
 
-def iter_tensors(header: Header, names: Iterable[str] | None = None) -> Iterator[tuple[str, np.ndarray]]:
+def iter_tensors(header: Header, names: Iterable[str] | None = None, *,
+                 reuse_buffer: bool = False) -> Iterator[tuple[str, np.ndarray]]:
     """Yield (name, array) one at a time, in file order unless `names` gives an order.
 
     Each array is a fresh, writable, C-ordered copy of the tensor's bytes (the previous one can be freed
-    as soon as the caller drops it). Raises SafetensorsError naming the file if the data runs short.
+    as soon as the caller drops it). reuse_buffer=True reads every tensor into one buffer the size of the
+    largest instead, so each array is only valid until the next one is yielded (for consumers that copy it
+    at once: no per-tensor allocations, hence no heap fragmentation between the output's buffers).
+    Raises SafetensorsError naming the file if the data runs short.
     """
     header.require_complete()
     order = sorted(header.tensors.values(), key=lambda t: t.begin) if names is None else [
         header.tensors[k] for k in names]
+    shared = np.empty(max((t.nbytes for t in order), default=0), np.uint8) if reuse_buffer else None
     try:
         with open(header.path, "rb", buffering=0) as f:
             for t in order:
-                arr = np.empty(t.shape, dtype=t.np_dtype)
+                if shared is None:
+                    arr = np.empty(t.shape, dtype=t.np_dtype)
+                else:
+                    arr = shared[:t.nbytes].view(t.np_dtype).reshape(t.shape)
                 f.seek(header.data_start + t.begin)
                 view = memoryview(arr.reshape(-1).view(np.uint8)) if t.nbytes else memoryview(b"")
                 got = 0
