@@ -102,11 +102,27 @@ def _run_child(code: str, args: list[str], env: dict) -> tuple[float, int, str]:
     return wall, int(m.group(1)) * 1024, proc.stdout
 
 
+def _to_pt(src: pathlib.Path) -> pathlib.Path:
+    """torch.save the safetensors file's tensors as model.pt (zip format, memory-mappable); removes src."""
+    import torch
+    from safetensors.torch import load_file
+
+    pt = src.with_suffix(".pt")
+    sd = load_file(str(src))
+    torch.save(sd, pt)
+    del sd
+    src.unlink()
+    return pt
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scale", type=float, default=1.0, help="fraction of the 24 blocks per stack (default 1)")
     ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="output dtype")
     ap.add_argument("--load", action="store_true", help="also time load_pretrained on the result")
+    ap.add_argument("--pt", action="store_true",
+                    help="convert a .pt (torch.save) copy instead; needs torch, and the parent holds the whole "
+                         "state dict while saving it")
     ap.add_argument("--tmp", default=None, help="folder for the temporary files (default: the system temp)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "convert.json"))
     args = ap.parse_args(argv)
@@ -146,6 +162,9 @@ def main(argv=None) -> int:
         cfg.write_text(json.dumps(config.to_dict()))
         t0 = time.perf_counter()
         src_bytes = write_random_checkpoint(src, keys)
+        if args.pt:
+            src = _to_pt(src)
+            src_bytes = src.stat().st_size
         gen_s = time.perf_counter() - t0
 
         base_s, base_rss, _ = _run_child(BASE_CHILD, [], env)
@@ -153,7 +172,7 @@ def main(argv=None) -> int:
             CONVERT_CHILD, [str(src), str(dst), "--config", str(cfg), "--dtype", args.dtype, "-q"], env)
         disk = sum(f.stat().st_size for f in dst.rglob("*") if f.is_file())
         result = {
-            "scale": args.scale, "blocks_per_stack": config.depth, "track_head": config.enable_track,
+            "scale": args.scale, "source_format": "pt" if args.pt else "safetensors", "blocks_per_stack": config.depth, "track_head": config.enable_track,
             "tensors": len(keys), "parameters": n_params, "dtype": args.dtype,
             "source_bytes": src_bytes, "output_bytes": out_bytes, "output_disk_bytes": disk,
             "generate_s": gen_s, "convert_wall_s": conv_s, "convert_peak_rss_bytes": conv_rss,
@@ -174,7 +193,7 @@ def main(argv=None) -> int:
     rows = [
         ("blocks per stack", f"{config.depth} (scale {args.scale:g}){'' if config.enable_track else ', no track head'}"),
         ("tensors / parameters", f"{len(keys):,} / {n_params:,}"),
-        ("source (safetensors, fp32)", gb(src_bytes)),
+        (f"source ({'.pt' if args.pt else 'safetensors'}, fp32)", gb(src_bytes)),
         (f"output params ({args.dtype})", f"{gb(out_bytes)} in memory, {gb(disk)} on disk"),
         ("convert wall time", f"{conv_s:.1f} s (generation took {gen_s:.1f} s)"),
         ("convert peak RSS", f"{gb(conv_rss)} = {conv_rss / out_bytes:.2f}x output (target <= {TARGET_RATIO}x)"),

@@ -121,12 +121,14 @@ class TorchSource(Source):
     def __init__(self, path: pathlib.Path):
         self.path = path
         torch = _import_torch()
+        self._mmapped = True
         try:
             try:
                 obj = torch.load(str(path), map_location="cpu", mmap=True, weights_only=True)
             except RuntimeError as e:  # legacy (non-zip) serialisation cannot be memory-mapped
                 if "mmap" not in str(e):
                     raise
+                self._mmapped = False
                 obj = torch.load(str(path), map_location="cpu", weights_only=True)
         except Exception as e:  # torch raises RuntimeError / pickle / zip errors for bad files
             raise SourceError(f"{path}: cannot read as a torch checkpoint ({type(e).__name__}: "
@@ -159,6 +161,46 @@ class TorchSource(Source):
                 raise SourceError(f"{self.path}: tensor {k!r} ({v.dtype}) cannot be read as numpy: "
                                   f"{_first_line(e)}") from None
             yield k, arr
+            del arr
+            if self._mmapped:
+                _drop_pages(t)
+
+
+def _drop_pages(t) -> None:
+    """Tell the kernel we are done with a memory-mapped tensor's pages (MADV_DONTNEED; Linux only).
+
+    The file's pages otherwise stay resident and counted in the process's RSS until the whole mapping goes,
+    so converting a .pt would peak at the checkpoint's size on top of the output's. Reading such a page
+    again just faults it back in from the file (we never write to them), so this is safe.
+    """
+    global _MADVISE
+    if _MADVISE is None:
+        try:
+            import ctypes
+            import sys
+
+            if not sys.platform.startswith("linux"):
+                raise OSError
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+            _MADVISE = (libc.madvise, os.sysconf("SC_PAGE_SIZE"))
+        except (OSError, AttributeError, ValueError):
+            _MADVISE = False
+    if not _MADVISE:
+        return
+    madvise, page = _MADVISE
+    try:
+        storage = t.untyped_storage()
+        start, n = storage.data_ptr(), storage.nbytes()
+    except (RuntimeError, AttributeError):
+        return
+    lo = -(-start // page) * page  # only whole pages inside this storage
+    hi = (start + n) // page * page
+    if hi > lo:
+        madvise(lo, hi - lo, 4)  # MADV_DONTNEED
+
+
+_MADVISE = None
 
 
 def _unwrap_state_dict(obj: Any) -> dict | None:

@@ -117,6 +117,23 @@ def test_same_through_a_pt_file(tiny, loaded, tmp_path):
         np.testing.assert_array_equal(np.asarray(fa[k]), np.asarray(fb[k]), err_msg="/".join(k))
 
 
+def test_pt_reader_handles_bf16_and_wrapped_state_dicts(tmp_path):
+    torch = pytest.importorskip("torch", reason="torch is not installed: the .pt path needs httm-jax[torch]")
+    sd = {"a.weight": torch.randn(5, 3).to(torch.bfloat16), "b": torch.arange(6, dtype=torch.float32).reshape(2, 3).T}
+    pt = tmp_path / "m.pth"
+    torch.save({"model": sd, "epoch": 3}, pt)  # training checkpoints wrap the state dict
+    src = open_source(pt)
+    assert src.format == "torch" and src.shapes() == {"a.weight": (5, 3), "b": (3, 2)}
+    got = dict(src.iter_tensors())
+    assert got["a.weight"].dtype == ml_dtypes.bfloat16
+    np.testing.assert_array_equal(got["a.weight"].astype(np.float32), sd["a.weight"].float().numpy())
+    np.testing.assert_array_equal(got["b"], sd["b"].numpy())
+    bad = tmp_path / "cut.pt"
+    bad.write_bytes(pt.read_bytes()[:200])
+    with pytest.raises(SourceError, match=str(bad)):
+        open_source(bad)
+
+
 def test_pt_without_torch_names_the_extra(tmp_path, monkeypatch, capsys):
     pt = tmp_path / "model.pt"
     pt.write_bytes(b"PK\x03\x04 not really")
