@@ -346,16 +346,20 @@ def abstract_target(config: Any) -> dict:
     return abstract_params(config)
 
 
-def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str, Any]) -> None:
-    """Raise CheckpointError listing every leaf missing from, unexpected in, or mis-shaped in the stored tree."""
+def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str, Any], *,
+                 allow_unused: bool = False) -> None:
+    """Raise CheckpointError listing every leaf missing from, unexpected in, or mis-shaped in the stored tree.
+
+    allow_unused: stored leaves the model does not use are fine (a config override disabled some heads).
+    """
     want = {"/".join(p): tuple(v.shape) for p, v in _flatten(abstract).items()}
     have = {k: tuple(v[0]) for k, v in stored.items()}
     missing = sorted(set(want) - set(have))
-    unexpected = sorted(set(have) - set(want))
+    unexpected = [] if allow_unused else sorted(set(have) - set(want))
     misshaped = sorted(f"{k}: stored {list(have[k])} vs model {list(want[k])}"
                        for k in set(want) & set(have) if want[k] != have[k])
     if missing or unexpected or misshaped:
-        lines = [f"{folder}: the stored params do not fit the stored config:"]
+        lines = [f"{folder}: the stored params do not fit the {'overridden' if allow_unused else 'stored'} config:"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
             if items:
                 lines.append(f"  {len(items)} {title}:")
@@ -386,8 +390,8 @@ def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str
                      f"callable (path, ShapeDtypeStruct) -> Sharding; got {type(sharding).__name__}")
 
 
-def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
-                    sharding: Any = None) -> tuple[Any, dict]:
+def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any = None,
+                    overrides: Mapping[str, Any] | None = None) -> tuple[Any, dict]:
     """Load a converted checkpoint folder -> (VGGT(config), {"params": ...}) ready for `jax.jit(model.apply)`.
 
     dtype: None keeps the stored dtype; "float32" / "bfloat16" / a dtype casts every floating leaf while
@@ -395,6 +399,9 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
     sharding: None puts every leaf on the first CPU device; a jax.sharding.Sharding is used for every leaf;
       or a tree of Shardings matching the params, or a callable (leaf path "params/a/b", ShapeDtypeStruct)
       -> Sharding.
+    overrides: VGGTConfig fields to change, e.g. {"merge": HTTMConfig(...)} for merged global attention,
+      {"dtype": "bfloat16"} for bf16 compute, {"enable_track": False} to skip a head (its params are then
+      not read). Fields that change param shapes (embed_dim, depth, ...) fail the leaf check.
     Raises FileNotFoundError (no folder), CheckpointError (not a checkpoint, corrupt data, stored tree that
     does not fit its config).
     """
@@ -406,12 +413,20 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
 
     folder = pathlib.Path(path)
     config = read_config(folder)
+    if overrides:
+        import dataclasses
+
+        known = {f.name for f in dataclasses.fields(config)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise ValueError(f"overrides {bad} are not VGGTConfig fields; known: {sorted(known)}")
+        config = dataclasses.replace(config, **overrides)
     manifest = read_manifest(folder)
     params_dir = (folder / PARAMS_DIR).absolute()
     if not params_dir.is_dir():
         raise CheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
     abstract = _as_variables(abstract_target(config))
-    check_leaves(folder, manifest["leaves"], abstract)
+    check_leaves(folder, manifest["leaves"], abstract, allow_unused=bool(overrides))
     want_dtype = resolve_dtype(dtype)
     shardings = _shardings_for(abstract, sharding)
     flat = _flatten(abstract)

@@ -4,6 +4,7 @@ refusal to overwrite, atomicity on failure, bf16 output, errors that name the fi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -177,6 +178,22 @@ def test_load_casts_and_places_on_a_given_sharding(converted, loaded):
         np.testing.assert_array_equal(np.asarray(v), np.asarray(ref[k]).astype(ml_dtypes.bfloat16))
     with pytest.raises(ValueError, match="sharding must be"):
         httm_jax.load_pretrained(converted, sharding="cpu")
+
+
+def test_load_with_config_overrides(converted, loaded):
+    model, params = httm_jax.load_pretrained(converted, overrides={"enable_track": False, "enable_point": False,
+                                                                   "dtype": "bfloat16"})
+    assert model.config.dtype == "bfloat16" and not model.config.enable_track
+    assert set(params["params"]) == {"aggregator", "camera_head", "depth_head"}  # unused heads are not read
+    got, ref = _flat(params), _flat(loaded[1])
+    for k, v in got.items():
+        np.testing.assert_array_equal(np.asarray(v), np.asarray(ref[k]))
+    with pytest.raises(ValueError, match="not VGGTConfig fields"):
+        httm_jax.load_pretrained(converted, overrides={"heads": 3})
+    with pytest.raises(ckpt.CheckpointError, match="mis-shaped"):
+        httm_jax.load_pretrained(converted, overrides={"num_register_tokens": 2,
+                                                       "dino": dataclasses.replace(loaded[0].config.dino,
+                                                                                   num_register_tokens=2)})
 
 
 # ---------------------------------------------------------------------------------------------- --check on 1B
