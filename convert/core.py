@@ -11,7 +11,6 @@ place in the output tree right away, and the tree is written without further cop
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -77,12 +76,7 @@ class CheckReport:
         return self.error is None
 
 
-@functools.lru_cache(maxsize=4)
-def abstract_target(config) -> dict:
-    """abstract_params(config), cached: configs are frozen (hashable) and the tree is never mutated."""
-    from httm_jax.models.vggt import abstract_params
-
-    return abstract_params(config)
+abstract_target = ckpt.abstract_target
 
 
 def expected_counts(target: Mapping[str, Any]) -> tuple[int, int]:
@@ -164,7 +158,9 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
     if on_start is not None:
         on_start(len(source.tensors), source.nbytes)
     with ckpt.atomic_folder(dst, force=force) as tmp:
-        tree = weights.convert_tensors(source.iter_tensors(), leaf_plan, dtype=out_dtype, on_tensor=on_tensor)
+        # convert_tensors copies each tensor into its output leaf at once, so one read buffer serves all
+        tree = weights.convert_tensors(source.iter_tensors(reuse_buffer=True), leaf_plan, dtype=out_dtype,
+                                       on_tensor=on_tensor)
         variables = {"params": tree}
         n_params = sum(math.prod(np.shape(v)) for v in _leaves(tree))
         n_bytes = sum(v.nbytes for v in _leaves(tree))

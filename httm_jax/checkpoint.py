@@ -14,14 +14,14 @@ A checkpoint is a folder:
 `load_pretrained` rebuilds the target tree from the saved config (`abstract_params`), checks it against the
 stored leaf list and restores every leaf onto the requested sharding and dtype.
 
-Memory: saving writes numpy leaves without a copy (orbax's NumpyHandler with deepcopy_host_arrays=False) and
-without OCDBT (which buffers a whole checkpoint in memory before it commits), so a save needs little more
-than the params themselves.
+Memory: saving writes numpy leaves in place (no deepcopy), without OCDBT and without compression (both
+buffer data in memory), so a save needs little more than the params themselves (see `_save_handler`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -115,20 +115,32 @@ def _quiet_absl():
 
 
 def _save_handler():
-    """A PyTreeCheckpointHandler that writes numpy leaves without copying them and without OCDBT.
+    """A PyTreeCheckpointHandler that writes each numpy leaf as its own uncompressed zarr array, in place.
 
-    Falls back to orbax's defaults (more memory, same format) where an orbax version lacks an option.
+    deepcopy_host_arrays=False: orbax would otherwise copy every leaf before writing (2x memory);
+    use_ocdbt=False: OCDBT buffers the whole checkpoint in memory until it commits;
+    use_compression=False: compressing large leaves concurrently holds big buffers (measured +0.2..0.5x of the
+    params) for ~8% less disk on fp32 weights, and is ~5x slower.
+    Options an orbax version lacks are dropped one by one (same format, more memory).
     """
     import orbax.checkpoint as ocp
 
-    kwargs: dict[str, Any] = {"use_ocdbt": False}
+    registry = None
     try:
         from orbax.checkpoint import type_handlers as th
 
         registry = th.create_type_handler_registry((np.ndarray, th.NumpyHandler(deepcopy_host_arrays=False)))
-        return ocp.PyTreeCheckpointHandler(type_handler_registry=registry, **kwargs)
-    except (TypeError, AttributeError):
-        return ocp.PyTreeCheckpointHandler(**kwargs)
+    except (TypeError, AttributeError, ImportError):
+        pass
+    options = {"type_handler_registry": registry, "use_ocdbt": False, "use_compression": False}
+    if registry is None:
+        del options["type_handler_registry"]
+    for drop in ((), ("use_compression",), ("use_compression", "type_handler_registry")):
+        try:
+            return ocp.PyTreeCheckpointHandler(**{k: v for k, v in options.items() if k not in drop})
+        except TypeError:
+            continue
+    return ocp.PyTreeCheckpointHandler()
 
 
 def _orbax_save(directory: pathlib.Path, variables: Mapping[str, Any]) -> None:
@@ -143,16 +155,45 @@ def _orbax_save(directory: pathlib.Path, variables: Mapping[str, Any]) -> None:
                 ckptr.close()
 
 
-def _orbax_restore(directory: pathlib.Path, target: Any, restore_args: Any) -> Any:
+_RESTORE_GROUP_BYTES = 256 * 2**20
+
+
+def _orbax_restore(directory: pathlib.Path, target: Mapping[tuple[str, ...], Any],
+                   restore_args: Mapping[tuple[str, ...], Any]) -> dict[tuple[str, ...], Any]:
+    """Restore the leaves of a flat target, a group of ~_RESTORE_GROUP_BYTES at a time.
+
+    One restore of the whole tree reads every leaf into host buffers before they become jax.Arrays
+    (measured peak ~1.5x the params on CPU); partial restores bound that overhead to about one group.
+    """
+    import inspect
+
     import orbax.checkpoint as ocp
 
+    partial = ({"partial_restore": True} if "partial_restore" in inspect.signature(ocp.args.PyTreeRestore).parameters
+               else {"transforms": {}})  # orbax < 0.11: an empty transforms dict restores a subset
+    groups: list[list[tuple[str, ...]]] = [[]]
+    size = 0
+    for p, leaf in target.items():
+        n = math.prod(leaf.shape) * np.dtype(leaf.dtype).itemsize
+        if groups[-1] and size + n > _RESTORE_GROUP_BYTES:
+            groups.append([])
+            size = 0
+        groups[-1].append(p)
+        size += n
+    out: dict[tuple[str, ...], Any] = {}
     with _quiet_absl():
         ckptr = ocp.Checkpointer(ocp.PyTreeCheckpointHandler())
         try:
-            return ckptr.restore(directory, args=ocp.args.PyTreeRestore(item=target, restore_args=restore_args))
+            for group in groups:
+                item = _unflatten({p: target[p] for p in group})
+                args = _unflatten({p: restore_args[p] for p in group})
+                got = ckptr.restore(directory, args=ocp.args.PyTreeRestore(item=item, restore_args=args, **partial))
+                out.update(_flatten(got))
+                del got
         finally:
             if hasattr(ckptr, "close"):
                 ckptr.close()
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ save
@@ -297,16 +338,28 @@ def _require_folder(folder: pathlib.Path) -> None:
         raise CheckpointError(f"{folder} is a file, not a checkpoint folder{hint}")
 
 
-def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str, Any]) -> None:
-    """Raise CheckpointError listing every leaf missing from, unexpected in, or mis-shaped in the stored tree."""
+@functools.lru_cache(maxsize=4)
+def abstract_target(config: Any) -> dict:
+    """abstract_params(config), cached: configs are frozen (hashable) and the tree is never mutated."""
+    from httm_jax.models.vggt import abstract_params
+
+    return abstract_params(config)
+
+
+def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str, Any], *,
+                 allow_unused: bool = False) -> None:
+    """Raise CheckpointError listing every leaf missing from, unexpected in, or mis-shaped in the stored tree.
+
+    allow_unused: stored leaves the model does not use are fine (a config override disabled some heads).
+    """
     want = {"/".join(p): tuple(v.shape) for p, v in _flatten(abstract).items()}
     have = {k: tuple(v[0]) for k, v in stored.items()}
     missing = sorted(set(want) - set(have))
-    unexpected = sorted(set(have) - set(want))
+    unexpected = [] if allow_unused else sorted(set(have) - set(want))
     misshaped = sorted(f"{k}: stored {list(have[k])} vs model {list(want[k])}"
                        for k in set(want) & set(have) if want[k] != have[k])
     if missing or unexpected or misshaped:
-        lines = [f"{folder}: the stored params do not fit the stored config:"]
+        lines = [f"{folder}: the stored params do not fit the {'overridden' if allow_unused else 'stored'} config:"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
             if items:
                 lines.append(f"  {len(items)} {title}:")
@@ -337,8 +390,8 @@ def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str
                      f"callable (path, ShapeDtypeStruct) -> Sharding; got {type(sharding).__name__}")
 
 
-def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
-                    sharding: Any = None) -> tuple[Any, dict]:
+def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any = None,
+                    overrides: Mapping[str, Any] | None = None) -> tuple[Any, dict]:
     """Load a converted checkpoint folder -> (VGGT(config), {"params": ...}) ready for `jax.jit(model.apply)`.
 
     dtype: None keeps the stored dtype; "float32" / "bfloat16" / a dtype casts every floating leaf while
@@ -346,6 +399,9 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
     sharding: None puts every leaf on the first CPU device; a jax.sharding.Sharding is used for every leaf;
       or a tree of Shardings matching the params, or a callable (leaf path "params/a/b", ShapeDtypeStruct)
       -> Sharding.
+    overrides: VGGTConfig fields to change, e.g. {"merge": HTTMConfig(...)} for merged global attention,
+      {"dtype": "bfloat16"} for bf16 compute, {"enable_track": False} to skip a head (its params are then
+      not read). Fields that change param shapes (embed_dim, depth, ...) fail the leaf check.
     Raises FileNotFoundError (no folder), CheckpointError (not a checkpoint, corrupt data, stored tree that
     does not fit its config).
     """
@@ -353,16 +409,24 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
     import jax.numpy as jnp
     import orbax.checkpoint as ocp
 
-    from httm_jax.models.vggt import VGGT, abstract_params
+    from httm_jax.models.vggt import VGGT
 
     folder = pathlib.Path(path)
     config = read_config(folder)
+    if overrides:
+        import dataclasses
+
+        known = {f.name for f in dataclasses.fields(config)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise ValueError(f"overrides {bad} are not VGGTConfig fields; known: {sorted(known)}")
+        config = dataclasses.replace(config, **overrides)
     manifest = read_manifest(folder)
     params_dir = (folder / PARAMS_DIR).absolute()
     if not params_dir.is_dir():
         raise CheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
-    abstract = _as_variables(abstract_params(config))
-    check_leaves(folder, manifest["leaves"], abstract)
+    abstract = _as_variables(abstract_target(config))
+    check_leaves(folder, manifest["leaves"], abstract, allow_unused=bool(overrides))
     want_dtype = resolve_dtype(dtype)
     shardings = _shardings_for(abstract, sharding)
     flat = _flatten(abstract)
@@ -373,11 +437,10 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None,
         target[p] = jax.ShapeDtypeStruct(tuple(leaf.shape), dt, sharding=shardings[p])
         restore_args[p] = ocp.ArrayRestoreArgs(sharding=shardings[p], global_shape=tuple(leaf.shape), dtype=dt)
     try:
-        restored = _orbax_restore(params_dir, _unflatten(target), _unflatten(restore_args))
+        got = _orbax_restore(params_dir, target, restore_args)
     except Exception as e:  # orbax / tensorstore raise many types; name the folder and keep the cause
         raise CheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: {_first_line(e)}); the "
                               "checkpoint is corrupt or incomplete: re-convert it with httm-vggt-convert") from e
-    got = _flatten(_as_variables(restored))
     for p, t in target.items():
         v = got.get(p)
         if v is None or tuple(v.shape) != t.shape or v.dtype != t.dtype:
