@@ -60,11 +60,11 @@ class Aggregator(nn.Module):
     def compute_dtype(self):
         return jnp.bfloat16 if self.config.dtype == "bfloat16" else jnp.float32
 
-    def block(self, merge: Any = None) -> Block:
+    def block(self, merge: Any = None, frame_axis: Any = None) -> Block:
         c = self.config
         return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=c.qk_norm, init_values=c.init_values,
                      norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=self.compute_dtype, merge=merge,
-                     parent=None)
+                     frame_axis=frame_axis, parent=None)
 
     def merged_layers(self) -> tuple[bool, ...]:
         c = self.config
@@ -116,7 +116,7 @@ class Aggregator(nn.Module):
         frame_block = self.block()
         buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), jnp.float32)
         for start, stop in merge_runs(stop_at, merged):
-            global_block = self.block(c.merge if merged[start] else None)
+            global_block = self.block(c.merge if merged[start] else None, c.frame_axis)
 
             def layer(carry, xs, global_block=global_block):
                 x_in, out = carry

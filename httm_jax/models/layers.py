@@ -70,6 +70,8 @@ class Attention(nn.Module):
     The attention kernel is chosen in ONE place (`attend`): `merge=None` runs dense attention; a merge
     config (HTTMConfig / FastVGGTConfig) routes the call through `httm_jax.ops.merge.merge_attention`,
     which sees q, k, v, the block's normalised input x, the frame count and the patch grid.
+    `frame_axis` (a mesh axis name) runs that kernel frame-sharded over the context mesh
+    (`httm_jax.sharding.frame_sharded_attention`: only k/v, merged when merging, are all-gathered).
     """
 
     num_heads: int
@@ -78,6 +80,7 @@ class Attention(nn.Module):
     rope_freq: float = 100.0
     dtype: Any = jnp.float32
     merge: Any = None
+    frame_axis: Optional[str] = None
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
@@ -103,6 +106,11 @@ class Attention(nn.Module):
     def attend(self, q: Array, k: Array, v: Array, x: Array, *, num_frames: int,
                patch_hw: Optional[tuple[int, int]]) -> Array:
         """q, k, v [B, H, L, E]; x [B, L, C] the normalised block input -> [B, H, L, E]."""
+        if self.frame_axis is not None:
+            from httm_jax.sharding import frame_sharded_attention  # noqa: PLC0415
+
+            return frame_sharded_attention(q, k, v, x, merge=self.merge, num_frames=num_frames,
+                                           patch_hw=patch_hw, axis=self.frame_axis)
         if self.merge is None:
             return dense_attention(q, k, v)
         from httm_jax.ops.merge import merge_attention  # noqa: PLC0415 (optional, heavier dependency)
@@ -125,6 +133,7 @@ class Block(nn.Module):
     rope_freq: float = 100.0
     dtype: Any = jnp.float32
     merge: Any = None
+    frame_axis: Optional[str] = None
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
@@ -133,7 +142,7 @@ class Block(nn.Module):
         x = x.astype(jnp.float32)
         y = layer_norm("norm1", self.norm_eps)(x)
         y = Attention(self.num_heads, qk_norm=self.qk_norm, rope_freq=self.rope_freq, dtype=self.dtype,
-                      merge=self.merge, name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw)
+                      merge=self.merge, frame_axis=self.frame_axis, name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw)
         x = x + self._scale("ls1", y)
         y = layer_norm("norm2", self.norm_eps)(x)
         y = Mlp(int(c * self.mlp_ratio), dtype=self.dtype, name="mlp")(y)

@@ -68,7 +68,8 @@ class VGGTConfig:
     enable_*: which heads exist (their params and outputs). dtype "float32" or "bfloat16" (the official
     bf16 recipe: matmuls and attention in bf16, LayerNorms / residual stream / heads in fp32).
     dpt_frames_chunk: frames per DPT chunk. merge: None (dense), HTTMConfig or FastVGGTConfig, applied to
-    the global blocks listed in merge_layers (None: all of them).
+    the global blocks listed in merge_layers (None: all of them). frame_axis: None, or the name of the
+    mesh axis the frames are sharded over (global attention then runs frame-sharded; see httm_jax.sharding).
     """
 
     img_size: int = 518
@@ -93,6 +94,7 @@ class VGGTConfig:
     dpt_frames_chunk: int = 8
     merge: MergeConfig = None
     merge_layers: Optional[tuple[int, ...]] = None
+    frame_axis: Optional[str] = None
 
     def __post_init__(self):
         for name, lo in (("img_size", 1), ("patch_size", 1), ("embed_dim", 1), ("depth", 1), ("num_heads", 1),
@@ -139,6 +141,8 @@ class VGGTConfig:
             bad = [i for i in self.merge_layers if not (isinstance(i, int) and 0 <= i < self.depth)]
             if bad:
                 raise ValueError(f"merge_layers has layers {bad} outside 0..{self.depth - 1}")
+        if self.frame_axis is not None and not (isinstance(self.frame_axis, str) and self.frame_axis):
+            raise ValueError(f"frame_axis={self.frame_axis!r} is invalid: it must be None or a mesh axis name")
 
     # ---------------------------------------------------------------- derived
     @property

@@ -1,0 +1,370 @@
+"""Frame-sharded execution of VGGT over a 1-D device mesh (JAX SPMD; no communication layer of our own).
+
+The frames (axis S of images [B, S, H, W, 3]) are split into `num_devices` contiguous shards of S/D frames.
+Everything per frame (the DINO patch embed, the frame-attention blocks, every MLP, the DPT heads) then runs
+on its own shard with no communication. Only global attention, whose keys span the whole sequence, moves
+data, and it does so inside `jax.shard_map` with `jax.lax.all_gather` along the frame axis:
+
+  * dense: every device all-gathers the full k and v ([B, H, L, E] each) and attends its own queries;
+  * HTTM: merging blocks live inside temporal groups of n_t frames. With the groups aligned to the shards
+    every device merges its own tokens, and only the merged keys/values (about 30% of the tokens, plus the
+    special tokens) are all-gathered; queries never move. The outlier threshold tau is a quantile over all
+    heads and tokens of the layer: each device contributes its top candidates (a small all-gather of
+    deviations, not of queries).
+  * FastVGGT: its matching is global (every src token is compared with the dst tokens of the whole
+    sequence, and a cluster can hold tokens of any device). It runs under XLA's automatic partitioning of the
+    global-view op; `communication_bytes(..., "fastvggt", ...)` states what an explicit scheme must move.
+
+Frame 0 (the reference frame: its own camera/register tokens, first-frame anchoring) lives on device 0.
+The special tokens are picked before any sharding takes effect (global view), so frame 0 keeps its token;
+other shards see frame 0 only through the gathered keys/values (merged keys/values under HTTM, where every
+frame-0 token stays its own cluster on device 0 when anchoring is on). Anchoring therefore applies only in
+device 0's first temporal group, exactly as on one device.
+
+Temporal groups (HTTM) are formed per shard: each device splits its S/D frames into groups of n_t frames
+(a shorter last group when n_t does not divide S/D). This equals the single-device model exactly when S/D
+is a multiple of n_t; when n_t >= S/D every shard is one group, which equals the single-device model with
+temporal_block = S/D (`shard_local_config` returns that equivalent config). S must be a multiple of the
+device count (a ValueError says so otherwise; we do not pad, since padded frames would join attention).
+
+Use:
+    mesh = frame_mesh()                                  # all local devices, axis "frames"
+    out = sharded_apply(model, params, images, mesh)     # per-frame heads run on their own shard
+or, with the global-view jit (the DPT heads' chunked scan may then gather tokens; prefer sharded_apply):
+    cfg = dataclasses.replace(model.config, frame_axis="frames")
+    with jax.set_mesh(mesh):
+        out = jax.jit(VGGT(cfg).apply)(params, shard_frames(images, mesh))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import re
+from typing import Any, Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from httm_jax.ops.attention import dense_attention
+from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
+
+Array = jax.Array
+DEFAULT_AXIS = "frames"
+METHODS = ("dense", "httm", "fastvggt")
+
+
+# ----------------------------------------------------------------------------------------------- mesh
+def frame_mesh(num_devices: Optional[int] = None, axis: str = DEFAULT_AXIS,
+               devices: Optional[Sequence[Any]] = None) -> Mesh:
+    """1-D mesh of `num_devices` devices (default: all of `devices` or of jax.devices()) named `axis`.
+
+    The axis is Auto (XLA propagates the frame sharding through the per-frame layers).
+    """
+    devs = list(jax.devices() if devices is None else devices)
+    n = len(devs) if num_devices is None else num_devices
+    if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= len(devs):
+        raise ValueError(f"num_devices={num_devices!r} is invalid: choose 1..{len(devs)} (devices available: "
+                         f"{len(devs)}; on CPU set XLA_FLAGS=--xla_force_host_platform_device_count=N before jax "
+                         "starts to get N fake devices)")
+    return Mesh(np.asarray(devs[:n]), (axis,), axis_types=(AxisType.Auto,))
+
+
+def check_frames(frames: int, num_devices: int) -> int:
+    """Frames per shard S / D; ValueError when S is not a multiple of D."""
+    if frames % num_devices:
+        lo, hi = frames - frames % num_devices, frames + num_devices - frames % num_devices
+        raise ValueError(
+            f"{frames} frames cannot be split evenly over {num_devices} devices: frame sharding needs S to be a "
+            f"multiple of the device count (use {lo} or {hi} frames, or a mesh whose size divides {frames}; "
+            "frames are not padded because padded frames would take part in global attention)")
+    return frames // num_devices
+
+
+def _mesh_axis_size(axis: str) -> int:
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or axis not in mesh.axis_names:
+        raise ValueError(
+            f"frame_axis={axis!r} is set but the context mesh {tuple(mesh.axis_names) if not mesh.empty else '()'} "
+            f"has no axis {axis!r}: run under `with jax.set_mesh(frame_mesh(axis={axis!r})):` or call "
+            "httm_jax.sharding.sharded_apply")
+    return mesh.shape[axis]
+
+
+def shard_frames(x: Array, mesh: Mesh, axis: str = DEFAULT_AXIS, frame_dim: int = 1) -> Array:
+    """Place x with dimension `frame_dim` (S of [B, S, ...]) split over `axis`; other dims replicated."""
+    spec = [None] * x.ndim
+    spec[frame_dim] = axis
+    check_frames(x.shape[frame_dim], mesh.shape[axis])
+    return jax.device_put(x, NamedSharding(mesh, P(*spec)))
+
+
+# ------------------------------------------------------------------------------- HTTM shard rule
+def shard_local_config(merge: Any, frames: int, num_devices: int) -> Any:
+    """The single-device merge config equivalent to running `merge` frame-sharded (see the module doc).
+
+    HTTM groups are formed per shard of S/D frames. When n_t >= S/D each shard is one group: the equivalent
+    single-device config has temporal_block = S/D. When S/D is a multiple of n_t the config is unchanged.
+    Otherwise (n_t < S/D, not a divisor) the shards' last groups are shorter than n_t and no single-device
+    config with uniform groups matches: a ValueError says how to fix n_t. None / FastVGGT pass through.
+    """
+    if not isinstance(merge, HTTMConfig):
+        return merge
+    local = check_frames(frames, num_devices)
+    n_t = merge.temporal_block
+    if n_t >= local:
+        return dataclasses.replace(merge, temporal_block=local) if n_t > local else merge
+    if local % n_t:
+        divisors = [d for d in range(1, local + 1) if local % d == 0]
+        raise ValueError(
+            f"HTTM temporal_block={n_t} does not divide the {local} frames of a shard ({frames} frames over "
+            f"{num_devices} devices): groups would straddle shards. Choose a temporal_block that divides {local} "
+            f"(one of {divisors}) or >= {local} (one group per shard)")
+    return merge
+
+
+# ------------------------------------------------------------------------------- attention hook
+def _spec(axis: str) -> P:
+    return P(None, None, axis, None)  # [B, H, L, E] with L split
+
+
+def frame_sharded_attention(q: Array, k: Array, v: Array, x: Array, *, merge: Any, num_frames: int,
+                            patch_hw: Optional[tuple[int, int]], axis: str) -> Array:
+    """Global attention with the frames sharded over mesh axis `axis` of the context mesh.
+
+    q, k, v [B, H, L, E] (L = S * P, frame-major, so contiguous L shards are frame shards); x [B, L, C] the
+    block's normalised input. Returns [B, H, L, E] sharded like q. Called by `Attention.attend` when its
+    `frame_axis` is set; must run under a mesh context (`jax.set_mesh`) that has `axis`.
+    """
+    d = _mesh_axis_size(axis)
+    b, h, l, e = q.shape
+    check_frames(num_frames, d)
+    if l % num_frames:
+        raise ValueError(f"global attention got L={l} tokens for {num_frames} frames: L must be S * P")
+    if isinstance(merge, FastVGGTConfig):
+        # Global matching: run the global-view op and let XLA partition it (it gathers what it needs).
+        from httm_jax.ops.merge import merge_attention  # noqa: PLC0415
+
+        return merge_attention(q, k, v, x, merge=merge, num_frames=num_frames, patch_hw=patch_hw)
+    if merge is None:
+        local = functools.partial(_dense_local, axis=axis)
+        return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
+                             axis_names=frozenset({axis}))(q, k, v)
+    if isinstance(merge, HTTMConfig):
+        shard_local_config(merge, num_frames, d)  # validates the group alignment
+        local = functools.partial(_httm_local, axis=axis, merge=merge, frames=num_frames // d,
+                                  patch_hw=patch_hw, num_devices=d)
+        return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
+                             axis_names=frozenset({axis}))(q, k, v)
+    raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(merge).__name__}")
+
+
+def _dense_local(q: Array, k: Array, v: Array, *, axis: str) -> Array:
+    """Per device: local q [B, H, L/D, E] against the all-gathered k, v [B, H, L, E]."""
+    k = jax.lax.all_gather(k, axis, axis=2, tiled=True)
+    v = jax.lax.all_gather(v, axis, axis=2, tiled=True)
+    return dense_attention(q, k, v)
+
+
+def _httm_local(q, k, v, *, axis, merge, frames, patch_hw, num_devices):  # pragma: no cover - filled below
+    raise NotImplementedError("frame-sharded HTTM needs the staged HTTM ops (httm_jax.ops.httm)")
+
+
+# ------------------------------------------------------------------------------- sharded model
+def sharded_config(config: Any, axis: str = DEFAULT_AXIS) -> Any:
+    """`config` (a VGGTConfig) with global attention frame-sharded over mesh axis `axis`."""
+    return dataclasses.replace(config, frame_axis=axis)
+
+
+@functools.lru_cache(maxsize=32)
+def _forward_fn(config: Any, mesh: Mesh, axis: str):
+    from httm_jax.models.aggregator import Aggregator  # noqa: PLC0415
+    from httm_jax.models.camera_head import CameraHead  # noqa: PLC0415
+    from httm_jax.models.dpt_head import DPTHead  # noqa: PLC0415
+
+    cfg = config
+    psi = 1 + cfg.num_register_tokens
+    frames_spec = P(None, axis)
+
+    def one(p, images):  # images [1, S, H, W, 3] (S sharded over axis)
+        tokens = Aggregator(cfg, cfg.output_layers()).apply({"params": p["aggregator"]}, images)
+        preds = {}
+        if cfg.enable_camera:  # the trunk attends over the S frames: global view, XLA partitions it
+            poses = CameraHead(cfg.camera_head).apply({"params": p["camera_head"]}, tokens[cfg.depth - 1])
+            preds["pose_enc"], preds["pose_enc_list"] = poses[-1], poses
+        for on, name, head_cfg, keys in (
+                (cfg.enable_depth, "depth_head", cfg.depth_head_config(), ("depth", "depth_conf")),
+                (cfg.enable_point, "point_head", cfg.point_head_config(), ("world_points", "world_points_conf"))):
+            if not on:
+                continue
+            read = {i: tokens[i] for i in head_cfg.intermediate_layer_idx}
+
+            def head(hp, toks, ims, head_cfg=head_cfg):  # per shard: S/D frames, chunked locally
+                return DPTHead(head_cfg).apply({"params": hp}, toks, ims, psi, frames_chunk=cfg.dpt_frames_chunk)
+
+            out = jax.shard_map(head, in_specs=(P(), frames_spec, frames_spec), out_specs=(frames_spec,) * 2,
+                                axis_names=frozenset({axis}))(p[name], read, images)
+            preds[keys[0]], preds[keys[1]] = out
+        return preds
+
+    def forward(params, images):
+        p = params["params"]
+        if images.shape[0] == 1:
+            preds = one(p, images)
+        else:  # one batch element at a time keeps B*S reshapes frame-sharded
+            preds = jax.lax.map(lambda im: jax.tree_util.tree_map(lambda t: t[0], one(p, im[None])), images)
+        preds["images"] = images
+        return preds
+
+    return jax.jit(forward)
+
+
+def sharded_apply(model: Any, params: Any, images: Any, mesh: Optional[Mesh] = None, *,
+                  axis: Optional[str] = None) -> dict:
+    """VGGT forward pass with the frames sharded over a 1-D mesh: same outputs as `model.apply(params, images)`.
+
+    model: a VGGT; params: its {"params": ...}; images [B, S, H, W, 3] or [S, H, W, 3] in [0, 1], S a multiple
+    of the mesh size. mesh: default `frame_mesh()`; axis: default the mesh's only axis. The aggregator runs in
+    the global view with global attention frame-sharded (`frame_sharded_attention`); the DPT heads run per
+    shard inside shard_map; the camera head (attention over the S camera tokens) is left to XLA. The outputs
+    keep the frame sharding. Batch elements (B > 1) run one after the other. The track head is not supported.
+    """
+    from httm_jax.models.vggt import check_inputs  # noqa: PLC0415
+
+    mesh = frame_mesh() if mesh is None else mesh
+    if axis is None:
+        if len(mesh.axis_names) != 1:
+            raise ValueError(f"mesh has axes {mesh.axis_names}: pass axis= naming the frame axis")
+        axis = mesh.axis_names[0]
+    cfg = model.config
+    if cfg.enable_track:
+        raise NotImplementedError("sharded_apply does not run the track head yet: build the model with "
+                                  "enable_track=False")
+    images, _ = check_inputs(images, None, cfg.patch_size)
+    shard_local_config(cfg.merge, images.shape[1], mesh.shape[axis])
+    fn = _forward_fn(sharded_config(cfg, axis), mesh, axis)
+    with jax.set_mesh(mesh):
+        return fn(params, shard_frames(images, mesh, axis))
+
+
+# ------------------------------------------------------------------------------- communication
+def _itemsize(dtype: Any) -> int:
+    return int(np.dtype(jnp.dtype(dtype)).itemsize)
+
+
+_COLLECTIVES = ("all-gather", "all-reduce", "reduce-scatter", "all-to-all", "collective-permute")
+_SHAPE = re.compile(r"\b(pred|s8|u8|s16|u16|f16|bf16|s32|u32|f32|s64|u64|f64)\[([0-9,]*)\]")
+_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4,
+          "s64": 8, "u64": 8, "f64": 8}
+
+
+def hlo_collectives(hlo_text: str) -> list[dict]:
+    """Collective ops of an (optimised) HLO module text: [{kind, bytes (result size), shape, op_name}].
+
+    Async pairs count once (the `-done` result); `-start` ops are skipped. An op inside a loop body is
+    listed once (multiply by the trip count yourself).
+    """
+    out = []
+    for line in hlo_text.splitlines():
+        m = re.search(r"=\s*(.+?)\s+(" + "|".join(_COLLECTIVES) + r")(-done)?\(", line)
+        if not m or "-start(" in line:
+            continue
+        shapes = _SHAPE.findall(m.group(1))
+        nbytes = sum(_BYTES[t] * math.prod(int(d) for d in dims.split(",") if d) for t, dims in shapes)
+        name = re.search(r'op_name="([^"]*)"', line)
+        out.append({"kind": m.group(2), "bytes": nbytes, "shape": m.group(1).strip(),
+                    "op_name": name.group(1) if name else ""})
+    return out
+
+
+def received_bytes(collectives: Sequence[Mapping[str, Any]], num_devices: int) -> int:
+    """Bytes each device receives for these collectives on a 1-D mesh of num_devices (ring algorithms):
+    all-gather (D-1)/D of its result, all-reduce 2(D-1)/D, reduce-scatter (D-1) x its result, all-to-all
+    (D-1)/D, collective-permute its result."""
+    d = num_devices
+    factor = {"all-gather": (d - 1) / d, "all-reduce": 2 * (d - 1) / d, "reduce-scatter": d - 1,
+              "all-to-all": (d - 1) / d, "collective-permute": 1.0}
+    return int(round(sum(c["bytes"] * factor[c["kind"]] for c in collectives)))
+
+
+def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, num_devices: int, *,
+                        batch: int = 1, dtype: Any = None) -> dict:
+    """Analytic bytes moved by ONE frame-sharded global-attention layer.
+
+    config: a VGGTConfig (embed_dim, num_heads, num_register_tokens, dtype, merge used for "httm"/"fastvggt"
+    when it is of that kind, else the paper defaults). frames S, patch grid h x w (image size / patch
+    size), method "dense" | "httm" | "fastvggt", num_devices D. Returns a dict with
+      gathered_bytes: size of the all-gathered arrays on one device (what the HLO all-gathers produce),
+      per_device_bytes: bytes one device receives, total_bytes: summed over devices,
+      tokens_moved: tokens whose k/v (or features) are gathered, tokens: L = S * P, and a breakdown.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is unknown: choose one of {', '.join(METHODS)}")
+    d = num_devices
+    local = check_frames(frames, d)
+    nh, c = config.num_heads, config.embed_dim
+    e = c // nh
+    special = 1 + config.num_register_tokens
+    p_tok = special + h * w
+    l_tok = frames * p_tok
+    item = _itemsize(dtype if dtype is not None else config.compute_dtype)
+    ring = (d - 1) / d
+    parts: dict[str, int] = {}
+    if method == "dense":
+        parts["k,v all-gather"] = 2 * batch * nh * l_tok * e * item
+        moved = l_tok
+        received = ring * sum(parts.values())
+    elif method == "httm":
+        merge = config.merge if isinstance(config.merge, HTTMConfig) else HTTMConfig()
+        lay = httm_shard_layout(merge, local, h, w, special, d)
+        slots = d * lay["kv_slots"]
+        parts["merged k,v all-gather"] = 2 * batch * nh * slots * e * item
+        if merge.proportional_attention:
+            parts["cluster sizes all-gather"] = batch * nh * slots * 4
+        if merge.q_outlier_ratio > 0:
+            parts["outlier threshold candidates all-gather"] = batch * d * lay["tau_candidates"] * 4
+        moved = d * lay["kv_slots"]
+        received = ring * sum(parts.values())
+    else:
+        merge = config.merge if isinstance(config.merge, FastVGGTConfig) else FastVGGTConfig()
+        lay = fastvggt_layout(merge, frames, h, w, special)
+        # (1) matching: every device needs the dst features x of the whole sequence;
+        # (2) merging: cluster members live on any device, so the per-cluster partial sums of q, k, v (and
+        #     the member counts) are all-reduced, after which every device holds all merged q/k/v and
+        #     attends them (redundantly); unmerging is then local.
+        parts["dst features x all-gather"] = batch * lay["dst"] * c * item
+        partial = batch * lay["clusters"] * (3 * c * item + 4)
+        moved = lay["dst"]
+        received = ring * parts["dst features x all-gather"] + 2 * ring * partial
+        parts["cluster sums q,k,v all-reduce"] = partial
+    gathered = sum(v for k_, v in parts.items() if "all-gather" in k_)
+    return {"method": method, "frames": frames, "num_devices": d, "tokens": l_tok, "tokens_moved": int(moved),
+            "gathered_bytes": int(gathered), "per_device_bytes": int(round(received)),
+            "total_bytes": int(round(received * d)), "breakdown": parts, "itemsize": item}
+
+
+def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, special: int,
+                      num_devices: int) -> dict:
+    """Static sizes of one shard's HTTM merge (placeholder until the staged ops land)."""
+    raise NotImplementedError
+
+
+def fastvggt_layout(merge: FastVGGTConfig, frames: int, h: int, w: int, special: int) -> dict:
+    """Token counts of FastVGGT's global merge over the whole sequence.
+
+    dst: all P tokens of frame 0, the special tokens of the other frames and one token per patch cell of
+    the other frames; protected: evenly strided positions kept as they are; the other candidates (src)
+    merge into their most similar dst except for (1 - merge_ratio) of them. clusters: the merged length.
+    """
+    p_tok = special + h * w
+    ch, cw = merge.cell
+    cells = math.ceil(h / ch) * math.ceil(w / cw)
+    dst = p_tok + (frames - 1) * (special + cells)
+    protected = int(round(merge.protected_ratio * (frames - 1) * h * w))
+    src = max((frames - 1) * (h * w - cells) - protected, 0)
+    kept_src = src - int(round(merge.merge_ratio * src))
+    return {"dst": dst, "protected": protected, "src": src, "clusters": dst + protected + kept_src}
