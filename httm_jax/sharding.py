@@ -158,8 +158,9 @@ def frame_sharded_attention(q: Array, k: Array, v: Array, x: Array, *, merge: An
         shard_local_config(merge, num_frames, d)  # validates the group alignment
         local = functools.partial(_httm_local, axis=axis, merge=merge, frames=num_frames // d,
                                   patch_hw=patch_hw, num_devices=d)
+        # check_vma=False: the HTTM ops (lax.cond inside packed attention) are not varying-axis typed.
         return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
-                             axis_names=frozenset({axis}))(q, k, v)
+                             axis_names=frozenset({axis}), check_vma=False)(q, k, v)
     raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(merge).__name__}")
 
 
@@ -170,8 +171,135 @@ def _dense_local(q: Array, k: Array, v: Array, *, axis: str) -> Array:
     return dense_attention(q, k, v)
 
 
-def _httm_local(q, k, v, *, axis, merge, frames, patch_hw, num_devices):  # pragma: no cover - filled below
-    raise NotImplementedError("frame-sharded HTTM needs the staged HTTM ops (httm_jax.ops.httm)")
+def _shard_configs(merge: HTTMConfig, num_devices: int) -> tuple[HTTMConfig, HTTMConfig]:
+    """(config of device 0, config of the other devices): anchoring only where frame 0 lives."""
+    return merge, dataclasses.replace(merge, first_frame_anchor=False)
+
+
+def select_outliers_sharded(dev: Array, budget: int, capacity: int, quantile: str, axis: str,
+                            num_devices: int):
+    """`httm_jax.ops.aggregate.select_outliers` over a slot axis split across the devices of `axis`.
+
+    dev [B, H, M/D] (this device's slots); budget / capacity: the GLOBAL budget and per-head capacity.
+    exact: every device offers its top min(budget, H*M/D) deviations (one all-gather of [B, D*that] f32);
+    the global top-budget of those is the single-device selection. histogram: the histograms are summed
+    over devices (psum). Per-head capacity: when a head may overflow, each device offers its top
+    min(C, M/D) selected deviations of every head (all-gather [B, H, D*that]) and a head keeps its C
+    largest. Returns Outliers with this device's slots, C_local = min(C, M/D) rows per head; selected /
+    overflow / tau are global (equal on every device). Ties at a threshold may resolve differently from
+    one device (measure zero for real-valued deviations).
+    """
+    from httm_jax.ops import aggregate as agg  # noqa: PLC0415
+
+    b, h, m = dev.shape
+    cap_loc = min(capacity, m)
+    if budget <= 0 or capacity <= 0:
+        return agg.select_outliers(dev, 0, 0, quantile)
+    flat = jnp.where(dev > 0.0, dev, -jnp.inf).reshape(b, h * m)
+    bi = jnp.arange(b)[:, None]
+    if quantile == "exact":
+        kc = min(budget, h * m)
+        vals, idx = jax.lax.top_k(flat, kc)                                   # local candidates
+        every = jax.lax.all_gather(vals, axis, axis=1, tiled=True)            # [B, D * kc]
+        gv, gi = jax.lax.top_k(every, budget)
+        tau = gv[:, -1]
+        gsel = jnp.zeros(every.shape, bool).at[bi, gi].set(jnp.isfinite(gv))
+        mine = jax.lax.dynamic_slice_in_dim(gsel, jax.lax.axis_index(axis) * kc, kc, axis=1)
+        sel = jnp.zeros((b, h * m), bool).at[bi, idx].set(mine)
+    elif quantile == "histogram":
+        tau = agg._histogram_threshold(flat, budget, reduce_sum=lambda t: jax.lax.psum(t, axis),
+                                       reduce_max=lambda t: jax.lax.pmax(t, axis))
+        sel = jnp.isfinite(flat) & (flat >= tau[:, None])
+    else:
+        raise ValueError(f"quantile={quantile!r} is unknown: choose exact or histogram")
+    sel = sel.reshape(b, h, m)
+    selected = jax.lax.psum(jnp.sum(sel, axis=-1, dtype=jnp.int32), axis)     # [B, H] global
+    top, slots = jax.lax.top_k(jnp.where(sel, dev, -jnp.inf), cap_loc)        # [B, H, C_local]
+    keep = jnp.isfinite(top)
+    if quantile != "exact" or capacity < budget:                             # a head may overflow
+        offered = jax.lax.all_gather(top, axis, axis=2, tiled=True)           # [B, H, D * C_local]
+        tau_h = jax.lax.top_k(offered, capacity)[0][..., -1]                  # C-th largest per head
+        keep = keep & (top >= tau_h[..., None])
+    overflow = selected - jax.lax.psum(jnp.sum(keep, axis=-1, dtype=jnp.int32), axis)
+    return agg.Outliers(slots.astype(jnp.int32), keep, selected, overflow, tau)
+
+
+def _pad_axis(x: Array, size: int, axis: int, value: float = 0.0) -> Array:
+    extra = size - x.shape[axis]
+    if extra == 0:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, extra)
+    return jnp.pad(x, widths, constant_values=value)
+
+
+def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, frames: int,
+                patch_hw: Any, num_devices: int) -> Array:
+    """Per device (inside shard_map): HTTM on this shard's `frames` frames, q, k, v [B, H, L/D, E].
+
+    1. match (reorder + head-wise block matching) locally, with anchoring only on device 0 (lax.cond);
+    2. outlier selection with the GLOBAL budget and capacity (`select_outliers_sharded`);
+    3. aggregation locally; the merged key/value sets are padded to the largest shard's (device 0 holds
+       the extra frame-0 anchors) and the padded keys are masked with a -inf bias;
+    4. all-gather of the merged k, v (and of the log cluster sizes with proportional attention);
+    5. attention of this device's query set on every merged key, unmerge locally.
+    """
+    from httm_jax.ops import aggregate as agg  # noqa: PLC0415
+    from httm_jax.ops import httm as ht  # noqa: PLC0415
+
+    d = num_devices
+    b, h, l_loc, e = q.shape
+    p_tok = l_loc // frames
+    nsp = merge.num_special_tokens
+    cfg0, cfg1 = _shard_configs(merge, d)
+    anchored = d > 1 and merge.first_frame_anchor
+    plans = [ht.httm_plan(frames, p_tok, h, c) for c in ((cfg0, cfg1) if anchored else (cfg0, cfg0))]
+    first = jax.lax.axis_index(axis) == 0
+    n_patch = frames * d * (p_tok - nsp)
+    budget = agg.outlier_budget(merge.q_outlier_ratio, h, n_patch)
+    capacity = agg.outlier_capacity(budget, h, merge.outlier_capacity, n_patch)
+
+    def branch(fn):
+        if anchored:
+            return jax.lax.cond(first, lambda: fn(cfg0), lambda: fn(cfg1))
+        return fn(cfg0)
+
+    def match(cfg):
+        m = ht.httm_match(q, k, num_frames=frames, config=cfg)
+        return m, ht.httm_deviations(m, num_frames=frames, config=cfg)
+
+    matched, dev = branch(match)
+    out = select_outliers_sharded(dev, budget, capacity, merge.quantile, axis, d)
+    ns = plans[0].num_special
+    kq = max(pl.num_q_clusters for pl in plans)
+    kk = max(pl.num_k_clusters for pl in plans)
+    ragged = anchored and plans[0].num_k_clusters != plans[1].num_k_clusters
+    need_bias = merge.proportional_attention or ragged
+
+    def aggregate(cfg):
+        mg = ht.httm_aggregate(q, k, v, matched, num_frames=frames, config=cfg, outliers=out)
+        rows = ns + kq + out.slots.shape[-1]
+        bias = mg.bias
+        if need_bias:
+            bias = jnp.zeros(mg.k_set.shape[:3], jnp.float32) if bias is None else bias
+            bias = _pad_axis(bias, ns + kk, 2, -jnp.inf)
+        return (_pad_axis(mg.q_set, rows, 2), mg.q_count, _pad_axis(mg.k_set, ns + kk, 2),
+                _pad_axis(mg.v_set, ns + kk, 2), bias, mg.row)
+
+    q_set, q_count, k_set, v_set, bias, row = branch(aggregate)
+    k_all = jax.lax.all_gather(k_set, axis, axis=2, tiled=True)               # [B, H, D * (Ns + Kk), E]
+    v_all = jax.lax.all_gather(v_set, axis, axis=2, tiled=True)
+    bias_all = None
+    if merge.proportional_attention:
+        bias_all = jax.lax.all_gather(bias, axis, axis=2, tiled=True)
+    elif ragged:  # only the padding mask: static, nothing to gather
+        valid = np.zeros((d, ns + kk), bool)
+        valid[0, :ns + plans[0].num_k_clusters] = True
+        valid[1:, :ns + plans[1].num_k_clusters] = True
+        bias_all = jnp.broadcast_to(jnp.where(jnp.asarray(valid.reshape(-1)), 0.0, -jnp.inf), (b, h, valid.size))
+    merged = ht.Merged(q_set, q_count, k_all, v_all, bias_all, row, {})
+    total = h * (ns + kq) + min(budget, h * out.slots.shape[-1])
+    return ht.httm_attend(merged, num_frames=frames, config=merge, total_rows=total)
 
 
 # ------------------------------------------------------------------------------- sharded model
@@ -320,14 +448,16 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
         received = ring * sum(parts.values())
     elif method == "httm":
         merge = config.merge if isinstance(config.merge, HTTMConfig) else HTTMConfig()
-        lay = httm_shard_layout(merge, local, h, w, special, d)
+        lay = httm_shard_layout(merge, local, h, w, special, d, nh)
         slots = d * lay["kv_slots"]
         parts["merged k,v all-gather"] = 2 * batch * nh * slots * e * item
         if merge.proportional_attention:
-            parts["cluster sizes all-gather"] = batch * nh * slots * 4
-        if merge.q_outlier_ratio > 0:
+            parts["log cluster sizes all-gather"] = batch * nh * slots * 4
+        if lay["tau_candidates"]:
             parts["outlier threshold candidates all-gather"] = batch * d * lay["tau_candidates"] * 4
-        moved = d * lay["kv_slots"]
+        if lay["capacity_offers"]:
+            parts["per-head capacity candidates all-gather"] = batch * d * lay["capacity_offers"] * 4
+        moved = slots
         received = ring * sum(parts.values())
     else:
         merge = config.merge if isinstance(config.merge, FastVGGTConfig) else FastVGGTConfig()
@@ -347,10 +477,39 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
             "total_bytes": int(round(received * d)), "breakdown": parts, "itemsize": item}
 
 
-def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, special: int,
-                      num_devices: int) -> dict:
-    """Static sizes of one shard's HTTM merge (placeholder until the staged ops land)."""
-    raise NotImplementedError
+def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, special: int, num_devices: int,
+                      heads: int) -> dict:
+    """Static sizes of one shard's HTTM merge (from the same plans `_httm_local` uses).
+
+    kv_slots: merged keys per device after padding (specials + the largest shard's clusters);
+    kv_real: real merged keys over all devices; q_rows: query rows per head per device;
+    tau_candidates: deviations each device offers for the global outlier threshold (exact quantile);
+    capacity_offers: per-head deviations each device offers when a head may overflow (0 otherwise).
+    """
+    from httm_jax.ops import aggregate as agg  # noqa: PLC0415
+    from httm_jax.ops import httm as ht  # noqa: PLC0415
+
+    if special != merge.num_special_tokens:
+        raise ValueError(f"the model has {special} special tokens per frame but HTTMConfig.num_special_tokens="
+                         f"{merge.num_special_tokens}: set it to {special}")
+    p_tok = special + h * w
+    cfg0, cfg1 = _shard_configs(merge, num_devices)
+    anchored = num_devices > 1 and merge.first_frame_anchor
+    plans = [ht.httm_plan(local_frames, p_tok, heads, c) for c in ((cfg0, cfg1) if anchored else (cfg0, cfg0))]
+    ns = plans[0].num_special
+    kk = max(pl.num_k_clusters for pl in plans)
+    n_patch = local_frames * num_devices * h * w
+    m = local_frames * h * w
+    budget = agg.outlier_budget(merge.q_outlier_ratio, heads, n_patch)
+    capacity = agg.outlier_capacity(budget, heads, merge.outlier_capacity, n_patch)
+    cap_loc = min(capacity, m)
+    overflow_possible = merge.quantile != "exact" or capacity < budget
+    return {"kv_slots": ns + kk,
+            "kv_real": num_devices * ns + plans[0].num_k_clusters + (num_devices - 1) * plans[1].num_k_clusters,
+            "q_rows": ns + max(pl.num_q_clusters for pl in plans) + cap_loc,
+            "tau_candidates": min(budget, heads * m) if budget > 0 and merge.quantile == "exact" else 0,
+            "capacity_offers": heads * cap_loc if budget > 0 and overflow_possible else 0,
+            "budget": budget, "capacity": capacity}
 
 
 def fastvggt_layout(merge: FastVGGTConfig, frames: int, h: int, w: int, special: int) -> dict:

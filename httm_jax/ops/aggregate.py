@@ -130,12 +130,16 @@ def outlier_capacity(budget: int, heads: int, factor: float, slots: int) -> int:
     return max(1, min(cap, slots, budget))
 
 
-def _histogram_threshold(dev, budget: int, bins: int = 2048, passes: int = 2):
+def _histogram_threshold(dev, budget: int, bins: int = 2048, passes: int = 2, reduce_sum=None, reduce_max=None):
     """Approximate tau per row of dev [B, M] (non-candidates are -inf): `passes` histogram passes, each
     over the bin of the previous one ([0, max] first); tau = the lower edge of the finest bin at which the
-    count of candidates >= that edge first reaches the budget (counting from the top)."""
+    count of candidates >= that edge first reaches the budget (counting from the top).
+    reduce_sum / reduce_max: combine the counts / the maximum over the shards of a row split across
+    devices (e.g. lax.psum / lax.pmax over a mesh axis); default: the row is whole."""
+    reduce_sum = reduce_sum or (lambda t: t)
+    reduce_max = reduce_max or (lambda t: t)
     cand = jnp.isfinite(dev)
-    top = jnp.max(jnp.where(cand, dev, 0.0), axis=-1)
+    top = reduce_max(jnp.max(jnp.where(cand, dev, 0.0), axis=-1))
     lo = jnp.zeros_like(top)
     hi = top * (1.0 + 1e-6) + 1e-30                                       # every candidate < hi
 
@@ -145,9 +149,9 @@ def _histogram_threshold(dev, budget: int, bins: int = 2048, passes: int = 2):
     for _ in range(passes):  # static, 2 passes
         width = (hi - lo) / bins
         inside = cand & (dev >= lo[:, None]) & (dev < hi[:, None])
-        above = jnp.sum(cand & (dev >= hi[:, None]), axis=-1)
+        above = reduce_sum(jnp.sum(cand & (dev >= hi[:, None]), axis=-1))
         bi = jnp.clip(jnp.floor((dev - lo[:, None]) / width[:, None]), 0, bins - 1).astype(jnp.int32)
-        hist = jax.vmap(hist_row)(bi, inside)                             # [B, bins]
+        hist = reduce_sum(jax.vmap(hist_row)(bi, inside))                 # [B, bins]
         from_top = jnp.cumsum(hist[:, ::-1], axis=-1)[:, ::-1] + above[:, None]   # count(dev >= edge_i)
         ok = from_top >= budget
         idx = jnp.where(ok.any(-1), bins - 1 - jnp.argmax(ok[:, ::-1], axis=-1), 0)

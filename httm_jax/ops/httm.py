@@ -11,6 +11,10 @@ time them as separately jitted functions:
     httm_attend(merged)         attention of the query set on the key set, then unmerge (one gather, which
                                 also undoes the reordering)
 
+`httm_deviations(matched)` is the first half of `httm_aggregate` (query deviations), and `httm_aggregate`
+accepts an outlier selection made elsewhere (`outliers=`): frame-sharded execution (httm_jax.sharding)
+selects the outliers over all devices between the two.
+
 Static layout (numpy, cached per (S, P, config)): `httm_plan`. Blocks are processed per `BlockClass` (at most
 four classes of equal block shape), so ragged blocks cost no padded slots; the cluster count of a class is
 padded to its largest block (only first-frame anchors differ) and compacted before attention.
@@ -173,16 +177,14 @@ def _flat(x):
     return x.reshape(-1, *x.shape[3:])
 
 
-def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMConfig) -> Merged:
-    """Steps 3-4 and the unmerge index: see `Merged`."""
-    plan = _check(q, k, v, num_frames, config)
+def httm_deviations(matched: Matched, *, num_frames: int, config: HTTMConfig):
+    """Step 4, first half: deviation ||q - centroid|| of every (head, patch slot) -> [B, H, num_patch] f32
+    (slots in class order, the slot axis of `agg.select_outliers`)."""
+    qb0 = matched.q_blocks[0]
+    b, h = qb0.shape[:2]
+    plan = httm_plan(num_frames, _tokens_per_frame(matched, num_frames, config), h, config)
     impl = agg.aggregation_impl(config.aggregation)
-    b, h, l_, e = q.shape
-    dtype = q.dtype
-    ri = plan.ri
-
-    # queries: clusters, deviations
-    qm, qc, devs = [], [], []
+    devs = []
     for c, cls in enumerate(plan.classes):
         d = plan.q_dst[c].max_clusters
         x = _flat(matched.q_blocks[c])
@@ -190,19 +192,39 @@ def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMCo
         valid = jnp.ones(a.shape, bool)
         means, counts = impl.cluster_means(x, a, valid, d)
         devs.append(impl.deviations(x, a, valid, means, counts).reshape(b, h, -1))
-    dev = jnp.concatenate(devs, axis=-1) if len(devs) > 1 else devs[0]      # [B, H, num_patch]
+    return jnp.concatenate(devs, axis=-1) if len(devs) > 1 else devs[0]
 
-    # global outlier selection
-    out = agg.select_outliers(dev, plan.budget, plan.capacity, config.quantile)
-    n_slots = dev.shape[-1]
+
+def _tokens_per_frame(matched: Matched, num_frames: int, config: HTTMConfig) -> int:
+    slots = sum(int(np.prod(x.shape[2:4])) for x in matched.q_blocks)        # patch slots of all classes
+    return slots // num_frames + config.num_special_tokens
+
+
+def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMConfig,
+                   outliers: agg.Outliers | None = None) -> Merged:
+    """Steps 3-4 and the unmerge index: see `Merged`. `outliers`: a selection made elsewhere (slots of this
+    call's slot axis, any capacity C; default `agg.select_outliers` of `httm_deviations`)."""
+    plan = _check(q, k, v, num_frames, config)
+    impl = agg.aggregation_impl(config.aggregation)
+    b, h, l_, e = q.shape
+    dtype = q.dtype
+    ri = plan.ri
+
+    # global outlier selection over the query deviations
+    if outliers is None:
+        dev = httm_deviations(matched, num_frames=num_frames, config=config)   # [B, H, num_patch]
+        outliers = agg.select_outliers(dev, plan.budget, plan.capacity, config.quantile)
+    out = outliers
+    n_slots = ri.num_patch
     bi = jnp.arange(b)[:, None, None]
     hi = jnp.arange(h)[None, :, None]
     drop = jnp.where(out.keep, out.slots, n_slots)                           # dropped when not kept
     rank = jnp.full((b, h, n_slots), -1, jnp.int32).at[bi, hi, drop].set(
-        jnp.broadcast_to(jnp.arange(plan.capacity, dtype=jnp.int32), drop.shape), mode="drop")
+        jnp.broadcast_to(jnp.arange(drop.shape[-1], dtype=jnp.int32), drop.shape), mode="drop")
     is_out = rank >= 0
 
     # centroids without outliers; key/value clusters (v uses k's clusters)
+    qm, qc = [], []
     km, kc, vm = [], [], []
     q_row_parts = []
     for c, cls in enumerate(plan.classes):
@@ -273,15 +295,19 @@ def _use_packed(dtype) -> bool:
     return not (jax.default_backend() == "gpu" and dtype in (jnp.bfloat16, jnp.float16))
 
 
-def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, packed: bool | None = None):
-    """Steps 5-6: attention of the query set on the merged keys/values, then unmerge -> [B, H, L, E]."""
+def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, packed: bool | None = None,
+                total_rows: int | None = None):
+    """Steps 5-6: attention of the query set on the merged keys/values, then unmerge -> [B, H, L, E].
+    total_rows: static bound on the used query rows summed over heads (default: from the plan)."""
     q_set, k_set, v_set = merged.q_set, merged.k_set, merged.v_set
     b, h, _, e = q_set.shape
     if packed is None:
         packed = _use_packed(q_set.dtype)
     if packed:
-        plan = httm_plan(num_frames, merged.row.shape[2] // num_frames, h, config)
-        total = h * (plan.num_special + plan.num_q_clusters) + plan.budget   # static bound on used rows
+        total = total_rows
+        if total is None:
+            plan = httm_plan(num_frames, merged.row.shape[2] // num_frames, h, config)
+            total = h * (plan.num_special + plan.num_q_clusters) + plan.budget   # static bound on used rows
         out, prow = packed_attention(q_set, merged.q_count, k_set, v_set, bias=merged.bias, total_rows=total)
         idx = jnp.take_along_axis(prow, merged.row, axis=2)                  # [B, H, L]
         res = jnp.take_along_axis(out, idx.reshape(b, -1)[..., None], axis=1)
