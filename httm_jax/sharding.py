@@ -115,6 +115,9 @@ def shard_local_config(merge: Any, frames: int, num_devices: int) -> Any:
     if not isinstance(merge, HTTMConfig):
         return merge
     local = check_frames(frames, num_devices)
+    if merge.dst_mode == "random" and num_devices > 1:
+        raise ValueError("HTTM dst_mode='random' seeds every merging block by its global block number, which a "
+                         "shard does not know: frame-sharded HTTM supports dst_mode='strided' only")
     n_t = merge.temporal_block
     if n_t >= local:
         return dataclasses.replace(merge, temporal_block=local) if n_t > local else merge
@@ -423,12 +426,24 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
                         batch: int = 1, dtype: Any = None) -> dict:
     """Analytic bytes moved by ONE frame-sharded global-attention layer.
 
-    config: a VGGTConfig (embed_dim, num_heads, num_register_tokens, dtype, merge used for "httm"/"fastvggt"
-    when it is of that kind, else the paper defaults). frames S, patch grid h x w (image size / patch
-    size), method "dense" | "httm" | "fastvggt", num_devices D. Returns a dict with
-      gathered_bytes: size of the all-gathered arrays on one device (what the HLO all-gathers produce),
-      per_device_bytes: bytes one device receives, total_bytes: summed over devices,
-      tokens_moved: tokens whose k/v (or features) are gathered, tokens: L = S * P, and a breakdown.
+    config: a VGGTConfig (or anything with num_heads, embed_dim, num_register_tokens, compute_dtype, merge);
+    its merge is used for "httm" / "fastvggt" when it is of that kind, else the paper defaults. frames S,
+    patch grid h x w (image size / patch size), method "dense" | "httm" | "fastvggt", num_devices D,
+    dtype: of q/k/v (default config.compute_dtype).
+    Returns a dict with
+      collectives: [(what, kind, bytes)]: each collective's result size on one device (the size the HLO
+        shows; an all-gather's result is the gathered array);
+      all_gather_bytes / all_reduce_bytes: those summed by kind;
+      per_device_bytes: bytes one device receives (ring algorithms: all-gather (D-1)/D of its result,
+        all-reduce 2(D-1)/D), total_bytes: summed over the D devices;
+      tokens: L = S * P, tokens_moved: tokens whose keys/values (or features) are gathered.
+    dense and httm are what `frame_sharded_attention` runs (checked against the compiled HLO by the tests);
+    fastvggt is a static-shape scheme (what XLA's automatic partitioning of the global op also amounts to):
+    its matching is global, so the dst features x (for the matching) and every candidate's best score (for
+    the global top-r rank) are all-gathered; a dst cluster takes members from any device, so the per-cluster
+    partial sums of q, k, v (f32, as the op accumulates) are all-reduced, after which every device holds every
+    merged q, k, v; the protected / unmerged rows' k, v are all-gathered. `lower_bound_per_device_bytes` is
+    the least any scheme moves (dst features, scores and every merged row's k, v, all-gathered once).
     """
     if method not in METHODS:
         raise ValueError(f"method={method!r} is unknown: choose one of {', '.join(METHODS)}")
@@ -440,41 +455,45 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
     p_tok = special + h * w
     l_tok = frames * p_tok
     item = _itemsize(dtype if dtype is not None else config.compute_dtype)
-    ring = (d - 1) / d
-    parts: dict[str, int] = {}
+    col: list[tuple[str, str, int]] = []
     if method == "dense":
-        parts["k,v all-gather"] = 2 * batch * nh * l_tok * e * item
+        col.append(("k, v", "all-gather", 2 * batch * nh * l_tok * e * item))
         moved = l_tok
-        received = ring * sum(parts.values())
     elif method == "httm":
-        merge = config.merge if isinstance(config.merge, HTTMConfig) else HTTMConfig()
+        merge = config.merge if isinstance(config.merge, HTTMConfig) else HTTMConfig(num_special_tokens=special)
         lay = httm_shard_layout(merge, local, h, w, special, d, nh)
         slots = d * lay["kv_slots"]
-        parts["merged k,v all-gather"] = 2 * batch * nh * slots * e * item
+        col.append(("merged k, v", "all-gather", 2 * batch * nh * slots * e * item))
         if merge.proportional_attention:
-            parts["log cluster sizes all-gather"] = batch * nh * slots * 4
+            col.append(("log cluster sizes", "all-gather", batch * nh * slots * 4))
         if lay["tau_candidates"]:
-            parts["outlier threshold candidates all-gather"] = batch * d * lay["tau_candidates"] * 4
+            col.append(("outlier threshold candidates", "all-gather", batch * d * lay["tau_candidates"] * 4))
+        if lay["budget"] > 0 and merge.quantile == "histogram":
+            col.append(("outlier threshold histograms", "all-reduce", 2 * batch * (2048 + 1) * 4 + batch * 4))
         if lay["capacity_offers"]:
-            parts["per-head capacity candidates all-gather"] = batch * d * lay["capacity_offers"] * 4
+            col.append(("per-head capacity candidates", "all-gather", batch * d * lay["capacity_offers"] * 4))
         moved = slots
-        received = ring * sum(parts.values())
     else:
-        merge = config.merge if isinstance(config.merge, FastVGGTConfig) else FastVGGTConfig()
-        lay = fastvggt_layout(merge, frames, h, w, special)
-        # (1) matching: every device needs the dst features x of the whole sequence;
-        # (2) merging: cluster members live on any device, so the per-cluster partial sums of q, k, v (and
-        #     the member counts) are all-reduced, after which every device holds all merged q/k/v and
-        #     attends them (redundantly); unmerging is then local.
-        parts["dst features x all-gather"] = batch * lay["dst"] * c * item
-        partial = batch * lay["clusters"] * (3 * c * item + 4)
-        moved = lay["dst"]
-        received = ring * parts["dst features x all-gather"] + 2 * ring * partial
-        parts["cluster sums q,k,v all-reduce"] = partial
-    gathered = sum(v for k_, v in parts.items() if "all-gather" in k_)
+        merge = config.merge if isinstance(config.merge, FastVGGTConfig) else FastVGGTConfig(
+            num_special_tokens=special)
+        lay = fastvggt_layout(merge, frames, h, w)
+        col.append(("dst features x", "all-gather", batch * lay["dst"] * c * item))
+        col.append(("candidate best scores", "all-gather", batch * lay["candidates"] * 4))
+        col.append(("dst-cluster sums of q, k, v and sizes", "all-reduce", batch * lay["dst"] * (3 * c + 1) * 4))
+        col.append(("unmerged rows k, v", "all-gather", 2 * batch * lay["own_rows"] * c * item))
+        moved = lay["dst"] + lay["own_rows"]
+    ring = {"all-gather": (d - 1) / d, "all-reduce": 2 * (d - 1) / d}
+    received = sum(ring[kind] * nbytes for _, kind, nbytes in col)
+    extra = {}
+    if method == "fastvggt":
+        # the least any scheme moves: the dst features, the scores, and every merged row's k, v
+        least = batch * (lay["dst"] * c * item + lay["candidates"] * 4 + 2 * lay["rows"] * c * item)
+        extra["lower_bound_per_device_bytes"] = int(round(ring["all-gather"] * least))
     return {"method": method, "frames": frames, "num_devices": d, "tokens": l_tok, "tokens_moved": int(moved),
-            "gathered_bytes": int(gathered), "per_device_bytes": int(round(received)),
-            "total_bytes": int(round(received * d)), "breakdown": parts, "itemsize": item}
+            **extra, "collectives": col, "itemsize": item,
+            "all_gather_bytes": int(sum(b for _, k, b in col if k == "all-gather")),
+            "all_reduce_bytes": int(sum(b for _, k, b in col if k == "all-reduce")),
+            "per_device_bytes": int(round(received)), "total_bytes": int(round(received * d))}
 
 
 def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, special: int, num_devices: int,
@@ -512,18 +531,13 @@ def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, spec
             "budget": budget, "capacity": capacity}
 
 
-def fastvggt_layout(merge: FastVGGTConfig, frames: int, h: int, w: int, special: int) -> dict:
-    """Token counts of FastVGGT's global merge over the whole sequence.
+def fastvggt_layout(merge: FastVGGTConfig, frames: int, h: int, w: int) -> dict:
+    """Token counts of FastVGGT's global merge (from `httm_jax.ops.fastvggt.fastvggt_plan`): dst (all of
+    frame 0, the special tokens, one token per patch cell), candidates (compared with every dst), and
+    own_rows: the protected tokens plus the candidates that stay unmerged (their own merged rows)."""
+    from httm_jax.ops.fastvggt import fastvggt_plan  # noqa: PLC0415
 
-    dst: all P tokens of frame 0, the special tokens of the other frames and one token per patch cell of
-    the other frames; protected: evenly strided positions kept as they are; the other candidates (src)
-    merge into their most similar dst except for (1 - merge_ratio) of them. clusters: the merged length.
-    """
-    p_tok = special + h * w
-    ch, cw = merge.cell
-    cells = math.ceil(h / ch) * math.ceil(w / cw)
-    dst = p_tok + (frames - 1) * (special + cells)
-    protected = int(round(merge.protected_ratio * (frames - 1) * h * w))
-    src = max((frames - 1) * (h * w - cells) - protected, 0)
-    kept_src = src - int(round(merge.merge_ratio * src))
-    return {"dst": dst, "protected": protected, "src": src, "clusters": dst + protected + kept_src}
+    plan = fastvggt_plan(frames, (h, w), merge)
+    cand = int(plan.cand_idx.size)
+    return {"dst": int(plan.dst_idx.size), "candidates": cand,
+            "own_rows": int(plan.prot_idx.size) + cand - int(plan.r), "rows": int(plan.num_rows)}
