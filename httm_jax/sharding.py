@@ -126,8 +126,18 @@ def shard_local_config(merge: Any, frames: int, num_devices: int) -> Any:
         raise ValueError(
             f"HTTM temporal_block={n_t} does not divide the {local} frames of a shard ({frames} frames over "
             f"{num_devices} devices): groups would straddle shards. Choose a temporal_block that divides {local} "
-            f"(one of {divisors}) or >= {local} (one group per shard)")
+            f"(one of {divisors}; aligned_temporal_block({n_t}, {frames}, {num_devices}) = "
+            f"{aligned_temporal_block(n_t, frames, num_devices)}) or >= {local} (one group per shard)")
     return merge
+
+
+def aligned_temporal_block(n_t: int, frames: int, num_devices: int) -> int:
+    """The temporal_block nearest below n_t that keeps HTTM groups inside shards: S/D when n_t >= S/D, else
+    the largest divisor of S/D that is <= n_t (e.g. n_t 30, 1000 frames over 8 devices -> 25)."""
+    local = check_frames(frames, num_devices)
+    if n_t >= local:
+        return local
+    return max(d for d in range(1, n_t + 1) if local % d == 0)
 
 
 # ------------------------------------------------------------------------------- attention hook
@@ -153,15 +163,16 @@ def frame_sharded_attention(q: Array, k: Array, v: Array, x: Array, *, merge: An
         from httm_jax.ops.merge import merge_attention  # noqa: PLC0415
 
         return merge_attention(q, k, v, x, merge=merge, num_frames=num_frames, patch_hw=patch_hw)
+    # check_vma=False: the attention ops (lax.cond inside packed / chunked attention) are not typed for
+    # varying manual axes; every collective here is explicit, so nothing relies on that typing.
     if merge is None:
         local = functools.partial(_dense_local, axis=axis)
         return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
-                             axis_names=frozenset({axis}))(q, k, v)
+                             axis_names=frozenset({axis}), check_vma=False)(q, k, v)
     if isinstance(merge, HTTMConfig):
         shard_local_config(merge, num_frames, d)  # validates the group alignment
         local = functools.partial(_httm_local, axis=axis, merge=merge, frames=num_frames // d,
                                   patch_hw=patch_hw, num_devices=d)
-        # check_vma=False: the HTTM ops (lax.cond inside packed attention) are not varying-axis typed.
         return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
                              axis_names=frozenset({axis}), check_vma=False)(q, k, v)
     raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(merge).__name__}")

@@ -272,6 +272,10 @@ def test_shard_local_config_rule():
     with pytest.raises(ValueError, match=r"one of \[1, 2, 4, 8\]"):
         sh.shard_local_config(HTTMConfig(temporal_block=3), 64, 8)
     assert sh.shard_local_config(None, 64, 8) is None
+    assert sh.aligned_temporal_block(30, 1000, 8) == 25 and sh.aligned_temporal_block(30, 100, 4) == 25
+    assert sh.aligned_temporal_block(3, 64, 8) == 2
+    with pytest.raises(ValueError, match="dst_mode='strided' only"):
+        sh.shard_local_config(HTTMConfig(dst_mode="random"), 64, 8)
     f = FastVGGTConfig()
     assert sh.shard_local_config(f, 64, 8) is f
 
