@@ -1,37 +1,47 @@
 """Frame-sharded execution of VGGT over a 1-D device mesh (JAX SPMD; no communication layer of our own).
 
-The frames (axis S of images [B, S, H, W, 3]) are split into `num_devices` contiguous shards of S/D frames.
-Everything per frame (the DINO patch embed, the frame-attention blocks, every MLP, the DPT heads) then runs
-on its own shard with no communication. Only global attention, whose keys span the whole sequence, moves
-data, and it does so inside `jax.shard_map` with `jax.lax.all_gather` along the frame axis:
+The frames (axis S of images [B, S, H, W, 3]) are split into D contiguous shards of S/D frames (device d
+holds frames d*S/D .. (d+1)*S/D - 1). Everything per frame (the DINO patch embed, the frame-attention
+blocks, every MLP, the DPT heads) runs on its own shard with no communication; the camera head's trunk
+attends over the S camera tokens (XLA gathers those [S, 2C] tokens: tiny). Global attention, whose keys
+span the whole sequence, moves data inside `jax.shard_map` with `jax.lax.all_gather` along the frame axis;
+queries and outputs never leave their device:
 
   * dense: every device all-gathers the full k and v ([B, H, L, E] each) and attends its own queries;
   * HTTM: merging blocks live inside temporal groups of n_t frames. With the groups aligned to the shards
-    every device merges its own tokens, and only the merged keys/values (about 30% of the tokens, plus the
-    special tokens) are all-gathered; queries never move. The outlier threshold tau is a quantile over all
-    heads and tokens of the layer: each device contributes its top candidates (a small all-gather of
-    deviations, not of queries).
-  * FastVGGT: its matching is global (every src token is compared with the dst tokens of the whole
-    sequence, and a cluster can hold tokens of any device). It runs under XLA's automatic partitioning of the
-    global-view op; `communication_bytes(..., "fastvggt", ...)` states what an explicit scheme must move.
+    every device matches and merges its own tokens, and only the merged keys/values (about 30% of the
+    patch tokens, plus the special tokens, plus device 0's frame-0 anchors) are all-gathered. The outlier
+    threshold is one quantile over all heads and tokens of the layer: each device offers its largest
+    deviations (an all-gather of at most budget floats per device, or a psum of histograms), and, when a
+    head can exceed its capacity, its per-head largest ones; the selection equals the single-device one.
+  * FastVGGT: its matching is global (every candidate is compared with the dst tokens of the whole sequence,
+    its top-r rank is global, and a cluster can hold tokens of any device). It runs the global-view op and
+    leaves the partitioning to XLA; `communication_bytes(..., "fastvggt", ...)` states what must move.
+See `communication_bytes` for the bytes of each (checked against the compiled HLO by the tests).
 
 Frame 0 (the reference frame: its own camera/register tokens, first-frame anchoring) lives on device 0.
-The special tokens are picked before any sharding takes effect (global view), so frame 0 keeps its token;
-other shards see frame 0 only through the gathered keys/values (merged keys/values under HTTM, where every
-frame-0 token stays its own cluster on device 0 when anchoring is on). Anchoring therefore applies only in
-device 0's first temporal group, exactly as on one device.
+The special tokens are chosen in the global view before attention, so frame 0 keeps its own tokens.
+Other shards see frame 0 only through the gathered keys/values: under HTTM with anchoring, every frame-0
+token is its own cluster (merged with nothing) on device 0 and arrives unchanged in the gathered merged
+keys/values. Anchoring applies only in device 0's first temporal group (the other devices merge without
+it, inside a lax.cond on the device index), exactly as on one device; the shards' merged key sets then
+differ in length, so they are padded to the longest and the padding is masked out of the softmax.
 
-Temporal groups (HTTM) are formed per shard: each device splits its S/D frames into groups of n_t frames
-(a shorter last group when n_t does not divide S/D). This equals the single-device model exactly when S/D
-is a multiple of n_t; when n_t >= S/D every shard is one group, which equals the single-device model with
-temporal_block = S/D (`shard_local_config` returns that equivalent config). S must be a multiple of the
-device count (a ValueError says so otherwise; we do not pad, since padded frames would join attention).
+Temporal groups (HTTM) are formed per shard. The result equals the single-device model when S/D is a
+multiple of n_t (same groups); when n_t >= S/D every shard is one group, which equals the single-device
+model with temporal_block = S/D (`shard_local_config` returns that equivalent config; n_t is clipped to the
+sequence on one device the same way). Otherwise groups would straddle shards and a ValueError names the
+temporal blocks that fit (`aligned_temporal_block`). dst_mode "random" is refused (its seeds are global
+block numbers). S must be a multiple of D: a ValueError says so (frames are not padded, since padded
+frames would take part in global attention).
 
 Use:
-    mesh = frame_mesh()                                  # all local devices, axis "frames"
-    out = sharded_apply(model, params, images, mesh)     # per-frame heads run on their own shard
-or, with the global-view jit (the DPT heads' chunked scan may then gather tokens; prefer sharded_apply):
-    cfg = dataclasses.replace(model.config, frame_axis="frames")
+    mesh = frame_mesh()                                  # all devices, axis "frames"
+    out = sharded_apply(model, params, images, mesh)     # outputs stay frame-sharded
+`sharded_apply` runs the DPT heads per shard inside shard_map. The plain global-view jit also works and
+gives the same outputs, but XLA then all-gathers the DPT heads' input tokens whenever their frame-chunk scan
+takes more than one step (measured: 4 layers x [S, P, 2C] per device), so prefer sharded_apply:
+    cfg = sharded_config(model.config)                   # frame_axis="frames"
     with jax.set_mesh(mesh):
         out = jax.jit(VGGT(cfg).apply)(params, shard_frames(images, mesh))
 """
@@ -322,6 +332,15 @@ def sharded_config(config: Any, axis: str = DEFAULT_AXIS) -> Any:
     return dataclasses.replace(config, frame_axis=axis)
 
 
+def sharded_forward_fn(config: Any, mesh: Mesh, axis: str = DEFAULT_AXIS):
+    """The jitted forward(params, images) that `sharded_apply` runs (cached per config and mesh).
+
+    config: a VGGTConfig (frame_axis is set to `axis`). Call it (or `.lower(...)` it to inspect the HLO)
+    under `with jax.set_mesh(mesh):` with images [B, S, H, W, 3] placed by `shard_frames`.
+    """
+    return _forward_fn(sharded_config(config, axis), mesh, axis)
+
+
 @functools.lru_cache(maxsize=32)
 def _forward_fn(config: Any, mesh: Mesh, axis: str):
     from httm_jax.models.aggregator import Aggregator  # noqa: PLC0415
@@ -388,7 +407,7 @@ def sharded_apply(model: Any, params: Any, images: Any, mesh: Optional[Mesh] = N
                                   "enable_track=False")
     images, _ = check_inputs(images, None, cfg.patch_size)
     shard_local_config(cfg.merge, images.shape[1], mesh.shape[axis])
-    fn = _forward_fn(sharded_config(cfg, axis), mesh, axis)
+    fn = sharded_forward_fn(cfg, mesh, axis)
     with jax.set_mesh(mesh):
         return fn(params, shard_frames(images, mesh, axis))
 

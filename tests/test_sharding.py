@@ -137,6 +137,16 @@ def _worker(out_path: str) -> None:
 
     images8 = jnp.asarray(rng.uniform(size=(1, 8, HEIGHT, WIDTH, 3)), jnp.float32)
     model_case("model_dense", base, images8)
+    # what the whole sharded model moves: global attention's k/v, and nothing per frame
+    with jax.set_mesh(mesh):
+        hlo = sh.sharded_forward_fn(base, mesh).lower(params, sh.shard_frames(images8, mesh)).compile().as_text()
+    cols = sh.hlo_collectives(hlo)
+    attn = [c for c in cols if "shard_map" in c["op_name"] and "attend" in c["op_name"]]
+    res["model_dense_collectives"] = {
+        "attention_all_gather_bytes": sum(c["bytes"] for c in attn),  # one scan body = one layer
+        "others": [(c["kind"], c["bytes"], c["op_name"][-80:]) for c in cols if c not in attn],
+        "camera_tokens_bytes": 8 * 2 * 64 * 4,                        # [S, 2C] f32
+    }
     # HTTM on every global block, B = 2 (batch elements one after the other); n_t = 4 >= S/D = 2: the
     # documented rule (one group per shard) makes it the single-device model with temporal_block = 2.
     # The point head (the same DPT code as the depth head) is left out to save a compile.
@@ -240,6 +250,16 @@ def test_tiny_model_sharded_equals_single_device(worker, name):
         assert err <= RTOL_MODEL, (key, err)
     for key in ("depth", "images"):
         assert "'frames'" in r["specs"][key], r["specs"]  # per-frame outputs stay sharded
+
+
+def test_sharded_model_moves_only_attention_keys_values(worker):
+    """The per-frame parts (DINO, frame blocks, MLPs, DPT heads) move nothing; besides global attention's
+    k/v gathers only the camera head's S tokens and the frame-0/other special-token split move."""
+    r = worker["model_dense_collectives"]
+    assert r["attention_all_gather_bytes"] == worker["layer_dense"]["hlo_all_gather_bytes"]
+    for kind, nbytes, name in r["others"]:
+        assert nbytes <= r["camera_tokens_bytes"], (kind, nbytes, name)
+        assert "DPTHead" not in name and "dpt" not in name.lower(), (kind, nbytes, name)
 
 
 def test_frames_not_a_multiple_of_devices_is_a_clear_error(worker):
