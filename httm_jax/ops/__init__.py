@@ -7,7 +7,7 @@ from httm_jax.ops.aggregate import (
     deviations,
     select_outliers,
 )
-from httm_jax.ops.attention import dense_attention, packed_attention
+from httm_jax.ops.attention import dense_attention, ragged_attention
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 from httm_jax.ops.fastvggt import fastvggt_attention
 from httm_jax.ops.httm import httm_attention
@@ -19,7 +19,7 @@ __all__ = [
     "HTTMConfig",
     "FastVGGTConfig",
     "dense_attention",
-    "packed_attention",
+    "ragged_attention",
     "httm_attention",
     "fastvggt_attention",
     "merge_attention",

@@ -2,9 +2,9 @@
 
 - `dense_attention` [B, H, L, E]: cuDNN flash attention on GPU in bf16/fp16; elsewhere the queries run in
   chunks sized so that one logits tile stays under `max_logits_bytes` (f32 logits and softmax, any dtype).
-- `packed_attention`: the per-head query sets of HTTM have different lengths (centroids + a head's share
-  of the outliers); they are packed across heads into chunks of one head each, so padded capacity slots
-  cost nothing. Used off GPU.
+- `ragged_attention`: the per-head query sets of HTTM have different lengths (centroids + a head's share
+  of the outliers); every head runs only the query chunks it uses, so padded capacity rows cost nothing.
+  Used off GPU.
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ import jax.numpy as jnp
 
 # Kept for callers that pass an explicit chunk; `dense_attention` sizes chunks itself by default.
 DEFAULT_QUERY_CHUNK = 1024
-# Largest f32 logits tile [..., chunk, Lk] one step materialises.
+# Largest f32 logits tile [..., chunk, Lk] one step of dense_attention materialises.
 DEFAULT_LOGITS_BYTES = 64 * 2**20
+# Logits tile of one ragged step (one head): small chunks waste few rows at a head's end.
+RAGGED_LOGITS_BYTES = 16 * 2**20
 
 
 def _implementation(q):
@@ -99,30 +101,19 @@ def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None,
 def _per_head(q, k, v, bias, chunk):
     """dense attention with steps of `chunk` query rows of a single (batch, head)."""
     b, h, lq, e = q.shape
-    counts = jnp.full((b, h), lq, jnp.int32)
     if bias is not None:
         bias = jnp.broadcast_to(bias, (b, h, 1, k.shape[2]))[:, :, 0]
-    out, _ = packed_attention(q, counts, k, v, bias=bias, total_rows=h * lq, chunk=chunk)
-    rp = out.shape[1] // h  # every head uses all its rows: the packing is head-major and contiguous
-    return out.reshape(b, h, rp, e)[:, :, :lq]
+    return ragged_attention(q, jnp.full((b, h), lq, jnp.int32), k, v, bias=bias, chunk=chunk)
 
 
-def unpack_rows(out, row):
-    """out [B, T, E], row [B, H, R] (from `packed_attention`) -> [B, H, R, E]."""
-    b, h, r = row.shape
-    flat = jnp.take_along_axis(out, row.reshape(b, h * r)[..., None], axis=1)
-    return flat.reshape(b, h, r, out.shape[-1])
-
-
-def packed_attention(q, counts, k, v, *, bias=None, total_rows: int, chunk: int | None = None,
-                     max_logits_bytes: int = DEFAULT_LOGITS_BYTES):
-    """Attention of per-head query sets of different lengths, packed across heads.
+def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
+                     max_logits_bytes: int = RAGGED_LOGITS_BYTES):
+    """Attention of per-head query sets of different lengths.
 
     q [B, H, R, E]: head h of batch b uses its first counts[b, h] rows (int32 [B, H]); k, v [B, H, Lk, E];
-    bias: optional per-key bias [B, H, Lk]; total_rows: static bound on sum_h counts[b, h] per batch element.
-    Rows are grouped into chunks of `chunk` rows of one head each; the chunks run under `lax.map` (a chunk
-    past the used ones is skipped). Returns (out [B, T * chunk, E], row [B, H, R] int32): the output of query
-    row r of head h is out[b, row[b, h, r]] (rows >= counts point at unused positions).
+    bias: optional per-key bias [B, H, Lk]. The (batch, head) pairs run one after the other under `lax.map`
+    and each runs only ceil(counts / chunk) chunks of `chunk` query rows (a `fori_loop` with a traced trip
+    count), so padded rows cost nothing. Returns [B, H, R, E]; rows >= counts are 0.
     """
     b, h, r, e = q.shape
     lk = k.shape[2]
@@ -132,30 +123,21 @@ def packed_attention(q, counts, k, v, *, bias=None, total_rows: int, chunk: int 
     rp = -(-r // chunk) * chunk
     if rp != r:
         q = jnp.pad(q, ((0, 0), (0, 0), (0, rp - r), (0, 0)))
-    nt = min(-(-total_rows // chunk) + h, h * (rp // chunk))                # static chunk budget per b
     counts = jnp.minimum(counts.astype(jnp.int32), r)
-    nch = (counts + chunk - 1) // chunk                                      # [B, H]
-    end = jnp.cumsum(nch, axis=1)
-    start = end - nch
-    t = jnp.arange(nt, dtype=jnp.int32)
-    head = jnp.sum(end[:, None, :] <= t[None, :, None], axis=-1)           # [B, T]
-    active = head < h
-    head_c = jnp.minimum(head, h - 1)
-    local = t[None, :] - jnp.take_along_axis(start, head_c, axis=1)
-    bi = jnp.broadcast_to(jnp.arange(b, dtype=jnp.int32)[:, None], (b, nt))
+    nch = (counts + chunk - 1) // chunk
     if bias is None:
         bias = jnp.zeros((b, h, lk), jnp.float32)
 
-    def body(args):
-        bb, hh, ll, act = args
+    def per_head(args):
+        qh, kh, vh, bh, n = args
 
-        def run(_):
-            qi = jax.lax.dynamic_slice_in_dim(q[bb, hh], ll * chunk, chunk, axis=0)
-            return attend(qi, k[bb, hh], v[bb, hh], bias[bb, hh][None, :])
+        def step(i, out):
+            qi = jax.lax.dynamic_slice_in_dim(qh, i * chunk, chunk, axis=0)
+            o = attend(qi, kh, vh, bh[None, :])
+            return jax.lax.dynamic_update_slice_in_dim(out, o, i * chunk, axis=0)
 
-        return jax.lax.cond(act, run, lambda _: jnp.zeros((chunk, e), q.dtype), None)
+        return jax.lax.fori_loop(0, n, step, jnp.zeros((rp, e), q.dtype))
 
-    xs = (bi.reshape(-1), head_c.reshape(-1), local.reshape(-1), active.reshape(-1))
-    out = jax.lax.map(body, xs).reshape(b, nt * chunk, e)
-    row = start[:, :, None] * chunk + jnp.arange(r, dtype=jnp.int32)[None, None, :]
-    return out, jnp.minimum(row, nt * chunk - 1)
+    flat = lambda x: x.reshape(b * h, *x.shape[2:])  # noqa: E731
+    out = jax.lax.map(per_head, (flat(q), flat(k), flat(v), flat(bias), nch.reshape(-1)))
+    return out.reshape(b, h, rp, e)[:, :, :r]

@@ -14,8 +14,8 @@ time them as separately jitted functions:
 Static layout (numpy, cached per (S, P, config)): `httm_plan`. Blocks are processed per `BlockClass` (at most
 four classes of equal block shape), so ragged blocks cost no padded slots; the cluster count of a class is
 padded to its largest block (only first-frame anchors differ) and compacted before attention.
-Off GPU the per-head query sets (different numbers of outliers) are packed across heads
-(`packed_attention`); on GPU the padded sets go to cuDNN flash attention.
+Off GPU each head attends with only its used query rows (`ragged_attention`: the heads hold different numbers
+of outliers); on GPU the padded sets go to cuDNN flash attention.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 
 from httm_jax.ops import aggregate as agg
 from httm_jax.ops import reorder as ro
-from httm_jax.ops.attention import dense_attention, packed_attention
+from httm_jax.ops.attention import dense_attention, ragged_attention
 from httm_jax.ops.config import HTTMConfig
 from httm_jax.ops.matching import DstPlan, match_blocks, select_dst
 
@@ -269,25 +269,24 @@ def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMCo
     return Merged(q_set, q_count, k_set, v_set, bias, row.astype(jnp.int32), stats)
 
 
-def _use_packed(dtype) -> bool:
+def _use_ragged(dtype) -> bool:
     return not (jax.default_backend() == "gpu" and dtype in (jnp.bfloat16, jnp.float16))
 
 
-def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, packed: bool | None = None):
-    """Steps 5-6: attention of the query set on the merged keys/values, then unmerge -> [B, H, L, E]."""
+def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, ragged: bool | None = None):
+    """Steps 5-6: attention of the query set on the merged keys/values, then unmerge -> [B, H, L, E].
+
+    ragged (default: off GPU, or in fp32): each head runs only its used query rows (`ragged_attention`);
+    else the padded query sets go to `dense_attention` (cuDNN flash attention on GPU)."""
+    del num_frames, config  # the layout is carried by `merged`
     q_set, k_set, v_set = merged.q_set, merged.k_set, merged.v_set
-    b, h, _, e = q_set.shape
-    if packed is None:
-        packed = _use_packed(q_set.dtype)
-    if packed:
-        plan = httm_plan(num_frames, merged.row.shape[2] // num_frames, h, config)
-        total = h * (plan.num_special + plan.num_q_clusters) + plan.budget   # static bound on used rows
-        out, prow = packed_attention(q_set, merged.q_count, k_set, v_set, bias=merged.bias, total_rows=total)
-        idx = jnp.take_along_axis(prow, merged.row, axis=2)                  # [B, H, L]
-        res = jnp.take_along_axis(out, idx.reshape(b, -1)[..., None], axis=1)
-        return res.reshape(b, h, -1, e)
-    bias = None if merged.bias is None else merged.bias[:, :, None, :]
-    o = dense_attention(q_set, k_set, v_set, bias=bias)
+    if ragged is None:
+        ragged = _use_ragged(q_set.dtype)
+    if ragged:
+        o = ragged_attention(q_set, merged.q_count, k_set, v_set, bias=merged.bias)
+    else:
+        bias = None if merged.bias is None else merged.bias[:, :, None, :]
+        o = dense_attention(q_set, k_set, v_set, bias=bias)
     return jnp.take_along_axis(o, merged.row[..., None], axis=2)
 
 

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# Bytes of one similarity tile [chunk, n, d] f32 that `match_blocks` materialises at a time.
-DEFAULT_SIM_BYTES = 64 * 2**20
+# Bytes of one similarity tile [rows, d] f32 of `match_blocks` (cache-sized: one L2).
+DEFAULT_TILE_BYTES = 3 * 2**19
 
 
 class DstPlan(NamedTuple):
@@ -30,12 +30,16 @@ class DstPlan(NamedTuple):
     dst_valid [nb, d]: cluster c of the block exists (d = the largest cluster count of these blocks).
     dst_id [nb, n]: cluster id of a dst slot, -1 for src and padded slots.
     num_clusters [nb]: clusters of each block (= dst_valid.sum(1)).
+    src_pos [nb, m]: slots of the block's src tokens (padded with 0; m = the largest src count).
+    src_index [nb, n]: position of a src slot in src_pos (0 for dst and padded slots).
     """
 
     dst_pos: np.ndarray
     dst_valid: np.ndarray
     dst_id: np.ndarray
     num_clusters: np.ndarray
+    src_pos: np.ndarray
+    src_index: np.ndarray
 
     @property
     def max_clusters(self) -> int:
@@ -93,9 +97,17 @@ def select_dst(valid: np.ndarray, frame0: np.ndarray, block_ids: np.ndarray, *, 
         dst_pos[b, :len(pos)] = pos
         dst_valid[b, :len(pos)] = True
         dst_id[b, pos] = np.arange(len(pos), dtype=np.int32)
-    for a in (dst_pos, dst_valid, dst_id):
+    is_src = valid & (dst_id < 0)
+    m = max(int(is_src.sum(1).max(initial=0)), 1)
+    src_pos = np.zeros((nb, m), np.int32)
+    src_index = np.zeros((nb, n), np.int32)
+    for b in range(nb):
+        sp = np.flatnonzero(is_src[b])
+        src_pos[b, :sp.size] = sp
+        src_index[b, sp] = np.arange(sp.size, dtype=np.int32)
+    for a in (dst_pos, dst_valid, dst_id, src_pos, src_index):
         a.setflags(write=False)
-    return DstPlan(dst_pos, dst_valid, dst_id, dst_valid.sum(1))
+    return DstPlan(dst_pos, dst_valid, dst_id, dst_valid.sum(1), src_pos, src_index)
 
 
 def _normalise(x):
@@ -103,46 +115,73 @@ def _normalise(x):
     return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, axis=-1, keepdims=True), 1e-24))
 
 
-def _match_one(xn, dst_pos, dst_valid, dst_id):
-    """One group: xn [n, E] normalised; dst_pos/dst_valid [d]; dst_id [n] -> assign [n], score [n]."""
-    dst = xn[dst_pos]                                                      # [d, E]
-    sim = jnp.einsum("ne,ed->nd", xn, dst.T)                               # [n, d]
-    sim = jnp.where(dst_valid[None, :], sim, -jnp.inf)
-    best = jnp.max(sim, axis=-1)
-    idx = jnp.argmax(sim, axis=-1).astype(jnp.int32)
-    is_dst = dst_id >= 0
-    assign = jnp.where(is_dst, dst_id, idx)
-    score = jnp.where(is_dst, 1.0, best)
-    return assign, score
+def _row_tile(n: int, d: int, tile_bytes: int) -> int:
+    """Rows per similarity tile: about tile_bytes of f32 [rows, d] (cache-resident), splitting n evenly."""
+    t_max = max(8, tile_bytes // (4 * max(d, 1)))
+    pieces = -(-n // t_max)
+    rows = -(-n // pieces)
+    return int(-(-rows // 8) * 8) if rows > 8 else int(rows)
 
 
-def match_blocks(x, plan: DstPlan, valid=None, *, sim_bytes: int = DEFAULT_SIM_BYTES):
+def first_argmax(s, axis=-1):
+    """(max, index of its first occurrence) along `axis`; two plain reductions (max of s, then max of a
+    reversed iota where s equals it), which XLA vectorises better than a variadic argmax reduction."""
+    d = s.shape[axis]
+    m = jnp.max(s, axis=axis, keepdims=True)
+    shape = [1] * s.ndim
+    shape[axis] = d
+    rev = (d - jnp.arange(d, dtype=jnp.float32)).reshape(shape)
+    idx = d - jnp.max(jnp.where(s >= m, rev, 0.0), axis=axis)
+    return jnp.squeeze(m, axis), idx.astype(jnp.int32)
+
+
+def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE_BYTES):
     """Head-wise block matching.
 
     x [..., nb, n, E] (any float dtype; cosine in f32), plan: the blocks' DstPlan ([nb, ...] numpy),
     valid: optional [nb, n] bool (padded slots; they get assign 0 and score 0).
     Returns assign [..., nb, n] int32 (cluster id in [0, plan.max_clusters)) and score [..., nb, n] f32, the
-    cosine of each src to its dst (1 for a dst). The leading dims and blocks are flattened into G groups and
-    mapped in chunks so that one similarity tile stays under `sim_bytes`.
+    cosine of each src to its dst (1 for a dst). The leading dims and blocks are flattened into G groups.
+    Only the src rows are compared with the (normalised) dst, in row tiles of about `tile_bytes`
+    ([rows, d] f32, cache-sized) under one `lax.map`: a plain matmul, then max / first-argmax; the src
+    norm only rescales the best score (it does not change the argmax).
     """
     *lead, nb, n, e = x.shape
     d = plan.max_clusters
-    g = int(np.prod(lead, dtype=np.int64)) * nb
-    xn = _normalise(x).reshape(g, n, e)
-    blk = jnp.asarray(np.tile(np.arange(nb, dtype=np.int32), g // nb))
-    pos_t, val_t, id_t = (jnp.asarray(a) for a in (plan.dst_pos, plan.dst_valid, plan.dst_id))
+    reps = int(np.prod(lead, dtype=np.int64))
+    g = reps * nb
+    x = x.reshape(g, n, e)
+    dst_pos = np.broadcast_to(plan.dst_pos, (reps, nb, d)).reshape(g, d)
+    dst = _normalise(jnp.take_along_axis(x, jnp.asarray(dst_pos)[..., None], axis=1))
+    dst_t = dst.swapaxes(1, 2)                                                           # [G, E, d]
+    neg = jnp.asarray(np.where(plan.dst_valid, 0.0, -np.inf).astype(np.float32))          # [nb, d]
+    m = plan.src_pos.shape[1]
+    rows = _row_tile(m, d, tile_bytes)
+    nt = -(-m // rows)
+    src_pos = np.zeros((nb, nt * rows), np.int32)
+    src_pos[:, :m] = plan.src_pos
+    src_pos = np.broadcast_to(src_pos, (reps, nb, nt * rows)).reshape(g, nt * rows)
+    xs = jnp.take_along_axis(x, jnp.asarray(src_pos)[..., None], axis=1).reshape(g * nt, rows, e)
+    grp = jnp.asarray(np.repeat(np.arange(g, dtype=np.int32), nt))
 
     def body(args):
-        xc, bc = args
-        return _match_one(xc, pos_t[bc], val_t[bc], id_t[bc])
+        xc, gi = args
+        xc = xc.astype(jnp.float32)
+        sim = jnp.dot(xc, dst_t[gi]) + neg[gi % nb]                                      # [rows, d]
+        best, idx = first_argmax(sim)
+        inv = jax.lax.rsqrt(jnp.maximum(jnp.sum(xc * xc, axis=-1), 1e-24))
+        return best * inv, idx
 
-    chunk = int(max(1, min(g, sim_bytes // max(1, n * d * 4))))
-    if chunk >= g:
-        assign, score = jax.vmap(lambda xc, bc: body((xc, bc)))(xn, blk)
-    else:
-        assign, score = jax.lax.map(body, (xn, blk), batch_size=chunk)
-    assign = assign.reshape(*lead, nb, n)
-    score = score.reshape(*lead, nb, n)
+    best, idx = jax.lax.map(body, (xs, grp))                                             # [G * nt, rows]
+    best = best.reshape(g, nt * rows)
+    idx = idx.reshape(g, nt * rows)
+    src_index = jnp.asarray(np.broadcast_to(plan.src_index, (reps, nb, n)).reshape(g, n))
+    idx = jnp.take_along_axis(idx, src_index, axis=1)
+    best = jnp.take_along_axis(best, src_index, axis=1)
+    dst_id = jnp.asarray(np.broadcast_to(plan.dst_id, (reps, nb, n)).reshape(g, n))
+    is_dst = dst_id >= 0
+    assign = jnp.where(is_dst, dst_id, idx).reshape(*lead, nb, n)
+    score = jnp.where(is_dst, 1.0, best).reshape(*lead, nb, n)
     if valid is not None:
         valid = jnp.asarray(valid)
         assign = jnp.where(valid, assign, 0)
