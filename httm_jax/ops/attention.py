@@ -113,7 +113,7 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
     q [B, H, R, E]: head h of batch b uses its first counts[b, h] rows (int32 [B, H]); k, v [B, H, Lk, E];
     bias: optional per-key bias [B, H, Lk]. The (batch, head) pairs run one after the other under `lax.map`
     and each runs only ceil(counts / chunk) chunks of `chunk` query rows (a `fori_loop` with a traced trip
-    count), so padded rows cost nothing. Returns [B, H, R, E]; rows >= counts are 0.
+    count), so padded rows cost nothing. Returns [B, H, R, E]; rows >= counts hold unspecified values.
     """
     b, h, r, e = q.shape
     lk = k.shape[2]

@@ -1,0 +1,231 @@
+"""HTTM_SPEC.md invariants of httm_attention, one test each, plus stats, bf16, tracing and validation.
+
+Tolerances: outputs are O(1) fp32 attention values; equal-to-dense checks allow 2e-6 absolute (the merged
+path sums keys in a different order than dense attention).
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from httm_jax.ops import HTTMConfig, dense_attention, httm_attention, merge_attention
+from httm_jax.ops import aggregate as agg
+from httm_jax.ops import reorder as ro
+
+B, H, E = 2, 3, 8
+
+
+def rand(shape, seed):
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape).astype(np.float32))
+
+
+def qkv(S, P, seed=0):
+    return tuple(rand((B, H, S * P, E), seed + i) for i in range(3))
+
+
+def cfg(**kw):
+    base = dict(spatial_block=4, temporal_block=3, aggregation="xla")
+    base.update(kw)
+    return HTTMConfig(**base)
+
+
+def run(q, k, v, S, config, stats=False):
+    return jax.jit(lambda q, k, v: httm_attention(q, k, v, num_frames=S, config=config, return_stats=stats))(q, k, v)
+
+
+@pytest.mark.parametrize("S,P", [(7, 23), (1, 14), (4, 9)])
+def test_zero_ratios_equal_dense(S, P):
+    c = cfg(q_merge_ratio=0.0, kv_merge_ratio=0.0, q_outlier_ratio=0.0)
+    q, k, v = qkv(S, P)
+    np.testing.assert_allclose(run(q, k, v, S, c), dense_attention(q, k, v), atol=2e-6)
+
+
+def group_constant(x, S, P, n_t, nsp, seed):
+    """Every patch token of temporal group g (all heads) gets the same vector; special tokens random."""
+    x = np.asarray(x).reshape(B, H, S, P, E).copy()
+    vals = np.random.default_rng(seed).standard_normal((B, H, -(-S // n_t), E)).astype(np.float32)
+    for f in range(S):
+        x[:, :, f, nsp:] = vals[:, :, f // n_t, None]
+    return jnp.asarray(x.reshape(B, H, S * P, E))
+
+
+@pytest.mark.parametrize("n_s,n_t", [(4, 3), (5, 2), (128, 30), (1, 1)])
+@pytest.mark.parametrize("anchor", [True, False])
+def test_group_constant_tokens_with_proportional_attention_equal_dense(n_s, n_t, anchor):
+    S, P, nsp = 7, 23, 5
+    c = cfg(spatial_block=n_s, temporal_block=n_t, first_frame_anchor=anchor, proportional_attention=True)
+    n_t_eff = min(n_t, S)
+    q, k, v = (group_constant(x, S, P, n_t_eff, nsp, s) for s, x in enumerate(qkv(S, P, 5)))
+    out = run(q, k, v, S, c)
+    np.testing.assert_allclose(out, dense_attention(q, k, v), atol=2e-6)
+
+
+@pytest.mark.parametrize("S,P,n_s,n_t", [(7, 23, 4, 3), (3, 30, 7, 5), (1, 14, 4, 3)])
+def test_reorder_is_a_permutation_and_blocks_are_spatial_by_temporal(S, P, n_s, n_t):
+    nsp = 5
+    ri = ro.temporal_reorder_index(S, P, cfg(spatial_block=n_s, temporal_block=n_t))
+    L = S * P
+    np.testing.assert_array_equal(np.sort(ri.perm), np.arange(L))
+    x = np.random.default_rng(0).standard_normal(L)
+    np.testing.assert_array_equal(x[ri.perm][ri.inverse], x)
+    np.testing.assert_array_equal(ri.perm[ri.inverse], np.arange(L))
+    assert ri.temporal_block == min(n_t, S)
+    np.testing.assert_array_equal(ri.special, [f * P + i for f in range(S) for i in range(nsp)])
+    for b in range(ri.num_blocks):
+        pos = ri.blocks[b][ri.valid[b]]
+        frame, tok = pos // P, pos % P - nsp
+        g, j = divmod(b, ri.num_spatial)
+        # one spatial block j (the same tokens in every frame) of the n_t frames of group g, frame-major
+        frames = np.arange(g * ri.temporal_block, min((g + 1) * ri.temporal_block, S))
+        toks = np.arange(j * ri.spatial_block, min((j + 1) * ri.spatial_block, P - nsp))
+        np.testing.assert_array_equal(frame, np.repeat(frames, toks.size))
+        np.testing.assert_array_equal(tok, np.tile(toks, frames.size))
+    # every patch token sits in exactly one block
+    np.testing.assert_array_equal(np.sort(ri.blocks[ri.valid]), np.setdiff1d(np.arange(L), ri.special))
+
+
+@pytest.mark.parametrize("ratio", [0.1, 0.23])
+def test_outlier_count_equals_global_budget_with_exact_capacity(ratio):
+    S, P = 7, 23
+    c = cfg(q_outlier_ratio=ratio, outlier_capacity=float(H))  # capacity = H x mean budget = the budget
+    q, k, v = qkv(S, P, 3)
+    _, st = run(q, k, v, S, c, stats=True)
+    budget = agg.outlier_budget(ratio, H, S * (P - 5))
+    assert int(st["budget"]) == budget == int(st["capacity"])
+    np.testing.assert_array_equal(np.asarray(st["outliers"]).sum(-1), [budget] * B)
+    assert int(np.asarray(st["overflow"]).sum()) == 0
+
+
+def test_overflow_is_counted_when_capacity_binds():
+    S, P = 7, 23
+    c = cfg(q_outlier_ratio=0.2, outlier_capacity=1.0)
+    q, k, v = qkv(S, P, 4)
+    q = q * jnp.asarray([0.2, 1.0, 5.0])[None, :, None, None]  # head 2 has by far the largest deviations
+    _, st = run(q, k, v, S, c, stats=True)
+    out, over = np.asarray(st["outliers"]), np.asarray(st["overflow"])
+    assert (out <= int(st["capacity"])).all() and over[:, 2].min() > 0
+    np.testing.assert_array_equal(out.sum(-1) + over.sum(-1), [int(st["budget"])] * B)
+
+
+def test_deterministic_and_one_trace_per_shape_and_config():
+    S, P = 7, 23
+    c = cfg(proportional_attention=True)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def f(q, k, v):
+        return httm_attention(q, k, v, num_frames=S, config=c)
+
+    q, k, v = qkv(S, P, 7)
+    o1 = np.asarray(f(q, k, v))
+    o2 = np.asarray(f(q, k, v))
+    o3 = np.asarray(f(q + 0.0, k, v))
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(o1, o3)
+    # an equal (not identical) config object hits the same cache entry of a static-argument jit
+    g = jax.jit(httm_attention, static_argnames=("num_frames", "config", "return_stats"))
+    a = g(q, k, v, num_frames=S, config=cfg(proportional_attention=True))
+    b = g(q, k, v, num_frames=S, config=cfg(proportional_attention=True))
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, o1)
+    assert g._cache_size() == 1
+
+
+def test_stats_are_consistent():
+    S, P = 7, 23
+    c = cfg()
+    q, k, v = qkv(S, P, 8)
+    _, st = run(q, k, v, S, c, stats=True)
+    ns = S * 5
+    assert (np.asarray(st["k_kept"]) > ns).all()
+    assert (np.asarray(st["q_kept"]) >= ns + np.asarray(st["outliers"])).all()
+    for key in ("q_merge_quality", "k_merge_quality"):
+        val = np.asarray(st[key])
+        assert val.shape == (B,) and (-1 <= val).all() and (val <= 1).all()
+    # 90% of the queries merge: with random vectors the 10th percentile cosine is low but above -1
+    assert (np.asarray(st["q_merge_quality"]) < np.asarray(st["k_merge_quality"]) + 0.5).all()
+
+
+def test_bf16_inputs_stay_finite_and_close():
+    S, P = 7, 23
+    c = cfg(proportional_attention=True)
+    q, k, v = qkv(S, P, 9)
+    ref = run(q, k, v, S, c)
+    out = run(*(t.astype(jnp.bfloat16) for t in (q, k, v)), S, c)
+    assert out.dtype == jnp.bfloat16 and bool(jnp.isfinite(out).all())
+    # bf16 inputs can flip a few near-tie matchings; most outputs agree to bf16 precision
+    err = np.abs(np.asarray(out, np.float32) - np.asarray(ref))
+    assert np.median(err) < 2e-2
+
+
+def test_histogram_quantile_runs_and_selects_about_the_budget():
+    S, P = 7, 23
+    q, k, v = qkv(S, P, 10)
+    _, st = run(q, k, v, S, cfg(quantile="histogram", outlier_capacity=float(H)), stats=True)
+    budget = int(st["budget"])
+    n = np.asarray(st["outliers"]).sum(-1)
+    assert (n >= budget).all() and (n <= budget + 3).all()
+
+
+def test_merge_attention_dispatch_and_errors():
+    S, P = 7, 23
+    q, k, v = qkv(S, P, 11)
+    c = cfg()
+    np.testing.assert_array_equal(
+        jax.jit(lambda q, k, v: merge_attention(q, k, v, merge=None, num_frames=S))(q, k, v),
+        jax.jit(dense_attention)(q, k, v))
+    np.testing.assert_array_equal(
+        jax.jit(lambda q, k, v: merge_attention(q, k, v, merge=c, num_frames=S))(q, k, v), run(q, k, v, S, c))
+    with pytest.raises(ValueError, match="not supported"):
+        merge_attention(q, k, v, merge="httm", num_frames=S)
+    with pytest.raises(ValueError, match="num_frames"):
+        httm_attention(q, k, v, num_frames=6, config=c)
+    with pytest.raises(ValueError, match="one shape"):
+        httm_attention(q, k[:, :, :-1], v, num_frames=S, config=c)
+    with pytest.raises(ValueError, match="num_special_tokens"):
+        httm_attention(q[:, :, :35], k[:, :, :35], v[:, :, :35], num_frames=7, config=c)
+
+
+def test_aggregation_dispatch(monkeypatch):
+    assert agg.aggregation_impl("xla").name == "xla"
+    kernels = agg._kernel_module()
+    if isinstance(kernels, Exception):
+        with pytest.raises(ValueError, match="aggregation='pallas'"):
+            agg.aggregation_impl("pallas")
+    else:
+        assert agg.aggregation_impl("pallas").cluster_means is kernels.cluster_means
+    on_gpu = jax.default_backend() == "gpu" and not isinstance(kernels, Exception)
+    assert agg.aggregation_impl("auto").name == ("pallas" if on_gpu else "xla")
+    # a missing kernel module: "pallas" is a clear error, "auto" falls back to XLA
+    monkeypatch.setattr(agg, "_kernel_module", lambda: ImportError("no module named httm_jax.kernels.aggregation"))
+    with pytest.raises(ValueError, match="aggregation='pallas'"):
+        agg.aggregation_impl("pallas")
+    assert agg.aggregation_impl("auto").name == "xla"
+    with pytest.raises(ValueError, match="unknown"):
+        agg.aggregation_impl("cuda")
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(spatial_block=0), "spatial_block"),
+    (dict(temporal_block=2.5), "temporal_block"),
+    (dict(q_merge_ratio=1.0), "q_merge_ratio"),
+    (dict(kv_merge_ratio=-0.1), "kv_merge_ratio"),
+    (dict(q_outlier_ratio=1.5), "q_outlier_ratio"),
+    (dict(outlier_capacity=0.5), "outlier_capacity"),
+    (dict(dst_mode="grid"), "dst_mode"),
+    (dict(aggregation="cuda"), "aggregation"),
+    (dict(quantile="median"), "quantile"),
+    (dict(num_special_tokens=-1), "num_special_tokens"),
+])
+def test_config_validation(kw, match):
+    with pytest.raises(ValueError, match=match):
+        HTTMConfig(**kw)
+
+
+def test_reorder_validation():
+    with pytest.raises(ValueError, match="no patch token"):
+        ro.temporal_reorder_index(2, 5, cfg())
+    with pytest.raises(ValueError, match="num_frames"):
+        ro.temporal_reorder_index(0, 20, cfg())
