@@ -322,8 +322,7 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
         valid[1:, :ns + plans[1].num_k_clusters] = True
         bias_all = jnp.broadcast_to(jnp.where(jnp.asarray(valid.reshape(-1)), 0.0, -jnp.inf), (b, h, valid.size))
     merged = ht.Merged(q_set, q_count, k_all, v_all, bias_all, row, {})
-    total = h * (ns + kq) + min(budget, h * out.slots.shape[-1])
-    return ht.httm_attend(merged, num_frames=frames, config=merge, total_rows=total)
+    return ht.httm_attend(merged, num_frames=frames, config=merge)
 
 
 # ------------------------------------------------------------------------------- sharded model
