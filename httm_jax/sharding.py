@@ -350,7 +350,13 @@ def _forward_fn(config: Any, mesh: Mesh, axis: str):
     psi = 1 + cfg.num_register_tokens
     frames_spec = P(None, axis)
 
-    def one(p, images):  # images [1, S, H, W, 3] (S sharded over axis)
+    def per_shard(fn, params, tokens, images, n_out):
+        """fn(params, tokens, images) on every shard's S/D frames (DPT heads: per frame, no communication)."""
+        out_specs = frames_spec if n_out == 1 else (frames_spec,) * n_out
+        return jax.shard_map(fn, in_specs=(P(), frames_spec, frames_spec), out_specs=out_specs,
+                             axis_names=frozenset({axis}))(params, tokens, images)
+
+    def one(p, images, queries):  # images [1, S, H, W, 3] (S sharded over axis), queries [1, N, 2] or None
         tokens = Aggregator(cfg, cfg.output_layers()).apply({"params": p["aggregator"]}, images)
         preds = {}
         if cfg.enable_camera:  # the trunk attends over the S frames: global view, XLA partitions it
@@ -359,39 +365,58 @@ def _forward_fn(config: Any, mesh: Mesh, axis: str):
         for on, name, head_cfg, keys in (
                 (cfg.enable_depth, "depth_head", cfg.depth_head_config(), ("depth", "depth_conf")),
                 (cfg.enable_point, "point_head", cfg.point_head_config(), ("world_points", "world_points_conf"))):
-            if not on:
-                continue
-            read = {i: tokens[i] for i in head_cfg.intermediate_layer_idx}
+            if on:
+                def head(hp, toks, ims, head_cfg=head_cfg):  # per shard: S/D frames, chunked locally
+                    return DPTHead(head_cfg).apply({"params": hp}, toks, ims, psi, frames_chunk=cfg.dpt_frames_chunk)
 
-            def head(hp, toks, ims, head_cfg=head_cfg):  # per shard: S/D frames, chunked locally
-                return DPTHead(head_cfg).apply({"params": hp}, toks, ims, psi, frames_chunk=cfg.dpt_frames_chunk)
+                read = {i: tokens[i] for i in head_cfg.intermediate_layer_idx}
+                preds[keys[0]], preds[keys[1]] = per_shard(head, p[name], read, images, 2)
+        if cfg.enable_track and queries is not None:
+            from httm_jax.models.track_head import TrackHead  # noqa: PLC0415
 
-            out = jax.shard_map(head, in_specs=(P(), frames_spec, frames_spec), out_specs=(frames_spec,) * 2,
-                                axis_names=frozenset({axis}))(p[name], read, images)
-            preds[keys[0]], preds[keys[1]] = out
+            track = TrackHead(cfg.track_head)
+
+            def features(tp, toks, ims):  # the track head's DPT feature extractor, per shard
+                return track.apply({"params": tp}, toks, ims, psi,
+                                   method=lambda m, t, i, s: m.feature_extractor(t, i, s))
+
+            read = {i: tokens[i] for i in cfg.track_head.intermediate_layer_idx}
+            fmaps = per_shard(features, p["track_head"], read, images, 1)
+            qp = jnp.asarray(queries, jnp.result_type(fmaps.dtype, jnp.float32))
+            # the tracker attends over time and samples frame 0's features: global view, XLA partitions it
+            coords, vis, conf = track.apply({"params": p["track_head"]}, qp, fmaps, int(cfg.track_head.iters),
+                                            method=lambda m, q, f, it: m.tracker(q, f, it))
+            preds["track"], preds["vis"], preds["conf"] = coords[cfg.track_head.iters - 1], vis, conf
         return preds
 
-    def forward(params, images):
+    def forward(params, images, queries=None):
         p = params["params"]
         if images.shape[0] == 1:
-            preds = one(p, images)
+            preds = one(p, images, queries)
         else:  # one batch element at a time keeps B*S reshapes frame-sharded
-            preds = jax.lax.map(lambda im: jax.tree_util.tree_map(lambda t: t[0], one(p, im[None])), images)
+            def step(xs):
+                im, qu = xs
+                out = one(p, im[None], None if qu is None else qu[None])
+                return jax.tree_util.tree_map(lambda t: t[0], out)
+
+            preds = jax.lax.map(step, (images, queries))
         preds["images"] = images
         return preds
 
     return jax.jit(forward)
 
 
-def sharded_apply(model: Any, params: Any, images: Any, mesh: Optional[Mesh] = None, *,
-                  axis: Optional[str] = None) -> dict:
-    """VGGT forward pass with the frames sharded over a 1-D mesh: same outputs as `model.apply(params, images)`.
+def sharded_apply(model: Any, params: Any, images: Any, mesh: Optional[Mesh] = None,
+                  query_points: Any = None, *, axis: Optional[str] = None) -> dict:
+    """VGGT forward pass with the frames sharded over a 1-D mesh: the outputs of
+    `model.apply(params, images, query_points)` (up to float reassociation), kept frame-sharded.
 
     model: a VGGT; params: its {"params": ...}; images [B, S, H, W, 3] or [S, H, W, 3] in [0, 1], S a multiple
-    of the mesh size. mesh: default `frame_mesh()`; axis: default the mesh's only axis. The aggregator runs in
-    the global view with global attention frame-sharded (`frame_sharded_attention`); the DPT heads run per
-    shard inside shard_map; the camera head (attention over the S camera tokens) is left to XLA. The outputs
-    keep the frame sharding. Batch elements (B > 1) run one after the other. The track head is not supported.
+    of the mesh size; query_points [B, N, 2] or [N, 2] (track head) or None. mesh: default `frame_mesh()`;
+    axis: default the mesh's only axis. The aggregator runs in the global view with global attention
+    frame-sharded (`frame_sharded_attention`); the DPT heads (depth, points, the track head's feature
+    extractor) run per shard inside shard_map; the camera head and the tracker (attention over the frames)
+    are left to XLA. Batch elements (B > 1) run one after the other.
     """
     from httm_jax.models.vggt import check_inputs  # noqa: PLC0415
 
@@ -401,14 +426,11 @@ def sharded_apply(model: Any, params: Any, images: Any, mesh: Optional[Mesh] = N
             raise ValueError(f"mesh has axes {mesh.axis_names}: pass axis= naming the frame axis")
         axis = mesh.axis_names[0]
     cfg = model.config
-    if cfg.enable_track:
-        raise NotImplementedError("sharded_apply does not run the track head yet: build the model with "
-                                  "enable_track=False")
-    images, _ = check_inputs(images, None, cfg.patch_size)
+    images, query_points = check_inputs(images, query_points, cfg.patch_size)
     shard_local_config(cfg.merge, images.shape[1], mesh.shape[axis])
     fn = sharded_forward_fn(cfg, mesh, axis)
     with jax.set_mesh(mesh):
-        return fn(params, shard_frames(images, mesh, axis))
+        return fn(params, shard_frames(images, mesh, axis), query_points)
 
 
 # ------------------------------------------------------------------------------- communication

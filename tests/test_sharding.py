@@ -7,7 +7,9 @@ as JSON for the tests below to assert on.
 
 Tolerances (fp32, highest matmul precision): sharded and single-device runs differ only in the summation
 order of attention over keys (gathered keys come device-major) and in XLA's fusion choices, so
-  full model: max |sharded - single| <= 1e-5 * max |single| per output (observed ~1e-7 .. 1e-6);
+  full model: max |sharded - single| <= 1e-5 * max |single| per output (observed ~1e-7 .. 2e-6), except
+  track / vis / conf: <= 1e-4 (the tracker's iterative bilinear sampling amplifies reassociation; observed
+  up to 3e-5 on vis, as test_vggt observes against torch);
   one attention layer on identical inputs: <= 1e-5 absolute (observed <= 3e-7).
 HTTM's discrete choices (matching argmax, outlier top-k) could in principle flip on a near-tie between the
 two summation orders; on these inputs they do not (the bound above would catch a flip).
@@ -25,6 +27,7 @@ import time
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NUM_DEVICES = 4
 RTOL_MODEL = 1e-5
+RTOL_TRACK = 1e-4
 ATOL_LAYER = 1e-5
 # Small shapes keep the 4 fake devices on 2 cores fast: 56x70 images -> a 4x5 patch grid, P = 25 tokens.
 HEIGHT, WIDTH = 56, 70
@@ -110,16 +113,16 @@ def _worker(out_path: str) -> None:
 
     # ---------------------------------------------------------------- the tiny model
     fx = ROOT / "tests" / "fixtures" / "tiny"
-    base = VGGTConfig.from_reference_json(fx / "config.json", enable_track=False)
-    sd = {k: v for k, v in load_file(str(fx / "weights.safetensors")).items() if not k.startswith("track_head.")}
-    params = from_torch_state_dict(sd, base)
+    base = VGGTConfig.from_reference_json(fx / "config.json")  # every head, the track head included
+    params = from_torch_state_dict(load_file(str(fx / "weights.safetensors")), base)
+    queries = jnp.asarray([[[10.0, 20.0], [33.0, 41.0], [60.0, 12.0]]], jnp.float32)  # [1, N, 2] pixels
 
-    def model_case(name, cfg, images, single_cfg=None):
+    def model_case(name, cfg, images, single_cfg=None, query_points=None):
         """sharded_apply(VGGT(cfg)) against jit(VGGT(single_cfg or cfg).apply) on one device."""
         t0, c0 = time.time(), time.process_time()
-        want = jax.block_until_ready(jax.jit(VGGT(single_cfg or cfg).apply)(params_of(cfg), images))
+        want = jax.block_until_ready(jax.jit(VGGT(single_cfg or cfg).apply)(params_of(cfg), images, query_points))
         t1, c1 = time.time(), time.process_time()
-        got = jax.block_until_ready(sh.sharded_apply(VGGT(cfg), params_of(cfg), images, mesh))
+        got = jax.block_until_ready(sh.sharded_apply(VGGT(cfg), params_of(cfg), images, mesh, query_points))
         t2, c2 = time.time(), time.process_time()
         keys = sorted(k for k in want if k != "pose_enc_list")
         res[name] = {
@@ -131,28 +134,32 @@ def _worker(out_path: str) -> None:
                                 "single_cpu_s": c1 - c0, "sharded_cpu_s": c2 - c1}
 
     def params_of(cfg):
-        if cfg.enable_point:
-            return params
-        return {"params": {k: v for k, v in params["params"].items() if k != "point_head"}}
+        drop = {"point_head"} if not cfg.enable_point else set()
+        drop |= {"track_head"} if not cfg.enable_track else set()
+        return {"params": {k: v for k, v in params["params"].items() if k not in drop}}
 
     images8 = jnp.asarray(rng.uniform(size=(1, 8, HEIGHT, WIDTH, 3)), jnp.float32)
-    model_case("model_dense", base, images8)
-    # what the whole sharded model moves: global attention's k/v, and nothing per frame
+    model_case("model_dense", base, images8, query_points=queries)
+    # what the whole sharded model moves: global attention's k/v, the tracker's (it attends over time), and
+    # nothing per frame. Same program as above, so the compile comes from the persistent cache.
     with jax.set_mesh(mesh):
-        hlo = sh.sharded_forward_fn(base, mesh).lower(params, sh.shard_frames(images8, mesh)).compile().as_text()
-    cols = sh.hlo_collectives(hlo)
+        hlo = sh.sharded_forward_fn(base, mesh).lower(params, sh.shard_frames(images8, mesh), queries).compile()
+    cols = sh.hlo_collectives(hlo.as_text())
     attn = [c for c in cols if "shard_map" in c["op_name"] and "attend" in c["op_name"]]
+    tracker = [c for c in cols if "tracker" in c["op_name"]]
     res["model_dense_collectives"] = {
         "attention_all_gather_bytes": sum(c["bytes"] for c in attn),  # one scan body = one layer
-        "others": [(c["kind"], c["bytes"], c["op_name"][-80:]) for c in cols if c not in attn],
+        "tracker_ops": len(tracker),
+        "others": [(c["kind"], c["bytes"], c["op_name"][-80:]) for c in cols if c not in attn and c not in tracker],
         "camera_tokens_bytes": 8 * 2 * 64 * 4,                        # [S, 2C] f32
     }
+    cam = dataclasses_replace(base, enable_track=False)
     # HTTM on every global block, B = 2 (batch elements one after the other); n_t = 4 >= S/D = 2: the
     # documented rule (one group per shard) makes it the single-device model with temporal_block = 2.
     # The point head (the same DPT code as the depth head) is left out to save a compile.
     merge = HTTMConfig(spatial_block=8, temporal_block=4)
     images_b2 = jnp.asarray(rng.uniform(size=(2, 8, HEIGHT, WIDTH, 3)), jnp.float32)
-    httm_cfg = dataclasses_replace(base, merge=merge, enable_point=False)
+    httm_cfg = dataclasses_replace(base, merge=merge, enable_point=False, enable_track=False)
     model_case("model_httm_b2", httm_cfg, images_b2,
                single_cfg=dataclasses_replace(httm_cfg, merge=sh.shard_local_config(merge, 8, NUM_DEVICES)))
 
@@ -160,13 +167,13 @@ def _worker(out_path: str) -> None:
     errors = {}
     for label, frames in (("frames_6", 6), ("frames_9", 9)):
         try:
-            sh.sharded_apply(VGGT(base), params, images8[:, :frames] if frames <= 8 else
+            sh.sharded_apply(VGGT(cam), params_of(cam), images8[:, :frames] if frames <= 8 else
                              jnp.concatenate([images8, images8[:, :1]], axis=1), mesh)
             errors[label] = None
         except ValueError as err:
             errors[label] = str(err)
     try:
-        sh.sharded_apply(VGGT(dataclasses_replace(base, merge=HTTMConfig(temporal_block=3))), params,
+        sh.sharded_apply(VGGT(dataclasses_replace(cam, merge=HTTMConfig(temporal_block=3))), params_of(cam),
                          jnp.concatenate([images8, images8], axis=1), mesh)  # S/D = 4, n_t = 3
         errors["misaligned_groups"] = None
     except ValueError as err:
@@ -243,20 +250,23 @@ def test_layer_cases_exercise_outliers_and_overflow(worker):
 def test_tiny_model_sharded_equals_single_device(worker, name):
     r = worker[name]
     assert r["shapes_match"]
-    want = {"pose_enc", "depth", "depth_conf"} | ({"world_points", "world_points_conf"} if name == "model_dense"
-                                                  else set())
+    want = {"pose_enc", "depth", "depth_conf"}
+    if name == "model_dense":
+        want |= {"world_points", "world_points_conf", "track", "vis", "conf"}
     assert set(r["rel_err"]) >= want
     for key, err in r["rel_err"].items():
-        assert err <= RTOL_MODEL, (key, err)
+        assert err <= (RTOL_TRACK if key in ("track", "vis", "conf") else RTOL_MODEL), (key, err)
     for key in ("depth", "images"):
         assert "'frames'" in r["specs"][key], r["specs"]  # per-frame outputs stay sharded
 
 
 def test_sharded_model_moves_only_attention_keys_values(worker):
     """The per-frame parts (DINO, frame blocks, MLPs, DPT heads) move nothing; besides global attention's
-    k/v gathers only the camera head's S tokens and the frame-0/other special-token split move."""
+    k/v (and the tracker's time attention) only the camera head's S tokens and the frame-0/other
+    special-token split move."""
     r = worker["model_dense_collectives"]
     assert r["attention_all_gather_bytes"] == worker["layer_dense"]["hlo_all_gather_bytes"]
+    assert r["tracker_ops"] > 0
     for kind, nbytes, name in r["others"]:
         assert nbytes <= r["camera_tokens_bytes"], (kind, nbytes, name)
         assert "DPTHead" not in name and "dpt" not in name.lower(), (kind, nbytes, name)
