@@ -9,10 +9,11 @@
 3. Wall time, one device vs the mesh: one global layer and the whole tiny model (random weights). On CPU
    the fake devices share the same cores, so this measures overhead, not speed-up: volume is the figure.
 
-CPU:        python3 benchmarks/sharding.py                       (about 5 minutes on 2 cores)
+CPU:        python3 benchmarks/sharding.py                       (about 1-2 minutes on 2 cores)
 Multi-GPU:  python3 benchmarks/sharding.py --model 1b --frames 1000 --height 392 --width 518 --skip-validation
-            (uses every visible GPU; S must be a multiple of the GPU count; it times sharded_apply and
-            reports each device's peak memory)
+            (uses every visible GPU; S must be a multiple of the GPU count; it times sharded_apply against
+            one device (reported as failed when one device runs out of memory) and reports each device's
+            peak memory; this path has not been run: no multi-GPU machine was available)
 Writes benchmarks/results/sharding.json (or --out).
 """
 
