@@ -33,6 +33,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from httm_jax.weights import flatten_tree, unflatten_tree
+
 FORMAT = "httm-jax-vggt-checkpoint/1"
 CONFIG_FILE = "config.json"
 MANIFEST_FILE = "httm_checkpoint.json"
@@ -42,27 +44,6 @@ PARAMS_DIR = "params"
 class CheckpointError(ValueError):
     """A checkpoint folder that cannot be loaded (missing parts, corrupt data, or a tree that does not fit
     its config); the message names the folder and the fix."""
-
-
-# ------------------------------------------------------------------------------------------------ trees
-def _flatten(tree: Mapping[str, Any], prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, Mapping):
-            out.update(_flatten(v, prefix + (str(k),)))
-        else:
-            out[prefix + (str(k),)] = v
-    return out
-
-
-def _unflatten(flat: Mapping[tuple[str, ...], Any]) -> dict:
-    out: dict = {}
-    for path, v in flat.items():
-        node = out
-        for p in path[:-1]:
-            node = node.setdefault(p, {})
-        node[path[-1]] = v
-    return out
 
 
 def _as_variables(tree: Mapping[str, Any]) -> dict:
@@ -185,10 +166,10 @@ def _orbax_restore(directory: pathlib.Path, target: Mapping[tuple[str, ...], Any
         ckptr = ocp.Checkpointer(ocp.PyTreeCheckpointHandler())
         try:
             for group in groups:
-                item = _unflatten({p: target[p] for p in group})
-                args = _unflatten({p: restore_args[p] for p in group})
+                item = unflatten_tree({p: target[p] for p in group})
+                args = unflatten_tree({p: restore_args[p] for p in group})
                 got = ckptr.restore(directory, args=ocp.args.PyTreeRestore(item=item, restore_args=args, **partial))
-                out.update(_flatten(got))
+                out.update(flatten_tree(got))
                 del got
         finally:
             if hasattr(ckptr, "close"):
@@ -200,7 +181,7 @@ def _orbax_restore(directory: pathlib.Path, target: Mapping[tuple[str, ...], Any
 def manifest_of(variables: Mapping[str, Any]) -> dict[str, list]:
     """{"params/a/b/kernel": [shape, dtype name]} for every leaf (leaves with .shape and .dtype)."""
     return {"/".join(p): [list(map(int, v.shape)), _dtype_name(v.dtype)]
-            for p, v in sorted(_flatten(_as_variables(variables)).items())}
+            for p, v in sorted(flatten_tree(_as_variables(variables)).items())}
 
 
 def temp_path_for(dst: pathlib.Path) -> pathlib.Path:
@@ -214,8 +195,8 @@ def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, A
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     variables = _as_variables(variables)
-    variables = {"params": _unflatten({p: np.asarray(v) if not _is_jax_array(v) else v
-                                       for p, v in _flatten(variables["params"]).items()})}
+    variables = {"params": unflatten_tree({p: np.asarray(v) if not _is_jax_array(v) else v
+                                       for p, v in flatten_tree(variables["params"]).items()})}
     leaves = manifest_of(variables)
     n_params = sum(math.prod(s) for s, _ in leaves.values())
     dtypes = sorted({d for _, d in leaves.values()})
@@ -352,7 +333,7 @@ def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str,
 
     allow_unused: stored leaves the model does not use are fine (a config override disabled some heads).
     """
-    want = {"/".join(p): tuple(v.shape) for p, v in _flatten(abstract).items()}
+    want = {"/".join(p): tuple(v.shape) for p, v in flatten_tree(abstract).items()}
     have = {k: tuple(v[0]) for k, v in stored.items()}
     missing = sorted(set(want) - set(have))
     unexpected = [] if allow_unused else sorted(set(have) - set(want))
@@ -371,7 +352,7 @@ def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str,
 def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str, ...], Any]:
     import jax
 
-    flat = _flatten(abstract)
+    flat = flatten_tree(abstract)
     if sharding is None:
         s = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
         return {p: s for p in flat}
@@ -380,7 +361,7 @@ def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str
     if callable(sharding) and not isinstance(sharding, Mapping):
         return {p: sharding("/".join(p), v) for p, v in flat.items()}
     if isinstance(sharding, Mapping):
-        given = _flatten(_as_variables(sharding))
+        given = flatten_tree(_as_variables(sharding))
         missing = sorted("/".join(p) for p in flat if p not in given)
         if missing:
             raise ValueError(f"the sharding tree lacks {len(missing)} leaves of the params tree, e.g. "
@@ -429,7 +410,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     check_leaves(folder, manifest["leaves"], abstract, allow_unused=bool(overrides))
     want_dtype = resolve_dtype(dtype)
     shardings = _shardings_for(abstract, sharding)
-    flat = _flatten(abstract)
+    flat = flatten_tree(abstract)
     target, restore_args = {}, {}
     for p, leaf in flat.items():
         stored_dt = np.dtype(_stored_dtype(manifest["leaves"]["/".join(p)][1]))
@@ -446,7 +427,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
         if v is None or tuple(v.shape) != t.shape or v.dtype != t.dtype:
             raise CheckpointError(f"{folder}: restored leaf {'/'.join(p)} is "
                                   f"{None if v is None else (v.dtype, tuple(v.shape))}, expected {t.dtype}{t.shape}")
-    return VGGT(config), {"params": _unflatten(got)["params"]}
+    return VGGT(config), {"params": unflatten_tree(got)["params"]}
 
 
 def _stored_dtype(name: str) -> Any:

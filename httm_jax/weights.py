@@ -138,17 +138,19 @@ def _resolve(tree: Mapping[str, Any], key: str) -> tuple[tuple[str, ...], int | 
     raise KeyError(key)
 
 
-def _flatten(tree: Mapping[str, Any], prefix=()) -> dict[tuple[str, ...], Any]:
+def flatten_tree(tree: Mapping[str, Any], prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
+    """Nested dict -> {path tuple: leaf} (keys as strings)."""
     out = {}
     for k, v in tree.items():
         if isinstance(v, Mapping):
-            out.update(_flatten(v, prefix + (k,)))
+            out.update(flatten_tree(v, prefix + (str(k),)))
         else:
-            out[prefix + (k,)] = v
+            out[prefix + (str(k),)] = v
     return out
 
 
-def _unflatten(flat: Mapping[tuple[str, ...], Any]) -> dict:
+def unflatten_tree(flat: Mapping[tuple[str, ...], Any]) -> dict:
+    """Inverse of `flatten_tree`."""
     out: dict = {}
     for path, v in flat.items():
         node = out
@@ -166,7 +168,7 @@ def plan(target: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]) -> di
     """
     if "params" in target and len(target) == 1:
         target = target["params"]
-    flat = _flatten(target)
+    flat = flatten_tree(target)
     filled: dict[tuple[tuple[str, ...], int | None], str] = {}
     stack_seen: dict[tuple[str, ...], set[int]] = {}
     result: dict[str, LeafTarget] = {}
@@ -237,7 +239,7 @@ def convert_tensors(
         _copy_into(dst, arr, t.transform)
         if on_tensor is not None:
             on_tensor(key, arr)
-    return _unflatten(out)
+    return unflatten_tree(out)
 
 
 def from_torch_state_dict(state_dict: Mapping[str, Any], config: Any = None, *, target: Any = None,
