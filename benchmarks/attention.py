@@ -156,7 +156,7 @@ def main(argv=None):
     ap.add_argument("--no-split", action="store_true", help="skip the per-stage timings")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parent / "results" / "attention.json"))
     args = ap.parse_args(argv)
-    cfg_h, cfg_f = HTTMConfig(aggregation="xla"), FastVGGTConfig()
+    cfg_h, cfg_f = HTTMConfig(), FastVGGTConfig()  # paper defaults (aggregation "auto": XLA off GPU)
     rows = []
     for name, frames in parse_sizes(args.sizes):
         print(f"[{name}] {frames} frames, L={frames * P} ...", flush=True)

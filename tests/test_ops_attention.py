@@ -32,7 +32,12 @@ def test_dense_attention_chunking_and_bias():
     np.testing.assert_allclose(dense_attention(q, k, v, bias=bias), ref, atol=1e-6)
     # query chunks of all heads, and one (batch, head) per step when the logits budget is tiny
     np.testing.assert_allclose(dense_attention(q, k, v, bias=bias[:, :, None], query_chunk=32), ref, atol=1e-6)
-    np.testing.assert_allclose(dense_attention(q, k, v, bias=bias, max_logits_bytes=4096), ref, atol=1e-6)
+    # large logits: one (batch, head) per step, query chunks of the ragged kernel
+    q, k, v = rand((1, 2, 1100, 8), 11), rand((1, 2, 520, 8), 12), rand((1, 2, 520, 8), 13)
+    bias = rand((1, 2, 520), 14)
+    assert q.shape[2] * k.shape[2] * 2 * 4 > 4 * 2**20
+    np.testing.assert_allclose(jax.jit(lambda *a: dense_attention(*a[:3], bias=a[3]))(q, k, v, bias),
+                               np_attention(q, k, v, bias), atol=1e-6)
     with pytest.raises(ValueError, match="dense_attention"):
         dense_attention(q[0], k, v)
 

@@ -1,7 +1,7 @@
 """Softmax attention that never materialises an L x L matrix at benchmark sizes.
 
-- `dense_attention` [B, H, L, E]: cuDNN flash attention on GPU in bf16/fp16; elsewhere the queries run in
-  chunks sized so that one logits tile stays under `max_logits_bytes` (f32 logits and softmax, any dtype).
+- `dense_attention` [B, H, L, E]: cuDNN flash attention on GPU in bf16/fp16; elsewhere one (batch, head)
+  at a time in query chunks whose f32 logits stay under 16 MiB (f32 logits and softmax, any dtype).
 - `ragged_attention`: the per-head query sets of HTTM have different lengths (centroids + a head's share
   of the outliers); every head runs only the query chunks it uses, so padded capacity rows cost nothing.
   Used off GPU.
@@ -16,10 +16,10 @@ import jax.numpy as jnp
 
 # Kept for callers that pass an explicit chunk; `dense_attention` sizes chunks itself by default.
 DEFAULT_QUERY_CHUNK = 1024
-# Largest f32 logits tile [..., chunk, Lk] one step of dense_attention materialises.
-DEFAULT_LOGITS_BYTES = 64 * 2**20
 # Logits tile of one ragged step (one head): small chunks waste few rows at a head's end.
 RAGGED_LOGITS_BYTES = 16 * 2**20
+# Below this many bytes of logits (all heads) dense_attention runs in one batched step.
+SMALL_LOGITS_BYTES = 4 * 2**20
 
 
 def _implementation(q):
@@ -52,21 +52,21 @@ def _cudnn(q, k, v, bias):
     return out.swapaxes(1, 2)
 
 
-def auto_chunk(rows_per_step_factor: int, lk: int, max_logits_bytes: int = DEFAULT_LOGITS_BYTES) -> int:
+def auto_chunk(rows_per_step_factor: int, lk: int, max_logits_bytes: int) -> int:
     """Largest power-of-two query chunk (8..4096) with factor * chunk * lk * 4 bytes <= the budget."""
     c = max(1, max_logits_bytes // max(1, 4 * rows_per_step_factor * lk))
     c = 1 << (int(c).bit_length() - 1)
     return int(min(4096, max(8, c)))
 
 
-def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None,
-                    max_logits_bytes: int = DEFAULT_LOGITS_BYTES):
+def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None):
     """Softmax attention, scale 1/sqrt(E).
 
     q [B, H, Lq, E], k, v [B, H, Lk, E]; bias: optional additive logits bias broadcastable to
-    [B, H, 1, Lk] (per key). On GPU in bf16/fp16: cuDNN flash attention on the whole sequence. Otherwise
-    the queries run in chunks (all heads at once) under `lax.map`: `query_chunk` rows, or by default the
-    largest chunk whose f32 logits [B, H, chunk, Lk] fit `max_logits_bytes`.
+    [B, H, 1, Lk] (per key). On GPU in bf16/fp16: cuDNN flash attention on the whole sequence. Otherwise,
+    by default, small problems (logits of all heads <= 4 MiB) run in one step and larger ones one
+    (batch, head) at a time in query chunks of <= 16 MiB of logits (`ragged_attention`); with an explicit
+    `query_chunk` the queries of all heads run in chunks of that many rows under `lax.map`.
     Returns [B, H, Lq, E] in q's dtype.
     """
     if q.ndim != 4 or k.shape[:2] != q.shape[:2] or k.shape != v.shape or k.shape[-1] != q.shape[-1]:
@@ -81,12 +81,10 @@ def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None,
     b, h, lq, e = q.shape
     lk = k.shape[2]
     if query_chunk is None:
-        if b * h * lq * lk * 4 <= max_logits_bytes:
+        if b * h * lq * lk * 4 <= SMALL_LOGITS_BYTES:
             return attend(q, k, v, bias)
-        query_chunk = auto_chunk(b * h, lk, max_logits_bytes)
-        if query_chunk < 128 and lq > 128:
-            # many heads: one head per step keeps the matmuls large
-            return _per_head(q, k, v, bias, auto_chunk(1, lk, max_logits_bytes))
+        # one (batch, head) at a time: XLA CPU runs 2-D matmuls much faster than batched ones
+        return _per_head(q, k, v, bias, auto_chunk(1, lk, RAGGED_LOGITS_BYTES))
     if lq <= query_chunk:
         return attend(q, k, v, bias)
     n = -(-lq // query_chunk)

@@ -25,9 +25,10 @@ import numpy as np
 
 from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import FastVGGTConfig
+from httm_jax.ops.matching import first_argmax
 
-# Bytes of one similarity tile [B, chunk, D] f32.
-SIM_BYTES = 64 * 2**20
+# Bytes of one similarity tile [chunk, D] f32.
+SIM_BYTES = 16 * 2**20
 
 
 class FastVGGTPlan(NamedTuple):
@@ -122,23 +123,27 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig) -> F
     plan = fastvggt_plan(num_frames, patch_hw, config)
     xf = x.astype(jnp.float32)
     xn = xf * jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, -1, keepdims=True), 1e-24))
+    # bf16/fp16 inputs: half-precision operands, fp32 accumulation (FastVGGT computes it in bf16)
+    xn = xn.astype(x.dtype if x.dtype in (jnp.bfloat16, jnp.float16) else jnp.float32)
     dst_t = xn[:, plan.dst_idx].swapaxes(1, 2)                               # [B, C, D]
     cand = xn[:, plan.cand_idx]                                              # [B, Nc, C]
     nd, nc = plan.dst_idx.size, plan.cand_idx.size
     if nc == 0:
         return FastMatched(jnp.broadcast_to(jnp.asarray(plan.base_assign), (b, l_)),
                            jnp.zeros((b, 0), jnp.float32), jnp.zeros((b, 0), bool))
-    chunk = int(max(1, min(nc, SIM_BYTES // max(1, 4 * b * nd))))
+    chunk = int(max(1, min(nc, SIM_BYTES // max(1, 4 * nd))))
     n = -(-nc // chunk)
-    cand = jnp.pad(cand, ((0, 0), (0, n * chunk - nc), (0, 0))).reshape(b, n, chunk, c).swapaxes(0, 1)
+    cand = jnp.pad(cand, ((0, 0), (0, n * chunk - nc), (0, 0))).reshape(b * n, chunk, c)
+    bidx = jnp.repeat(jnp.arange(b, dtype=jnp.int32), n)
 
-    def body(ci):
-        sim = jnp.einsum("bnc,bcd->bnd", ci, dst_t)
-        return jnp.max(sim, -1), jnp.argmax(sim, -1).astype(jnp.int32)
+    def body(args):
+        ci, bi = args
+        sim = jnp.dot(ci, dst_t[bi], preferred_element_type=jnp.float32)    # [chunk, D], a 2-D matmul
+        return first_argmax(sim)
 
-    best, idx = jax.lax.map(body, cand)                                      # [n, B, chunk]
-    best = best.swapaxes(0, 1).reshape(b, -1)[:, :nc]
-    idx = idx.swapaxes(0, 1).reshape(b, -1)[:, :nc]
+    best, idx = jax.lax.map(body, (cand, bidx))                              # [B * n, chunk]
+    best = best.reshape(b, -1)[:, :nc]
+    idx = idx.reshape(b, -1)[:, :nc]
     if plan.r < nc:
         order = jnp.argsort(-best, axis=-1, stable=True)                     # most similar first
         rank = jnp.argsort(order, axis=-1).astype(jnp.int32)

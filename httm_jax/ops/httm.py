@@ -270,14 +270,15 @@ def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMCo
 
 
 def _use_ragged(dtype) -> bool:
-    return not (jax.default_backend() == "gpu" and dtype in (jnp.bfloat16, jnp.float16))
+    del dtype
+    return jax.default_backend() != "gpu"
 
 
 def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, ragged: bool | None = None):
     """Steps 5-6: attention of the query set on the merged keys/values, then unmerge -> [B, H, L, E].
 
-    ragged (default: off GPU, or in fp32): each head runs only its used query rows (`ragged_attention`);
-    else the padded query sets go to `dense_attention` (cuDNN flash attention on GPU)."""
+    ragged (default: off GPU): each head runs only its used query rows (`ragged_attention`); else the
+    padded query sets go to `dense_attention` (cuDNN flash attention on GPU in bf16/fp16)."""
     del num_frames, config  # the layout is carried by `merged`
     q_set, k_set, v_set = merged.q_set, merged.k_set, merged.v_set
     if ragged is None:

@@ -138,13 +138,15 @@ def first_argmax(s, axis=-1):
 def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE_BYTES):
     """Head-wise block matching.
 
-    x [..., nb, n, E] (any float dtype; cosine in f32), plan: the blocks' DstPlan ([nb, ...] numpy),
+    x [..., nb, n, E], plan: the blocks' DstPlan ([nb, ...] numpy),
     valid: optional [nb, n] bool (padded slots; they get assign 0 and score 0).
     Returns assign [..., nb, n] int32 (cluster id in [0, plan.max_clusters)) and score [..., nb, n] f32, the
     cosine of each src to its dst (1 for a dst). The leading dims and blocks are flattened into G groups.
     Only the src rows are compared with the (normalised) dst, in row tiles of about `tile_bytes`
     ([rows, d] f32, cache-sized) under one `lax.map`: a plain matmul, then max / first-argmax; the src
-    norm only rescales the best score (it does not change the argmax).
+    norm only rescales the best score (it does not change the argmax). fp32 inputs: fp32 dot products;
+    bf16/fp16 inputs: the dots take half-precision operands (the dst normalised in fp32, then rounded) and
+    accumulate in fp32, like FastVGGT's bf16 similarity.
     """
     *lead, nb, n, e = x.shape
     d = plan.max_clusters
@@ -152,8 +154,9 @@ def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE
     g = reps * nb
     x = x.reshape(g, n, e)
     dst_pos = np.broadcast_to(plan.dst_pos, (reps, nb, d)).reshape(g, d)
+    cdt = x.dtype if x.dtype in (jnp.bfloat16, jnp.float16) else jnp.float32
     dst = _normalise(jnp.take_along_axis(x, jnp.asarray(dst_pos)[..., None], axis=1))
-    dst_t = dst.swapaxes(1, 2)                                                           # [G, E, d]
+    dst_t = dst.swapaxes(1, 2).astype(cdt)                                               # [G, E, d]
     neg = jnp.asarray(np.where(plan.dst_valid, 0.0, -np.inf).astype(np.float32))          # [nb, d]
     m = plan.src_pos.shape[1]
     rows = _row_tile(m, d, tile_bytes)
@@ -166,10 +169,10 @@ def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE
 
     def body(args):
         xc, gi = args
-        xc = xc.astype(jnp.float32)
-        sim = jnp.dot(xc, dst_t[gi]) + neg[gi % nb]                                      # [rows, d]
-        best, idx = first_argmax(sim)
-        inv = jax.lax.rsqrt(jnp.maximum(jnp.sum(xc * xc, axis=-1), 1e-24))
+        sim = jnp.dot(xc.astype(cdt), dst_t[gi], preferred_element_type=jnp.float32) + neg[gi % nb]
+        best, idx = first_argmax(sim)                                                    # sim [rows, d]
+        xf = xc.astype(jnp.float32)
+        inv = jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, axis=-1), 1e-24))
         return best * inv, idx
 
     best, idx = jax.lax.map(body, (xs, grp))                                             # [G * nt, rows]
