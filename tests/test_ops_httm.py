@@ -166,7 +166,7 @@ def test_histogram_quantile_runs_and_selects_about_the_budget():
     _, st = run(q, k, v, S, cfg(quantile="histogram", outlier_capacity=float(H)), stats=True)
     budget = int(st["budget"])
     n = np.asarray(st["outliers"]).sum(-1)
-    assert (n >= budget).all() and (n <= budget + 3).all()
+    assert (np.abs(n - budget) <= 3).all()
 
 
 def test_merge_attention_dispatch_and_errors():

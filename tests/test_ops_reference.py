@@ -287,16 +287,22 @@ def test_histogram_quantile_approximates_exact():
     dev = jnp.asarray(rng.gamma(2.0, 1.0, (B, H, M)).astype(np.float32))
     budget = agg.outlier_budget(0.1, H, M)
     ex = agg.select_outliers(dev, budget, budget, "exact")
+    flat = dev.reshape(B, -1)
+    # the XLA fallback: two 2048-bin passes, tau <= the exact one, overshoot only inside the last bin
+    tau = np.asarray(jax.jit(lambda d: agg._histogram_threshold(d, budget))(flat))
+    for b in range(B):
+        n = int((np.asarray(flat[b]) >= tau[b]).sum())
+        assert budget <= n <= budget * 1.01 + 2 and tau[b] <= float(ex.tau[b]) + 1e-6
+    # select_outliers(histogram) with whichever threshold is installed: about the budget, and a threshold
     hi = jax.jit(lambda d: agg.select_outliers(d, budget, budget, "histogram"))(dev)
     for b in range(B):
         n = int(hi.selected[b].sum())
-        assert budget <= n <= budget * 1.01 + 2          # two 2048-bin passes: only ties of the last bin
+        assert abs(n - budget) <= budget * 0.01 + 2
         sel = np.zeros((H, M), bool)
         for h in range(H):
             sel[h, np.asarray(hi.slots[b, h])[np.asarray(hi.keep[b, h])]] = True
         d = np.asarray(dev[b])
-        assert d[sel].min() >= d[~sel].max()              # a threshold: every selected >= every other
-        assert float(hi.tau[b]) <= float(ex.tau[b]) + 1e-6
+        assert d[sel].min() >= d[~sel].max()              # every selected >= every other
 
 
 @pytest.mark.parametrize("S,P,n_s,n_t,nsp", CASES)

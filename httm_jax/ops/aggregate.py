@@ -156,13 +156,26 @@ def _histogram_threshold(dev, budget: int, bins: int = 2048, passes: int = 2):
     return lo
 
 
+def histogram_tau():
+    """The threshold function of quantile="histogram": (dev [B, M], -inf for non-candidates; budget) ->
+    tau [B], selection dev >= tau. `httm_jax.kernels.quantile.histogram_threshold_ge` (radix histogram,
+    exact with its default digits) when that module imports, else this module's two-pass 2048-bin
+    approximation `_histogram_threshold`."""
+    try:
+        mod = importlib.import_module("httm_jax.kernels.quantile")
+        return mod.histogram_threshold_ge
+    except (ImportError, AttributeError):
+        return _histogram_threshold
+
+
 def select_outliers(dev, budget: int, capacity: int, quantile: str = "exact") -> Outliers:
     """Global outlier selection (BlockAggregateQuantile) with a static per-head capacity.
 
     dev [B, H, M] f32: deviations of every (head, slot) of a batch element; slots with dev <= 0 (padded,
     singletons) are never outliers. The budget largest deviations over all heads are the outliers (exact:
     top_k; ties broken by position), i.e. the ones above the (1 - ratio) quantile tau; "histogram" finds tau
-    with two 2048-bin passes instead (approximate: may select slightly more than the budget). Each head then
+    with histogram passes instead (`histogram_tau`; the fallback may select slightly more than the budget,
+    the radix kernel of httm_jax.kernels.quantile at most the budget). Each head then
     keeps at most `capacity` of its selected slots (largest first); the rest are counted as overflow.
     """
     b, h, m = dev.shape
@@ -176,7 +189,7 @@ def select_outliers(dev, budget: int, capacity: int, quantile: str = "exact") ->
         tau = vals[:, -1]
         sel = jnp.zeros((b, h * m), bool).at[jnp.arange(b)[:, None], idx].set(jnp.isfinite(vals))
     elif quantile == "histogram":
-        tau = _histogram_threshold(flat, budget)
+        tau = histogram_tau()(flat, budget)
         sel = jnp.isfinite(flat) & (flat >= tau[:, None])
     else:
         raise ValueError(f"quantile={quantile!r} is unknown: choose exact or histogram")

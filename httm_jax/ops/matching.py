@@ -5,8 +5,9 @@ positions floor(i * n / k) of the block's real slots (or at k random positions, 
 first-frame anchoring every frame-0 token of the block is a dst as well. Every other real token (src) joins
 the dst of highest cosine similarity; padded slots never join (the aggregation masks them).
 
-The dst layout is static numpy (`DstPlan`); `match_blocks` is the jitted part: normalised dot products of
-every slot against the block's dst, then an argmax. Rounding is half-up (floor(x + 0.5)).
+The dst layout is static numpy (`DstPlan`); `match_blocks` is the jitted part: dot products of every src
+slot with the block's normalised dst in cache-sized tiles, then a first-occurrence argmax (ties go to the
+lower cluster id). Rounding is half-up (floor(x + 0.5)).
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ def first_argmax(s, axis=-1):
     shape[axis] = d
     rev = (d - jnp.arange(d, dtype=jnp.float32)).reshape(shape)
     idx = d - jnp.max(jnp.where(s >= m, rev, 0.0), axis=axis)
-    return jnp.squeeze(m, axis), idx.astype(jnp.int32)
+    return jnp.squeeze(m, axis), jnp.minimum(idx.astype(jnp.int32), d - 1)  # (a NaN row never exceeds d - 1)
 
 
 def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE_BYTES):
