@@ -186,6 +186,10 @@ def test_matching_matches_reference(S, P, n_s, n_t, nsp, anchor):
     xb = x[:, :, ri.blocks]                                          # [1, H, nb, n_b, E] padded
     assign, score = jax.jit(lambda a: mt.match_blocks(a, plan, ri.valid))(xb)
     assign, score = np.asarray(assign), np.asarray(score)
+    # tiny tiles (several row tiles per block, the last one padded) give the same answer
+    a2, s2 = jax.jit(lambda a: mt.match_blocks(a, plan, ri.valid, tile_bytes=16 * plan.max_clusters))(xb)
+    np.testing.assert_array_equal(a2, assign)
+    np.testing.assert_array_equal(s2, score)
     xs = np.asarray(x, np.float64)
     for b, pos in enumerate(ref_blocks(S, P, n_s, n_t, nsp)):
         dst = ref_dst(len(pos), 0.7, pos // P == 0, anchor)

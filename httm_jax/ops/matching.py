@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# Bytes of one similarity tile [rows, d] f32 of `match_blocks` (cache-sized: one L2).
-DEFAULT_TILE_BYTES = 3 * 2**19
+# Bytes of one similarity tile [rows, d] f32 of `match_blocks` (large enough to keep both cores of a small
+# CPU busy in one matmul; measured 12 MiB best of 1.5..48 MiB on the 2-core dev machine).
+DEFAULT_TILE_BYTES = 12 * 2**20
 
 
 class DstPlan(NamedTuple):
@@ -117,7 +118,7 @@ def _normalise(x):
 
 
 def _row_tile(n: int, d: int, tile_bytes: int) -> int:
-    """Rows per similarity tile: about tile_bytes of f32 [rows, d] (cache-resident), splitting n evenly."""
+    """Rows per similarity tile: about tile_bytes of f32 [rows, d], splitting n evenly."""
     t_max = max(8, tile_bytes // (4 * max(d, 1)))
     pieces = -(-n // t_max)
     rows = -(-n // pieces)
@@ -144,7 +145,7 @@ def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE
     Returns assign [..., nb, n] int32 (cluster id in [0, plan.max_clusters)) and score [..., nb, n] f32, the
     cosine of each src to its dst (1 for a dst). The leading dims and blocks are flattened into G groups.
     Only the src rows are compared with the (normalised) dst, in row tiles of about `tile_bytes`
-    ([rows, d] f32, cache-sized) under one `lax.map`: a plain matmul, then max / first-argmax; the src
+    ([rows, d] f32) under one `lax.map`: a plain 2-D matmul, then max / first-argmax; the src
     norm only rescales the best score (it does not change the argmax). fp32 inputs: fp32 dot products;
     bf16/fp16 inputs: the dots take half-precision operands (the dst normalised in fp32, then rounded) and
     accumulate in fp32, like FastVGGT's bf16 similarity.
