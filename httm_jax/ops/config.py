@@ -83,7 +83,8 @@ class HTTMConfig:
 class FastVGGTConfig:
     """FastVGGT's token merging (the baseline): one assignment shared by all heads.
 
-    merge_ratio: fraction of the candidate src tokens merged away.
+    merge_ratio: r = min(#candidates, int(merge_ratio * L)) of the candidate src tokens (the most similar to
+        their dst) merge, as in FastVGGT (0.9 merges every candidate: about a third of the tokens remain).
     protected_ratio: fraction of positions (evenly strided) that are never merged.
     cell: (rows, cols) of the patch cells from which one random dst token is drawn.
     seed: PRNG seed of the per-cell dst choice (fixed: deterministic).
