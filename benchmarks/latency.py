@@ -188,6 +188,9 @@ def main(argv=None):
                 row[f"{method}_flop_bound"] = fl["total"] / fm["total"]
         rows.append(row)
         print_table([row], [c for c in row if not c.endswith("note")], title=f"{s} frames")
+        # written after every row: a run cut short (a GPU lease, a timeout) keeps what it measured
+        write_json({"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows},
+                   args.out, "latency.json")
     cols = ["frames", "tokens"] + [f"{m}_s" for m in args.methods] + [
         c for c in ("fastvggt_speedup", "httm_speedup", "httm_flop_bound", "dense_attention_flop_share")
         if any(c in r for r in rows)]
