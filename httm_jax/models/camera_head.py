@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from httm_jax.models.layers import Block, Mlp, layer_norm, run_stacked, stacked_param
+from httm_jax.ops.config import check_int
 
 Array = jax.Array
 POSE_DIM = 9
@@ -34,9 +35,7 @@ class CameraHeadConfig:
 
     def __post_init__(self):
         for name in ("dim_in", "trunk_depth", "num_heads", "num_iterations"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"camera_head.{name}={v!r} is invalid: it must be an integer >= 1")
+            check_int(f"camera_head.{name}", getattr(self, name), 1)
         if self.dim_in % self.num_heads:
             raise ValueError(f"camera_head.dim_in={self.dim_in} must be divisible by camera_head.num_heads="
                              f"{self.num_heads}")

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from httm_jax.models.layers import Block, layer_norm, run_stacked, stacked_param
+from httm_jax.ops.config import check_int
 
 Array = jax.Array
 DINO_NORM_EPS = 1e-6
@@ -39,9 +40,7 @@ class DinoConfig:
 
     def __post_init__(self):
         for name in ("embed_dim", "depth", "num_heads"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"dino.{name}={v!r} is invalid: it must be an integer >= 1")
+            check_int(f"dino.{name}", getattr(self, name), 1)
         if self.embed_dim % self.num_heads:
             raise ValueError(f"dino.embed_dim={self.embed_dim} must be divisible by dino.num_heads="
                              f"{self.num_heads}")

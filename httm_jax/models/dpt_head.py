@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from httm_jax.models._validate import check_config_int, int_tuple
 from httm_jax.models.resize import resize_bilinear_align_corners
 
 ACTIVATIONS = ("norm_exp", "norm", "exp", "relu", "inv_log", "xy_inv_log", "sigmoid", "linear")
@@ -33,8 +34,7 @@ _HEAD_FEATURES_2 = 32  # hidden width of output_conv2, fixed in VGGT
 
 
 def _check_pos_int(name: str, value, lo: int = 1) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < lo:
-        raise ValueError(f"DPTHeadConfig.{name}={value!r} is invalid: it must be an integer >= {lo}")
+    check_config_int("DPTHeadConfig", name, value, lo)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,11 +63,7 @@ class DPTHeadConfig:
 
     def __post_init__(self):
         for name in ("out_channels", "intermediate_layer_idx"):
-            value = getattr(self, name)
-            try:
-                value = tuple(int(v) for v in value)
-            except TypeError:
-                raise ValueError(f"DPTHeadConfig.{name}={value!r} must be a sequence of 4 integers") from None
+            value = int_tuple("DPTHeadConfig", name, getattr(self, name))
             if len(value) != 4:
                 raise ValueError(f"DPTHeadConfig.{name}={value!r} must have exactly 4 entries (one per DPT level)")
             object.__setattr__(self, name, value)

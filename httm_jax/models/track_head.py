@@ -14,13 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from httm_jax.models._validate import check_config_int, int_tuple
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
 from httm_jax.models.track_modules import TrackerPredictor
 
 
 def _positive_int(name: str, value, lo: int = 1) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < lo:
-        raise ValueError(f"TrackHeadConfig.{name}={value!r} is invalid: it must be an integer >= {lo}")
+    check_config_int("TrackHeadConfig", name, value, lo)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,12 +53,7 @@ class TrackHeadConfig:
 
     def __post_init__(self):
         for name in ("out_channels", "intermediate_layer_idx"):
-            value = getattr(self, name)
-            try:
-                value = tuple(int(v) for v in value)
-            except TypeError:
-                raise ValueError(f"TrackHeadConfig.{name}={value!r} must be a sequence of 4 integers") from None
-            object.__setattr__(self, name, value)
+            object.__setattr__(self, name, int_tuple("TrackHeadConfig", name, getattr(self, name)))
         for name in ("dim_in", "patch_size", "features", "iters", "stride", "corr_levels", "hidden_size",
                      "tracker_depth", "num_heads", "num_virtual_tracks", "max_scale"):
             _positive_int(name, getattr(self, name))

@@ -22,7 +22,7 @@ import flax.linen as nn
 from httm_jax.models.aggregator import Aggregator
 from httm_jax.models.camera_head import CameraHead, CameraHeadConfig
 from httm_jax.models.dino import DinoConfig
-from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
+from httm_jax.ops.config import FastVGGTConfig, HTTMConfig, check_int
 
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
 
@@ -34,11 +34,6 @@ _DTYPES = ("float32", "bfloat16")
 _MERGE_TYPES = {"HTTMConfig": HTTMConfig, "FastVGGTConfig": FastVGGTConfig}
 _NESTED = {"dino": DinoConfig, "camera_head": CameraHeadConfig, "dpt": DPTHeadConfig,
            "track_head": TrackHeadConfig}
-
-
-def _int_field(name: str, value: Any, lo: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
-        raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= {lo}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +79,7 @@ class VGGTConfig:
     def __post_init__(self):
         for name, lo in (("img_size", 1), ("patch_size", 1), ("embed_dim", 1), ("depth", 1), ("num_heads", 1),
                          ("num_register_tokens", 0), ("dpt_frames_chunk", 1)):
-            _int_field(name, getattr(self, name), lo)
+            check_int(name, getattr(self, name), lo)
         if self.img_size % self.patch_size:
             raise ValueError(f"img_size={self.img_size} must be a multiple of patch_size={self.patch_size} "
                              "(the pos-embed grid is img_size / patch_size on each side)")

@@ -16,7 +16,7 @@ def _check_ratio(name: str, value: float, *, hi_open: bool = True) -> None:
         raise ValueError(f"{name}={value!r} is out of range: it must lie in {rng}")
 
 
-def _check_int(name: str, value: int, lo: int) -> None:
+def check_int(name: str, value: int, lo: int) -> None:
     if not isinstance(value, int) or isinstance(value, bool) or value < lo:
         raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= {lo}")
 
@@ -58,12 +58,12 @@ class HTTMConfig:
     quantile: str = "exact"
 
     def __post_init__(self):
-        _check_int("spatial_block", self.spatial_block, 1)
-        _check_int("temporal_block", self.temporal_block, 1)
+        check_int("spatial_block", self.spatial_block, 1)
+        check_int("temporal_block", self.temporal_block, 1)
         _check_ratio("q_merge_ratio", self.q_merge_ratio)
         _check_ratio("kv_merge_ratio", self.kv_merge_ratio)
         _check_ratio("q_outlier_ratio", self.q_outlier_ratio)
-        _check_int("num_special_tokens", self.num_special_tokens, 0)
+        check_int("num_special_tokens", self.num_special_tokens, 0)
         if not (isinstance(self.outlier_capacity, (int, float)) and self.outlier_capacity >= 1.0):
             raise ValueError(
                 f"outlier_capacity={self.outlier_capacity!r} is invalid: it must be a number >= 1 "
@@ -102,4 +102,4 @@ class FastVGGTConfig:
         if not (isinstance(self.cell, tuple) and len(self.cell) == 2 and all(
                 isinstance(c, int) and c >= 1 for c in self.cell)):
             raise ValueError(f"cell={self.cell!r} is invalid: it must be a tuple of two integers >= 1")
-        _check_int("num_special_tokens", self.num_special_tokens, 0)
+        check_int("num_special_tokens", self.num_special_tokens, 0)
