@@ -39,6 +39,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
+from httm_jax.ops.backend import targets_gpu
+
 __all__ = [
     "cluster_means",
     "deviations",
@@ -54,19 +56,10 @@ __all__ = [
 _F32_DOTS = ("bf16x3", "ieee")
 
 
-def _abstract_gpu_platform() -> bool:
-    """True while tracing under an abstract mesh whose device is a GPU (lowering for one without it)."""
-    get = getattr(jax.sharding, "get_abstract_mesh", None)
-    device = getattr(get(), "abstract_device", None) if get is not None else None
-    return getattr(device, "platform", None) in ("cuda", "rocm", "gpu")
-
-
 def default_interpret() -> bool:
-    """True (use Pallas' interpreter) unless the default JAX backend is a GPU or the code is traced under
-    an abstract GPU mesh (see httm_jax.kernels.lowering)."""
-    if _abstract_gpu_platform():
-        return False
-    return jax.default_backend() != "gpu"
+    """True (use Pallas' interpreter) unless the traced program targets a GPU (the default backend, or an
+    abstract GPU mesh: see httm_jax.kernels.lowering)."""
+    return not targets_gpu()
 
 
 def _next_pow2(n: int) -> int:

@@ -21,6 +21,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from httm_jax.ops.backend import targets_gpu
+
 # ------------------------------------------------------------------------------------------ block functions
 
 
@@ -85,7 +87,7 @@ def aggregation_impl(aggregation: str):
     if aggregation == "xla":
         return _XLA
     if aggregation in ("pallas", "auto"):
-        if aggregation == "auto" and jax.default_backend() != "gpu":
+        if aggregation == "auto" and not targets_gpu():
             return _XLA
         mod = _kernel_module()
         if isinstance(mod, Exception):

@@ -14,6 +14,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from httm_jax.ops.backend import targets_gpu
+
 # Kept for callers that pass an explicit chunk; `dense_attention` sizes chunks itself by default.
 DEFAULT_QUERY_CHUNK = 1024
 # Logits tile of one ragged step (one head): small chunks waste few rows at a head's end.
@@ -23,7 +25,7 @@ SMALL_LOGITS_BYTES = 4 * 2**20
 
 
 def _implementation(q):
-    if jax.default_backend() == "gpu" and q.dtype in (jnp.bfloat16, jnp.float16):
+    if targets_gpu() and q.dtype in (jnp.bfloat16, jnp.float16):
         return "cudnn"
     return None
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from httm_jax.ops import aggregate as agg
 from httm_jax.ops import reorder as ro
+from httm_jax.ops.backend import targets_gpu
 from httm_jax.ops.attention import dense_attention, ragged_attention
 from httm_jax.ops.config import HTTMConfig
 from httm_jax.ops.matching import DstPlan, match_blocks, select_dst
@@ -293,7 +294,7 @@ def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMCo
 
 def _use_ragged(dtype) -> bool:
     del dtype
-    return jax.default_backend() != "gpu"
+    return not targets_gpu()
 
 
 def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, ragged: bool | None = None):

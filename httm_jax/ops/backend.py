@@ -1,0 +1,29 @@
+"""Which accelerator the program being traced targets: one answer for every GPU-only branch.
+
+`targets_gpu()` is True when jax's default backend is a GPU, or while tracing under an abstract mesh whose
+device is a GPU (`httm_jax.kernels.lowering.lower_for_gpu` lowers for an H100 on a CPU-only machine that
+way). Every branch that differs on GPU (cuDNN attention, the padded HTTM attention, native Pallas kernels)
+asks this function, so a CPU test that lowers for CUDA sees the same program a GPU would run.
+"""
+
+from __future__ import annotations
+
+import jax
+
+_GPU_PLATFORMS = ("cuda", "rocm", "gpu")
+
+
+def abstract_platform() -> str | None:
+    """The platform of the abstract mesh in context ("cuda", "cpu", ...) or None outside one."""
+    get = getattr(jax.sharding, "get_abstract_mesh", None)
+    mesh = get() if get is not None else None
+    device = getattr(mesh, "abstract_device", None)
+    return getattr(device, "platform", None)
+
+
+def targets_gpu() -> bool:
+    """True when the program being traced is for a GPU (see the module docstring)."""
+    platform = abstract_platform()
+    if platform is not None:
+        return platform in _GPU_PLATFORMS
+    return jax.default_backend() == "gpu"
