@@ -1,6 +1,8 @@
 """`httm-vggt`: reconstruct a folder of frames with VGGT (+ HTTM), evaluate a reconstruction, benchmark.
 
     httm-vggt reconstruct [IMAGES_DIR | FILES ...] --out DIR [--checkpoint CKPT] [--merge httm|fastvggt|none]
+    httm-vggt reconstruct clip.mp4 --out DIR --fps 2 [--max-frames N] [--colmap] [--glb]
+    httm-vggt view DIR
     httm-vggt eval PRED GT
     httm-vggt bench [--frames 8,16,32]
 
@@ -72,35 +74,9 @@ class _Stages:
 
 def sample_frames_dir() -> pathlib.Path:
     """Folder of the sample frames bundled with the package (kitchen, Mip-NeRF 360; see assets/README.md)."""
-    from importlib.resources import files
+    from httm_jax.pipeline import sample_frames_dir as _dir
 
-    return pathlib.Path(str(files("httm_jax") / "assets" / "sample_frames"))
-
-
-def _collect_images(inputs: Sequence[str]) -> tuple[list[pathlib.Path], bool]:
-    """CLI inputs -> (image paths, used the bundled samples)."""
-    from httm_jax.utils.preprocess import IMAGE_EXTENSIONS, list_images
-
-    if not inputs:
-        paths = list_images(sample_frames_dir())
-        if not paths:
-            raise CLIError(f"the bundled sample frames are missing from {sample_frames_dir()} (broken install?)")
-        return paths, True
-    paths: list[pathlib.Path] = []
-    for item in inputs:
-        p = pathlib.Path(item)
-        if p.is_dir():
-            found = list_images(p)
-            if not found:
-                others = sorted(f.name for f in p.iterdir() if f.is_file())[:5]
-                hint = f" (it holds {', '.join(others)})" if others else " (it is empty)"
-                raise CLIError(f"no image files in {p}{hint}; expected {', '.join(IMAGE_EXTENSIONS)}")
-            paths.extend(found)
-        elif p.exists():
-            paths.append(p)
-        else:
-            raise CLIError(f"input not found: {p}")
-    return paths, False
+    return _dir()
 
 
 def _merge_config(name: str):
@@ -159,94 +135,54 @@ def _drop_track(params):
     return params
 
 
-def _compile(config, params, images):
-    import jax
-
-    from httm_jax.models.vggt import VGGT
-
-    model = VGGT(config)
-    return jax.jit(model.apply).lower(params, images).compile()
-
-
-def _infer(compiled, params, images):
-    import jax
-
-    out = compiled(params, images)
-    return jax.block_until_ready(out)
-
-
-def _to_numpy_recon(out, images_np):
-    """Model outputs (batch 1) -> numpy dict of export.write_reconstruction, cameras decoded."""
-    import numpy as np
-
-    from httm_jax.utils.geometry import unproject_depth_map_to_point_map
-    from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
-
-    f32 = lambda x: np.asarray(x, dtype=np.float32)[0]  # noqa: E731
-    h, w = images_np.shape[1:3]
-    pose_enc = f32(out["pose_enc"])
-    ext, intr = pose_encoding_to_extri_intri(pose_enc, (h, w))
-    recon = {
-        "depth": f32(out["depth"]), "depth_conf": f32(out["depth_conf"]),
-        "world_points": f32(out["world_points"]), "world_points_conf": f32(out["world_points_conf"]),
-        "extrinsics": np.asarray(ext, np.float32), "intrinsics": np.asarray(intr, np.float32),
-        "pose_enc": pose_enc, "images": images_np,
-    }
-    recon["world_points_from_depth"] = np.asarray(
-        unproject_depth_map_to_point_map(recon["depth"], recon["extrinsics"], recon["intrinsics"]), np.float32)
-    return recon
-
-
 def cmd_reconstruct(args) -> int:
     out_console, err_console = _consoles(args.quiet)
-    import numpy as np
-
-    from httm_jax.utils.export import check_output_dir, write_reconstruction
-    from httm_jax.utils.preprocess import load_and_preprocess_images
+    from httm_jax import pipeline
+    from httm_jax.utils.export import check_output_dir
 
     if not 0.0 <= args.conf_threshold < 100.0:
         raise CLIError(f"--conf-threshold {args.conf_threshold} must be a percentile in [0, 100)")
     if args.frames_chunk is not None and args.frames_chunk < 1:
         raise CLIError(f"--frames-chunk {args.frames_chunk} must be >= 1")
+    if args.glb:
+        from httm_jax.io import require
+
+        require("trimesh", "glb", "--glb")                 # a missing extra fails before any work
     check_output_dir(args.out, force=args.force)
-    paths, bundled = _collect_images(args.images)
-    if bundled:
-        err_console.print(f"No images given: using the {len(paths)} bundled sample frames in "
-                          f"{sample_frames_dir()} (kitchen scene, Mip-NeRF 360).")
+    if args.images and any(pathlib.Path(p).suffix.lower() in _video_extensions() for p in args.images):
+        from httm_jax.io import require
+
+        require("av", "video", "video input")
+    else:
+        pipeline.collect_image_paths(args.images)            # bad inputs fail before the progress bar
 
     stages = ["preprocess", "load model", "compile", "inference"]
     if args.compare and args.merge != "none":
         stages += ["compile (dense)", "inference (dense)"]
     stages.append("export")
     with _Stages(stages, err_console) as st:
-        def _load():
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                imgs = load_and_preprocess_images(paths, mode=args.mode)
-            for wmsg in caught:
-                st.log(f"[yellow]warning:[/] {wmsg.message}")
-            return imgs
-
-        images = st.run("preprocess", _load)
-        original_wh = []
-        from PIL import Image
-
-        for p in paths:
-            with Image.open(p) as im:
-                original_wh.append(im.size)
+        frames = st.run("preprocess", pipeline.load_frames, args.images, mode=args.mode, fps=args.fps,
+                        max_frames=args.max_frames, warn=lambda m: st.log(f"[yellow]warning:[/] {m}"))
+        n = len(frames.names)
+        if frames.bundled:
+            st.log(f"No images given: using the {n} bundled sample frames in {sample_frames_dir()} "
+                   "(kitchen scene, Mip-NeRF 360).")
+        if frames.source:
+            st.log(f"{frames.source}: {n} frame(s) sampled at {args.fps or 2.0:g} fps "
+                   f"(t = {frames.times_s[0]:.2f} .. {frames.times_s[-1]:.2f} s)")
         config, params, random_weights = st.run("load model", _load_model, args, st.log)
         merged_cfg = dataclasses.replace(config, merge=_merge_config(args.merge))
-        if args.merge == "httm" and len(paths) < merged_cfg.merge.temporal_block:
-            st.log(f"note: {len(paths)} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
+        if args.merge == "httm" and n < merged_cfg.merge.temporal_block:
+            st.log(f"note: {n} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
                    "the block is clipped to the sequence.")
-        batch = images[None]
-        compiled = st.run("compile", _compile, merged_cfg, params, batch)
+        batch = frames.images[None]
+        compiled = st.run("compile", pipeline.compile_forward, merged_cfg, params, batch)
         comparing = args.compare and args.merge != "none"
         runs: dict[str, list[float]] = {"merged": [], "dense": []}
 
         def _timed(fn, key):
             t0 = time.perf_counter()
-            res = _infer(fn, params, batch)
+            res = pipeline.run_forward(fn, params, batch)
             runs[key].append(time.perf_counter() - t0)
             return res
 
@@ -254,25 +190,50 @@ def cmd_reconstruct(args) -> int:
         # can carry one-time costs); the first merged run's outputs are the ones written.
         out = st.run("inference", lambda: [_timed(compiled, "merged") for _ in range(1 + comparing)][0])
         if comparing:
-            dense = st.run("compile (dense)", _compile, dataclasses.replace(config, merge=None), params, batch)
+            dense = st.run("compile (dense)", pipeline.compile_forward, dataclasses.replace(config, merge=None),
+                           params, batch)
             st.run("inference (dense)", lambda: [_timed(dense, "dense") for _ in range(2)] and None)
             del dense
-        images_u8 = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
-        recon = _to_numpy_recon(out, images_u8)
-        recon["original_size_wh"] = np.asarray(original_wh, np.int64)
-        recon["mode"] = np.asarray(args.mode)
+        recon = pipeline.decode(out, frames, args.mode)
         meta = {
             "merge": args.merge, "merge_config": config_dict(merged_cfg.merge), "dtype": args.dtype,
             "mode": args.mode, "checkpoint": args.checkpoint, "random_weights": random_weights,
-            "num_frames": len(paths), "image_size_hw": list(images.shape[1:3]),
+            "num_frames": n, "image_size_hw": list(frames.images.shape[1:3]),
             "conf_threshold_percentile": args.conf_threshold,
             "timings_s": dict(st.times), "inference_runs_s": runs,
         }
-        info = st.run("export", write_reconstruction, args.out, recon, [p.name for p in paths],
-                      conf_threshold=args.conf_threshold, max_points=args.max_points, force=args.force,
-                      preview=not args.no_preview, meta=meta)
+        if frames.source:
+            meta["video"] = {"path": frames.source, "fps": args.fps or 2.0, "max_frames": args.max_frames}
+        info = st.run("export", recon.save, args.out, conf_threshold=args.conf_threshold,
+                      max_points=args.max_points, force=args.force, preview=not args.no_preview,
+                      colmap=args.colmap, glb=args.glb, meta=meta)
 
-    _print_summary(out_console, args, st.times, runs, info, len(paths), images.shape[1:3], random_weights)
+    _print_summary(out_console, args, st.times, runs, info, n, frames.images.shape[1:3], random_weights)
+    return EXIT_OK
+
+
+def _video_extensions():
+    from httm_jax.io.video import VIDEO_EXTENSIONS
+
+    return VIDEO_EXTENSIONS
+
+
+def cmd_view(args) -> int:
+    out_console, _ = _consoles(args.quiet)
+    from httm_jax.io.viewer import write_viewer
+
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.recon) / "viewer.html"
+    if out.exists() and not args.force:
+        raise CLIError(f"{out} exists: choose another --out or pass --force to replace it")
+    info = write_viewer(args.recon, out, max_points=args.max_points)
+    out_console.print(f"wrote {out} ({info['num_points']:,} points, {info['num_frames']} cameras, "
+                      f"{info['bytes'] / 1e6:.1f} MB; self-contained, no network needed)")
+    if args.open:
+        import webbrowser
+
+        webbrowser.open(out.resolve().as_uri())
+    else:
+        out_console.print(f"open it in a browser: {out.resolve().as_uri()}")
     return EXIT_OK
 
 
@@ -420,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="httm-vggt", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"httm-vggt {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="{reconstruct,eval,bench}")
+    sub = parser.add_subparsers(dest="command", metavar="{reconstruct,view,eval,bench}")
 
     r = sub.add_parser(
         "reconstruct", help="reconstruct frames: depth, cameras, points (writes predictions.npz, points.ply, "
@@ -429,8 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "reference frame. Without images the bundled sample frames are used; without "
                     "--checkpoint the VGGT-1B architecture runs with random weights.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    r.add_argument("images", nargs="*", metavar="IMAGES_DIR | FILES",
-                   help="a folder of frames (read in name order) or image files; none: bundled samples")
+    r.add_argument("images", nargs="*", metavar="IMAGES_DIR | FILES | VIDEO",
+                   help="a folder of frames (read in name order), image files, or one video (.mp4, .mov, ...); "
+                        "none: bundled samples")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder (must be empty or new)")
     r.add_argument("--checkpoint", metavar="DIR", help="converted checkpoint (httm-vggt-convert)")
     r.add_argument("--merge", choices=MERGES, default="httm",
@@ -449,6 +411,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-points", type=int, default=2_000_000, metavar="N",
                    help="subsample points.ply to at most N points")
     r.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    r.add_argument("--colmap", action="store_true",
+                   help="also write a COLMAP sparse model: sparse/0/{cameras,images,points3D}.bin + images/")
+    r.add_argument("--glb", action="store_true",
+                   help="also write scene.glb: coloured points + camera frustums (needs httm-jax[glb])")
+    r.add_argument("--fps", type=float, default=None,
+                   help="video input: frames sampled per second (default 2; needs httm-jax[video])")
+    r.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="video input: keep at most N sampled frames")
     r.add_argument("--seed", type=int, default=0, help="PRNG seed of the random weights")
     r.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
     r.add_argument("--config", help=argparse.SUPPRESS)      # tests: architecture JSON (reference format)
@@ -477,6 +447,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=cmd_eval)
 
+    v = sub.add_parser(
+        "view", help="write a self-contained interactive 3D viewer (HTML + WebGL) of a reconstruction",
+        description="Write RECON_DIR/viewer.html: points coloured by image or confidence, camera frustums with "
+                    "their frames, a confidence slider and a frame filter. One file, no network needed.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    v.add_argument("recon", metavar="RECON_DIR", help="a folder written by `httm-vggt reconstruct`")
+    v.add_argument("--out", default=None, metavar="FILE", help="where to write the page (default RECON_DIR/viewer.html)")
+    v.add_argument("--max-points", type=int, default=300_000, metavar="N", help="subsample to at most N points")
+    v.add_argument("--open", action="store_true", help="open the page in the default browser")
+    v.add_argument("--force", action="store_true", help="replace an existing --out file")
+    v.add_argument("--quiet", action="store_true")
+    v.set_defaults(func=cmd_view)
+
     b = sub.add_parser("bench", help="latency benchmark (benchmarks/latency.py of a source checkout)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     b.add_argument("--frames", default="2,4,8", help="comma-separated frame counts")
@@ -498,9 +481,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return EXIT_USAGE
+    from httm_jax.io import MissingExtraError
+
     try:
         return args.func(args)
-    except (CLIError, ValueError, OSError, NotImplementedError) as e:
+    except (CLIError, ValueError, OSError, NotImplementedError, MissingExtraError) as e:
         print(f"httm-vggt {args.command}: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:

@@ -10,7 +10,8 @@ predictions.npz (frames S, processed image H x W; float32 unless noted):
   [S, H, W], world_points_from_depth [S, H, W, 3] (depth unprojected with the predicted cameras),
   extrinsics [S, 3, 4] (camera-from-world, OpenCV axes), intrinsics [S, 3, 3] (pixels of the processed image),
   pose_enc [S, 9], images [S, H, W, 3] uint8 (the processed frames), frames [S] str (input file names),
-  original_size_wh [S, 2] int (input image sizes), mode str ("crop" | "pad").
+  original_size_wh [S, 2] int (input image sizes), mode str ("crop" | "pad"), frame_times [S] float64
+  (seconds into the source video; video input only).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import os
 import pathlib
 import shutil
 import tempfile
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -154,8 +155,9 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
 # ---------------------------------------------------------------- cameras
 
 def cameras_dict(extrinsics: np.ndarray, intrinsics: np.ndarray, image_size_hw: Sequence[int],
-                 frame_names: Sequence[str], pose_enc: np.ndarray | None = None) -> dict[str, Any]:
-    """JSON-ready description of S cameras (see CONVENTION)."""
+                 frame_names: Sequence[str], pose_enc: np.ndarray | None = None,
+                 frame_times: Sequence[float] | None = None) -> dict[str, Any]:
+    """JSON-ready description of S cameras (see CONVENTION); frame_times: [S] seconds into the source video."""
     ext = np.asarray(extrinsics, np.float64)
     intr = np.asarray(intrinsics, np.float64)
     h, w = int(image_size_hw[0]), int(image_size_hw[1])
@@ -174,8 +176,34 @@ def cameras_dict(extrinsics: np.ndarray, intrinsics: np.ndarray, image_size_hw: 
         }
         if pose_enc is not None:
             item["pose_enc"] = np.asarray(pose_enc[i], np.float64).tolist()
+        if frame_times is not None:
+            item["time_s"] = float(frame_times[i])
         frames.append(item)
-    return {"convention": CONVENTION, "image_size_hw": [h, w], "num_frames": len(frames), "frames": frames}
+    out = {"convention": CONVENTION, "image_size_hw": [h, w], "num_frames": len(frames), "frames": frames}
+    bad = sorted({f"frames[{i}].{k}" for i, item in enumerate(frames) for k, v in item.items() if _non_finite(v)})
+    if bad:       # strict JSON has no inf/nan: null there, and say where (predictions.npz keeps the values)
+        out["non_finite"] = bad
+        out["frames"] = [{k: _finite_or_none(v) for k, v in item.items()} for item in frames]
+    return out
+
+
+def _non_finite(v: Any) -> bool:
+    if isinstance(v, float):
+        return not np.isfinite(v)
+    if isinstance(v, (list, dict)):
+        return any(_non_finite(x) for x in (v.values() if isinstance(v, dict) else v))
+    return False
+
+
+def _finite_or_none(v: Any) -> Any:
+    """JSON-ready copy of v with every inf/nan float replaced by None."""
+    if isinstance(v, float):
+        return v if np.isfinite(v) else None
+    if isinstance(v, list):
+        return [_finite_or_none(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _finite_or_none(x) for k, x in v.items()}
+    return v
 
 
 # ---------------------------------------------------------------- preview
@@ -247,8 +275,9 @@ def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.nda
 def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndarray], frame_names: Sequence[str],
                          conf_threshold: float = 50.0, max_points: int | None = 2_000_000, force: bool = False,
                          preview: bool = True, meta: Mapping[str, Any] | None = None,
-                         points_source: str = "depth") -> dict[str, Any]:
-    """Write the four outputs atomically into out_dir.
+                         points_source: str = "depth", frame_times: Sequence[float] | None = None,
+                         extra_writers: Sequence[Callable[..., Sequence[str]]] = ()) -> dict[str, Any]:
+    """Write the four outputs (and any extra ones) atomically into out_dir.
 
     Args:
       recon: numpy arrays with the keys listed in the module docstring (no batch axis); at least depth,
@@ -258,6 +287,10 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
       points_source: "depth" (depth + cameras, with depth_conf) or "pointmap" (the point head, with
         world_points_conf) for points.ply.
       meta: extra JSON-able fields stored in cameras.json under "run".
+      frame_times: [S] seconds into the source video (video input), stored per frame in cameras.json.
+      extra_writers: callables `writer(folder, arrays, points, colors, mask) -> [file names]` run inside the
+        temporary folder after the four files (COLMAP, GLB, ...): arrays as stored in predictions.npz,
+        points [N, 3] / colors [N, 3] the points of points.ply and mask [S, H, W] the confidence mask.
     Returns:
       {"num_points": N, "files": [...]} summary.
     """
@@ -281,6 +314,8 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
     if images.dtype != np.uint8:
         arrays["images"] = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
     arrays["frames"] = np.asarray([str(n) for n in frame_names])
+    if frame_times is not None:
+        arrays["frame_times"] = np.asarray(frame_times, np.float64)
 
     if points_source == "depth":
         pts_map, conf = arrays["world_points_from_depth"], arrays["depth_conf"]
@@ -292,12 +327,15 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
     with atomic_output_dir(out_dir, force=force) as tmp:
         np.savez(tmp / "predictions.npz", **arrays)
         write_ply(tmp / "points.ply", pts, rgb)
-        cams = cameras_dict(arrays["extrinsics"], arrays["intrinsics"], (h, w), frame_names, arrays["pose_enc"])
+        cams = cameras_dict(arrays["extrinsics"], arrays["intrinsics"], (h, w), frame_names, arrays["pose_enc"],
+                            frame_times=frame_times)
         if meta:
             cams["run"] = dict(meta)
-        (tmp / "cameras.json").write_text(json.dumps(cams, indent=1))
+        (tmp / "cameras.json").write_text(json.dumps(cams, indent=1, allow_nan=False))
         files = ["predictions.npz", "points.ply", "cameras.json"]
         if preview:
             write_preview(tmp / "preview.png", arrays["depth"], arrays["extrinsics"], arrays["images"])
             files.append("preview.png")
+        for writer in extra_writers:
+            files.extend(writer(tmp, arrays, pts, rgb, mask))
     return {"num_points": int(pts.shape[0]), "files": files}

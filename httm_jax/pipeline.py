@@ -1,0 +1,282 @@
+"""The reconstruction pipeline: frames -> VGGT forward pass -> decoded cameras and points -> files on disk.
+
+    from httm_jax import load_pretrained
+    from httm_jax.pipeline import reconstruct
+
+    model, params = load_pretrained("ckpt/vggt-1b")
+    rec = reconstruct(["frames/"], model, params)          # or a video, or an [S, H, W, 3] array
+    rec.save("out/", colmap=True, glb=True)
+
+Stages (each usable alone): `load_frames` (image files, a folder, or a video sampled at `fps`) ->
+`compile_forward` / `run_forward` (one jitted VGGT forward pass) -> `decode` (pose encoding -> extrinsics and
+intrinsics, depth unprojected to world points) -> `Reconstruction.save` (predictions.npz, points.ply,
+cameras.json, preview.png, and optionally a COLMAP model and scene.glb, written atomically by
+utils.export.write_reconstruction). The CLI (`httm-vggt reconstruct`) is a thin layer over these.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import warnings
+from typing import Any, Callable, Mapping, Optional, Sequence, Union
+
+import numpy as np
+
+from httm_jax.io.video import is_video, read_video_frames
+from httm_jax.utils.export import write_reconstruction
+from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, list_images, load_and_preprocess_images,
+                                       preprocess_image)
+
+PathLike = Union[str, pathlib.Path]
+
+
+def sample_frames_dir() -> pathlib.Path:
+    """Folder of the sample frames bundled with the package (kitchen, Mip-NeRF 360; see assets/README.md)."""
+    from importlib.resources import files
+
+    return pathlib.Path(str(files("httm_jax") / "assets" / "sample_frames"))
+
+
+# ---------------------------------------------------------------- frames
+
+@dataclasses.dataclass(frozen=True)
+class Frames:
+    """Preprocessed input frames.
+
+    images [S, H, W, 3] float32 in [0, 1]; names [S] (file names, or "<video>_t<seconds>");
+    original_size_wh [S, 2] int; times_s [S] seconds into the video (None for image files);
+    source: the video path (None for image files); bundled: the package's sample frames were used.
+    """
+    images: np.ndarray
+    names: list
+    original_size_wh: np.ndarray
+    times_s: Optional[list] = None
+    source: Optional[str] = None
+    bundled: bool = False
+
+
+def collect_image_paths(inputs: Sequence[PathLike]) -> tuple[list[pathlib.Path], bool]:
+    """Inputs (folders and/or image files; none: the bundled samples) -> (image paths, bundled)."""
+    if not inputs:
+        paths = list_images(sample_frames_dir())
+        if not paths:
+            raise ValueError(f"the bundled sample frames are missing from {sample_frames_dir()} (broken install?)")
+        return paths, True
+    paths: list[pathlib.Path] = []
+    for item in inputs:
+        p = pathlib.Path(item)
+        if p.is_dir():
+            found = list_images(p)
+            if not found:
+                others = sorted(f.name for f in p.iterdir() if f.is_file())[:5]
+                hint = f" (it holds {', '.join(others)})" if others else " (it is empty)"
+                raise ValueError(f"no image files in {p}{hint}; expected {', '.join(IMAGE_EXTENSIONS)}")
+            paths.extend(found)
+        elif p.exists():
+            paths.append(p)
+        else:
+            raise ValueError(f"input not found: {p}")
+    return paths, False
+
+
+def load_frames(inputs: Sequence[PathLike] = (), mode: str = "crop", fps: Optional[float] = None,
+                max_frames: Optional[int] = None,
+                warn: Optional[Callable[[str], None]] = None) -> Frames:
+    """Image files / folders (read in name order) or one video file -> Frames.
+
+    A video is sampled at `fps` (default 2) frames per second, keeping at most `max_frames`; fps and
+    max_frames are refused for image inputs (nothing is dropped silently). `warn` receives preprocessing
+    warnings (mixed sizes); default: they are re-issued as Python warnings.
+    """
+    inputs = [inputs] if isinstance(inputs, (str, pathlib.Path)) else list(inputs)
+    videos = [p for p in inputs if is_video(p)]
+    if videos:
+        if len(inputs) != 1:
+            raise ValueError(f"a video input must be the only input; got {len(inputs)} inputs including "
+                             f"{videos[0]}")
+        vid = read_video_frames(videos[0], fps=2.0 if fps is None else fps, max_frames=max_frames)
+        images = np.stack([preprocess_image(im, mode) for im in vid.images])
+        return Frames(images, list(vid.names), np.asarray([vid.size_wh] * len(vid.names), np.int64),
+                      list(vid.times_s), str(videos[0]))
+    if fps is not None or max_frames is not None:
+        raise ValueError("--fps and --max-frames apply to a video input only (pass an .mp4/.mov/... file)")
+    paths, bundled = collect_image_paths(inputs)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        images = load_and_preprocess_images(paths, mode=mode)
+    for w in caught:
+        (warn or (lambda m: warnings.warn(m, stacklevel=2)))(str(w.message))
+    from PIL import Image
+
+    sizes = []
+    for p in paths:
+        with Image.open(p) as im:
+            sizes.append(im.size)
+    return Frames(images, [p.name for p in paths], np.asarray(sizes, np.int64), bundled=bundled)
+
+
+def frames_from_array(images: np.ndarray, names: Optional[Sequence[str]] = None) -> Frames:
+    """An [S, H, W, 3] array (uint8, or float in [0, 1]; H, W multiples of 14) -> Frames, as is."""
+    x = np.asarray(images)
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"images must be [S, H, W, 3], got shape {x.shape}")
+    x = x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
+    s, h, w = x.shape[:3]
+    names = list(names) if names is not None else [f"frame_{i:05d}" for i in range(s)]
+    if len(names) != s:
+        raise ValueError(f"{len(names)} names for {s} frames")
+    return Frames(x, names, np.asarray([[w, h]] * s, np.int64))
+
+
+# ---------------------------------------------------------------- model
+
+def compile_forward(config, params, batch):
+    """Jit-compile VGGT(config).apply for this batch [1, S, H, W, 3] -> a compiled executable."""
+    import jax
+
+    from httm_jax.models.vggt import VGGT
+
+    return jax.jit(VGGT(config).apply).lower(params, batch).compile()
+
+
+def run_forward(compiled, params, batch) -> dict:
+    """One forward pass, waited for (so that timings are real)."""
+    import jax
+
+    return jax.block_until_ready(compiled(params, batch))
+
+
+# ---------------------------------------------------------------- reconstruction
+
+@dataclasses.dataclass
+class Reconstruction:
+    """One decoded reconstruction (frames S, processed size H x W; no batch axis).
+
+    depth [S, H, W, 1], depth_conf [S, H, W], world_points [S, H, W, 3] (point head), world_points_conf
+    [S, H, W], world_points_from_depth [S, H, W, 3], extrinsics [S, 3, 4] world-to-camera (OpenCV axes),
+    intrinsics [S, 3, 3] (pixels of the processed frames), pose_enc [S, 9], images [S, H, W, 3] uint8,
+    frame_names [S], original_size_wh [S, 2], mode, frame_times [S] seconds (video input) or None.
+    """
+    depth: np.ndarray
+    depth_conf: np.ndarray
+    world_points: np.ndarray
+    world_points_conf: np.ndarray
+    world_points_from_depth: np.ndarray
+    extrinsics: np.ndarray
+    intrinsics: np.ndarray
+    pose_enc: np.ndarray
+    images: np.ndarray
+    frame_names: list
+    original_size_wh: Optional[np.ndarray] = None
+    mode: str = "crop"
+    frame_times: Optional[np.ndarray] = None
+
+    ARRAYS = ("depth", "depth_conf", "world_points", "world_points_conf", "world_points_from_depth",
+              "extrinsics", "intrinsics", "pose_enc", "images")
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.depth.shape[0])
+
+    @property
+    def image_size_hw(self) -> tuple[int, int]:
+        return int(self.depth.shape[1]), int(self.depth.shape[2])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of predictions.npz (see utils.export)."""
+        out = {k: getattr(self, k) for k in self.ARRAYS}
+        if self.original_size_wh is not None:
+            out["original_size_wh"] = np.asarray(self.original_size_wh, np.int64)
+        out["mode"] = np.asarray(self.mode)
+        return out
+
+    def save(self, folder: PathLike, *, conf_threshold: float = 50.0, max_points: Optional[int] = 2_000_000,
+             force: bool = False, preview: bool = True, colmap: bool = False, glb: bool = False,
+             meta: Optional[Mapping[str, Any]] = None) -> dict[str, Any]:
+        """Write predictions.npz, points.ply, cameras.json, preview.png (+ sparse/0 and images/ with colmap,
+        scene.glb with glb) into `folder`, atomically (utils.export.write_reconstruction: a temporary folder
+        beside `folder`, renamed into place when complete). Returns {"num_points", "files"}."""
+        writers = []
+        if colmap:
+            from httm_jax.io.colmap import colmap_writer
+
+            writers.append(colmap_writer(max_points=max_points))
+        if glb:
+            from httm_jax.io import require
+            from httm_jax.io.glb import glb_writer
+
+            require("trimesh", "glb", "scene.glb")           # fail before anything is written
+            writers.append(glb_writer())
+        return write_reconstruction(folder, self.arrays(), self.frame_names, conf_threshold=conf_threshold,
+                                    max_points=max_points, force=force, preview=preview, meta=meta,
+                                    frame_times=None if self.frame_times is None else list(self.frame_times),
+                                    extra_writers=writers)
+
+    @classmethod
+    def load(cls, folder: PathLike) -> "Reconstruction":
+        """Read back a folder written by save (or its predictions.npz)."""
+        p = pathlib.Path(folder)
+        npz = p / "predictions.npz" if p.is_dir() else p
+        if not npz.is_file():
+            raise ValueError(f"{npz} not found: expected a folder written by `httm-vggt reconstruct`")
+        with np.load(npz) as z:
+            missing = [k for k in cls.ARRAYS + ("frames",) if k not in z]
+            if missing:
+                raise ValueError(f"{npz} is missing {missing}: not written by `httm-vggt reconstruct`?")
+            kw = {k: z[k] for k in cls.ARRAYS}
+            return cls(**kw, frame_names=[str(x) for x in z["frames"]],
+                       original_size_wh=z["original_size_wh"] if "original_size_wh" in z else None,
+                       mode=str(z["mode"]) if "mode" in z else "crop",
+                       frame_times=z["frame_times"] if "frame_times" in z else None)
+
+
+def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Reconstruction:
+    """Model outputs (batch 1) + their Frames -> Reconstruction: cameras decoded from the pose encoding
+    (intrinsics in pixels of the processed frames), depth unprojected to world points."""
+    from httm_jax.utils.geometry import unproject_depth_map_to_point_map
+    from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
+
+    f32 = lambda x: np.asarray(x, dtype=np.float32)[0]  # noqa: E731
+    h, w = frames.images.shape[1:3]
+    pose_enc = f32(outputs["pose_enc"])
+    ext, intr = pose_encoding_to_extri_intri(pose_enc, (h, w))
+    depth = f32(outputs["depth"])
+    ext, intr = np.asarray(ext, np.float32), np.asarray(intr, np.float32)
+    images_u8 = np.clip(np.round(frames.images * 255.0), 0, 255).astype(np.uint8)
+    return Reconstruction(
+        depth=depth, depth_conf=f32(outputs["depth_conf"]), world_points=f32(outputs["world_points"]),
+        world_points_conf=f32(outputs["world_points_conf"]),
+        world_points_from_depth=np.asarray(unproject_depth_map_to_point_map(depth, ext, intr), np.float32),
+        extrinsics=ext, intrinsics=intr, pose_enc=pose_enc, images=images_u8, frame_names=list(frames.names),
+        original_size_wh=frames.original_size_wh, mode=mode,
+        frame_times=None if frames.times_s is None else np.asarray(frames.times_s, np.float64))
+
+
+def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames], model, params, *,
+                mode: str = "crop", fps: Optional[float] = None, max_frames: Optional[int] = None,
+                frames_chunk: Optional[int] = None) -> Reconstruction:
+    """Frames -> Reconstruction with one forward pass of `model`.
+
+    Args:
+      images: image paths / a folder / one video path (see load_frames), an [S, H, W, 3] array
+        (frames_from_array), or Frames.
+      model: a VGGT module (its config, merge included, is used) or a VGGTConfig.
+      params: its parameters ({"params": ...}).
+      fps, max_frames: video sampling. frames_chunk: frames per DPT-head chunk (memory).
+    """
+    from httm_jax.models.vggt import VGGTConfig
+
+    if isinstance(images, Frames):
+        frames = images
+    elif isinstance(images, np.ndarray):
+        frames = frames_from_array(images)
+    else:
+        frames = load_frames(images, mode=mode, fps=fps, max_frames=max_frames)
+    config = model if isinstance(model, VGGTConfig) else model.config
+    config = dataclasses.replace(config, enable_track=False)
+    if frames_chunk is not None:
+        config = dataclasses.replace(config, dpt_frames_chunk=frames_chunk)
+    batch = frames.images[None]
+    out = run_forward(compile_forward(config, params, batch), params, batch)
+    return decode(out, frames, mode)
