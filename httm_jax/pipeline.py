@@ -44,7 +44,7 @@ def sample_frames_dir() -> pathlib.Path:
 class Frames:
     """Preprocessed input frames.
 
-    images [S, H, W, 3] float32 in [0, 1]; names [S] (file names, or "<video>_t<seconds>");
+    images [S, H, W, 3] float32 in [0, 1]; names [S] (file names, or "<video stem>_00000", ...);
     original_size_wh [S, 2] int; times_s [S] seconds into the video (None for image files);
     source: the video path (None for image files); bundled: the package's sample frames were used.
     """

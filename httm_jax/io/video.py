@@ -16,7 +16,7 @@ VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm", ".mpg", ".m
 class VideoFrames(NamedTuple):
     images: list          # PIL RGB images
     times_s: list[float]  # seconds from the first frame of the stream
-    names: list[str]      # "<stem>_t<seconds>" frame names
+    names: list[str]      # "<stem>_00000", ... (the times are in times_s)
     size_wh: tuple[int, int]
 
 
@@ -64,5 +64,5 @@ def read_video_frames(path: str | os.PathLike, fps: float = 2.0, max_frames: int
                 break
     if not images:
         raise ValueError(f"no frames could be decoded from {p}")
-    names = [f"{p.stem}_t{t:09.3f}" for t in times]
+    names = [f"{p.stem}_{k:05d}" for k in range(len(times))]
     return VideoFrames(images, times, names, images[0].size)
