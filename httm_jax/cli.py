@@ -69,6 +69,31 @@ class _Stages:
     def log(self, msg: str) -> None:
         self._progress.console.print(msg)
 
+    def detail(self, text: str) -> None:
+        """Show `text` as the current stage's description (progress inside a long stage)."""
+        self._progress.update(self._task, description=text)
+
+
+class _StepProgress:
+    """on_step of pipeline.StagedForward: the step in the bar, and after the first DPT chunk an ETA (its time
+    times the chunks left), logged once."""
+
+    def __init__(self, st: _Stages, label: str):
+        self.st, self.label = st, label
+        self.t0 = self.last = time.perf_counter()
+        self.chunk_s: Optional[float] = None
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        now = time.perf_counter()
+        took, self.last = now - self.last, now
+        left = total - done
+        if self.chunk_s is None and "head" in stage and "/" in stage:
+            self.chunk_s = took
+            self.st.log(f"{self.label}: {stage} took {took:.2f} s; ETA {took * left:.1f} s for the {left} "
+                        f"chunk(s) left ({now - self.t0:.1f} s so far)")
+        eta = f", ETA {self.chunk_s * left:.0f} s" if self.chunk_s is not None and left else ""
+        self.st.detail(f"{self.label} {done}/{total}: {stage} done{eta}")
+
 
 # ---------------------------------------------------------------- reconstruct
 
@@ -176,13 +201,23 @@ def cmd_reconstruct(args) -> int:
             st.log(f"note: {n} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
                    "the block is clipped to the sequence.")
         batch = frames.images[None]
-        compiled = st.run("compile", pipeline.compile_forward, merged_cfg, params, batch)
+        # More than one DPT chunk: run the forward pass in steps (aggregator, camera head, DPT chunks) so that
+        # the bar says where inference is and the first chunk gives an ETA; the outputs are the same.
+        staged = n > merged_cfg.dpt_frames_chunk
+
+        def _compile(cfg):
+            return pipeline.StagedForward(cfg, params, batch) if staged else pipeline.compile_forward(cfg, params,
+                                                                                                      batch)
+
+        compiled = st.run("compile", _compile, merged_cfg)
         comparing = args.compare and args.merge != "none"
         runs: dict[str, list[float]] = {"merged": [], "dense": []}
 
         def _timed(fn, key):
             t0 = time.perf_counter()
-            res = pipeline.run_forward(fn, params, batch)
+            label = "inference" if key == "merged" else "inference (dense)"
+            res = fn(params, batch, on_step=_StepProgress(st, label)) if staged else pipeline.run_forward(
+                fn, params, batch)
             runs[key].append(time.perf_counter() - t0)
             return res
 
@@ -190,8 +225,7 @@ def cmd_reconstruct(args) -> int:
         # can carry one-time costs); the first merged run's outputs are the ones written.
         out = st.run("inference", lambda: [_timed(compiled, "merged") for _ in range(1 + comparing)][0])
         if comparing:
-            dense = st.run("compile (dense)", pipeline.compile_forward, dataclasses.replace(config, merge=None),
-                           params, batch)
+            dense = st.run("compile (dense)", _compile, dataclasses.replace(config, merge=None))
             st.run("inference (dense)", lambda: [_timed(dense, "dense") for _ in range(2)] and None)
             del dense
         recon = pipeline.decode(out, frames, args.mode)

@@ -147,6 +147,102 @@ def run_forward(compiled, params, batch) -> dict:
     return jax.block_until_ready(compiled(params, batch))
 
 
+class StagedForward:
+    """VGGT(config)'s forward pass as separately compiled steps, so that a long sequence reports where it is:
+    the aggregator, the camera head, then the depth and point heads `config.dpt_frames_chunk` frames at a
+    time. Same outputs as VGGT(config).apply (the DPT heads see every frame on its own; the ragged last chunk
+    overlaps the previous one instead of being padded, as DPTHead._chunked does).
+
+    TODO(issue 14): this repeats VGGT.__call__'s head wiring; once the model has one head-wiring forward
+    pass, build the steps from it.
+
+        staged = StagedForward(config, params, batch)      # compiles every step
+        out = staged(params, batch, on_step=lambda stage, done, total: ...)
+    """
+
+    def __init__(self, config, params, batch):
+        import jax
+
+        from httm_jax.models.aggregator import Aggregator
+        from httm_jax.models.camera_head import CameraHead
+        from httm_jax.models.dpt_head import DPTHead
+
+        if config.enable_track:
+            raise ValueError("StagedForward runs the camera, depth and point heads only (enable_track=False)")
+        self.config = config
+        c = config
+        b, self.num_frames = batch.shape[:2]
+        if b != 1:
+            raise ValueError(f"StagedForward takes one sequence (batch 1), got batch {b}")
+        self.chunk = min(int(c.dpt_frames_chunk), self.num_frames)
+        self.psi = 1 + c.num_register_tokens
+        p = params["params"] if "params" in params else params
+        aggregator = Aggregator(c, c.output_layers())
+
+        def agg(pp, x):
+            return aggregator.apply({"params": pp}, x)
+
+        self._agg = jax.jit(agg).lower(p["aggregator"], batch).compile()
+        tokens = jax.eval_shape(agg, p["aggregator"], batch)
+        self._heads = {}
+        if c.enable_camera:
+            cam = CameraHead(c.camera_head)
+            self._cam = jax.jit(lambda pp, t: cam.apply({"params": pp}, t)[-1]).lower(
+                p["camera_head"], tokens[c.depth - 1]).compile()
+        chunk_tokens = {k: jax.ShapeDtypeStruct((1, self.chunk, *v.shape[2:]), v.dtype) for k, v in tokens.items()}
+        chunk_images = jax.ShapeDtypeStruct((1, self.chunk, *batch.shape[2:]), batch.dtype)
+        for name, on, hcfg, keys in (("depth_head", c.enable_depth, c.depth_head_config, ("depth", "depth_conf")),
+                                     ("point_head", c.enable_point, c.point_head_config,
+                                      ("world_points", "world_points_conf"))):
+            if not on:
+                continue
+            head = DPTHead(hcfg())
+            fn = jax.jit(lambda pp, t, x, head=head: head.apply({"params": pp}, t, x, self.psi,
+                                                               frames_chunk=self.chunk))
+            needed = {k: chunk_tokens[k] for k in hcfg().intermediate_layer_idx}
+            self._heads[name] = (fn.lower(p[name], needed, chunk_images).compile(), keys,
+                                 hcfg().intermediate_layer_idx)
+
+    def steps(self) -> int:
+        """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head."""
+        n_chunks = -(-self.num_frames // self.chunk)
+        return 1 + int(self.config.enable_camera) + n_chunks * len(self._heads)
+
+    def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
+        import jax
+        import jax.numpy as jnp
+
+        p = params["params"] if "params" in params else params
+        total, done = self.steps(), 0
+
+        def step(stage):
+            nonlocal done
+            done += 1
+            if on_step is not None:
+                on_step(stage, done, total)
+
+        tokens = jax.block_until_ready(self._agg(p["aggregator"], batch))
+        step("aggregator")
+        out: dict[str, Any] = {}
+        if self.config.enable_camera:
+            out["pose_enc"] = jax.block_until_ready(self._cam(p["camera_head"], tokens[self.config.depth - 1]))
+            step("camera head")
+        s, chunk = self.num_frames, self.chunk
+        starts = [min(i * chunk, s - chunk) for i in range(-(-s // chunk))]
+        for name, (fn, keys, layers) in self._heads.items():
+            parts = []
+            for k, a in enumerate(starts):
+                tok = {i: tokens[i][:, a:a + chunk] for i in layers}
+                res = jax.block_until_ready(fn(p[name], tok, batch[:, a:a + chunk]))
+                lo = 0 if k == 0 else (starts[k - 1] + chunk) - a          # skip the overlap
+                parts.append([r[:, lo:] for r in res])
+                step(f"{name.replace('_', ' ')} {k + 1}/{len(starts)}")
+            for j, key in enumerate(keys):
+                out[key] = jnp.concatenate([pt[j] for pt in parts], axis=1)
+        out["images"] = batch
+        return out
+
+
 # ---------------------------------------------------------------- reconstruction
 
 @dataclasses.dataclass
@@ -255,7 +351,8 @@ def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Re
 
 def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames], model, params, *,
                 mode: str = "crop", fps: Optional[float] = None, max_frames: Optional[int] = None,
-                frames_chunk: Optional[int] = None) -> Reconstruction:
+                frames_chunk: Optional[int] = None,
+                on_step: Optional[Callable[[str, int, int], None]] = None) -> Reconstruction:
     """Frames -> Reconstruction with one forward pass of `model`.
 
     Args:
@@ -264,6 +361,8 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
       model: a VGGT module (its config, merge included, is used) or a VGGTConfig.
       params: its parameters ({"params": ...}).
       fps, max_frames: video sampling. frames_chunk: frames per DPT-head chunk (memory).
+      on_step: progress callback (stage, done, total); given, the forward pass runs in steps (StagedForward:
+        the same outputs) and it is called after each.
     """
     from httm_jax.models.vggt import VGGTConfig
 
@@ -278,5 +377,8 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
     if frames_chunk is not None:
         config = dataclasses.replace(config, dpt_frames_chunk=frames_chunk)
     batch = frames.images[None]
-    out = run_forward(compile_forward(config, params, batch), params, batch)
+    if on_step is not None:
+        out = StagedForward(config, params, batch)(params, batch, on_step=on_step)
+    else:
+        out = run_forward(compile_forward(config, params, batch), params, batch)
     return decode(out, frames, mode)

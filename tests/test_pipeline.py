@@ -105,6 +105,26 @@ def test_python_api_matches_the_cli(cli_recon, ckpt, frames_dir, tmp_path):
     assert back.frame_names == rec.frame_names and back.mode == "crop"
 
 
+def test_long_runs_report_steps_and_an_eta_with_the_same_outputs(cli_recon, ckpt, frames_dir, tmp_path, capsys):
+    # 3 frames in DPT chunks of 2: aggregator, camera head, 2 chunks per head (the last overlapping).
+    out = tmp_path / "rec"
+    assert cli.main(["reconstruct", str(frames_dir), "--out", str(out), "--checkpoint", str(ckpt),
+                     "--frames-chunk", "2", "--no-preview"]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert "inference: depth head 1/2 took" in err and "ETA" in err and "for the 3 chunk(s) left" in err
+    staged, single = np.load(out / "predictions.npz"), np.load(cli_recon / "predictions.npz")
+    for k in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
+        np.testing.assert_allclose(staged[k], single[k], rtol=1e-5, atol=1e-6, err_msg=k)
+
+    from httm_jax import load_pretrained
+
+    model, params = load_pretrained(str(ckpt), dtype=None)
+    steps = []
+    pipeline.reconstruct([frames_dir], model, params, frames_chunk=2, on_step=lambda *a: steps.append(a))
+    assert steps == [("aggregator", 1, 6), ("camera head", 2, 6), ("depth head 1/2", 3, 6),
+                     ("depth head 2/2", 4, 6), ("point head 1/2", 5, 6), ("point head 2/2", 6, 6)]
+
+
 def _write_clip(path, n=15, rate=10):
     av = pytest.importorskip("av", reason="pip install 'httm-jax[video]' (PyAV) for video input")
     with av.open(str(path), "w") as c:
