@@ -436,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=("crop", "pad"), default="crop",
                    help="crop: width 518, centre-crop height > 518; pad: longer side 518, pad to 518x518")
     r.add_argument("--conf-threshold", type=float, default=50.0, metavar="P",
-                   help="leave the P%% least confident pixels out of points.ply")
+                   help="leave the P%% least confident pixels out of points.ply (and the --colmap/--glb points)")
     r.add_argument("--frames-chunk", type=int, default=None, metavar="N",
                    help="frames per DPT-head chunk (lower: less memory; default: the model's, 8)")
     r.add_argument("--compare", action="store_true",
@@ -487,7 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "their frames, a confidence slider and a frame filter. One file, no network needed.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     v.add_argument("recon", metavar="RECON_DIR", help="a folder written by `httm-vggt reconstruct`")
-    v.add_argument("--out", default=None, metavar="FILE", help="where to write the page (default RECON_DIR/viewer.html)")
+    v.add_argument("--out", default=None, metavar="FILE",
+                   help="where to write the page (default RECON_DIR/viewer.html)")
     v.add_argument("--max-points", type=int, default=300_000, metavar="N", help="subsample to at most N points")
     v.add_argument("--open", action="store_true", help="open the page in the default browser")
     v.add_argument("--force", action="store_true", help="replace an existing --out file")
