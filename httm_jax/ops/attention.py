@@ -49,9 +49,29 @@ def attend(q, k, v, bias=None):
 
 
 def _cudnn(q, k, v, bias):
+    """cuDNN flash attention of q [B, H, Lq, E] on k, v [B, H, Lk, E] (bf16/fp16), scale 1/sqrt(E).
+
+    cuDNN takes a bias only of the full [B, H, Lq, Lk] shape; a per-key bias [B, H, 1, Lk] (HTTM's
+    log cluster sizes) instead rides in two extra feature columns: q gets ones, k gets the bias times
+    sqrt(E) split into a bf16 head and its remainder (so the sum is exact to ~2^-16 relative), and the
+    head dim is zero-padded to a multiple of 8 (v too: cuDNN wants equal q/v head dims)."""
+    e = q.shape[-1]
+    scale = 1.0 / math.sqrt(e)
+    if bias is not None and bias.shape[-2] == 1 and q.shape[2] > 1:
+        b_, h_, lq, _ = q.shape
+        lk = k.shape[2]
+        key_bias = jnp.broadcast_to(bias, (b_, h_, 1, lk))[:, :, 0].astype(jnp.float32) / scale
+        hi = key_bias.astype(k.dtype)
+        lo = jnp.where(jnp.isfinite(key_bias), key_bias - hi.astype(jnp.float32), 0.0).astype(k.dtype)
+        pad = -(-(e + 2) // 8) * 8 - e - 2
+        zeros = lambda x: jnp.zeros((*x.shape[:3], pad), x.dtype)  # noqa: E731
+        q = jnp.concatenate([q, jnp.ones((b_, h_, lq, 2), q.dtype), zeros(q)], axis=-1)
+        k = jnp.concatenate([k, hi[..., None], lo[..., None], zeros(k)], axis=-1)
+        v = jnp.pad(v, ((0, 0), (0, 0), (0, 0), (0, 2 + pad)))
+        bias = None
     out = jax.nn.dot_product_attention(
-        q.swapaxes(1, 2), k.swapaxes(1, 2), v.swapaxes(1, 2), bias=bias, implementation="cudnn")
-    return out.swapaxes(1, 2)
+        q.swapaxes(1, 2), k.swapaxes(1, 2), v.swapaxes(1, 2), bias=bias, scale=scale, implementation="cudnn")
+    return out.swapaxes(1, 2)[..., :e]
 
 
 def auto_chunk(rows_per_step_factor: int, lk: int, max_logits_bytes: int) -> int:

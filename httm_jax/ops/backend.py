@@ -1,9 +1,10 @@
 """Which accelerator the program being traced targets: one answer for every GPU-only branch.
 
-`targets_gpu()` is True when jax's default backend is a GPU, or while tracing under an abstract mesh whose
-device is a GPU (`httm_jax.kernels.lowering.lower_for_gpu` lowers for an H100 on a CPU-only machine that
-way). Every branch that differs on GPU (cuDNN attention, the padded HTTM attention, native Pallas kernels)
-asks this function, so a CPU test that lowers for CUDA sees the same program a GPU would run.
+`targets_gpu()` is True when jax's default backend is a GPU (or the device set by `jax.default_device` is
+one: a CPU reference run on a GPU machine sets a CPU device), or while tracing under an abstract mesh whose
+device is a GPU (`httm_jax.kernels.lowering.lower_for_gpu` lowers for an H100 on a CPU-only machine that way).
+Every branch that differs on GPU (cuDNN attention, the padded HTTM attention, native Pallas kernels) asks
+this function, so a CPU test that lowers for CUDA sees the same program a GPU would run.
 """
 
 from __future__ import annotations
@@ -26,4 +27,7 @@ def targets_gpu() -> bool:
     platform = abstract_platform()
     if platform is not None:
         return platform in _GPU_PLATFORMS
+    device = jax.config.jax_default_device  # `with jax.default_device(cpu):` on a GPU machine -> CPU program
+    if device is not None:
+        return getattr(device, "platform", str(device)) in _GPU_PLATFORMS
     return jax.default_backend() == "gpu"

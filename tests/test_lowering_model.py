@@ -1,0 +1,101 @@
+"""The whole VGGT, with its GPU branches selected, lowers for an H100 on a CPU-only machine.
+
+Under `lowering.lower_for_gpu` (an abstract H100 mesh) `ops.backend.targets_gpu()` is True, so the traced
+program is the one a GPU runs: cuDNN flash attention (bf16), the padded HTTM attention and the native Pallas
+aggregation kernels (Triton custom calls). Params are abstract (jax.eval_shape): nothing is allocated.
+Also: the per-key bias that `_cudnn` folds into two extra feature columns gives the same attention.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from httm_jax.kernels import lowering
+from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
+from httm_jax.ops import attention
+from httm_jax.ops.backend import targets_gpu
+from httm_jax.ops.config import HTTMConfig
+
+
+def _skip_unless_lowerable():
+    if lowering.lowering_compiles_triton():
+        from jax._src.lib import triton
+
+        if not triton.has_compilation_handler("cuda"):
+            pytest.skip("this jaxlib (> 0.10.2) compiles Triton while lowering and needs the jax CUDA plugin")
+    if not lowering.cudnn_lowering_supported():
+        pytest.skip("this jax's cuDNN attention cannot be lowered without a GPU (its version query moved)")
+
+
+def _tiny(fixtures_dir, **kw):
+    return VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False,
+                                          dtype="bfloat16", **kw)
+
+
+def test_abstract_gpu_mesh_selects_the_gpu_branches():
+    assert not targets_gpu()  # the suite runs on CPU
+    with jax.sharding.use_abstract_mesh(lowering.gpu_abstract_mesh()):
+        assert targets_gpu()
+    with jax.default_device(jax.devices("cpu")[0]):
+        assert not targets_gpu()
+
+
+@pytest.mark.parametrize("merge, triton_calls", [(None, 0), (HTTMConfig(), 8)])
+def test_tiny_model_lowers_for_h100(fixtures_dir, merge, triton_calls):
+    _skip_unless_lowerable()
+    cfg = _tiny(fixtures_dir, merge=merge)
+    images = jax.ShapeDtypeStruct((1, 4, 140, 182, 3), jnp.float32)
+    low = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images)
+    text = low.as_text()
+    # frame attention (scanned body), global attention, camera trunk: all cuDNN; no XLA softmax fallback
+    assert lowering.cudnn_call_count(text) >= 3
+    assert lowering.triton_call_count(text) == triton_calls
+    assert low.out_info["depth"].shape == (1, 4, 140, 182, 1)
+
+
+def test_proportional_attention_lowers_with_cudnn(fixtures_dir):
+    _skip_unless_lowerable()
+    cfg = _tiny(fixtures_dir, merge=HTTMConfig(proportional_attention=True), enable_depth=False,
+                enable_point=False)
+    images = jax.ShapeDtypeStruct((1, 3, 70, 98, 3), jnp.float32)
+    text = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images).as_text()
+    assert lowering.cudnn_call_count(text) >= 3 and lowering.triton_call_count(text) > 0
+
+
+def test_vggt_1b_httm_lowers_for_h100_at_8_frames():
+    # the issue's check: VGGT-1B, bf16, HTTM (paper defaults), 8 frames at 518x392
+    _skip_unless_lowerable()
+    cfg = VGGTConfig(enable_track=False, dtype="bfloat16", merge=HTTMConfig())
+    images = jax.ShapeDtypeStruct((1, 8, 392, 518, 3), jnp.float32)
+    text = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images).as_text()
+    assert lowering.triton_call_count(text) == 8
+    assert lowering.cudnn_call_count(text) >= 3
+
+
+def test_folded_key_bias_equals_the_bias(monkeypatch):
+    # _cudnn's per-key bias folding, run through jax's XLA attention (cuDNN needs a GPU): same result as
+    # the plain bias, in bf16 within bf16 rounding.
+    real = jax.nn.dot_product_attention
+    monkeypatch.setattr(jax.nn, "dot_product_attention",
+                        lambda *a, implementation=None, **kw: real(*a, implementation="xla", **kw))
+    kq, kk, kv, kb = jax.random.split(jax.random.PRNGKey(0), 4)
+    b, h, lq, lk, e = 1, 2, 24, 40, 64
+    q = jax.random.normal(kq, (b, h, lq, e), jnp.float32)
+    k = jax.random.normal(kk, (b, h, lk, e), jnp.float32)
+    v = jax.random.normal(kv, (b, h, lk, e), jnp.float32)
+    bias = jnp.log(jax.random.randint(kb, (b, h, 1, lk), 1, 3840).astype(jnp.float32))
+    want = attention.attend(q, k, v, bias)
+    got = attention._cudnn(q.astype(jnp.bfloat16), k.astype(jnp.bfloat16), v.astype(jnp.bfloat16), bias)
+    assert got.shape == want.shape and got.dtype == jnp.bfloat16
+    ref_bf16 = attention.attend(q.astype(jnp.bfloat16), k.astype(jnp.bfloat16), v.astype(jnp.bfloat16), bias)
+    err = float(jnp.max(jnp.abs(got.astype(jnp.float32) - ref_bf16.astype(jnp.float32))))
+    assert err < 2e-2, err
+    assert float(jnp.max(jnp.abs(got.astype(jnp.float32) - want))) < 5e-2
+    # a full [B, H, Lq, Lk] bias goes to cuDNN as it is
+    full = jnp.broadcast_to(bias, (b, h, lq, lk))
+    got_full = attention._cudnn(q.astype(jnp.bfloat16), k.astype(jnp.bfloat16), v.astype(jnp.bfloat16), full)
+    np.testing.assert_allclose(np.asarray(got_full, np.float32), np.asarray(ref_bf16, np.float32), atol=2e-2)
+    assert math.isfinite(err)
