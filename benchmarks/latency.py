@@ -4,7 +4,7 @@ VGGT-1B architecture with random weights (speed does not depend on the weights' 
 point heads (no tracking), at a chosen resolution and precision. Prints a table and writes JSON.
 
 CPU (minutes):   python3 benchmarks/latency.py --frames 2 4 8 --height 112 --width 154
-GPU (one H100):  bash benchmarks/gpu_latency.sh OUT_DIR   (100 / 300 / 1000 frames at 518x392, bf16)
+GPU (one H100):  bash benchmarks/gpu_check.sh OUT_DIR   (100 / 300 / 1000 frames at 518x392, bf16, and more)
 
 Each row also states the attention share of the aggregator's FLOPs for dense: it bounds what merging can
 win at that scale (Amdahl). `--estimate-dense-above N` times dense only up to N frames; above that it times

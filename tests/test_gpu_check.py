@@ -1,0 +1,123 @@
+"""The prepared GPU run (benchmarks/gpu_check.py) in its CPU smoke mode: every item that does not need a GPU
+runs with the tiny config, so a renamed argument or import fails here, not on the day a GPU is lent.
+
+The torch side runs when torch and the reference sources are at hand ($HTTM_REFS); else it is skipped
+with a reason, which the test checks instead.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+
+import pytest
+
+from benchmarks import gpu_check
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _plan_items():
+    return [it for _, items in gpu_check.PLAN for it in items]
+
+
+def test_wrapper_script_is_valid_bash():
+    script = ROOT / "benchmarks" / "gpu_check.sh"
+    subprocess.run(["bash", "-n", str(script)], check=True)
+    assert "gpu_check.py" in script.read_text()
+
+
+def test_plan_items_have_handlers_and_estimates():
+    args = gpu_check.parse_args(["/tmp/x", "--budget-s", "480"])
+    assert args.budget_s == 480 and not args.smoke
+    kinds = {"env", "weights", "kernels", "httm_attention", "golden", "latency", "dense_estimate", "split",
+             "sweep", "torch"}
+    for item in _plan_items():
+        assert item.split(":")[0] in kinds, item
+        assert item in gpu_check.ESTIMATE_S, item
+    smoke = {it for _, items in gpu_check.SMOKE_PLAN for it in items}
+    assert smoke <= set(_plan_items())
+    # the most valuable figures first: correctness, then the 100-frame rows and the torch side at 100
+    order = _plan_items()
+    assert order.index("golden") < order.index("latency:dense:small") < order.index("torch:vggt:small")
+    assert order.index("torch:vggt:small") < order.index("latency:httm:large")
+
+
+def test_budget_guard_skips_everything_when_no_time_is_left(tmp_path):
+    out = tmp_path / "out"
+    rc = gpu_check.main([str(out), "--smoke", "--budget-s", "0", "--only", "env,kernels,torch:vggt:small"])
+    data = json.loads((out / gpu_check.JSON_NAME).read_text())
+    skipped = {s["item"]: s["reason"] for s in data["skipped"]}
+    assert {"env", "kernels", "torch:vggt:small"} <= skipped.keys()
+    assert all(skipped[i].startswith("budget") for i in ("env", "kernels", "torch:vggt:small"))
+    assert rc == 0 and not data["errors"]
+
+
+def test_smoke_run(tmp_path):
+    out = tmp_path / "out"
+    argv = [str(out), "--smoke", "--work-dir", str(tmp_path / "work")]
+    refs = os.environ.get("HTTM_REFS")
+    if refs:
+        argv += ["--refs", refs]
+    rc = gpu_check.main(argv)
+    data = json.loads((out / gpu_check.JSON_NAME).read_text())
+    assert (out / gpu_check.LOG_NAME).stat().st_size > 0
+    assert rc == 0 and not data["errors"], data["errors"]
+    assert data["schema"] == gpu_check.SCHEMA and data["smoke"] is True
+    assert data["environment"]["jax"]["backend"] == "cpu"
+    corr = data["correctness"]
+    for key in ("kernels", "httm_attention", "golden_tiny_fp32", "bf16_finite_httm_3f"):
+        assert corr[key]["ok"] is True, (key, corr[key])
+    assert corr["kernels"]["interpret"] is True
+    for method in ("dense", "fastvggt", "httm"):
+        row = data["latency"][f"{method}@2"]
+        assert row["run_s"] > 0 and row["compile_s"] > 0 and row["outputs_finite"]
+        assert row["compiled_memory"]["temp_size_in_bytes"] >= 0
+    assert data["latency"]["dense@3"]["estimated"] is True and "note" in data["latency"]["dense@3"]
+    split = data["split"]
+    assert set(split["times_s"]) == {"matching", "aggregation_xla", "aggregation_pallas", "attention"}
+    assert split["ratio_matching_aggregation_to_attention"] > 0
+    # every plan item either ran or says why not
+    done = set(data["done"])
+    skipped = {s["item"]: s["reason"] for s in data["skipped"]}
+    for item in _plan_items():
+        assert item in done or item in skipped, item
+    assert "torch:fastvggt:small" in skipped
+    torch_row = data.get("torch", {}).get("vggt@2")
+    if torch_row is None:
+        assert "torch:vggt:small" in skipped, "the torch row neither ran nor said why"
+    else:
+        assert torch_row["run_s"] > 0 and torch_row["outputs_finite"]
+    assert isinstance(data["summary"], dict)
+
+
+@pytest.mark.parametrize("item", ["latency:httm:small"])
+def test_only_runs_the_named_items(tmp_path, item):
+    # `--only` selects items by name (used to rerun one figure on a GPU); unknown names run nothing
+    out = tmp_path / "out"
+    rc = gpu_check.main([str(out), "--smoke", "--only", "nothing-by-this-name"])
+    data = json.loads((out / gpu_check.JSON_NAME).read_text())
+    assert rc == 0 and data["phases"] == [] and item not in data.get("done", [])
+
+
+def test_weights_file_follows_the_checkpoint_layout(tmp_path):
+    # the writer of the one file both sides read, on a slice of the real VGGT-1B keys
+    import numpy as np
+
+    from httm_jax.safetensors_io import iter_tensors, read_header
+
+    keys = json.loads((ROOT / "tests" / "fixtures" / "vggt_1b_keys.json").read_text())
+    pick = ["aggregator.camera_token", "aggregator.frame_blocks.0.attn.qkv.weight",
+            "aggregator.frame_blocks.0.attn.qkv.bias", "aggregator.frame_blocks.0.ls1.gamma",
+            "aggregator.frame_blocks.0.norm1.weight", "depth_head.scratch.output_conv1.weight"]
+    shapes = {k: keys[k] for k in pick}
+    info = gpu_check.write_weights(tmp_path / "w.safetensors", shapes)
+    assert info["tensors"] == len(pick)
+    got = dict(iter_tensors(read_header(tmp_path / "w.safetensors")))
+    assert {k: list(v.shape) for k, v in got.items()} == shapes
+    assert all(v.dtype == np.float32 for v in got.values())
+    assert not got["aggregator.frame_blocks.0.attn.qkv.bias"].any()
+    assert np.all(got["aggregator.frame_blocks.0.ls1.gamma"] == np.float32(0.1))
+    assert np.all(got["aggregator.frame_blocks.0.norm1.weight"] == 1)
+    qkv = got["aggregator.frame_blocks.0.attn.qkv.weight"]
+    assert abs(float(qkv.std()) * 1024 ** 0.5 - 1) < 0.05
