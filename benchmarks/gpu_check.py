@@ -149,8 +149,15 @@ def _jsonable(x):
     return str(x)
 
 
+_LOG = []  # the orchestrator's open log file (phases print to the pipe it copies into the log)
+
+
 def log(msg: str):
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+    line = f"[{time.strftime('%H:%M:%S')}] {msg}"
+    print(line, flush=True)
+    for f in _LOG:
+        f.write(line + "\n")
+        f.flush()
 
 
 # ------------------------------------------------------------------------------------------- orchestrator
@@ -211,18 +218,27 @@ def orchestrate(args) -> int:
     deadline = t0 + args.budget_s
     only = set(args.only.split(",")) if args.only else None
     rep = Report(out)
-    rep.data = {"schema": SCHEMA, "smoke": args.smoke, "budget_s": args.budget_s,
-                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)),
-                "plan": [it for _, items in PLAN for it in items], "refs": args.refs,
-                "paper_a100_s": PAPER_A100_S, "skipped": [], "errors": {}, "phases": []}
+    if rep.data and only is None:
+        raise SystemExit(f"{rep.path} exists: give a new OUT_DIR, or --only ITEMS to add items to this run")
+    if rep.data:  # --only into an earlier run's folder: add to it (a new row replaces the same row)
+        rep.data.setdefault("reruns", []).append({"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ"),
+                                                  "only": sorted(only), "budget_s": args.budget_s})
+        rep.data["skipped"] = [s_ for s_ in rep.data.get("skipped", []) if s_["item"] not in only]
+        rep.data["done"] = [d_ for d_ in rep.data.get("done", []) if d_ not in only]
+    else:
+        rep.data = {"schema": SCHEMA, "smoke": args.smoke, "budget_s": args.budget_s,
+                    "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)),
+                    "plan": [it for _, items in PLAN for it in items], "refs": args.refs,
+                    "paper_a100_s": PAPER_A100_S, "skipped": [], "errors": {}, "phases": []}
     rep.save()
     logf = open(out / LOG_NAME, "a")
+    _LOG.append(logf)
     failed = False
     plan = SMOKE_PLAN if args.smoke else PLAN
     if args.smoke:
         ran = {it for _, items in SMOKE_PLAN for it in items}
         for it in rep.data["plan"]:
-            if it not in ran:
+            if it not in ran and (only is None or it in only):
                 reason = SMOKE_SKIP.get(it, "smoke: runs the same code as a smoke item at another size")
                 rep.data["skipped"].append({"item": it, "reason": reason})
         rep.save()
@@ -242,8 +258,6 @@ def orchestrate(args) -> int:
         if args.refs:
             cmd += ["--refs", args.refs]
         log(f"phase {runtime}: {', '.join(items)}  ({left:.0f} s of budget left)")
-        logf.write(f"\n=== phase {runtime}: {' '.join(items)}\n")
-        logf.flush()
         t = time.time()
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -282,12 +296,12 @@ def orchestrate(args) -> int:
     rep.data["summary"] = summarize(rep.data)
     budget_cut = [s_["item"] for s_ in rep.data["skipped"] if s_["reason"].startswith("budget")]
     if budget_cut:
-        rep.data["rerun_skipped"] = (f"bash benchmarks/gpu_check.sh OUT_DIR2 --only {','.join(budget_cut)}")
+        rep.data["rerun_skipped"] = (f"bash benchmarks/gpu_check.sh {out} --only {','.join(budget_cut)}")
         log(f"skipped for the budget; to measure them: {rep.data['rerun_skipped']}")
     rep.save()
-    logf.write(json.dumps(rep.data["summary"], indent=1) + "\n")
-    logf.close()
     log(f"wrote {rep.path} ({rep.data['elapsed_s']:.0f} s); summary: {json.dumps(rep.data['summary'])}")
+    _LOG.remove(logf)
+    logf.close()
     return 1 if (failed or rep.data.get("errors")) else 0
 
 
@@ -850,23 +864,31 @@ class TorchPhase(Phase):
         except ImportError:
             if (refs / "stubs").is_dir():
                 sys.path.insert(0, str(refs / "stubs"))
+        import importlib
         import types
 
-        try:
-            import huggingface_hub  # noqa: F401
-        except ImportError:  # only its mixin base class is used by the model classes
-            stub = types.ModuleType("huggingface_hub")
-            stub.PyTorchModelHubMixin = type("PyTorchModelHubMixin", (), {})
-            sys.modules["huggingface_hub"] = stub
-        try:
-            import einops  # noqa: F401
-        except ImportError:  # imported by the track head's modules only; no track head runs here
-            def unavailable(*a, **k):
-                raise RuntimeError("einops is not installed (a stand-in was imported for the track head)")
+        def unavailable(*a, **k):
+            raise RuntimeError("this package is not installed (a stand-in was imported for the model classes)")
 
-            stub = types.ModuleType("einops")
-            stub.rearrange = stub.repeat = stub.reduce = unavailable
-            sys.modules["einops"] = stub
+        # Imported at module level by the reference model files but not used by the forward we time:
+        # huggingface_hub (a mixin base class), einops (track head modules), tqdm (FastVGGT's attention file).
+        stand_ins = {"huggingface_hub": {"PyTorchModelHubMixin": type("PyTorchModelHubMixin", (), {})},
+                     "einops": {"rearrange": unavailable, "repeat": unavailable, "reduce": unavailable},
+                     "tqdm": {"tqdm": lambda it=None, *a, **k: it}, "tqdm.std": {"tqdm": lambda it=None, *a, **k: it}}
+        for name, attrs in stand_ins.items():
+            try:
+                importlib.import_module(name)
+            except ImportError:
+                stub = types.ModuleType(name)
+                stub.__dict__.update(attrs)
+                sys.modules[name] = stub
+                if "." in name:
+                    setattr(sys.modules[name.split(".")[0]], name.split(".")[1], stub)
+                self.rep.reload()
+                self.rep.data.setdefault("torch_stand_ins", [])
+                if name not in self.rep.data["torch_stand_ins"]:
+                    self.rep.data["torch_stand_ins"].append(name)
+                self.rep.save()
 
     def build(self, cfg):
         """The reference model for our VGGTConfig (VGGT-1B: the reference constructor itself)."""

@@ -98,6 +98,12 @@ def test_only_runs_the_named_items(tmp_path, item):
     rc = gpu_check.main([str(out), "--smoke", "--only", "nothing-by-this-name"])
     data = json.loads((out / gpu_check.JSON_NAME).read_text())
     assert rc == 0 and data["phases"] == [] and item not in data.get("done", [])
+    # an earlier run's folder is never overwritten: only --only adds to it
+    with pytest.raises(SystemExit, match="exists"):
+        gpu_check.main([str(out), "--smoke"])
+    assert gpu_check.main([str(out), "--smoke", "--only", "weights"]) == 0
+    data = json.loads((out / gpu_check.JSON_NAME).read_text())
+    assert data["reruns"][0]["only"] == ["weights"] and "weights" in data["done"]
 
 
 def test_weights_file_follows_the_checkpoint_layout(tmp_path):
