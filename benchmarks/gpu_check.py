@@ -319,7 +319,8 @@ def summarize(d: dict) -> dict:
         if dense:
             for m in ("fastvggt", "httm"):
                 if (m, slot) in lat:
-                    s[f"{tag} {m} vs jax dense"] = dense["run_s"] / lat[(m, slot)]["run_s"]
+                    est = " (dense estimated)" if dense.get("estimated") else ""
+                    s[f"{tag} {m} vs jax dense{est}"] = dense["run_s"] / lat[(m, slot)]["run_s"]
         tv = tor.get(("vggt", slot))
         if tv:
             for m in ("dense", "fastvggt", "httm"):
