@@ -1,203 +1,33 @@
 """Whole-model latency vs number of frames: dense / fastvggt / httm (the shape of the paper's Table 4).
 
-VGGT-1B architecture with random weights (speed does not depend on the weights' values), camera + depth +
-point heads (no tracking), at a chosen resolution and precision. Prints a table and writes JSON.
+A thin script over `httm_jax.bench` (what `httm-vggt bench` runs): the same options; without --out the JSON
+goes to benchmarks/results/latency.json.
 
 CPU (minutes):   python3 benchmarks/latency.py --frames 2 4 8 --height 112 --width 154
 GPU (one H100):  bash benchmarks/gpu_latency.sh OUT_DIR   (100 / 300 / 1000 frames at 518x392, bf16)
-
-Each row also states the attention share of the aggregator's FLOPs for dense: it bounds what merging can
-win at that scale (Amdahl). `--estimate-dense-above N` times dense only up to N frames; above that it times
-one dense global-attention call at the full length and adds the measured rest of the model (the merged
-model's time minus its own global-attention calls), and says so in the row.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import time
+import pathlib
+import sys
 
-try:
-    from benchmarks._common import machine, print_table, setup_jax, time_fn, write_json
-except ImportError:  # run as a script: benchmarks/ is sys.path[0]
-    from _common import machine, print_table, setup_jax, time_fn, write_json
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from a checkout without installing
+    sys.path.insert(0, str(ROOT))
 
-METHODS = ("dense", "fastvggt", "httm")
+from httm_jax.bench import (METHODS, aggregator_flops, global_attention_call, keep_fractions,  # noqa: E402,F401
+                            merge_config, run)
+from httm_jax import bench as _bench  # noqa: E402
 
-
-def merge_config(method: str, args):
-    from httm_jax import FastVGGTConfig, HTTMConfig
-
-    if method == "dense":
-        return None
-    if method == "fastvggt":
-        return FastVGGTConfig(merge_ratio=args.fastvggt_ratio)
-    return HTTMConfig(q_merge_ratio=args.q_merge, q_outlier_ratio=args.q_outlier, kv_merge_ratio=args.kv_merge,
-                      spatial_block=args.spatial_block, temporal_block=args.temporal_block)
-
-
-def aggregator_flops(cfg, frames: int, h: int, w: int, q_keep: float = 1.0, kv_keep: float = 1.0) -> dict:
-    """Analytic multiply-add x2 FLOPs of the aggregator (DINO + frame + global blocks) for one sequence.
-
-    q_keep / kv_keep: fraction of global-attention queries / keys that remain after merging.
-    """
-    c = cfg.embed_dim
-    p = 1 + cfg.num_register_tokens + h * w
-    length = frames * p
-    mlp = 2 * cfg.mlp_ratio
-    linear_per_token = 2 * c * c * (3 + 1 + mlp)  # qkv, proj, fc1 + fc2
-    dino_c = cfg.dino.embed_dim
-    dino_p = 1 + cfg.dino.num_register_tokens + h * w
-    dino = cfg.dino.depth * frames * (2 * dino_c * dino_c * (3 + 1 + 2 * cfg.dino.mlp_ratio) * dino_p
-                                      + 4 * dino_p * dino_p * dino_c)
-    linear = cfg.depth * 2 * length * linear_per_token
-    frame_attn = cfg.depth * frames * 4 * p * p * c
-    global_attn = cfg.depth * 4 * (q_keep * length) * (kv_keep * length) * c
-    total = dino + linear + frame_attn + global_attn
-    return {"total": total, "global_attention": global_attn, "global_share": global_attn / total,
-            "attention_share": (global_attn + frame_attn) / total}
-
-
-def keep_fractions(method: str, args) -> tuple[float, float]:
-    if method == "httm":
-        return (1 - args.q_merge) + args.q_outlier, 1 - args.kv_merge
-    if method == "fastvggt":
-        keep = 1 - args.fastvggt_ratio * (1 - 0.1)  # rough: protected and dst tokens stay
-        return max(keep, 0.34), max(keep, 0.34)
-    return 1.0, 1.0
-
-
-def build(args):
-    from httm_jax.models.vggt import VGGTConfig, random_params
-
-    common = dict(enable_track=False, dtype=args.dtype, dpt_frames_chunk=args.frames_chunk)
-    base = (VGGTConfig.from_reference_json(args.config, **common) if args.config else VGGTConfig(**common))
-    if args.scale_depth:
-        base = dataclasses.replace(base, depth=args.scale_depth,
-                                   dpt=dataclasses.replace(base.dpt, intermediate_layer_idx=tuple(
-                                       min(i, args.scale_depth - 1) for i in base.dpt.intermediate_layer_idx)))
-    t0 = time.perf_counter()
-    params = random_params(base, seed=0)  # the same weights for every method
-    print(f"random params initialised in {time.perf_counter() - t0:.1f} s")
-    return base, params
-
-
-def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
-    """A jitted single global-attention call at the model's length, and its inputs."""
-    import jax
-    import jax.numpy as jnp
-
-    from httm_jax.ops.merge import merge_attention
-
-    p = 1 + cfg.num_register_tokens + h * w
-    heads, e = cfg.num_heads, cfg.embed_dim // cfg.num_heads
-    dt = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
-    keys = jax.random.split(jax.random.PRNGKey(1), 4)
-    shape = (1, heads, frames * p, e)
-    q, k, v = (jax.random.normal(kk, shape, dt) for kk in keys[:3])
-    x = jax.random.normal(keys[3], (1, frames * p, cfg.embed_dim), dt)
-    m = merge_config(method, args)
-    fn = jax.jit(lambda q, k, v, x: merge_attention(q, k, v, x, merge=m, num_frames=frames, patch_hw=(h, w)))
-    return lambda: fn(q, k, v, x)
-
-
-def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32", repeats=2, out=None,
-        estimate_dense_above=None, config=None):
-    """Programmatic entry (`httm-vggt bench`): the same as the command line; returns the result dict."""
-    argv = ["--frames", *map(str, frames_list), "--methods", *methods, "--height", str(height),
-            "--width", str(width), "--dtype", dtype, "--repeats", str(repeats)]
-    if config:
-        argv += ["--config", str(config)]
-    if out:
-        argv += ["--out", str(out)]
-    if estimate_dense_above:
-        argv += ["--estimate-dense-above", str(estimate_dense_above)]
-    return main(argv)
+RESULTS = ROOT / "benchmarks" / "results"
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, nargs="+", default=[2, 4, 8])
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    ap.add_argument("--height", type=int, default=112)
-    ap.add_argument("--width", type=int, default=154)
-    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
-    ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--frames-chunk", type=int, default=8)
-    ap.add_argument("--q-merge", type=float, default=0.9)
-    ap.add_argument("--q-outlier", type=float, default=0.1)
-    ap.add_argument("--kv-merge", type=float, default=0.7)
-    ap.add_argument("--spatial-block", type=int, default=128)
-    ap.add_argument("--temporal-block", type=int, default=30)
-    ap.add_argument("--fastvggt-ratio", type=float, default=0.9)
-    ap.add_argument("--estimate-dense-above", type=int, default=None,
-                    help="above this many frames, dense = rest of model + 24 x one timed dense global attention")
-    ap.add_argument("--scale-depth", type=int, default=None, help="fewer aggregator layers (CPU smoke runs)")
-    ap.add_argument("--config", default=None, help="architecture JSON (reference format; default VGGT-1B)")
-    ap.add_argument("--out", default=None, help="JSON file or folder")
-    args = ap.parse_args(argv)
-    for name, v in (("height", args.height), ("width", args.width)):
-        if v % 14:
-            ap.error(f"--{name}={v} must be a multiple of 14 (the patch size)")
-
-    import jax
-    import jax.numpy as jnp
-
-    from httm_jax.models.vggt import VGGT
-
-    setup_jax("default" if args.dtype == "bfloat16" else "highest")
-    base, params = build(args)
-    h, w = args.height // base.patch_size, args.width // base.patch_size
-    rows = []
-    for s in args.frames:
-        images = jax.random.uniform(jax.random.PRNGKey(s), (1, s, args.height, args.width, 3), jnp.float32)
-        row = {"frames": s, "tokens": s * (1 + base.num_register_tokens + h * w)}
-        per_method = {}
-        for method in args.methods:
-            merge = merge_config(method, args)
-            cfg = dataclasses.replace(base, merge=merge)
-            skip_dense = method == "dense" and args.estimate_dense_above and s > args.estimate_dense_above
-            if skip_dense:
-                continue
-            fn = jax.jit(VGGT(cfg).apply)
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(params, images))
-            compile_s = time.perf_counter() - t0
-            t = time_fn(lambda: fn(params, images), repeats=args.repeats, warmup=0)
-            per_method[method] = t["median_s"]
-            row[f"{method}_s"] = t["median_s"]
-            row[f"{method}_compile_s"] = compile_s
-        if "dense" in args.methods and "dense" not in per_method:
-            ref = "httm" if "httm" in per_method else next(iter(per_method))
-            t_ref_attn = time_fn(global_attention_call(ref, args, base, s, h, w), repeats=1)["median_s"]
-            t_dense_attn = time_fn(global_attention_call("dense", args, base, s, h, w), repeats=1,
-                                   warmup=1)["median_s"]
-            rest = per_method[ref] - base.depth * t_ref_attn
-            per_method["dense"] = row["dense_s"] = rest + base.depth * t_dense_attn
-            row["dense_note"] = (f"estimated: {ref} model minus {base.depth} x its global attention "
-                                 f"({t_ref_attn:.3g} s) plus {base.depth} x one timed dense global attention "
-                                 f"({t_dense_attn:.3g} s)")
-        fl = aggregator_flops(base, s, h, w)
-        row["dense_attention_flop_share"] = fl["global_share"]
-        for method in ("fastvggt", "httm"):
-            if method in per_method and "dense" in per_method:
-                row[f"{method}_speedup"] = per_method["dense"] / per_method[method]
-                qk, kk = keep_fractions(method, args)
-                fm = aggregator_flops(base, s, h, w, qk, kk)
-                row[f"{method}_flop_bound"] = fl["total"] / fm["total"]
-        rows.append(row)
-        print_table([row], [c for c in row if not c.endswith("note")], title=f"{s} frames")
-        # written after every row: a run cut short (a GPU lease, a timeout) keeps what it measured
-        write_json({"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows},
-                   args.out, "latency.json")
-    cols = ["frames", "tokens"] + [f"{m}_s" for m in args.methods] + [
-        c for c in ("fastvggt_speedup", "httm_speedup", "httm_flop_bound", "dense_attention_flop_share")
-        if any(c in r for r in rows)]
-    print_table(rows, cols, title=f"{args.config or 'VGGT-1B'} latency at {args.height}x{args.width}, {args.dtype}")
-    result = {"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows}
-    write_json(result, args.out, "latency.json")
-    return result
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--out" not in argv and not any(a.startswith("--out=") for a in argv):
+        argv += ["--out", str(RESULTS / "latency.json")]
+    return _bench.main(argv)
 
 
 if __name__ == "__main__":

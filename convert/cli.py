@@ -1,8 +1,12 @@
 """`httm-vggt-convert SRC DST`: a torch VGGT checkpoint (.safetensors or .pt) -> httm_jax checkpoint folder.
 
-Exit codes: 0 success; 1 error (unreadable / truncated / corrupt source, bad config, existing DST, write
-failure); 2 usage; 3 the checkpoint does not fit the model config (every missing, unexpected and mis-shaped
-key is listed).
+Exit codes: 0 success; 1 error (unreadable / truncated / corrupt source, non-float or NaN/Inf tensors, bad
+config, a DST we may not replace, write failure such as a full disk); 2 usage; 3 the checkpoint does not fit
+the model config (a one-line diagnosis, then the missing, unexpected and mis-shaped keys, capped);
+130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM (nothing is left behind).
+
+--force replaces DST only when it is a checkpoint written by httm-vggt-convert; never a folder holding SRC,
+the working folder, or a folder of other files.
 """
 
 from __future__ import annotations
@@ -39,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dst", metavar="DST", nargs="?", help="output folder (created; must not exist unless --force)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                    help="dtype of the stored params (default: float32)")
-    p.add_argument("--force", action="store_true", help="replace an existing DST (only once the new one is complete)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing DST that is a checkpoint of ours (only once the new one is complete)")
     p.add_argument("--config", metavar="JSON",
                    help="model config: a VGGTConfig.to_dict() JSON or a reference constructor-arguments JSON "
                         "(default: VGGT-1B)")
@@ -80,8 +85,19 @@ def _run_check(args, config, out) -> int:
     err = r.error
     out.print(f"coverage: INCOMPLETE: {len(err.missing)} missing, {len(err.unexpected)} unexpected, "
               f"{len(err.misshaped)} mis-shaped, {len(err.duplicated)} duplicated")
-    print(str(err), file=sys.stderr)
+    print(_mismatch_text(args, config, err), file=sys.stderr)
     return EXIT_MISMATCH
+
+
+def _mismatch_text(args, config, err) -> str:
+    from convert.report import mismatch_report
+    from convert.sources import open_source
+
+    try:
+        shapes = open_source(args.src).shapes()
+    except Exception:  # noqa: BLE001 - the report still names the lists
+        shapes = {}
+    return f"{args.src}: " + mismatch_report(err, shapes, config, args.config)
 
 
 def _run_convert(args, config, out) -> int:
@@ -124,7 +140,7 @@ def _run_convert(args, config, out) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parser.parse_intermixed_args(argv)     # `SRC --check DST` as well as `SRC DST --check`
     except SystemExit as e:  # argparse prints its own message
         return int(e.code) if isinstance(e.code, int) else EXIT_USAGE
     if not args.check and not args.dst:
@@ -135,10 +151,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("httm-vggt-convert: note: --check writes nothing; DST is ignored", file=sys.stderr)
 
     from convert.core import ConfigError, SourceError
+    from httm_jax.safety import OutputWriteError, UnsafeOutputError
     from httm_jax.weights import CheckpointMismatchError
 
     out = _console()
     t0 = time.perf_counter()
+    config = None
     try:
         from convert.core import load_config
 
@@ -147,9 +165,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _run_check(args, config, out)
         return _run_convert(args, config, out)
     except CheckpointMismatchError as e:
-        print(f"httm-vggt-convert: {args.src}: {e}", file=sys.stderr)
+        print(f"httm-vggt-convert: {_mismatch_text(args, config, e)}", file=sys.stderr)
         return EXIT_MISMATCH
-    except (SourceError, ConfigError, FileExistsError, FileNotFoundError) as e:
+    except OutputWriteError as e:
+        print(f"httm-vggt-convert: error: {e.strerror} (after {time.perf_counter() - t0:.1f} s; nothing was "
+              "left behind)", file=sys.stderr)
+        return EXIT_ERROR
+    except (SourceError, ConfigError, UnsafeOutputError, FileExistsError, FileNotFoundError) as e:
         print(f"httm-vggt-convert: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     except OSError as e:
@@ -161,5 +183,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":  # pragma: no cover
+def console_main() -> None:
+    """The `httm-vggt-convert` entry point: signals are handled by httm_jax.safety's guard (one line, temp
+    folders removed, exit 128 + signal), then main()."""
+    from httm_jax.safety import install_signal_guard
+
+    install_signal_guard("httm-vggt-convert")
     sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    console_main()

@@ -150,17 +150,23 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
     if out_dtype is None or out_dtype.name not in ("float32", "bfloat16"):
         raise ValueError(f"dtype {dtype!r}: choose float32 or bfloat16")
     dst = pathlib.Path(dst)
-    if (dst.exists() or dst.is_symlink()) and not force:
-        raise FileExistsError(f"{dst} already exists: pass --force to replace it, or choose another destination")
+    ckpt.check_destination(dst, force=force, inputs=[src])      # before any work: only our checkpoints go
     source = open_source(src)
     source.require_complete()
+    require_float_tensors(source)
     leaf_plan = weights.plan(abstract_target(config), source.shapes())
     if on_start is not None:
         on_start(len(source.tensors), source.nbytes)
-    with ckpt.atomic_folder(dst, force=force) as tmp:
+    with ckpt.atomic_folder(dst, force=force, inputs=[src]) as tmp:
         # convert_tensors copies each tensor into its output leaf at once, so one read buffer serves all
-        tree = weights.convert_tensors(source.iter_tensors(reuse_buffer=True), leaf_plan, dtype=out_dtype,
-                                       on_tensor=on_tensor)
+        non_finite: list[tuple[str, int]] = []
+        tree = weights.convert_tensors(_finite_checked(source.iter_tensors(reuse_buffer=True), non_finite),
+                                       leaf_plan, dtype=out_dtype, on_tensor=on_tensor)
+        if non_finite:
+            names = ", ".join(f"{k} ({n:,} values)" for k, n in non_finite[:5])
+            more = f" and {len(non_finite) - 5} more" if len(non_finite) > 5 else ""
+            raise SourceError(f"{src}: {len(non_finite)} tensors hold NaN or Inf values: {names}{more}; the "
+                              "checkpoint is damaged (or was saved after training diverged): nothing was written")
         variables = {"params": tree}
         n_params = sum(math.prod(np.shape(v)) for v in _leaves(tree))
         n_bytes = sum(v.nbytes for v in _leaves(tree))
@@ -173,6 +179,26 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
         del variables, tree
     return Summary(str(src), str(dst), len(source.tensors), n_params, source.nbytes, n_bytes, out_dtype.name,
                    time.perf_counter() - t0, _peak_rss())
+
+
+def require_float_tensors(source: Source) -> None:
+    """Refuse integer / bool tensors (VGGT weights are floating point; a silent cast would hide a wrong file)."""
+    from convert.report import is_float_dtype
+
+    bad = sorted((k, m.dtype) for k, m in source.tensors.items() if not is_float_dtype(m.dtype))
+    if bad:
+        names = ", ".join(f"{k} ({d})" for k, d in bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        raise SourceError(f"{source.path}: {len(bad)} tensors are not floating point: {names}; VGGT weights are "
+                          "float32 / bfloat16 / float16 (is this the right file?)")
+
+
+def _finite_checked(tensors, bad: list):
+    """Pass (key, array) pairs through, noting (key, count) of every tensor with NaN / Inf values."""
+    for key, arr in tensors:
+        finite = np.count_nonzero(np.isfinite(arr))
+        if finite != arr.size:
+            bad.append((key, int(arr.size - finite)))
+        yield key, arr
 
 
 def _leaves(tree: Mapping[str, Any]):

@@ -14,6 +14,11 @@ A checkpoint is a folder:
 `load_pretrained` rebuilds the target tree from the saved config (`abstract_params`), checks it against the
 stored leaf list and restores every leaf onto the requested sharding and dtype.
 
+Integrity: the manifest records a CRC-32 of every leaf's stored bytes ("checksums"), computed while
+converting (streaming over each leaf: no extra memory) and verified by `load_pretrained` (verify=True, the
+default; it costs one pass over the bytes: about 1.5 s per GB on the 2-core development machine, i.e.
+~7 s for VGGT-1B in fp32). A zero-filled or corrupted chunk is then a CheckpointError naming the leaf.
+
 Memory: saving writes numpy leaves in place (no deepcopy), without OCDBT and without compression (both
 buffer data in memory), so a save needs little more than the params themselves (see `_save_handler`).
 """
@@ -27,12 +32,12 @@ import logging
 import math
 import os
 import pathlib
-import shutil
-import uuid
-from typing import Any, Mapping
+import zlib
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from httm_jax import safety
 from httm_jax.weights import flatten_tree, unflatten_tree
 
 FORMAT = "httm-jax-vggt-checkpoint/1"
@@ -78,16 +83,17 @@ def resolve_dtype(dtype: Any) -> np.dtype | None:
 # ------------------------------------------------------------------------------------------------ orbax
 @contextlib.contextmanager
 def _quiet_absl():
-    """Silence orbax's absl INFO/WARNING chatter for the duration of a save or restore."""
+    """Silence orbax's absl chatter (INFO .. ERROR) for the duration of a save or restore: failures are
+    raised to the caller, which reports them in one line."""
     try:
         from absl import logging as absl_logging
     except ImportError:  # pragma: no cover
         yield
         return
     old = absl_logging.get_verbosity()
-    absl_logging.set_verbosity(absl_logging.ERROR)
-    py_old = logging.getLogger("absl").level
-    logging.getLogger("absl").setLevel(logging.ERROR)
+    absl_logging.set_verbosity(absl_logging.FATAL)        # orbax logs each failed write future with its traceback
+    py_old = logging.getLogger("absl").level                # at ERROR; the caller reports the fault in one line
+    logging.getLogger("absl").setLevel(logging.CRITICAL)
     try:
         yield
     finally:
@@ -125,26 +131,34 @@ def _save_handler():
 
 
 def _orbax_save(directory: pathlib.Path, variables: Mapping[str, Any]) -> None:
+    """orbax save; a failed write (disk full, read-only, ...) becomes one OutputWriteError naming the path."""
     import orbax.checkpoint as ocp
 
-    with _quiet_absl():
+    with _quiet_absl(), safety.quiet_async_logs():
         ckptr = ocp.Checkpointer(_save_handler())
         try:
             ckptr.save(directory, args=ocp.args.PyTreeSave(variables))
+        except Exception as e:      # tensorstore / asyncio wrap the OSError in their own types and messages
+            if safety.write_errno(e) is not None or isinstance(e, OSError):
+                raise safety.write_error(e, directory.parent) from None
+            raise
         finally:
             if hasattr(ckptr, "close"):
-                ckptr.close()
+                with contextlib.suppress(Exception):
+                    ckptr.close()
 
 
 _RESTORE_GROUP_BYTES = 256 * 2**20
 
 
 def _orbax_restore(directory: pathlib.Path, target: Mapping[tuple[str, ...], Any],
-                   restore_args: Mapping[tuple[str, ...], Any]) -> dict[tuple[str, ...], Any]:
+                   restore_args: Mapping[tuple[str, ...], Any],
+                   on_group: Callable[[dict], dict] | None = None) -> dict[tuple[str, ...], Any]:
     """Restore the leaves of a flat target, a group of ~_RESTORE_GROUP_BYTES at a time.
 
     One restore of the whole tree reads every leaf into host buffers before they become jax.Arrays
     (measured peak ~1.5x the params on CPU); partial restores bound that overhead to about one group.
+    on_group(flat leaves of one group) -> the leaves to keep (checksum verification, casts).
     """
     import inspect
 
@@ -162,18 +176,21 @@ def _orbax_restore(directory: pathlib.Path, target: Mapping[tuple[str, ...], Any
         groups[-1].append(p)
         size += n
     out: dict[tuple[str, ...], Any] = {}
-    with _quiet_absl():
+    with _quiet_absl(), safety.quiet_async_logs():
         ckptr = ocp.Checkpointer(ocp.PyTreeCheckpointHandler())
         try:
             for group in groups:
                 item = unflatten_tree({p: target[p] for p in group})
                 args = unflatten_tree({p: restore_args[p] for p in group})
                 got = ckptr.restore(directory, args=ocp.args.PyTreeRestore(item=item, restore_args=args, **partial))
-                out.update(flatten_tree(got))
+                flat = flatten_tree(got)
                 del got
+                out.update(on_group(flat) if on_group is not None else flat)
+                del flat
         finally:
             if hasattr(ckptr, "close"):
-                ckptr.close()
+                with contextlib.suppress(Exception):
+                    ckptr.close()
     return out
 
 
@@ -186,7 +203,16 @@ def manifest_of(variables: Mapping[str, Any]) -> dict[str, list]:
 
 def temp_path_for(dst: pathlib.Path) -> pathlib.Path:
     """A fresh hidden sibling of dst, on the same filesystem so the final rename is atomic."""
-    return dst.parent / f".{dst.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    return safety.temp_sibling(dst)
+
+
+CHECKSUM_ALGORITHM = "crc32"
+
+
+def leaf_checksum(value: Any) -> str:
+    """"crc32:xxxxxxxx" of a leaf's bytes in C order (its stored dtype); streams over the buffer."""
+    a = np.ascontiguousarray(np.asarray(value)).reshape(-1)
+    return f"{CHECKSUM_ALGORITHM}:{zlib.crc32(a.view(np.uint8)):08x}"
 
 
 def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, Any], config: Any,
@@ -198,26 +224,31 @@ def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, A
     variables = {"params": unflatten_tree({p: np.asarray(v) if not _is_jax_array(v) else v
                                        for p, v in flatten_tree(variables["params"]).items()})}
     leaves = manifest_of(variables)
+    not_float = sorted(k for k, (_, d) in leaves.items() if not _is_float_name(d))
+    if not_float:
+        raise ValueError(f"{len(not_float)} params are not floating point, e.g. {not_float[:3]} "
+                         f"({leaves[not_float[0]][1]}): VGGT weights are float32 / bfloat16 / float16")
+    checksums = {"/".join(p): leaf_checksum(v) for p, v in sorted(flatten_tree(variables).items())}
     n_params = sum(math.prod(s) for s, _ in leaves.values())
     dtypes = sorted({d for _, d in leaves.values()})
     _orbax_save((folder / PARAMS_DIR).absolute(), variables)
-    (folder / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=1) + "\n")
+    (folder / CONFIG_FILE).write_text(safety.dumps_strict(config.to_dict(), indent=1) + "\n")
     manifest = {"format": FORMAT, "parameters": n_params, "dtype": dtypes[0] if len(dtypes) == 1 else dtypes,
-                "leaves": leaves, **dict(extra or {})}
+                **dict(extra or {}), "leaves": leaves, "checksums": checksums}
     (folder / MANIFEST_FILE).write_text(_dump_manifest(manifest))
 
 
 def _dump_manifest(manifest: Mapping[str, Any]) -> str:
-    """JSON with one line per leaf (readable, diffable)."""
-    head = {k: v for k, v in manifest.items() if k != "leaves"}
-    lines = ["{"]
-    lines += [f" {json.dumps(k)}: {json.dumps(v)}," for k, v in head.items()]
-    leaves = list(manifest["leaves"].items())
-    lines.append(' "leaves": {')
-    lines += [f"  {json.dumps(k)}: {json.dumps(v)}{',' if i < len(leaves) - 1 else ''}"
-              for i, (k, v) in enumerate(leaves)]
-    lines += [" }", "}", ""]
-    return "\n".join(lines)
+    """Strict JSON with one line per leaf in "leaves" and "checksums" (readable, diffable)."""
+    per_leaf = [k for k in ("leaves", "checksums") if k in manifest]
+    head = {k: v for k, v in manifest.items() if k not in per_leaf}
+    dump = safety.dumps_strict
+    parts = [f" {dump(k)}: {dump(v)}" for k, v in head.items()]
+    for key in per_leaf:
+        items = list(manifest[key].items())
+        body = ",\n".join(f"  {dump(k)}: {dump(v)}" for k, v in items)
+        parts.append(f" {dump(key)}: {{\n{body}\n }}" if items else f" {dump(key)}: {{}}")
+    return "{\n" + ",\n".join(parts) + "\n}\n"
 
 
 def _is_jax_array(v: Any) -> bool:
@@ -233,47 +264,33 @@ def save_pretrained(path: str | os.PathLike, variables: Mapping[str, Any], confi
     (then it is replaced only once the new checkpoint is complete).
     """
     dst = pathlib.Path(path)
-    if dst.exists() and not force:
-        raise FileExistsError(f"{dst} already exists: pass force=True (--force) to replace it, or choose "
-                              "another destination")
     with atomic_folder(dst, force=force) as tmp:
         write_checkpoint_folder(tmp, variables, config, extra=extra)
     return dst
 
 
-@contextlib.contextmanager
-def atomic_folder(dst: pathlib.Path, *, force: bool = False):
-    """Yield a temporary folder next to dst; on success it replaces dst, on error it is deleted."""
+def check_destination(dst: str | os.PathLike, *, force: bool = False, inputs=(), flag: str = "--force"
+                      ) -> pathlib.Path:
+    """Refuse, before any work, a checkpoint destination we must not write (httm_jax.safety rules: only a
+    checkpoint of ours is replaced, and only with force; never the working folder or one holding a source).
+    Raises safety.UnsafeOutputError (a ValueError) or FileNotFoundError (the parent folder is missing)."""
     dst = pathlib.Path(dst)
-    if not dst.parent.is_dir():
-        raise FileNotFoundError(f"the folder {dst.parent} that should hold {dst.name} does not exist")
-    tmp = temp_path_for(dst)
-    tmp.mkdir()
-    try:
+    if not _parent(dst).is_dir():
+        raise FileNotFoundError(f"the folder {_parent(dst)} that should hold {dst.name} does not exist")
+    return safety.check_output_target(dst, kind="checkpoint", force=force, inputs=inputs, flag=flag)
+
+
+def _parent(p: pathlib.Path) -> pathlib.Path:
+    return pathlib.Path(os.path.abspath(p)).parent
+
+
+@contextlib.contextmanager
+def atomic_folder(dst: pathlib.Path, *, force: bool = False, inputs=()):
+    """Yield a temporary folder next to dst; on success it replaces dst, on error or signal it is removed
+    (httm_jax.safety.atomic_dir; the destination is checked first with check_destination)."""
+    check_destination(dst, force=force, inputs=inputs)
+    with safety.atomic_dir(dst, kind="checkpoint", force=force, inputs=inputs) as tmp:
         yield tmp
-        if dst.exists() or dst.is_symlink():
-            if not force:
-                raise FileExistsError(f"{dst} appeared while writing; pass --force to replace it")
-            old = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:8]}"
-            os.rename(dst, old)
-            try:
-                os.rename(tmp, dst)
-            except BaseException:
-                os.rename(old, dst)
-                raise
-            _remove(old)
-        else:
-            os.rename(tmp, dst)
-    except BaseException:
-        _remove(tmp)
-        raise
-
-
-def _remove(p: pathlib.Path) -> None:
-    if p.is_symlink() or p.is_file():
-        p.unlink(missing_ok=True)
-    elif p.exists():
-        shutil.rmtree(p, ignore_errors=True)
 
 
 # ------------------------------------------------------------------------------------------------ load
@@ -372,7 +389,7 @@ def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str
 
 
 def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any = None,
-                    overrides: Mapping[str, Any] | None = None) -> tuple[Any, dict]:
+                    overrides: Mapping[str, Any] | None = None, verify: bool = True) -> tuple[Any, dict]:
     """Load a converted checkpoint folder -> (VGGT(config), {"params": ...}) ready for `jax.jit(model.apply)`.
 
     dtype: None keeps the stored dtype; "float32" / "bfloat16" / a dtype casts every floating leaf while
@@ -383,6 +400,8 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     overrides: VGGTConfig fields to change, e.g. {"merge": HTTMConfig(...)} for merged global attention,
       {"dtype": "bfloat16"} for bf16 compute, {"enable_track": False} to skip a head (its params are then
       not read). Fields that change param shapes (embed_dim, depth, ...) fail the leaf check.
+    verify: check every restored leaf against the CRC-32 recorded at conversion (one pass over the bytes,
+      ~1.5 s per GB on 2 CPU cores; checkpoints written before checksums existed are loaded unverified).
     Raises FileNotFoundError (no folder), CheckpointError (not a checkpoint, corrupt data, stored tree that
     does not fit its config).
     """
@@ -411,14 +430,39 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     want_dtype = resolve_dtype(dtype)
     shardings = _shardings_for(abstract, sharding)
     flat = flatten_tree(abstract)
-    target, restore_args = {}, {}
+    sums = manifest.get("checksums") if verify else None
+    sums = sums if isinstance(sums, dict) else None
+    target, restore_args, casts = {}, {}, {}
     for p, leaf in flat.items():
         stored_dt = np.dtype(_stored_dtype(manifest["leaves"]["/".join(p)][1]))
-        dt = want_dtype if want_dtype is not None and jnp.issubdtype(stored_dt, jnp.floating) else stored_dt
+        if not jnp.issubdtype(stored_dt, jnp.floating):
+            raise CheckpointError(f"{folder}: leaf {'/'.join(p)} is stored as {stored_dt}, not floating point: "
+                                  "not a VGGT checkpoint of ours; re-convert it with httm-vggt-convert")
+        dt = want_dtype if want_dtype is not None else stored_dt
         target[p] = jax.ShapeDtypeStruct(tuple(leaf.shape), dt, sharding=shardings[p])
-        restore_args[p] = ocp.ArrayRestoreArgs(sharding=shardings[p], global_shape=tuple(leaf.shape), dtype=dt)
+        rdt = stored_dt if sums is not None else dt           # verify the stored bytes, then cast
+        if rdt != dt:
+            casts[p] = dt
+        restore_args[p] = ocp.ArrayRestoreArgs(sharding=shardings[p], global_shape=tuple(leaf.shape), dtype=rdt)
+
+    def check_group(group: dict) -> dict:
+        if sums is None:
+            return group
+        bad = []
+        for p, v in group.items():
+            key = "/".join(p)
+            if key in sums and getattr(v, "is_fully_addressable", True) and leaf_checksum(v) != sums[key]:
+                bad.append(key)
+        if bad:
+            raise CheckpointError(f"{folder}: {len(bad)} leaves do not match the checksums recorded at conversion, "
+                                  f"e.g. {bad[:3]}: the checkpoint data is corrupt (a damaged or zero-filled "
+                                  "chunk); re-convert it with httm-vggt-convert")
+        return {p: (v.astype(casts[p]) if p in casts else v) for p, v in group.items()}
+
     try:
-        got = _orbax_restore(params_dir, target, restore_args)
+        got = _orbax_restore(params_dir, target, restore_args, on_group=check_group)
+    except CheckpointError:
+        raise
     except Exception as e:  # orbax / tensorstore raise many types; name the folder and keep the cause
         raise CheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: {_first_line(e)}); the "
                               "checkpoint is corrupt or incomplete: re-convert it with httm-vggt-convert") from e
@@ -428,6 +472,11 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
             raise CheckpointError(f"{folder}: restored leaf {'/'.join(p)} is "
                                   f"{None if v is None else (v.dtype, tuple(v.shape))}, expected {t.dtype}{t.shape}")
     return VGGT(config), {"params": unflatten_tree(got)["params"]}
+
+
+def _is_float_name(name: str) -> bool:
+    """A dtype name of floating point data (numpy's float kinds and ml_dtypes' bfloat16 / float8_*)."""
+    return name.startswith(("float", "bfloat")) or np.dtype(_stored_dtype(name)).kind == "f"
 
 
 def _stored_dtype(name: str) -> Any:

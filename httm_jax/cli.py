@@ -92,15 +92,25 @@ def _collect_images(inputs: Sequence[str]) -> tuple[list[pathlib.Path], bool]:
         if p.is_dir():
             found = list_images(p)
             if not found:
-                others = sorted(f.name for f in p.iterdir() if f.is_file())[:5]
-                hint = f" (it holds {', '.join(others)})" if others else " (it is empty)"
-                raise CLIError(f"no image files in {p}{hint}; expected {', '.join(IMAGE_EXTENSIONS)}")
+                raise CLIError(f"no image files in {p}{_folder_hint(p)}; expected {', '.join(IMAGE_EXTENSIONS)}")
             paths.extend(found)
         elif p.exists():
             paths.append(p)
         else:
             raise CLIError(f"input not found: {p}")
     return paths, False
+
+
+def _folder_hint(p: pathlib.Path) -> str:
+    """What a folder without images holds: files, only subfolders, or nothing."""
+    files = sorted(f.name for f in p.iterdir() if f.is_file())
+    dirs = sorted(f.name for f in p.iterdir() if f.is_dir())
+    if files:
+        return f" (it holds {', '.join(files[:5])}{', ...' if len(files) > 5 else ''})"
+    if dirs:
+        return (f" (it holds only folders: {', '.join(dirs[:5])}{', ...' if len(dirs) > 5 else ''}; pass one of "
+                "them, frames are not searched recursively)")
+    return " (it is empty)"
 
 
 def _merge_config(name: str):
@@ -208,8 +218,11 @@ def cmd_reconstruct(args) -> int:
         raise CLIError(f"--conf-threshold {args.conf_threshold} must be a percentile in [0, 100)")
     if args.frames_chunk is not None and args.frames_chunk < 1:
         raise CLIError(f"--frames-chunk {args.frames_chunk} must be >= 1")
-    check_output_dir(args.out, force=args.force)
+    if args.max_points < 1:
+        raise CLIError(f"--max-points {args.max_points} must be >= 1")
     paths, bundled = _collect_images(args.images)
+    inputs = [*args.images, *paths, *([args.checkpoint] if args.checkpoint else [])]
+    check_output_dir(args.out, force=args.force, inputs=inputs)     # before any work: see httm_jax.safety
     if bundled:
         err_console.print(f"No images given: using the {len(paths)} bundled sample frames in "
                           f"{sample_frames_dir()} (kitchen scene, Mip-NeRF 360).")
@@ -270,7 +283,9 @@ def cmd_reconstruct(args) -> int:
         }
         info = st.run("export", write_reconstruction, args.out, recon, [p.name for p in paths],
                       conf_threshold=args.conf_threshold, max_points=args.max_points, force=args.force,
-                      preview=not args.no_preview, meta=meta)
+                      preview=not args.no_preview, meta=meta, inputs=inputs)
+        for note in info.get("warnings", []):
+            st.log(f"[bold red]WARNING:[/] {note}")
 
     _print_summary(out_console, args, st.times, runs, info, len(paths), images.shape[1:3], random_weights)
     return EXIT_OK
@@ -313,6 +328,8 @@ def cmd_eval(args) -> int:
 
     from httm_jax.utils.evaluation import evaluate
 
+    if args.max_points < 0:
+        raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: all points)")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = evaluate(args.pred, args.gt, align=args.align, points=args.points,
@@ -330,32 +347,14 @@ def cmd_eval(args) -> int:
         table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
     out_console.print(table)
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(res, indent=1))
+        from httm_jax.safety import dumps_strict
+
+        pathlib.Path(args.json).write_text(dumps_strict(res, indent=1))
         out_console.print(f"wrote {args.json}")
     return EXIT_OK
 
 
 # ---------------------------------------------------------------- bench
-
-def _load_latency_module():
-    """benchmarks/latency.py of a source checkout (it is not part of the installed package)."""
-    import importlib
-    import importlib.util
-
-    try:
-        return importlib.import_module("benchmarks.latency")
-    except ImportError:
-        pass
-    for root in (pathlib.Path.cwd(), pathlib.Path(__file__).resolve().parents[1]):
-        f = root / "benchmarks" / "latency.py"
-        if f.is_file():
-            spec = importlib.util.spec_from_file_location("httm_benchmarks_latency", f)
-            mod = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(mod)
-            return mod
-    raise CLIError("the latency benchmark (benchmarks/latency.py) is not available: it ships with the source "
-                   "repository, not with the installed package; run `httm-vggt bench` from a checkout")
-
 
 def cmd_bench(args) -> int:
     out_console, _ = _consoles(args.quiet)
@@ -372,10 +371,13 @@ def cmd_bench(args) -> int:
         raise CLIError(f"--merge {args.merge!r}: unknown merge {unknown}; choose from none, httm, fastvggt "
                        "(comma-separated)")
     for name, v in (("height", args.height), ("width", args.width)):
-        if v % 14:
-            raise CLIError(f"--{name} {v} must be a multiple of 14 (the patch size)")
-    mod = _load_latency_module()
-    result = mod.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
+        if v < 14 or v % 14:
+            raise CLIError(f"--{name} {v} must be a positive multiple of 14 (the patch size)")
+    if args.repeats < 1:
+        raise CLIError(f"--repeats {args.repeats} must be >= 1 (timed runs after the compiling one)")
+    from httm_jax import bench
+
+    result = bench.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
                      dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config)
     _print_bench_result(out_console, result)
     return EXIT_OK
@@ -477,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=cmd_eval)
 
-    b = sub.add_parser("bench", help="latency benchmark (benchmarks/latency.py of a source checkout)",
+    b = sub.add_parser("bench", help="latency benchmark: dense / fastvggt / httm, random weights (httm_jax.bench)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     b.add_argument("--frames", default="2,4,8", help="comma-separated frame counts")
     b.add_argument("--merge", default="none,fastvggt,httm", help="merges to time, comma-separated")
@@ -485,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--height", type=int, default=112, help="image height (multiple of 14)")
     b.add_argument("--width", type=int, default=154, help="image width (multiple of 14)")
     b.add_argument("--repeats", type=int, default=2)
-    b.add_argument("--json", default=None, metavar="FILE", help="where the benchmark writes its JSON")
+    b.add_argument("--json", default=None, metavar="FILE", help="also write the result as JSON (default: none)")
     b.add_argument("--quiet", action="store_true")
     b.add_argument("--config", default=None, help="architecture JSON (default: VGGT-1B), random weights")
     b.set_defaults(func=cmd_bench)
@@ -501,12 +503,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return args.func(args)
     except (CLIError, ValueError, OSError, NotImplementedError) as e:
-        print(f"httm-vggt {args.command}: error: {e}", file=sys.stderr)
+        from httm_jax.safety import OutputWriteError
+
+        msg = e.strerror if isinstance(e, OutputWriteError) else e
+        print(f"httm-vggt {args.command}: error: {msg}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         print(f"httm-vggt {args.command}: interrupted; nothing was written", file=sys.stderr)
         return 130
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The `httm-vggt` entry point: Ctrl-C / SIGTERM / SIGHUP go to httm_jax.safety's guard (temporary
+    folders removed, one line, exit 128 + signal; no exception inside XLA compilation), then main()."""
+    from httm_jax.safety import install_signal_guard
+
+    install_signal_guard("httm-vggt")
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    console_main()

@@ -1,5 +1,5 @@
 """`httm-vggt` end to end with the tiny model (tests/fixtures/tiny) on the bundled sample frames, every bad
-input of issue 7, eval on a reconstruction's own geometry, and the bench glue.
+input of issue 7, eval on a reconstruction's own geometry, and the bench argument checks (issue 13: tests/test_faults.py).
 
 Cost control: the model runs use a checkpoint converted (httm-vggt-convert) from the tiny golden weights, so
 nothing compiles an init; one small run uses random weights (hidden --config) to check the warning. Frames of
@@ -14,6 +14,7 @@ import pytest
 from PIL import Image
 
 from httm_jax import cli
+from httm_jax.safety import MARKER, write_marker
 from httm_jax.utils.export import read_ply
 from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
@@ -59,6 +60,7 @@ def recon(tmp_path_factory, TINY):
     """One reconstruction of the bundled frames with --merge httm --compare --force into a non-empty DIR."""
     out = tmp_path_factory.mktemp("cli") / "recon"
     out.mkdir()
+    write_marker(out, "reconstruction")                   # an earlier reconstruction of ours: --force replaces it
     (out / "stale.txt").write_text("replaced by --force")
     import io
     import contextlib
@@ -73,7 +75,8 @@ def recon(tmp_path_factory, TINY):
 def test_reconstruct_bundled_frames(recon):
     rc, out, stdout = recon
     assert rc == 0, stdout
-    assert sorted(p.name for p in out.iterdir()) == ["cameras.json", "points.ply", "predictions.npz", "preview.png"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "cameras.json", "points.ply", "predictions.npz",
+                                                      "preview.png"]
     text = _strip(stdout)
     stages = ["preprocess", "load model", "compile", "inference", "export", "total"]
     if MERGE != "none":
@@ -233,39 +236,9 @@ def test_help_documents_the_eval_layout(capsys):
         assert needle in text, needle
 
 
-def test_bench_runs_the_latency_benchmark(tmp_path, capsys, fixtures_dir):
-    # the real benchmark, on the tiny architecture at one small shape: rows for every method, a JSON file
-    out = tmp_path / "lat.json"
-    assert cli.main(["bench", "--frames", "2", "--merge", "none,httm", "--height", "28", "--width", "42",
-                     "--repeats", "1", "--json", str(out), "--config",
-                     str(fixtures_dir / "tiny" / "config.json")]) == 0
-    result = json.loads(out.read_text())
-    (row,) = result["rows"]
-    assert row["frames"] == 2 and row["dense_s"] > 0 and row["httm_s"] > 0 and "httm_speedup" in row
-    assert "httm_speedup" in capsys.readouterr().out
+def test_bench_argument_errors(capsys):
+    # the benchmark itself runs in tests/test_faults.py::test_bench_from_any_folder_without_the_checkout
     assert cli.main(["bench", "--frames", "two"]) == 1
     assert cli.main(["bench", "--merge", "tome"]) == 1
     assert cli.main(["bench", "--height", "30"]) == 1
-
-
-def test_bench_without_the_benchmark(monkeypatch, tmp_path, capsys):
-    monkeypatch.chdir(tmp_path)
-    import importlib
-
-    real = importlib.import_module
-
-    def fake(name, *a, **k):
-        if name == "benchmarks.latency":
-            raise ImportError(name)
-        return real(name, *a, **k)
-
-    monkeypatch.setattr(importlib, "import_module", fake)
-    # An installed package: no benchmarks/ beside it (nor in the working directory).
-    monkeypatch.setattr(cli, "__file__", str(tmp_path / "site-packages" / "httm_jax" / "cli.py"))
-    _fails(["bench", "--frames", "2"], capsys, "benchmarks/latency.py", "not available")
-    # A checkout with the benchmark: it is found by path and its run() is called.
-    (tmp_path / "benchmarks").mkdir()
-    (tmp_path / "benchmarks" / "latency.py").write_text(
-        "def run(frames_list, **kw):\n    return 'TABLE frames=' + ','.join(map(str, frames_list))\n")
-    assert cli.main(["bench", "--frames", "3,5"]) == 0
-    assert "TABLE frames=3,5" in capsys.readouterr().out
+    assert cli.main(["bench", "--repeats", "0"]) == 1

@@ -262,10 +262,16 @@ def test_refuses_to_overwrite_without_force(tiny, tmp_path, capsys):
     dst.mkdir()
     (dst / "keep.txt").write_text("mine")
     args = [str(tiny["src"]), str(dst), "--config", str(tiny["cfg_json"]), "-q"]
-    assert cli.main(args) == cli.EXIT_ERROR
-    err = capsys.readouterr().err
-    assert "already exists" in err and "--force" in err
+    for extra in ([], ["--force"]):                      # not ours: refused, even with --force
+        assert cli.main(args + extra) == cli.EXIT_ERROR
+        err = " ".join(capsys.readouterr().err.split())
+        assert "not one we wrote" in err and "even with --force" in err
     assert _siblings(dst) == ["keep.txt"]
+    (dst / "keep.txt").unlink()
+    assert cli.main(args) == cli.EXIT_OK
+    assert cli.main(args) == cli.EXIT_ERROR              # ours: needs --force
+    err = " ".join(capsys.readouterr().err.split())
+    assert "already holds a checkpoint" in err and "--force" in err
     assert cli.main(args + ["--force"]) == cli.EXIT_OK
     assert sorted(os.listdir(dst)) == ["config.json", "httm_checkpoint.json", "params"]
     assert _siblings(tmp_path) == ["out"]  # neither the temp folder nor the old one is left behind

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from httm_jax.safety import MARKER, write_marker
 from httm_jax.utils.export import (OutputExistsError, atomic_output_dir, cameras_dict, colored_points,
                                    confidence_mask, read_ply, write_ply, write_reconstruction)
 
@@ -72,9 +73,15 @@ def test_atomic_dir_failure_leaves_nothing(tmp_path):
             (tmp / "half.npz").write_bytes(b"partial")
             raise RuntimeError("boom")
     assert not out.exists() and list(tmp_path.iterdir()) == []
-    # An existing non-empty folder is refused without force and kept intact when a forced write fails.
+    # A folder of other files is never replaced, not even with force.
     out.mkdir()
     (out / "old.txt").write_text("keep me")
+    for force in (False, True):
+        with pytest.raises(OutputExistsError, match="not one we wrote"):
+            with atomic_output_dir(out, force=force):
+                pass
+    # One of our reconstructions is refused without force and kept intact when a forced write fails.
+    write_marker(out, "reconstruction")
     with pytest.raises(OutputExistsError, match="--force"):
         with atomic_output_dir(out):
             pass
@@ -84,7 +91,7 @@ def test_atomic_dir_failure_leaves_nothing(tmp_path):
     assert (out / "old.txt").read_text() == "keep me" and len(list(tmp_path.iterdir())) == 1
     with atomic_output_dir(out, force=True) as tmp:
         (tmp / "new.txt").write_text("new")
-    assert [p.name for p in out.iterdir()] == ["new.txt"] and len(list(tmp_path.iterdir())) == 1
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "new.txt"] and len(list(tmp_path.iterdir())) == 1
     # An empty folder is fine without force; a file in the way is not.
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -92,7 +99,7 @@ def test_atomic_dir_failure_leaves_nothing(tmp_path):
         (tmp / "x").write_text("x")
     assert (empty / "x").exists()
     (tmp_path / "file").write_text("x")
-    with pytest.raises(OutputExistsError, match="not a directory"):
+    with pytest.raises(OutputExistsError, match="is a file"):
         with atomic_output_dir(tmp_path / "file", force=True):
             pass
 
@@ -101,7 +108,8 @@ def test_write_reconstruction(tmp_path):
     r = _synthetic()
     out = tmp_path / "recon"
     info = write_reconstruction(out, r, ["f0.png", "f1.png", "f2.png"], conf_threshold=50, meta={"merge": "httm"})
-    assert sorted(p.name for p in out.iterdir()) == ["cameras.json", "points.ply", "predictions.npz", "preview.png"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "cameras.json", "points.ply", "predictions.npz",
+                                                      "preview.png"]
     pred = np.load(out / "predictions.npz")
     for k in ("depth", "depth_conf", "world_points", "world_points_conf", "world_points_from_depth",
               "extrinsics", "intrinsics", "pose_enc", "images", "frames"):

@@ -176,6 +176,12 @@ class VGGTConfig:
         if unknown:
             raise ValueError(f"unknown VGGTConfig keys {unknown}; known keys: {sorted(names)}")
         kw = dict(d)
+        # the fields the user wrote first: derived ones (camera_head.dim_in = 2 * embed_dim, ...) would
+        # otherwise be blamed for a bad top-level value
+        for name, lo in (("img_size", 1), ("patch_size", 1), ("embed_dim", 1), ("depth", 1), ("num_heads", 1),
+                         ("num_register_tokens", 0), ("dpt_frames_chunk", 1)):
+            if name in kw:
+                check_int(name, kw[name], lo)
         for name, sub in _NESTED.items():
             if name in kw and isinstance(kw[name], Mapping):
                 kw[name] = _build(sub, kw[name], prefix=name)
@@ -232,6 +238,20 @@ def _tuplify(v: Any) -> Any:
 
 
 # -------------------------------------------------------------------- input checks
+def _check_image_values(images: Any) -> Array:
+    """Integer / bool images are refused (0..255 would pass as 255x too bright); concrete (not traced) float
+    images are checked for NaN / Inf and the [0, 1] range (httm_jax.utils.preprocess.check_image_array)."""
+    dt = jnp.dtype(getattr(images, "dtype", jnp.float32))
+    if not jnp.issubdtype(dt, jnp.floating):
+        raise ValueError(f"images have dtype {dt}: the model takes float RGB in [0, 1]; convert integer images "
+                         "with httm_jax.utils.preprocess.check_image_array (uint8 / 255, uint16 / 65535)")
+    if isinstance(images, jax.core.Tracer):
+        return images
+    from httm_jax.utils.preprocess import check_image_array
+
+    return jnp.asarray(check_image_array(images))
+
+
 def check_inputs(images: Any, query_points: Any, patch_size: int) -> tuple[Array, Optional[Array]]:
     """Validate and batch the inputs: images -> [B, S, H, W, 3] float32; query points -> [B, N, 2] or None."""
     shape = tuple(getattr(images, "shape", ()))
@@ -243,7 +263,7 @@ def check_inputs(images: Any, query_points: Any, patch_size: int) -> tuple[Array
         if len(shape) >= 3 and shape[-3] == 3:
             hint = " (this looks like torch layout [..., 3, H, W]: move channels last with jnp.moveaxis(x, -3, -1))"
         raise ValueError(f"images must have 3 RGB channels in the last axis; got shape {shape}{hint}")
-    images = jnp.asarray(images)
+    images = _check_image_values(images)
     if images.ndim == 4:
         images = images[None]
     b, s, h, w, _ = images.shape

@@ -19,8 +19,6 @@ import contextlib
 import json
 import os
 import pathlib
-import shutil
-import tempfile
 from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
@@ -32,53 +30,62 @@ CONVENTION = (
 )
 
 
-class OutputExistsError(ValueError):
-    """The output folder exists and is not empty (pass force=True / --force to replace it)."""
+from httm_jax import safety
+
+OutputExistsError = safety.UnsafeOutputError      # old name (a ValueError): existing, not-ours or unsafe --out
 
 
-def check_output_dir(out_dir: str | os.PathLike, force: bool = False) -> pathlib.Path:
-    """Fail early when out_dir cannot be written: a file, or a non-empty folder without force."""
-    out = pathlib.Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise OutputExistsError(f"output path {out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise OutputExistsError(
-            f"output directory {out} is not empty: choose another --out or pass --force to replace it")
-    return out
+def check_output_dir(out_dir: str | os.PathLike, force: bool = False,
+                     inputs: Sequence[str | os.PathLike] = ()) -> pathlib.Path:
+    """Fail before any work when out_dir must not be written (see httm_jax.safety.check_output_target):
+    a file, a non-empty folder that is not a reconstruction of ours, one of ours without force, the working
+    folder or a folder holding an input, or a parent that cannot be written."""
+    return safety.check_output_target(out_dir, kind="reconstruction", force=force, inputs=inputs)
 
 
 @contextlib.contextmanager
-def atomic_output_dir(out_dir: str | os.PathLike, force: bool = False) -> Iterator[pathlib.Path]:
-    """Yield a temporary folder; on success it replaces out_dir, on any exception it is deleted."""
-    out = check_output_dir(out_dir, force).absolute()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
+def atomic_output_dir(out_dir: str | os.PathLike, force: bool = False,
+                      inputs: Sequence[str | os.PathLike] = ()) -> Iterator[pathlib.Path]:
+    """Yield a temporary folder (marked as a reconstruction); on success it replaces out_dir, on any
+    exception or signal it is removed (httm_jax.safety.atomic_dir)."""
+    with safety.atomic_dir(out_dir, kind="reconstruction", force=force, inputs=inputs) as tmp:
         yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    backup = None
-    try:
-        if out.is_dir():
-            if any(out.iterdir()):
-                check_output_dir(out, force)      # the folder may have filled up meanwhile
-                backup = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-                backup.rmdir()
-                os.rename(out, backup)
-            else:
-                out.rmdir()
-        os.rename(tmp, out)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(out, 0o777 & ~umask)            # mkdtemp made it private
-    except BaseException:
-        if backup is not None and backup.exists() and not out.exists():
-            os.rename(backup, out)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if backup is not None:
-        shutil.rmtree(backup, ignore_errors=True)
+    out = pathlib.Path(out_dir)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(out, 0o777 & ~umask)
+
+
+def finite_summary(recon: Mapping[str, np.ndarray],
+                   keys: Sequence[str] = ("depth", "depth_conf", "world_points", "world_points_conf",
+                                          "pose_enc")) -> dict[str, float]:
+    """{key: fraction of non-finite values} of the model outputs present in recon (0.0: all finite)."""
+    out = {}
+    for k in keys:
+        if k in recon:
+            a = np.asarray(recon[k])
+            if a.size and np.issubdtype(a.dtype, np.floating):
+                out[k] = float(1.0 - np.count_nonzero(np.isfinite(a)) / a.size)
+    return out
+
+
+class NonFiniteOutputError(ValueError):
+    """The model produced NaN / Inf outputs (non-finite weights or inputs); nothing is written."""
+
+
+def check_finite_outputs(recon: Mapping[str, np.ndarray], *, allow_partial: bool = True) -> list[str]:
+    """Raise NonFiniteOutputError when an output is entirely non-finite (or any is, allow_partial=False);
+    return warnings naming partly non-finite outputs. A reconstruction that is not finite never passes
+    silently."""
+    bad = {k: f for k, f in finite_summary(recon).items() if f > 0}
+    if not bad:
+        return []
+    desc = ", ".join(f"{k} {100 * f:.3g}%" for k, f in bad.items())
+    if not allow_partial or any(f == 1.0 for f in bad.values()):
+        raise NonFiniteOutputError(f"the model produced non-finite values (NaN/Inf share: {desc}): the weights "
+                                   "or the input images hold NaN/Inf; nothing was written")
+    return [f"the model produced some non-finite values (NaN/Inf share: {desc}); those pixels are left out of "
+            "points.ply and written as null in cameras.json"]
 
 
 # ---------------------------------------------------------------- point cloud
@@ -247,7 +254,8 @@ def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.nda
 def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndarray], frame_names: Sequence[str],
                          conf_threshold: float = 50.0, max_points: int | None = 2_000_000, force: bool = False,
                          preview: bool = True, meta: Mapping[str, Any] | None = None,
-                         points_source: str = "depth") -> dict[str, Any]:
+                         points_source: str = "depth", inputs: Sequence[str | os.PathLike] = ()
+                         ) -> dict[str, Any]:
     """Write the four outputs atomically into out_dir.
 
     Args:
@@ -257,9 +265,13 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
       conf_threshold: percentile of confidence below which points are left out of points.ply.
       points_source: "depth" (depth + cameras, with depth_conf) or "pointmap" (the point head, with
         world_points_conf) for points.ply.
-      meta: extra JSON-able fields stored in cameras.json under "run".
+      meta: extra JSON-able fields stored in cameras.json under "run" (strict JSON: non-finite -> null).
+      inputs: paths that must survive (out_dir may not be or hold any of them).
     Returns:
-      {"num_points": N, "files": [...]} summary.
+      {"num_points": N, "files": [...], "warnings": [...]} summary.
+    Raises:
+      UnsafeOutputError (out_dir refused: see httm_jax.safety), NonFiniteOutputError (an output is all
+      NaN/Inf), OutputWriteError (disk full, read-only, ...: one line naming the path).
     """
     required = ("depth", "depth_conf", "world_points", "world_points_conf", "extrinsics", "intrinsics",
                 "pose_enc", "images")
@@ -271,7 +283,11 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
         raise ValueError(f"{len(frame_names)} frame names for {s} frames")
     if points_source not in ("depth", "pointmap"):
         raise ValueError(f"points_source={points_source!r} is unknown: choose depth or pointmap")
+    if max_points is not None and (not isinstance(max_points, (int, np.integer)) or max_points < 1):
+        raise ValueError(f"max_points={max_points!r} must be a positive integer (or None for all points)")
+    check_output_dir(out_dir, force=force, inputs=inputs)
     arrays = {k: np.asarray(v) for k, v in recon.items()}
+    notes = check_finite_outputs(arrays)
     if "world_points_from_depth" not in arrays:
         from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 
@@ -289,15 +305,29 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
     mask = confidence_mask(conf, conf_threshold)
     pts, rgb = colored_points(pts_map, arrays["images"], mask, max_points=max_points)
 
-    with atomic_output_dir(out_dir, force=force) as tmp:
+    if pts.shape[0] == 0:
+        raise NonFiniteOutputError("no point passes the confidence filter (all confidences non-finite or "
+                                   f"<= 1e-5 at --conf-threshold {conf_threshold}); nothing was written")
+    try:
+        info = _write_all(out_dir, arrays, pts, rgb, (h, w), frame_names, meta, preview, force, inputs)
+    except OSError as e:
+        if isinstance(e, safety.OutputWriteError):
+            raise
+        raise safety.write_error(e, out_dir) from None
+    info.update(num_points=int(pts.shape[0]), warnings=notes)
+    return info
+
+
+def _write_all(out_dir, arrays, pts, rgb, hw, frame_names, meta, preview, force, inputs) -> dict[str, Any]:
+    with atomic_output_dir(out_dir, force=force, inputs=inputs) as tmp:
         np.savez(tmp / "predictions.npz", **arrays)
         write_ply(tmp / "points.ply", pts, rgb)
-        cams = cameras_dict(arrays["extrinsics"], arrays["intrinsics"], (h, w), frame_names, arrays["pose_enc"])
+        cams = cameras_dict(arrays["extrinsics"], arrays["intrinsics"], hw, frame_names, arrays["pose_enc"])
         if meta:
             cams["run"] = dict(meta)
-        (tmp / "cameras.json").write_text(json.dumps(cams, indent=1))
+        (tmp / "cameras.json").write_text(safety.dumps_strict(cams, indent=1))
         files = ["predictions.npz", "points.ply", "cameras.json"]
         if preview:
             write_preview(tmp / "preview.png", arrays["depth"], arrays["extrinsics"], arrays["images"])
             files.append("preview.png")
-    return {"num_points": int(pts.shape[0]), "files": files}
+    return {"files": files}

@@ -10,6 +10,17 @@
 - Frames of different sizes after this are padded with white to the largest height and width, with a
   warning (the reference does the same).
 - Images with an alpha channel are composited onto white first.
+- Pixel formats are read at their real range: 8-bit modes (1, L, P, RGB, RGBA, LA, PA, CMYK, YCbCr, ...)
+  as the reference does; 16-bit greyscale (I;16*, and I holding 0..65535) as value / 65535 and float
+  greyscale (F holding 0..1) as is, resized in float (no 8-bit clipping). Other modes (LAB, HSV, I with
+  negative or larger values, F outside [0, 1]) are refused by name.
+- Images enlarged more than `UPSCALE_WARN` times get a warning; images above PIL's decompression-bomb limit
+  (`PIL.Image.MAX_IMAGE_PIXELS`, 89.5 MP; twice that is a hard error in PIL) are an ImageLoadError stating
+  the limit.
+
+Arrays given to the model directly: `check_image_array(x)` -> float32 [.., H, W, 3] in [0, 1]; integer
+arrays are divided by their dtype's maximum (uint8 / 255, uint16 / 65535): a documented conversion; floats
+outside [0, 1] (e.g. 0..255) and NaN / Inf are a ValueError.
 """
 
 from __future__ import annotations
@@ -17,7 +28,7 @@ from __future__ import annotations
 import os
 import pathlib
 import warnings
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -27,8 +38,36 @@ MODES = ("crop", "pad")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 
 
+UPSCALE_WARN = 4.0
+_EIGHT_BIT = ("1", "L", "P", "RGB", "RGBA", "LA", "PA", "RGBX", "RGBa", "La", "CMYK", "YCbCr")
+_HIGH_BIT = ("I;16", "I;16L", "I;16B", "I;16N", "I", "F")
+
+
 class ImageLoadError(ValueError):
     """An input file could not be read as an image; the message names the file."""
+
+
+class HighBitImage:
+    """A greyscale image read at its real range: [h, w] float32 in [0, 1]; PIL-like .size (w, h)."""
+
+    def __init__(self, x: np.ndarray, mode: str):
+        self.array, self.mode = x, mode
+        self.size = (x.shape[1], x.shape[0])
+
+
+def _high_bit(img, p: pathlib.Path) -> HighBitImage:
+    x = np.asarray(img)
+    if img.mode == "F":
+        x = x.astype(np.float32)
+        if not np.all(np.isfinite(x)) or x.min() < 0 or x.max() > 1:
+            raise ImageLoadError(f"{p}: float image (PIL mode F) with values outside [0, 1] (range {np.nanmin(x):.4g}"
+                                 f"..{np.nanmax(x):.4g}) or non-finite: convert it to 8/16-bit first")
+        return HighBitImage(x, "F")
+    x = x.astype(np.int64)
+    if x.size and (x.min() < 0 or x.max() > 65535):
+        raise ImageLoadError(f"{p}: 32-bit integer image (PIL mode {img.mode}) with values {x.min()}..{x.max()} "
+                             "outside 0..65535: its range is unknown; convert it to 8/16-bit first")
+    return HighBitImage((x / 65535.0).astype(np.float32), img.mode)
 
 
 def _open_rgb(path: str | os.PathLike):
@@ -40,13 +79,26 @@ def _open_rgb(path: str | os.PathLike):
         raise ImageLoadError(f"image file not found: {p}")
     if p.is_dir():
         raise ImageLoadError(f"expected an image file but got a directory: {p}")
+    limit = Image.MAX_IMAGE_PIXELS
     try:
-        img = Image.open(p)
-        img.load()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            img = Image.open(p)
+            img.load()
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+        raise ImageLoadError(f"{p}: the image is larger than the limit of {limit:,} pixels "
+                             "(PIL.Image.MAX_IMAGE_PIXELS, against decompression bombs); VGGT reads 518-pixel "
+                             "frames: downscale it first (or raise PIL.Image.MAX_IMAGE_PIXELS if you trust the "
+                             "file)") from None
     except UnidentifiedImageError:
         raise ImageLoadError(f"not an image (PIL cannot identify it): {p}") from None
     except OSError as e:  # truncated, permission denied, ...
         raise ImageLoadError(f"cannot read image {p}: {e}") from None
+    if img.mode in _HIGH_BIT:
+        return _high_bit(img, p)
+    if img.mode not in _EIGHT_BIT:
+        raise ImageLoadError(f"{p}: pixel format {img.mode!r} is not supported (supported: 8-bit {', '.join(_EIGHT_BIT)}"
+                             f"; 16-bit / float greyscale {', '.join(_HIGH_BIT)}): convert it to RGB first")
     if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
         img = img.convert("RGBA")
         white = Image.new("RGBA", img.size, (255, 255, 255, 255))
@@ -74,8 +126,10 @@ def _pad_white(x: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
     return np.pad(x, ((top, dh - top), (left, dw - left), (0, 0)), mode="constant", constant_values=1.0)
 
 
-def preprocess_image(img, mode: str = "crop") -> np.ndarray:
-    """One PIL RGB image -> [H, W, 3] float32 in [0, 1] (resize, then crop or pad)."""
+def preprocess_image(img, mode: str = "crop", name: str | None = None) -> np.ndarray:
+    """One PIL RGB image (or HighBitImage) -> [H, W, 3] float32 in [0, 1] (resize, then crop or pad).
+
+    Warns when the image is enlarged more than UPSCALE_WARN times (details are invented, not seen)."""
     from PIL import Image
 
     if mode not in MODES:
@@ -87,8 +141,17 @@ def preprocess_image(img, mode: str = "crop") -> np.ndarray:
             f"image of {w}x{h} pixels is too elongated: it would be resized to {new_w}x{new_h}, "
             f"below one {PATCH}-pixel patch"
         )
-    img = img.resize((new_w, new_h), Image.Resampling.BICUBIC)
-    x = np.asarray(img, dtype=np.uint8).astype(np.float32) / np.float32(255.0)
+    scale = max(new_w / w, new_h / h)
+    if scale > UPSCALE_WARN:
+        warnings.warn(f"{name or 'an image'} is only {w}x{h} pixels: it is enlarged {scale:.1f}x to {new_w}x{new_h}; "
+                      "VGGT sees interpolated detail, expect poor geometry", stacklevel=3)
+    if isinstance(img, HighBitImage):
+        f = Image.fromarray(img.array).resize((new_w, new_h), Image.Resampling.BICUBIC)
+        x = np.clip(np.asarray(f, dtype=np.float32), 0.0, 1.0)
+        x = np.repeat(x[..., None], 3, axis=-1)
+    else:
+        img = img.resize((new_w, new_h), Image.Resampling.BICUBIC)
+        x = np.asarray(img, dtype=np.uint8).astype(np.float32) / np.float32(255.0)
     if mode == "crop" and new_h > TARGET_SIZE:
         top = (new_h - TARGET_SIZE) // 2
         x = x[top: top + TARGET_SIZE]
@@ -120,7 +183,7 @@ def load_and_preprocess_images(paths: Sequence[str | os.PathLike], mode: str = "
     frames, bad = [], []
     for p in paths:
         try:
-            frames.append(preprocess_image(_open_rgb(p), mode))
+            frames.append(preprocess_image(_open_rgb(p), mode, name=str(p)))
         except ImageLoadError as e:
             bad.append(str(e))
     if bad:
@@ -139,6 +202,33 @@ def load_and_preprocess_images(paths: Sequence[str | os.PathLike], mode: str = "
         )
         frames = [_pad_white(f, max_h, max_w) for f in frames]
     return np.stack(frames, axis=0)
+
+
+def check_image_array(images: Any, name: str = "images") -> np.ndarray:
+    """Validate images given as an array -> float32 in [0, 1] (numpy; shape unchanged, [..., H, W, 3]).
+
+    Integer arrays (uint8, uint16, ...) are divided by their dtype's maximum: a documented conversion.
+    bool arrays, floats outside [0, 1] (a 0..255 float image, say) and NaN / Inf pixels raise a ValueError
+    naming the problem: one NaN pixel would otherwise turn every frame's output into NaN.
+    """
+    x = np.asarray(images)
+    if x.dtype == np.bool_:
+        raise ValueError(f"{name} are bool: pass float32 RGB in [0, 1] (or uint8 / uint16)")
+    if np.issubdtype(x.dtype, np.integer):
+        info = np.iinfo(x.dtype)
+        if x.size and x.min() < 0:
+            raise ValueError(f"{name} are {x.dtype} with negative values: pass float32 RGB in [0, 1]")
+        return (x.astype(np.float64) / info.max).astype(np.float32)
+    if not np.issubdtype(x.dtype, np.floating):
+        raise ValueError(f"{name} have dtype {x.dtype}: pass float32 RGB in [0, 1]")
+    x = x.astype(np.float32)
+    bad = x.size - int(np.count_nonzero(np.isfinite(x)))
+    if bad:
+        raise ValueError(f"{name} hold {bad:,} NaN/Inf values: every output would be NaN; fix or drop those frames")
+    if x.size and (x.min() < 0.0 or x.max() > 1.0):
+        hint = " (this looks like 0..255: divide by 255)" if x.max() > 1.5 else ""
+        raise ValueError(f"{name} range {x.min():.4g}..{x.max():.4g} lies outside [0, 1]{hint}: VGGT takes RGB in [0, 1]")
+    return x
 
 
 def list_images(folder: str | os.PathLike) -> list[pathlib.Path]:
