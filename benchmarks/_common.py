@@ -88,6 +88,8 @@ def write_json(obj: dict, path: str | os.PathLike | None, default_name: str) -> 
     if p.suffix != ".json":
         p = p / default_name
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(obj, indent=1, default=str))
+    from httm_jax.safety import dumps_strict   # strict JSON: non-finite numbers become null
+
+    p.write_text(dumps_strict(obj, indent=1))
     print(f"\nwrote {p}")
     return p

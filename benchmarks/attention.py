@@ -173,7 +173,7 @@ def main(argv=None):
     }
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "results": rows}, indent=1))
+    out.write_text(__import__("httm_jax.safety").safety.dumps_strict({"meta": meta, "results": rows}, indent=1))
     print(f"wrote {out}")
 
 

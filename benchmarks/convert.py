@@ -209,7 +209,7 @@ def main(argv=None) -> int:
         print(f"  {k:<{w}}  {v}")
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1) + "\n")
+    out.write_text(__import__("httm_jax.safety").safety.dumps_strict(result, indent=1) + "\n")
     print(f"wrote {out}")
     return 0
 

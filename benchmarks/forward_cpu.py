@@ -97,7 +97,7 @@ def main(argv=None):
         print(f"{k:<{width}}  {v}")
     out_path = pathlib.Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(result, indent=2))
+    out_path.write_text(__import__("httm_jax.safety").safety.dumps_strict(result, indent=2))
     print(f"wrote {out_path}")
 
 

@@ -97,7 +97,7 @@ class Bench:
 
     def save(self):
         self.report["elapsed_s"] = self.elapsed()
-        (self.out / "gpu_aggregation.json").write_text(json.dumps(self.report, indent=2, default=_jsonable))
+        (self.out / "gpu_aggregation.json").write_text(__import__("httm_jax.safety").safety.dumps_strict(self.report, indent=2))
 
     def time(self, name, fn, *args):
         """Compile + first run, then the median of `repeats` runs. Returns the last output."""

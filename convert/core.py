@@ -139,7 +139,8 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
     config: VGGTConfig (default VGGT-1B); dtype: "float32" | "bfloat16" for the stored params.
     Callbacks: on_start(n_tensors, n_bytes), on_tensor(key, array) after each tensor, on_save() before the
     orbax write. Raises SourceError (unreadable / truncated / corrupt source), CheckpointMismatchError (keys
-    or shapes that do not fit the config, all listed), FileExistsError (dst exists without force). On any
+    or shapes that do not fit the config, all listed), httm_jax.safety.UnsafeOutputError (a dst we may not
+    replace: not a checkpoint of ours, ours without force, holding src, the working folder). On any
     error nothing is left at dst (an existing dst is only replaced once the new checkpoint is complete).
     """
     from httm_jax.models.vggt import VGGTConfig

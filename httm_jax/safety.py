@@ -443,13 +443,28 @@ def _noop_handler(signum, frame) -> None:
 
 
 def _install_unraisable_filter() -> None:
-    """Drop the "Event loop is closed" RuntimeErrors that orbax's writer threads raise when a failed save's
-    asyncio loop is already gone (after the fault was reported); everything else goes to the usual hook."""
+    """Drop the "exception ignored" reports of orbax's asyncio machinery after a failed save / restore (an
+    "Event loop is closed" RuntimeError from a writer thread, a read coroutine closed with its error): the
+    fault itself was already reported in one line. Everything else goes to the usual hook."""
     previous = sys.unraisablehook
 
+    def from_io_library(exc: Optional[BaseException]) -> bool:
+        seen = set()
+        while exc is not None and id(exc) not in seen:
+            seen.add(id(exc))
+            if isinstance(exc, RuntimeError) and "Event loop is closed" in str(exc):
+                return True
+            tb = exc.__traceback__
+            while tb is not None:
+                f = tb.tb_frame.f_code.co_filename
+                if "/orbax/" in f or "/tensorstore/" in f or f"{os.sep}asyncio{os.sep}" in f:
+                    return True
+                tb = tb.tb_next
+            exc = exc.__cause__ or exc.__context__
+        return False
+
     def hook(unraisable) -> None:
-        exc = unraisable.exc_value
-        if isinstance(exc, RuntimeError) and "Event loop is closed" in str(exc):
+        if from_io_library(unraisable.exc_value):
             return
         previous(unraisable)
 

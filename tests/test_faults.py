@@ -288,7 +288,8 @@ def test_stale_temporaries_of_a_killed_run_are_removed(tiny_src, tmp_path):
     assert (tmp_path / ".ck.partial-abc123").is_dir()
 
 
-def test_truncated_chunk_one_message_no_asyncio_noise(tiny_ckpt, tmp_path, capsys):
+def test_truncated_chunk_one_message_no_asyncio_noise(tiny_ckpt, tmp_path):
+    """The real entry point (`python -m httm_jax.cli`): one message, no orbax / asyncio report on stderr."""
     import shutil
 
     bad = tmp_path / "bad"
@@ -296,10 +297,14 @@ def test_truncated_chunk_one_message_no_asyncio_noise(tiny_ckpt, tmp_path, capsy
     chunks = sorted((f for f in (bad / "params").rglob("*") if f.is_file() and f.stat().st_size > 4096),
                     key=lambda f: -f.stat().st_size)
     chunks[0].write_bytes(chunks[0].read_bytes()[:100])
-    assert cli.main(["reconstruct", str(_frame(tmp_path / "a.png")), "--out", str(tmp_path / "o"),
-                     "--checkpoint", str(bad), "--quiet"]) == 1
-    err = capsys.readouterr().err
-    assert "cannot restore" in err and "Traceback" not in err and "Task exception" not in err, err
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-m", "httm_jax.cli", "reconstruct", str(_frame(tmp_path / "a.png")),
+                        "--out", str(tmp_path / "o"), "--checkpoint", str(bad), "--quiet"], env=env,
+                       capture_output=True, text=True, timeout=300)
+    err = r.stderr
+    assert r.returncode == 1 and "cannot restore" in err, err
+    for noise in ("Traceback", "Task exception", "Exception ignored", "asyncio"):
+        assert noise not in err, err
     assert not (tmp_path / "o").exists()
 
 
@@ -422,8 +427,8 @@ def test_checksums_recorded_and_verified(tiny_ckpt, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(tiny_ckpt, bad)
     leaf = "params/aggregator/camera_token"
-    files = [f for f in (bad / "params" / "params" / "aggregator" / "camera_token").rglob("*")
-             if f.is_file() and not f.name.startswith(".")]
+    (arr,) = [d for d in (bad / "params").rglob("*camera_token") if d.is_dir()]   # orbax: one zarr array per leaf
+    files = [f for f in arr.rglob("*") if f.is_file() and not f.name.startswith(".")]
     chunk = max(files, key=lambda f: f.stat().st_size)      # the data chunk (not the .zarray metadata)
     chunk.write_bytes(bytes(chunk.stat().st_size))            # zero-filled, same size
     with pytest.raises(ckpt.CheckpointError, match="do not match the checksums.*camera_token"):
