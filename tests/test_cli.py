@@ -143,7 +143,7 @@ def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys, 
 
     monkeypatch.setattr(export, "write_ply", disk_full)
     assert cli.main(argv) == 1
-    assert "No space left" in capsys.readouterr().err
+    assert f"no space left on device while writing {out}" in _strip(capsys.readouterr().err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]
     monkeypatch.undo()
 

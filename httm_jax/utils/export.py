@@ -58,8 +58,10 @@ def atomic_output_dir(out_dir: str | os.PathLike, force: bool = False,
 
 def finite_summary(recon: Mapping[str, np.ndarray],
                    keys: Sequence[str] = ("depth", "depth_conf", "world_points", "world_points_conf",
-                                          "pose_enc")) -> dict[str, float]:
-    """{key: fraction of non-finite values} of the model outputs present in recon (0.0: all finite)."""
+                                          "pose_enc", "extrinsics", "intrinsics", "world_points_from_depth")
+                   ) -> dict[str, float]:
+    """{key: fraction of non-finite values} of the outputs present in recon (0.0: all finite); the decoded
+    cameras count too (a zero field of view gives an infinite focal length)."""
     out = {}
     for k in keys:
         if k in recon:
@@ -287,12 +289,12 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
         raise ValueError(f"max_points={max_points!r} must be a positive integer (or None for all points)")
     check_output_dir(out_dir, force=force, inputs=inputs)
     arrays = {k: np.asarray(v) for k, v in recon.items()}
-    notes = check_finite_outputs(arrays)
     if "world_points_from_depth" not in arrays:
         from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 
         arrays["world_points_from_depth"] = np.asarray(unproject_depth_map_to_point_map(
             arrays["depth"], arrays["extrinsics"], arrays["intrinsics"]), np.float32)
+    notes = check_finite_outputs(arrays)
     images = arrays["images"]
     if images.dtype != np.uint8:
         arrays["images"] = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
