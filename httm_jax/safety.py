@@ -193,8 +193,21 @@ def write_errno(exc: BaseException) -> Optional[int]:
     return None
 
 
+def display_path(path: str | os.PathLike) -> str:
+    """The path a user asked for: a temporary sibling `.NAME.httm-tmp-PID-X` (and what lies below it) is
+    shown as NAME, the destination it would have become."""
+    parts = list(pathlib.Path(path).parts)
+    for i, part in enumerate(parts):
+        m = _STALE.match(part)
+        if m and m.group("tag") == TMP_TAG:
+            return str(pathlib.Path(*parts[:i], m.group("name")))
+    return str(path)
+
+
 def write_error(exc: BaseException, path: str | os.PathLike) -> OutputWriteError:
-    """One-line OutputWriteError naming the cause (ENOSPC, ...) and the path being written."""
+    """One-line OutputWriteError naming the cause (ENOSPC, ...) and the path being written (the
+    destination, not our temporary folder)."""
+    path = display_path(path)
     code = write_errno(exc)
     if code is None:
         first = (str(exc).strip().splitlines() or [""])[0][:200]
@@ -472,10 +485,40 @@ def _install_unraisable_filter() -> None:
 
 
 # ------------------------------------------------------------------------------------------ quiet libraries
+class _OrbaxTaskNoise(logging.Filter):
+    """Drops asyncio's "Task exception was never retrieved" records of orbax / tensorstore tasks: after a
+    failed save or restore (reported by us in one line) the sibling tasks' errors are logged when they are
+    garbage-collected, with a traceback each. Other asyncio records pass."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = str(record.msg)
+        if "never retrieved" not in msg and "was destroyed but it is pending" not in msg:
+            return True
+        text = record.getMessage() + " " + repr(getattr(record, "args", ""))
+        ctx = getattr(record, "exc_info", None)
+        if ctx and ctx[2] is not None:
+            tb = ctx[2]
+            while tb is not None:
+                text += " " + tb.tb_frame.f_code.co_filename
+                tb = tb.tb_next
+        return not ("orbax" in text or "tensorstore" in text or "TensorStore" in text)
+
+
+_TASK_NOISE = _OrbaxTaskNoise()
+
+
+def install_orbax_noise_filter() -> None:
+    """Keep orbax's leftover-task reports off the console for good (idempotent); see _OrbaxTaskNoise."""
+    lg = logging.getLogger("asyncio")
+    if _TASK_NOISE not in lg.filters:
+        lg.addFilter(_TASK_NOISE)
+
+
 @contextlib.contextmanager
 def quiet_async_logs():
     """Keep asyncio's "Task exception was never retrieved" dumps (orbax / tensorstore futures that failed
     after the first error) off the console while an expected fault is reported in one line."""
+    install_orbax_noise_filter()
     lg = logging.getLogger("asyncio")
     old = lg.level
     lg.setLevel(logging.CRITICAL + 1)
@@ -512,5 +555,5 @@ def dumps_strict(obj: Any, **kwargs: Any) -> str:
 
 
 __all__ = ["MARKER", "UnsafeOutputError", "OutputWriteError", "owner_kind", "write_marker", "check_output_target",
-           "probe_writable", "write_errno", "write_error", "temp_sibling", "clean_stale", "remove_tree",
+           "probe_writable", "write_errno", "write_error", "display_path", "install_orbax_noise_filter", "temp_sibling", "clean_stale", "remove_tree",
            "atomic_dir", "cleanup_live", "install_signal_guard", "quiet_async_logs", "json_safe", "dumps_strict"]
