@@ -16,7 +16,6 @@ predictions.npz (frames S, processed image H x W; float32 unless noted):
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import pathlib
 from typing import Any, Iterator, Mapping, Sequence
