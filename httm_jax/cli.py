@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import pathlib
 import sys
@@ -169,17 +168,21 @@ def cmd_reconstruct(args) -> int:
         raise CLIError(f"--conf-threshold {args.conf_threshold} must be a percentile in [0, 100)")
     if args.frames_chunk is not None and args.frames_chunk < 1:
         raise CLIError(f"--frames-chunk {args.frames_chunk} must be >= 1")
+    if args.max_points < 1:
+        raise CLIError(f"--max-points {args.max_points} must be >= 1")
     if args.glb:
         from httm_jax.io import require
 
         require("trimesh", "glb", "--glb")                 # a missing extra fails before any work
-    check_output_dir(args.out, force=args.force)
     if args.images and any(pathlib.Path(p).suffix.lower() in _video_extensions() for p in args.images):
         from httm_jax.io import require
 
         require("av", "video", "video input")
+        paths = [pathlib.Path(p) for p in args.images]
     else:
-        pipeline.collect_image_paths(args.images)            # bad inputs fail before the progress bar
+        paths, _ = pipeline.collect_image_paths(args.images)  # bad inputs fail before the progress bar
+    inputs = [*args.images, *paths, *([args.checkpoint] if args.checkpoint else [])]
+    check_output_dir(args.out, force=args.force, inputs=inputs)     # before any work: see httm_jax.safety
 
     stages = ["preprocess", "load model", "compile", "inference"]
     if args.compare and args.merge != "none":
@@ -240,7 +243,9 @@ def cmd_reconstruct(args) -> int:
             meta["video"] = {"path": frames.source, "fps": args.fps or 2.0, "max_frames": args.max_frames}
         info = st.run("export", recon.save, args.out, conf_threshold=args.conf_threshold,
                       max_points=args.max_points, force=args.force, preview=not args.no_preview,
-                      colmap=args.colmap, glb=args.glb, meta=meta)
+                      colmap=args.colmap, glb=args.glb, meta=meta, inputs=inputs)
+        for note in info.get("warnings", []):
+            st.log(f"[bold red]WARNING:[/] {note}")
 
     _print_summary(out_console, args, st.times, runs, info, n, frames.images.shape[1:3], random_weights)
     return EXIT_OK
@@ -308,6 +313,8 @@ def cmd_eval(args) -> int:
 
     from httm_jax.utils.evaluation import evaluate
 
+    if args.max_points < 0:
+        raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: all points)")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = evaluate(args.pred, args.gt, align=args.align, points=args.points,
@@ -325,32 +332,14 @@ def cmd_eval(args) -> int:
         table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
     out_console.print(table)
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(res, indent=1))
+        from httm_jax.safety import dumps_strict
+
+        pathlib.Path(args.json).write_text(dumps_strict(res, indent=1))
         out_console.print(f"wrote {args.json}")
     return EXIT_OK
 
 
 # ---------------------------------------------------------------- bench
-
-def _load_latency_module():
-    """benchmarks/latency.py of a source checkout (it is not part of the installed package)."""
-    import importlib
-    import importlib.util
-
-    try:
-        return importlib.import_module("benchmarks.latency")
-    except ImportError:
-        pass
-    for root in (pathlib.Path.cwd(), pathlib.Path(__file__).resolve().parents[1]):
-        f = root / "benchmarks" / "latency.py"
-        if f.is_file():
-            spec = importlib.util.spec_from_file_location("httm_benchmarks_latency", f)
-            mod = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(mod)
-            return mod
-    raise CLIError("the latency benchmark (benchmarks/latency.py) is not available: it ships with the source "
-                   "repository, not with the installed package; run `httm-vggt bench` from a checkout")
-
 
 def cmd_bench(args) -> int:
     out_console, _ = _consoles(args.quiet)
@@ -367,10 +356,13 @@ def cmd_bench(args) -> int:
         raise CLIError(f"--merge {args.merge!r}: unknown merge {unknown}; choose from none, httm, fastvggt "
                        "(comma-separated)")
     for name, v in (("height", args.height), ("width", args.width)):
-        if v % 14:
-            raise CLIError(f"--{name} {v} must be a multiple of 14 (the patch size)")
-    mod = _load_latency_module()
-    result = mod.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
+        if v < 14 or v % 14:
+            raise CLIError(f"--{name} {v} must be a positive multiple of 14 (the patch size)")
+    if args.repeats < 1:
+        raise CLIError(f"--repeats {args.repeats} must be >= 1 (timed runs after the compiling one)")
+    from httm_jax import bench
+
+    result = bench.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
                      dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config)
     _print_bench_result(out_console, result)
     return EXIT_OK
@@ -495,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=cmd_view)
 
-    b = sub.add_parser("bench", help="latency benchmark (benchmarks/latency.py of a source checkout)",
+    b = sub.add_parser("bench", help="latency benchmark: dense / fastvggt / httm, random weights (httm_jax.bench)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     b.add_argument("--frames", default="2,4,8", help="comma-separated frame counts")
     b.add_argument("--merge", default="none,fastvggt,httm", help="merges to time, comma-separated")
@@ -503,7 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--height", type=int, default=112, help="image height (multiple of 14)")
     b.add_argument("--width", type=int, default=154, help="image width (multiple of 14)")
     b.add_argument("--repeats", type=int, default=2)
-    b.add_argument("--json", default=None, metavar="FILE", help="where the benchmark writes its JSON")
+    b.add_argument("--json", default=None, metavar="FILE", help="also write the result as JSON (default: none)")
     b.add_argument("--quiet", action="store_true")
     b.add_argument("--config", default=None, help="architecture JSON (default: VGGT-1B), random weights")
     b.set_defaults(func=cmd_bench)
@@ -521,12 +513,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return args.func(args)
     except (CLIError, ValueError, OSError, NotImplementedError, MissingExtraError) as e:
-        print(f"httm-vggt {args.command}: error: {e}", file=sys.stderr)
+        from httm_jax.safety import OutputWriteError
+
+        msg = e.strerror if isinstance(e, OutputWriteError) else e
+        print(f"httm-vggt {args.command}: error: {msg}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         print(f"httm-vggt {args.command}: interrupted; nothing was written", file=sys.stderr)
         return 130
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The `httm-vggt` entry point: Ctrl-C / SIGTERM / SIGHUP go to httm_jax.safety's guard (temporary
+    folders removed, one line, exit 128 + signal; no exception inside XLA compilation), then main()."""
+    from httm_jax.safety import install_signal_guard
+
+    install_signal_guard("httm-vggt")
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    console_main()

@@ -69,15 +69,25 @@ def collect_image_paths(inputs: Sequence[PathLike]) -> tuple[list[pathlib.Path],
         if p.is_dir():
             found = list_images(p)
             if not found:
-                others = sorted(f.name for f in p.iterdir() if f.is_file())[:5]
-                hint = f" (it holds {', '.join(others)})" if others else " (it is empty)"
-                raise ValueError(f"no image files in {p}{hint}; expected {', '.join(IMAGE_EXTENSIONS)}")
+                raise ValueError(f"no image files in {p}{_folder_hint(p)}; expected {', '.join(IMAGE_EXTENSIONS)}")
             paths.extend(found)
         elif p.exists():
             paths.append(p)
         else:
             raise ValueError(f"input not found: {p}")
     return paths, False
+
+
+def _folder_hint(p: pathlib.Path) -> str:
+    """What a folder without images holds: files, only subfolders, or nothing."""
+    files = sorted(f.name for f in p.iterdir() if f.is_file())
+    dirs = sorted(f.name for f in p.iterdir() if f.is_dir())
+    if files:
+        return f" (it holds {', '.join(files[:5])}{', ...' if len(files) > 5 else ''})"
+    if dirs:
+        return (f" (it holds only folders: {', '.join(dirs[:5])}{', ...' if len(dirs) > 5 else ''}; pass one of "
+                "them, frames are not searched recursively)")
+    return " (it is empty)"
 
 
 def load_frames(inputs: Sequence[PathLike] = (), mode: str = "crop", fps: Optional[float] = None,
@@ -289,10 +299,11 @@ class Reconstruction:
 
     def save(self, folder: PathLike, *, conf_threshold: float = 50.0, max_points: Optional[int] = 2_000_000,
              force: bool = False, preview: bool = True, colmap: bool = False, glb: bool = False,
-             meta: Optional[Mapping[str, Any]] = None) -> dict[str, Any]:
+             meta: Optional[Mapping[str, Any]] = None, inputs: Sequence[PathLike] = ()) -> dict[str, Any]:
         """Write predictions.npz, points.ply, cameras.json, preview.png (+ sparse/0 and images/ with colmap,
         scene.glb with glb) into `folder`, atomically (utils.export.write_reconstruction: a temporary folder
-        beside `folder`, renamed into place when complete). Returns {"num_points", "files"}."""
+        beside `folder`, renamed into place when complete; `inputs`: paths `folder` may not be or hold, see
+        httm_jax.safety). Returns {"num_points", "files", "warnings"}."""
         writers = []
         if colmap:
             from httm_jax.io.colmap import colmap_writer
@@ -307,7 +318,7 @@ class Reconstruction:
         return write_reconstruction(folder, self.arrays(), self.frame_names, conf_threshold=conf_threshold,
                                     max_points=max_points, force=force, preview=preview, meta=meta,
                                     frame_times=None if self.frame_times is None else list(self.frame_times),
-                                    extra_writers=writers)
+                                    extra_writers=writers, inputs=inputs)
 
     @classmethod
     def load(cls, folder: PathLike) -> "Reconstruction":
