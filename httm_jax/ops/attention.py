@@ -1,7 +1,8 @@
 """Softmax attention that never materialises an L x L matrix at benchmark sizes.
 
 - `dense_attention` [B, H, L, E]: cuDNN flash attention on GPU in bf16/fp16; elsewhere one (batch, head)
-  at a time in query chunks whose f32 logits stay under 16 MiB (f32 logits and softmax, any dtype).
+  at a time in query chunks whose f32 logits stay under 16 MiB, ~2 MiB on CPU (cache-sized tiles; f32
+  logits and softmax, any dtype).
 - `ragged_attention`: the per-head query sets of HTTM have different lengths (centroids + a head's share
   of the outliers); every head runs only the query chunks it uses, so padded capacity rows cost nothing.
   Used off GPU.
@@ -22,6 +23,11 @@ DEFAULT_QUERY_CHUNK = 1024
 RAGGED_LOGITS_BYTES = 16 * 2**20
 # Below this many bytes of logits (all heads) dense_attention runs in one batched step.
 SMALL_LOGITS_BYTES = 4 * 2**20
+# Off GPU, dense_attention's per-head steps keep their logits tile near this size (at least
+# CPU_MIN_QUERY_ROWS rows): a tile that stays in a core's L2 cache runs the logits -> softmax -> PV passes
+# 2-3x faster than a 16 MiB one on XLA CPU (VGGT's 1041-token frame and 2082-token global attention).
+CPU_LOGITS_BYTES = 2 * 2**20
+CPU_MIN_QUERY_ROWS = 128
 
 
 def _implementation(q):
@@ -61,13 +67,22 @@ def auto_chunk(rows_per_step_factor: int, lk: int, max_logits_bytes: int) -> int
     return int(min(4096, max(8, c)))
 
 
+def balanced_chunk(lq: int, lk: int, max_logits_bytes: int, min_rows: int = 8) -> int:
+    """Query rows per step: the fewest steps whose chunks (>= min_rows rows) keep chunk * lk * 4 bytes under
+    the budget, with lq split evenly over them (padding < one row per step, not up to a whole chunk)."""
+    rows = max(min_rows, max_logits_bytes // max(1, 4 * lk))
+    n = -(-lq // rows)
+    return -(-lq // n)
+
+
 def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None):
     """Softmax attention, scale 1/sqrt(E).
 
     q [B, H, Lq, E], k, v [B, H, Lk, E]; bias: optional additive logits bias broadcastable to
     [B, H, 1, Lk] (per key). On GPU in bf16/fp16: cuDNN flash attention on the whole sequence. Otherwise,
     by default, small problems (logits of all heads <= 4 MiB) run in one step and larger ones one
-    (batch, head) at a time in query chunks of <= 16 MiB of logits (`ragged_attention`); with an explicit
+    (batch, head) at a time in query chunks (`ragged_attention`) of ~2 MiB of logits on CPU (cache-sized,
+    `balanced_chunk`) and <= 16 MiB elsewhere; with an explicit
     `query_chunk` the queries of all heads run in chunks of that many rows under `lax.map`.
     Returns [B, H, Lq, E] in q's dtype.
     """
@@ -86,7 +101,9 @@ def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None):
         if b * h * lq * lk * 4 <= SMALL_LOGITS_BYTES:
             return attend(q, k, v, bias)
         # one (batch, head) at a time: XLA CPU runs 2-D matmuls much faster than batched ones
-        return _per_head(q, k, v, bias, auto_chunk(1, lk, RAGGED_LOGITS_BYTES))
+        if targets_gpu():
+            return _per_head(q, k, v, bias, auto_chunk(1, lk, RAGGED_LOGITS_BYTES))
+        return _per_head(q, k, v, bias, balanced_chunk(lq, lk, CPU_LOGITS_BYTES, CPU_MIN_QUERY_ROWS))
     if lq <= query_chunk:
         return attend(q, k, v, bias)
     n = -(-lq // query_chunk)
