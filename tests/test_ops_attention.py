@@ -42,6 +42,18 @@ def test_dense_attention_chunking_and_bias():
         dense_attention(q[0], k, v)
 
 
+def test_balanced_chunk_splits_evenly_within_budget():
+    from httm_jax.ops.attention import balanced_chunk
+
+    # VGGT at 518x392: 2082-token global attention, 2 MiB logits budget -> 9 even chunks (not 3 x 1024 rows)
+    c = balanced_chunk(2082, 2082, 2 * 2**20, 128)
+    assert c * 2082 * 4 <= 2 * 2**20 and -(-2082 // c) * c - 2082 < -(-2082 // c)
+    assert balanced_chunk(1041, 1041, 2 * 2**20, 256) == 347
+    assert balanced_chunk(2082, 2082, 2 * 2**20, 256) == 232
+    assert balanced_chunk(100, 33000, 2 * 2**20, 128) == 100  # min_rows wins over a tiny budget
+    assert balanced_chunk(1, 10, 1, 1) == 1
+
+
 def test_ragged_attention_uses_each_heads_rows():
     q, k, v = rand((2, 3, 50, 8), 4), rand((2, 3, 40, 8), 5), rand((2, 3, 40, 8), 6)
     bias = rand((2, 3, 40), 7)

@@ -23,11 +23,13 @@ DEFAULT_QUERY_CHUNK = 1024
 RAGGED_LOGITS_BYTES = 16 * 2**20
 # Below this many bytes of logits (all heads) dense_attention runs in one batched step.
 SMALL_LOGITS_BYTES = 4 * 2**20
-# Off GPU, dense_attention's per-head steps keep their logits tile near this size (at least
-# CPU_MIN_QUERY_ROWS rows): a tile that stays in a core's L2 cache runs the logits -> softmax -> PV passes
-# 2-3x faster than a 16 MiB one on XLA CPU (VGGT's 1041-token frame and 2082-token global attention).
+# Off GPU, dense_attention's per-head steps keep their logits tile near this size, with at least
+# CPU_MIN_QUERY_ROWS rows (or the 16 MiB chunk, if that has fewer): a tile that stays in a core's L2 cache
+# runs the logits -> softmax -> PV passes 2-3x faster than a 16 MiB one on XLA CPU (VGGT's 1041-token frame
+# and 2082-token global attention); at 8k keys 256-row chunks beat 128 and 1024 (measured), and longer
+# sequences keep the 16 MiB chunk rows, split evenly.
 CPU_LOGITS_BYTES = 2 * 2**20
-CPU_MIN_QUERY_ROWS = 128
+CPU_MIN_QUERY_ROWS = 256
 
 
 def _implementation(q):
@@ -103,7 +105,8 @@ def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None):
         # one (batch, head) at a time: XLA CPU runs 2-D matmuls much faster than batched ones
         if targets_gpu():
             return _per_head(q, k, v, bias, auto_chunk(1, lk, RAGGED_LOGITS_BYTES))
-        return _per_head(q, k, v, bias, balanced_chunk(lq, lk, CPU_LOGITS_BYTES, CPU_MIN_QUERY_ROWS))
+        min_rows = min(CPU_MIN_QUERY_ROWS, auto_chunk(1, lk, RAGGED_LOGITS_BYTES))
+        return _per_head(q, k, v, bias, balanced_chunk(lq, lk, CPU_LOGITS_BYTES, min_rows))
     if lq <= query_chunk:
         return attend(q, k, v, bias)
     n = -(-lq // query_chunk)
