@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from httm_jax import safety
 from httm_jax import cli, pipeline
 
 FIX = pathlib.Path(__file__).parent / "fixtures" / "tiny"
@@ -61,7 +62,7 @@ def cli_recon(tmp_path_factory, ckpt, frames_dir):
 def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon):
     out = cli_recon
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["cameras.json", "images", "points.ply", "predictions.npz", "scene.glb", "sparse"]
+    assert names == [safety.MARKER, "cameras.json", "images", "points.ply", "predictions.npz", "scene.glb", "sparse"]
     pred = np.load(out / "predictions.npz")
     s, h, w = pred["depth"].shape[:3]
     assert (s, h, w) == (3, 42, 518)
