@@ -3,6 +3,7 @@
     httm-vggt reconstruct [IMAGES_DIR | FILES ...] --out DIR [--checkpoint CKPT] [--merge httm|fastvggt|none]
     httm-vggt eval PRED GT
     httm-vggt bench [--frames 8,16,32]
+    httm-vggt study FRAMES_DIR [--checkpoint CKPT] --grid q=0.1,0.15,0.2 kv=0.2,0.25,0.3 [--options ...]
 
 `reconstruct` without images uses the sample frames bundled in the package; without --checkpoint it runs the
 VGGT-1B architecture with random weights (the geometry is meaningless, the timings are real).
@@ -335,6 +336,81 @@ def cmd_eval(args) -> int:
     return EXIT_OK
 
 
+# ---------------------------------------------------------------- study (issue 17)
+
+def cmd_study(args) -> int:
+    out_console, err_console = _consoles(args.quiet)
+    import numpy as np
+
+    from httm_jax import study
+    from httm_jax.utils.preprocess import load_and_preprocess_images
+
+    grid = study.parse_grid(args.grid)
+    option_sets = [study.parse_options(o) for o in args.options]
+    out = pathlib.Path(args.out)
+    if out.suffix != ".json":
+        raise CLIError(f"--out {out} must name a .json file (the Pareto plot is written beside it as .png)")
+    if out.exists() and not args.force:
+        raise CLIError(f"--out {out} exists: pass --force to replace it")
+    if args.gt and args.width:
+        raise CLIError("--width rescales the frames, so the ground-truth pixels no longer match: leave out --width "
+                       "(or --gt)")
+    paths, _ = _collect_images(args.images)
+    if args.max_frames:
+        paths = paths[:args.max_frames]
+    images = load_and_preprocess_images(paths, mode=args.mode)
+    if args.width:
+        from PIL import Image
+
+        if args.width % 14:
+            raise CLIError(f"--width {args.width} must be a multiple of 14 (the patch size)")
+        h = max(14, round(images.shape[1] * args.width / images.shape[2] / 14) * 14)
+        images = np.stack([np.asarray(Image.fromarray(np.uint8(np.round(x * 255))).resize(
+            (args.width, h), Image.BICUBIC), np.float32) / 255.0 for x in images])
+    args.frames_chunk = None  # _load_model reads it (the model default)
+    config, params, random_weights = _load_model(args, err_console.print)
+    if args.no_point_head:
+        config = dataclasses.replace(config, enable_point=False)
+    variants = study.grid_variants(config, grid, option_sets)
+    err_console.print(f"study: {len(paths)} frames {images.shape[1]}x{images.shape[2]}, dense + {len(variants)} "
+                      "configs (each compiles once)")
+    original_wh = []
+    from PIL import Image
+
+    for p in paths:
+        with Image.open(p) as im:
+            original_wh.append(im.size)
+    extra = {"original_size_wh": np.asarray(original_wh, np.int64), "mode": np.asarray(args.mode)}
+    res = study.run_study(config, params, images[None], variants, gt=args.gt, frame_names=[p.name for p in paths],
+                          repeats=args.repeats, log=err_console.print, prediction_extra=extra,
+                          eval_kwargs={"depth_scale": args.depth_scale, "pose_convention": args.pose_convention})
+    res.update(title=f"{pathlib.Path(args.images[0]).name if args.images else 'samples'} ({len(paths)} frames)",
+               random_weights=random_weights, checkpoint=args.checkpoint)
+    study.write_json(res, out)
+    png = study.plot_pareto([res], out.with_suffix(".png"), error=args.error) if not args.no_plot else None
+    from rich.table import Table
+
+    table = Table(title="httm-vggt study: relative error vs dense (lower is better)")
+    for col in ("config", "depth", "points", "pose_enc", "GFLOP", "attention ms"):
+        table.add_column(col, justify="right" if col != "config" else "left")
+    d = res["dense"]
+    table.add_row("dense", "0", "0", "0", f"{d['flops']['total'] / 1e9:.3g}", f"{d['attention_time']['total_s'] * 1e3:.1f}")
+    for r in res["rows"]:
+        e = r["error"]
+        table.add_row(r["name"], f"{e['depth']:.4g}", f"{e['points']:.4g}", f"{e['pose_enc']:.4g}",
+                      f"{r['flops']['total'] / 1e9:.3g}", f"{r['attention_time']['total_s'] * 1e3:.1f}")
+    out_console.print(table)
+    for opt, entry in res["summary"]["options"].items():
+        best = entry.get("cheapest_matching_paper")
+        if best:
+            out_console.print(f"{opt}: cheapest config matching the paper setting's errors: {best['name']} "
+                              f"({best['flops_vs_paper']:.2f}x its attention FLOPs)")
+    out_console.print(f"wrote {out}" + (f" and {png}" if png else ""))
+    if random_weights:
+        out_console.print("[yellow]random weights: errors say nothing about a trained model (pass --checkpoint).[/]")
+    return EXIT_OK
+
+
 # ---------------------------------------------------------------- bench
 
 def _load_latency_module():
@@ -420,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="httm-vggt", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"httm-vggt {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="{reconstruct,eval,bench}")
+    sub = parser.add_subparsers(dest="command", metavar="{reconstruct,eval,bench,study}")
 
     r = sub.add_parser(
         "reconstruct", help="reconstruct frames: depth, cameras, points (writes predictions.npz, points.ply, "
@@ -489,6 +565,43 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true")
     b.add_argument("--config", default=None, help="architecture JSON (default: VGGT-1B), random weights")
     b.set_defaults(func=cmd_bench)
+
+    st = sub.add_parser(
+        "study", help="choose a merge setting: error vs dense (and GT) against attention cost over a grid",
+        description="One dense reference, then every grid point (q: kept query fraction = centroids + "
+                    "outliers, kv: kept key fraction; the paper: q 0.2 / kv 0.3) x option set. Writes a JSON "
+                    "(errors vs dense and vs --gt, tokens kept and merge quality per layer, attention FLOPs and "
+                    "time) and a Pareto plot beside it.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    st.add_argument("images", nargs="*", metavar="FRAMES_DIR | FILES",
+                    help="a folder of frames (name order) or image files; none: bundled samples")
+    st.add_argument("--checkpoint", metavar="DIR", help="converted checkpoint (without: RANDOM VGGT-1B weights)")
+    st.add_argument("--grid", nargs="+", default=["q=0.1,0.15,0.2", "kv=0.2,0.25,0.3"], metavar="KEY=V,V",
+                    help="kept fractions: q=... kv=...")
+    st.add_argument("--options", nargs="+", default=["paper"], metavar="SET",
+                    help="option sets run on the whole grid: paper, or KEY=VALUE[+KEY=VALUE] of HTTMConfig fields "
+                         "(dst_ratio=0.5, spatial_tile=8x16, proportional_attention=1, ...) or "
+                         "schedule=ramp_up|ramp_down")
+    st.add_argument("--gt", metavar="GT", help="ground truth as for `httm-vggt eval` (scored for every config)")
+    st.add_argument("--depth-scale", type=float, default=1000.0, help="GT 16-bit depth PNG value per metre")
+    st.add_argument("--pose-convention", choices=("opencv", "opengl"), default="opencv")
+    st.add_argument("--out", default="study.json", metavar="FILE.json", help="the JSON (PNG beside it)")
+    st.add_argument("--force", action="store_true", help="replace an existing --out")
+    st.add_argument("--max-frames", type=int, default=None, metavar="N", help="use the first N frames")
+    st.add_argument("--width", type=int, default=None, metavar="W",
+                    help="rescale the preprocessed frames to width W (multiple of 14) for a quick look")
+    st.add_argument("--mode", choices=("crop", "pad"), default="crop")
+    st.add_argument("--dtype", choices=DTYPES, default="float32")
+    st.add_argument("--repeats", type=int, default=2, help="timed attention calls per setting")
+    st.add_argument("--error", choices=("depth", "points", "pose_enc"), default="points",
+                    help="the error on the plot's y axis")
+    st.add_argument("--no-point-head", action="store_true",
+                    help="leave the point head out (faster; points = depth unprojected with the cameras)")
+    st.add_argument("--no-plot", action="store_true", help="skip the PNG (no matplotlib needed)")
+    st.add_argument("--seed", type=int, default=0, help="PRNG seed of the random weights")
+    st.add_argument("--quiet", action="store_true")
+    st.add_argument("--config", help=argparse.SUPPRESS)      # tests: architecture JSON (reference format)
+    st.set_defaults(func=cmd_study)
     return parser
 
 

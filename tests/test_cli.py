@@ -269,3 +269,25 @@ def test_bench_without_the_benchmark(monkeypatch, tmp_path, capsys):
         "def run(frames_list, **kw):\n    return 'TABLE frames=' + ','.join(map(str, frames_list))\n")
     assert cli.main(["bench", "--frames", "3,5"]) == 0
     assert "TABLE frames=3,5" in capsys.readouterr().out
+
+
+def test_study_cli(tmp_path, TINY, capsys):
+    """`httm-vggt study` (issue 17): dense + two configs on two small frames: JSON, plot, summary."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(2):
+        _frame(frames / f"f{i}.png", 56, 42, seed=i)
+    out = tmp_path / "s.json"
+    argv = ["study", str(frames), *TINY, "--grid", "q=0.2", "kv=0.3", "--options", "paper", "dst_ratio=0.5",
+            "--out", str(out), "--width", "56", "--repeats", "1", "--no-point-head", "--quiet"]
+    assert cli.main(argv) == 0
+    res = json.loads(out.read_text())
+    assert [r["name"] for r in res["rows"]] == ["paper q=0.2 kv=0.3", "dst_ratio=0.5 q=0.2 kv=0.3"]
+    r = res["rows"][0]
+    assert set(r["error"]) >= {"depth", "points", "pose_enc"} and all(v >= 0 for v in r["error"].values())
+    assert len(r["q_kept"]) == len(r["layers"]) and r["flops"]["total"] < res["dense"]["flops"]["total"]
+    assert res["rows"][1]["q_kept"] == r["q_kept"]          # top-r keeps the paper's token count
+    assert out.with_suffix(".png").exists()
+    assert res["summary"]["paper"] == "paper q=0.2 kv=0.3"
+    assert cli.main(argv) == 1                              # an existing --out needs --force
+    assert "--force" in capsys.readouterr().err

@@ -35,9 +35,9 @@ def special_tokens(token: Array, batch: int, frames: int) -> Array:
     return jnp.broadcast_to(both, (batch, frames, x, c))
 
 
-def merge_runs(num_layers: int, merged: tuple[bool, ...]) -> list[tuple[int, int]]:
-    """Split layers 0..num_layers-1 into maximal [start, stop) runs of equal `merged[i]` (a scan body has
-    one static merge setting)."""
+def merge_runs(num_layers: int, merged: tuple) -> list[tuple[int, int]]:
+    """Split layers 0..num_layers-1 into maximal [start, stop) runs of equal `merged[i]` (a merge config, None
+    or a bool: a scan body has one static merge setting)."""
     out, start = [], 0
     for i in range(num_layers):
         if i == num_layers - 1 or merged[i] != merged[i + 1]:
@@ -68,12 +68,11 @@ class Aggregator(nn.Module):
                      collect_stats=self.collect_stats and merge is not None, frame_axis=frame_axis,
                      parent=None)
 
-    def merged_layers(self) -> tuple[bool, ...]:
+    def merged_layers(self) -> tuple:
+        """Per global layer its merge config (None: dense); equal entries share one scan (issue 17: with
+        VGGTConfig.merge_schedule layers differ in their ratios)."""
         c = self.config
-        if c.merge is None:
-            return (False,) * c.depth
-        chosen = set(range(c.depth) if c.merge_layers is None else c.merge_layers)
-        return tuple(i in chosen for i in range(c.depth))
+        return tuple(c.layer_merge(i) for i in range(c.depth))
 
     @nn.compact
     def __call__(self, images: Array):
@@ -122,7 +121,7 @@ class Aggregator(nn.Module):
         buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), jnp.float32)
         run_stats = []
         for start, stop in merge_runs(stop_at, merged):
-            global_block = self.block(c.merge if merged[start] else None, c.frame_axis)
+            global_block = self.block(merged[start], c.frame_axis)
             sow = global_block.collect_stats
 
             def layer(carry, xs, global_block=global_block, sow=sow):

@@ -22,7 +22,7 @@ import flax.linen as nn
 from httm_jax.models.aggregator import Aggregator
 from httm_jax.models.camera_head import CameraHead, CameraHeadConfig
 from httm_jax.models.dino import DinoConfig
-from httm_jax.ops.config import FastVGGTConfig, HTTMConfig, check_int
+from httm_jax.ops.config import FastVGGTConfig, HTTMConfig, check_int, with_keep_fractions
 
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
 
@@ -48,7 +48,8 @@ class VGGTConfig:
     enable_*: which heads exist (their params and outputs). dtype "float32" or "bfloat16" (the official
     bf16 recipe: matmuls and attention in bf16, LayerNorms / residual stream / heads in fp32).
     dpt_frames_chunk: frames per DPT chunk. merge: None (dense), HTTMConfig or FastVGGTConfig, applied to
-    the global blocks listed in merge_layers (None: all of them). frame_axis: None, or the name of the
+    the global blocks listed in merge_layers (None: all of them); merge_schedule: per-layer (q, kv) kept
+    fractions of an HTTM merge (`layer_merge`; None: `merge` everywhere). frame_axis: None, or the name of the
     mesh axis the frames are sharded over (global attention then runs frame-sharded; see httm_jax.sharding).
     """
 
@@ -75,6 +76,8 @@ class VGGTConfig:
     merge: MergeConfig = None
     merge_layers: Optional[tuple[int, ...]] = None
     frame_axis: Optional[str] = None
+    # issue 17: per-layer (q, kv) kept fractions of the merged global layers (see `layer_merge`)
+    merge_schedule: Optional[tuple[tuple[float, float], ...]] = None
 
     def __post_init__(self):
         for name, lo in (("img_size", 1), ("patch_size", 1), ("embed_dim", 1), ("depth", 1), ("num_heads", 1),
@@ -124,10 +127,30 @@ class VGGTConfig:
             bad = [i for i in self.merge_layers if not (isinstance(i, int) and 0 <= i < self.depth)]
             if bad:
                 raise ValueError(f"merge_layers has layers {bad} outside 0..{self.depth - 1}")
+        if self.merge_schedule is not None:  # issue 17: per-layer ratios
+            sch = self.merge_schedule
+            if not isinstance(self.merge, HTTMConfig):
+                raise ValueError("merge_schedule sets HTTM's per-layer (q, kv) kept fractions: it needs "
+                                 "merge=HTTMConfig(...)")
+            if not (isinstance(sch, tuple) and len(sch) == self.depth
+                    and all(isinstance(p, tuple) and len(p) == 2 for p in sch)):
+                raise ValueError(f"merge_schedule must be a tuple of {self.depth} (q, kv) pairs (one per global "
+                                 f"layer; merge_layers still chooses which merge), got {sch!r}")
+            for p in sch:
+                with_keep_fractions(self.merge, *p)  # validates the fractions
         if self.frame_axis is not None and not (isinstance(self.frame_axis, str) and self.frame_axis):
             raise ValueError(f"frame_axis={self.frame_axis!r} is invalid: it must be None or a mesh axis name")
 
     # ---------------------------------------------------------------- derived
+    def layer_merge(self, i: int):
+        """The merge config of global layer i: None (dense: no merge, or i not in merge_layers), `merge`, or
+        with merge_schedule `merge` set to that layer's (q, kv) kept fractions."""
+        if self.merge is None or (self.merge_layers is not None and i not in self.merge_layers):
+            return None
+        if self.merge_schedule is None:
+            return self.merge
+        return with_keep_fractions(self.merge, *self.merge_schedule[i])
+
     @property
     def compute_dtype(self):
         return jnp.bfloat16 if self.dtype == "bfloat16" else jnp.float32
@@ -187,6 +210,8 @@ class VGGTConfig:
             kw["merge"] = _build(_MERGE_TYPES[kind], m, prefix="merge")
         if kw.get("merge_layers") is not None:
             kw["merge_layers"] = tuple(kw["merge_layers"])
+        if kw.get("merge_schedule") is not None:
+            kw["merge_schedule"] = _tuplify(kw["merge_schedule"])
         return cls(**kw)
 
     @classmethod

@@ -41,6 +41,15 @@ class HTTMConfig:
     dst_mode: "strided" (deterministic) or "random" (seeded by `seed`).
     aggregation: "auto" (Pallas on GPU, XLA elsewhere), "xla" or "pallas".
     quantile: "exact" (top_k) or "histogram" (two-pass approximation).
+
+    Candidates beyond the paper (issue 17; off by default):
+    dst_ratio: ToMe-style top-r matching. Of the k = round((1 - ratio) n) clusters a block keeps, only
+        round(dst_ratio * k) are strided (or random) dst tokens (plus the frame-0 anchors); the r = n - k src
+        most similar to their dst merge, the remaining least similar src stay unmerged as their own
+        clusters, so the kept count is the paper's. 1.0 (default): every kept cluster is a dst (the paper).
+    spatial_tile: (rows, cols) of the patch grid forming one spatial block (e.g. (8, 16)) instead of n_s
+        consecutive row-major tokens; then spatial_block is ignored (n_s = rows * cols) and the attention
+        call needs the patch grid (patch_hw). None (default): row-major runs of spatial_block tokens.
     """
 
     spatial_block: int = 128
@@ -56,6 +65,9 @@ class HTTMConfig:
     seed: int = 0
     aggregation: str = "auto"
     quantile: str = "exact"
+    # --- issue 17 candidates (appended; off by default) ---
+    dst_ratio: float = 1.0
+    spatial_tile: tuple[int, int] | None = None
 
     def __post_init__(self):
         check_int("spatial_block", self.spatial_block, 1)
@@ -72,6 +84,24 @@ class HTTMConfig:
         _check_choice("dst_mode", self.dst_mode, _DST)
         _check_choice("aggregation", self.aggregation, _AGGREGATIONS)
         _check_choice("quantile", self.quantile, _QUANTILES)
+        # --- issue 17 candidates ---
+        if not (isinstance(self.dst_ratio, (int, float)) and not isinstance(self.dst_ratio, bool)
+                and 0.0 < self.dst_ratio <= 1.0):
+            raise ValueError(f"dst_ratio={self.dst_ratio!r} is out of range: it must lie in (0, 1] (the fraction "
+                             "of a block's kept clusters that are dst tokens; 1.0 = the paper's matching)")
+        if self.spatial_tile is not None:
+            t = self.spatial_tile
+            if not (isinstance(t, tuple) and len(t) == 2 and all(
+                    isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in t)):
+                raise ValueError(f"spatial_tile={t!r} is invalid: it must be None or a tuple (rows, cols) of two "
+                                 "integers >= 1 (a rectangle of the patch grid)")
+
+    @property
+    def effective_spatial_block(self) -> int:
+        """n_s: rows * cols of spatial_tile when set, else spatial_block."""
+        if self.spatial_tile is not None:
+            return self.spatial_tile[0] * self.spatial_tile[1]
+        return self.spatial_block
 
     @property
     def block_size(self) -> int:
@@ -103,3 +133,25 @@ class FastVGGTConfig:
                 isinstance(c, int) and c >= 1 for c in self.cell)):
             raise ValueError(f"cell={self.cell!r} is invalid: it must be a tuple of two integers >= 1")
         check_int("num_special_tokens", self.num_special_tokens, 0)
+
+
+# ---------------------------------------------------------------- kept fractions (issue 17: study grid, schedule)
+
+
+def keep_fractions(config: HTTMConfig) -> tuple[float, float]:
+    """(q, kv): the fractions of a block's patch tokens an HTTMConfig keeps as query rows (centroids +
+    outliers) and as keys/values (centroids). The paper's setting is (0.2, 0.3)."""
+    return (1.0 - config.q_merge_ratio) + config.q_outlier_ratio, 1.0 - config.kv_merge_ratio
+
+
+def with_keep_fractions(config: HTTMConfig, q: float, kv: float) -> HTTMConfig:
+    """`config` set to keep fractions (q, kv) (see `keep_fractions`); q splits into centroids and outliers
+    in the proportion of `config` (the paper: half and half; all centroids when it has no outliers)."""
+    for name, val in (("q", q), ("kv", kv)):
+        if not (isinstance(val, (int, float)) and not isinstance(val, bool) and 0.0 < val <= 1.0):
+            raise ValueError(f"kept fraction {name}={val!r} is out of range: it must lie in (0, 1]")
+    q0, _ = keep_fractions(config)
+    share = config.q_outlier_ratio / q0 if q0 > 0 else 0.0
+    out = q * share
+    return dataclasses.replace(config, q_merge_ratio=min(1.0 - (q - out), 1.0 - 1e-9), q_outlier_ratio=out,
+                               kv_merge_ratio=min(1.0 - kv, 1.0 - 1e-9))

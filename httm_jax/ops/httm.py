@@ -24,6 +24,7 @@ of outliers); on GPU the padded sets go to cuDNN flash attention.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -37,6 +38,7 @@ from httm_jax.ops.backend import targets_gpu
 from httm_jax.ops.attention import dense_attention, ragged_attention
 from httm_jax.ops.config import HTTMConfig
 from httm_jax.ops.matching import DstPlan, match_blocks, select_dst
+from httm_jax.ops.matching import top_r_assign, top_r_dst_plan  # issue 17 hook: top-r
 
 
 class HTTMPlan(NamedTuple):
@@ -61,6 +63,9 @@ class HTTMPlan(NamedTuple):
     num_k_clusters: int   # Kk
     budget: int           # global outlier budget per batch element
     capacity: int         # per-head outlier slots
+    # issue 17 hook (top-r): per class a matching.TopRPlan, or None (the paper's matching)
+    q_top_r: tuple = ()
+    k_top_r: tuple = ()
 
 
 def _class_frame0(ri, cls):
@@ -84,6 +89,7 @@ def _plan(num_frames: int, tokens_per_frame: int, heads: int, config: HTTMConfig
     ri = ro.temporal_reorder_index(num_frames, tokens_per_frame, config)
     classes = ro.block_classes(ri)
     q_dst, k_dst, q_cmp, k_cmp, q_keep, k_keep, offs, pos = [], [], [], [], [], [], [], []
+    q_top, k_top = [], []  # issue 17 hook (top-r)
     kq = kk = off = 0
     for cls in classes:
         valid = np.ones((cls.num_blocks, cls.size), bool)
@@ -91,6 +97,16 @@ def _plan(num_frames: int, tokens_per_frame: int, heads: int, config: HTTMConfig
         common = dict(anchor=config.first_frame_anchor, mode=config.dst_mode, seed=config.seed)
         pq = select_dst(valid, f0, cls.block_ids, merge_ratio=config.q_merge_ratio, stream=0, **common)
         pk = select_dst(valid, f0, cls.block_ids, merge_ratio=config.kv_merge_ratio, stream=1, **common)
+        # --- issue 17 hook (top-r): the cluster layout becomes the top-r one (same kept count) ---
+        tq = tk = None
+        if config.dst_ratio < 1.0:
+            tq = top_r_dst_plan(valid, f0, cls.block_ids, merge_ratio=config.q_merge_ratio,
+                                dst_ratio=config.dst_ratio, stream=0, **common)
+            tk = top_r_dst_plan(valid, f0, cls.block_ids, merge_ratio=config.kv_merge_ratio,
+                                dst_ratio=config.dst_ratio, stream=1, **common)
+            pq, pk = tq.clusters, tk.clusters
+        q_top.append(tq), k_top.append(tk)
+        # --- end hook ---
         cq, keq = _compact(pq, kq)
         ck, kek = _compact(pk, kk)
         kq += keq.size
@@ -104,7 +120,7 @@ def _plan(num_frames: int, tokens_per_frame: int, heads: int, config: HTTMConfig
     capacity = agg.outlier_capacity(budget, heads, config.outlier_capacity, ri.num_patch)
     return HTTMPlan(ri, classes, tuple(q_dst), tuple(k_dst), tuple(q_cmp), tuple(k_cmp), tuple(q_keep),
                     tuple(k_keep), tuple(offs), slot_pos, num_frames * config.num_special_tokens, kq, kk,
-                    budget, capacity)
+                    budget, capacity, tuple(q_top), tuple(k_top))
 
 
 def httm_plan(num_frames: int, tokens_per_frame: int, heads: int, config: HTTMConfig) -> HTTMPlan:
@@ -115,6 +131,9 @@ def httm_plan(num_frames: int, tokens_per_frame: int, heads: int, config: HTTMCo
 def _check(q, k, v, num_frames, config):
     if not isinstance(config, HTTMConfig):
         raise ValueError(f"config must be an HTTMConfig, got {type(config).__name__}")
+    if config.spatial_tile is not None:  # issue 17 hook (2D tiles): only httm_attention applies the tiles
+        raise ValueError("spatial_tile is applied by httm_attention (it needs patch_hw); the stages take the "
+                         "row-major config it derives (httm.tile_inner_config) on the tile-ordered sequence")
     if q.ndim != 4 or q.shape != k.shape or q.shape != v.shape:
         raise ValueError(f"httm_attention needs q, k, v of one shape [B, H, L, E]; got {q.shape}, {k.shape}, "
                          f"{v.shape}")
@@ -166,11 +185,18 @@ def httm_match(q, k, *, num_frames: int, config: HTTMConfig) -> Matched:
     for c, cls in enumerate(plan.classes):
         xq = ro.to_blocks(q, plan.ri, cls)
         xk = ro.to_blocks(k, plan.ri, cls)
-        a, s = match_blocks(xq, plan.q_dst[c])
+        a, s = _match(xq, plan.q_dst[c], plan.q_top_r[c])  # issue 17 hook (top-r)
         aq.append(a), sq.append(s), qb.append(xq)
-        a, s = match_blocks(xk, plan.k_dst[c])
+        a, s = _match(xk, plan.k_dst[c], plan.k_top_r[c])
         ak.append(a), sk.append(s), kb.append(xk)
     return Matched(tuple(qb), tuple(kb), tuple(aq), tuple(ak), tuple(sq), tuple(sk))
+
+
+def _match(x, dst: DstPlan, top_r):
+    """issue 17 hook (top-r): the paper's `match_blocks`, or top-r matching against `top_r.match`."""
+    if top_r is None:
+        return match_blocks(x, dst)
+    return top_r_assign(*match_blocks(x, top_r.match), top_r)
 
 
 def _flat(x):
@@ -314,15 +340,37 @@ def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, ragged: 
     return jnp.take_along_axis(o, merged.row[..., None], axis=2)
 
 
-def httm_attention(q, k, v, *, num_frames: int, config: HTTMConfig = HTTMConfig(), return_stats: bool = False):
+def tile_inner_config(config: HTTMConfig) -> HTTMConfig:
+    """issue 17 (2D tiles): the row-major config the stages run on the tile-ordered sequence."""
+    return dataclasses.replace(config, spatial_block=config.effective_spatial_block, spatial_tile=None)
+
+
+def httm_attention(q, k, v, *, num_frames: int, config: HTTMConfig = HTTMConfig(), return_stats: bool = False,
+                   patch_hw=None):
     """HTTM global attention. q, k, v [B, H, L, E] after RoPE, L = num_frames * tokens per frame (special
     tokens first in every frame). Returns [B, H, L, E] in q's dtype, and with return_stats a dict:
     q_kept / k_kept / outliers / overflow [B, H] int32, outlier_threshold [B], q_merge_quality /
     k_merge_quality [B] (10th percentile of the cosine between merged src tokens and their dst; NaN when
-    nothing merges), budget and capacity (ints). jit it with num_frames, config and return_stats static."""
+    nothing merges), budget and capacity (ints). jit it with num_frames, config and return_stats static.
+    patch_hw: (rows, cols) of a frame's patch grid; needed only with config.spatial_tile."""
+    # --- issue 17 hook (2D tiles): tile-order the patches, run row-major blocks of rows*cols tokens, and
+    # undo the order inside the unmerge gather (its row index is permuted, not the [B, H, L, E] output) ---
+    inv = None
+    if isinstance(config, HTTMConfig) and config.spatial_tile is not None and q.ndim == 4:
+        nsp = config.num_special_tokens
+        if not isinstance(num_frames, (int, np.integer)) or num_frames < 1 or q.shape[2] % num_frames:
+            _check(q, k, v, num_frames, tile_inner_config(config))  # raises the shape error
+        hw = ro.check_tile_grid(patch_hw, q.shape[2] // num_frames - nsp)
+        order = ro.tile_order(*hw, config.spatial_tile)
+        q, k, v = (ro.permute_patches(x, order, num_frames, nsp) for x in (q, k, v))
+        inv = ro.sequence_inverse(order, num_frames, nsp)
+        config = tile_inner_config(config)
+    # --- end hook ---
     plan = _check(q, k, v, num_frames, config)
     m = httm_match(q, k, num_frames=num_frames, config=config)
     merged = httm_aggregate(q, k, v, m, num_frames=num_frames, config=config)
+    if inv is not None:  # issue 17 hook (2D tiles)
+        merged = merged._replace(row=merged.row[..., jnp.asarray(inv)])
     out = httm_attend(merged, num_frames=num_frames, config=config)
     if not return_stats:
         return out

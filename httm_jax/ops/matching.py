@@ -192,3 +192,66 @@ def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE
         assign = jnp.where(valid, assign, 0)
         score = jnp.where(valid, score, 0.0)
     return assign, score
+
+
+# ------------------------------------------------------------------ ToMe-style top-r (issue 17 candidate)
+
+
+class TopRPlan(NamedTuple):
+    """Static layout of top-r matching for nb blocks (numpy).
+
+    match: the DstPlan the similarity is computed against (c dst per block plus the frame-0 anchors).
+    clusters: the cluster layout the aggregation uses: match's dst clusters first, then `unmerged[b]`
+        singleton clusters (dst_valid True, dst_pos 0: they are filled by `top_r_assign`, never matched).
+    unmerged [nb]: src tokens of each block that stay unmerged (the least similar to their dst).
+    """
+
+    match: DstPlan
+    clusters: DstPlan
+    unmerged: np.ndarray
+
+
+def top_r_dst_plan(valid: np.ndarray, frame0: np.ndarray, block_ids: np.ndarray, *, merge_ratio: float,
+                   dst_ratio: float, anchor: bool, mode: str = "strided", seed: int = 0,
+                   stream: int = 0) -> TopRPlan:
+    """Top-r layout of blocks of equal real size n (valid, frame0 [nb, n] bool; see `select_dst`).
+
+    The paper keeps K_b clusters per block (`select_dst` with merge_ratio: k strided dst + the frame-0
+    anchors). Here only c = max(1, round(dst_ratio * k)) strided dst (+ anchors) are candidates, the
+    r = n - K_b src most similar to their dst merge and the other K_b - c' src (c' = c + anchors) stay
+    unmerged: the kept count per block equals the paper's.
+    """
+    valid = np.asarray(valid, bool)
+    sizes = valid.sum(1)
+    if sizes.size and (sizes != sizes[0]).any():
+        raise ValueError("top_r_dst_plan needs blocks of one real size (one block class)")
+    n = int(sizes[0]) if sizes.size else 0
+    common = dict(anchor=anchor, mode=mode, seed=seed, stream=stream)
+    full = select_dst(valid, frame0, block_ids, merge_ratio=merge_ratio, **common)
+    k = num_dst(n, merge_ratio)
+    c = max(1, min(k, round_half_up(dst_ratio * k))) if n else 0
+    match = select_dst(valid, frame0, block_ids, merge_ratio=1.0 - c / max(n, 1), **common)
+    n_src = (valid & (match.dst_id < 0)).sum(1)
+    unmerged = np.clip(full.num_clusters - match.num_clusters, 0, n_src).astype(np.int32)
+    total = match.num_clusters + unmerged
+    d = max(int(total.max(initial=0)), 1)
+    dst_pos = np.zeros((valid.shape[0], d), np.int32)
+    dst_pos[:, :match.max_clusters] = match.dst_pos
+    dst_valid = np.arange(d)[None, :] < total[:, None]
+    for a in (dst_pos, dst_valid, unmerged):
+        a.setflags(write=False)
+    clusters = DstPlan(dst_pos, dst_valid, match.dst_id, dst_valid.sum(1), match.src_pos, match.src_index)
+    return TopRPlan(match, clusters, unmerged)
+
+
+def top_r_assign(assign, score, plan: TopRPlan):
+    """Top-r post-step of `match_blocks(x, plan.match)`: assign, score [..., nb, n] -> the same with the
+    `plan.unmerged[b]` least similar src of every block (lowest score; ties: lower slot first) moved to
+    their own clusters (ids match.num_clusters[b] + rank, score 1 like a dst). Two argsorts per block."""
+    is_src = jnp.asarray(plan.match.dst_id < 0)                                          # [nb, n]
+    key = jnp.where(is_src, score, jnp.inf)
+    order = jnp.argsort(key, axis=-1, stable=True)
+    rank = jnp.argsort(order, axis=-1, stable=True).astype(jnp.int32)                    # rank among src
+    unmerge = is_src & (rank < jnp.asarray(plan.unmerged)[:, None])
+    base = jnp.asarray(plan.match.num_clusters.astype(np.int32))[:, None]
+    return jnp.where(unmerge, base + rank, assign), jnp.where(unmerge, 1.0, score)

@@ -247,3 +247,60 @@ def from_blocks(parts, special, ri: TemporalReorder):
 def class_positions(ri: TemporalReorder, cls: BlockClass) -> np.ndarray:
     """Original positions of the class's slots [nb_c, size_c] (numpy; == ri.blocks[cls.block_ids] cut to size)."""
     return ri.blocks[cls.block_ids, :cls.size]
+
+
+# ------------------------------------------------------------- 2D spatial tiles (issue 17 candidate)
+
+
+@functools.lru_cache(maxsize=64)
+def tile_order(rows: int, cols: int, tile: tuple[int, int]) -> np.ndarray:
+    """Patch order [rows * cols] that makes every run of th * tw consecutive patches a th x tw rectangle of
+    the patch grid: position i of the new order holds row-major patch order[i] (numpy, read-only).
+
+    The full tiles come first (tile-major, row-major inside a tile), then the bottom strip (rows below the
+    last full tile row, column-major, so a run is a narrow full-height column block), then the right strip
+    (columns right of the last full tile column, row-major). Runs of the two strips are compact but not
+    rectangles of the tile's shape.
+    """
+    th, tw = min(tile[0], rows), min(tile[1], cols)
+    grid = np.arange(rows * cols, dtype=np.int64).reshape(rows, cols)
+    r0, c0 = (rows // th) * th, (cols // tw) * tw
+    full = grid[:r0, :c0].reshape(rows // th, th, cols // tw, tw).transpose(0, 2, 1, 3).reshape(-1)
+    bottom = grid[r0:, :].T.reshape(-1)
+    right = grid[:r0, c0:].reshape(-1)
+    order = np.concatenate([full, bottom, right])
+    assert order.size == rows * cols
+    order.setflags(write=False)
+    return order
+
+
+def check_tile_grid(patch_hw, num_patch: int) -> tuple[int, int]:
+    """(rows, cols) of a frame's patch grid, checked against the patch tokens of a frame."""
+    if patch_hw is None:
+        raise ValueError("spatial_tile needs the patch grid: pass patch_hw=(rows, cols) to httm_attention "
+                         "(the model passes it; or use spatial_tile=None)")
+    rows, cols = (int(x) for x in patch_hw)
+    if rows * cols != num_patch:
+        raise ValueError(f"patch_hw={tuple(patch_hw)} holds {rows * cols} patches but a frame has {num_patch} "
+                         "patch tokens (tokens per frame minus num_special_tokens)")
+    return rows, cols
+
+
+def permute_patches(x, order: np.ndarray, num_frames: int, num_special: int):
+    """x [..., L, F] -> the same with the patch tokens of every frame in `order` (one static gather; the
+    special tokens stay first)."""
+    lead, f = x.shape[:-2], x.shape[-1]
+    y = x.reshape(*lead, num_frames, -1, f)
+    p = jnp.take(y[..., num_special:, :], jnp.asarray(order), axis=-2)
+    y = jnp.concatenate([y[..., :num_special, :], p], axis=-2) if num_special else p
+    return y.reshape(*lead, -1, f)
+
+
+def sequence_inverse(order: np.ndarray, num_frames: int, num_special: int) -> np.ndarray:
+    """[L] index: original token p sits at position inverse[p] of the `permute_patches` sequence."""
+    p_ = order.size + num_special
+    inv = np.empty(order.size, np.int64)
+    inv[order] = np.arange(order.size)
+    frame = np.concatenate([np.arange(num_special), num_special + inv])
+    out = (np.arange(num_frames)[:, None] * p_ + frame[None, :]).reshape(-1)
+    return out.astype(np.int32)
