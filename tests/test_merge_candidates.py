@@ -167,15 +167,18 @@ def test_keep_fractions_round_trip():
         with_keep_fractions(HTTMConfig(), 0.0, 0.3)
 
 
+NO_DPT = dict(enable_depth=False, enable_point=False, enable_track=False)  # a 4-layer model without the heads
+
+
 def test_schedule_validation_and_layer_configs():
     sch = ((0.2, 0.3),) * 2 + ((0.1, 0.2),) * 2
     with pytest.raises(ValueError, match="needs merge=HTTMConfig"):
-        VGGTConfig(depth=4, merge_schedule=sch)
+        VGGTConfig(depth=4, **NO_DPT, merge_schedule=sch)
     with pytest.raises(ValueError, match="4 \\(q, kv\\) pairs"):
-        VGGTConfig(depth=4, merge=HTTMConfig(), merge_schedule=sch[:3])
+        VGGTConfig(depth=4, **NO_DPT, merge=HTTMConfig(), merge_schedule=sch[:3])
     with pytest.raises(ValueError, match="kept fraction"):
-        VGGTConfig(depth=4, merge=HTTMConfig(), merge_schedule=sch[:3] + ((0.0, 0.3),))
-    cfg = VGGTConfig(depth=4, merge=HTTMConfig(), merge_schedule=sch, merge_layers=(0, 2, 3))
+        VGGTConfig(depth=4, **NO_DPT, merge=HTTMConfig(), merge_schedule=sch[:3] + ((0.0, 0.3),))
+    cfg = VGGTConfig(depth=4, **NO_DPT, merge=HTTMConfig(), merge_schedule=sch, merge_layers=(0, 2, 3))
     layers = [cfg.layer_merge(i) for i in range(4)]
     assert layers[1] is None
     assert keep_fractions(layers[0]) == pytest.approx((0.2, 0.3))

@@ -3,6 +3,8 @@
 The end-to-end run (dense + a config on the tiny model, JSON + plot) is `test_cli.py::test_study_cli`.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -43,14 +45,13 @@ def test_schedule_keeps_the_mean_in_few_runs(kind):
 
 
 def test_grid_variants():
-    cfg = VGGTConfig(depth=4, enable_track=False)
+    cfg = VGGTConfig(depth=4, enable_track=False, enable_depth=False, enable_point=False)
     vs = study.grid_variants(cfg, {"q": [0.15, 0.2], "kv": [0.3]}, [{}, {"dst_ratio": 0.5, "schedule": "ramp_down"}])
     assert [v["name"] for v in vs] == ["paper q=0.15 kv=0.3", "paper q=0.2 kv=0.3",
                                        "dst_ratio=0.5+schedule=ramp_down q=0.15 kv=0.3",
                                        "dst_ratio=0.5+schedule=ramp_down q=0.2 kv=0.3"]
     assert keep_fractions(vs[1]["config"].merge) == pytest.approx((0.2, 0.3))
-    assert vs[1]["config"].merge == HTTMConfig(q_merge_ratio=vs[1]["config"].merge.q_merge_ratio,
-                                               q_outlier_ratio=0.1, kv_merge_ratio=vs[1]["config"].merge.kv_merge_ratio)
+    assert vs[1]["config"].merge == HTTMConfig()              # the paper point is exactly the defaults
     assert vs[0]["config"].merge_schedule is None and vs[3]["config"].merge.dst_ratio == 0.5
     assert len(vs[3]["config"].merge_schedule) == 4
 
@@ -73,15 +74,21 @@ def test_summarise_and_front():
 
 
 def test_flops_count_kept_rows_and_matching():
-    cfg = VGGTConfig(depth=2, embed_dim=64, num_heads=4, enable_track=False, enable_depth=False, enable_point=False,
-                     merge=HTTMConfig(spatial_block=8, temporal_block=2))
-    dense = study.attention_flops(VGGTConfig(depth=2, embed_dim=64, num_heads=4, enable_track=False,
-                                             enable_depth=False, enable_point=False), 2, 5 + 16)
-    assert dense["total"] == pytest.approx(2 * 4 * 16 * 4 * 42 * 42) and dense["matching"] == 0
-    st = {"layer": np.array([0, 1]), "q_kept": np.full((2, 1, 4), 20.0), "k_kept": np.full((2, 1, 4), 10.0)}
+    cfg = VGGTConfig(depth=2, enable_track=False, enable_depth=False, enable_point=False, enable_camera=False,
+                     merge=HTTMConfig(spatial_block=8, temporal_block=2))           # H 16, E 64
+    dense = study.attention_flops(dataclasses.replace(cfg, merge=None), 2, 5 + 16)
+    assert dense["total"] == pytest.approx(2 * 4 * 64 * 16 * 42 * 42) and dense["matching"] == 0
+    st = {"layer": np.array([0, 1]), "q_kept": np.full((2, 1, 16), 20.0), "k_kept": np.full((2, 1, 16), 10.0)}
     m = study.attention_flops(cfg, 2, 5 + 16, st)
-    assert m["attention"] == pytest.approx(2 * 4 * 16 * 4 * 20 * 10)
-    # matching: per block of 16 (n_t=2 x n_s=8) with k = round(0.1 * 16) = 2 dst + 8 frame-0 anchors
-    assert m["matching"] > 0
-    top = study.matching_flops(HTTMConfig(spatial_block=8, temporal_block=2, dst_ratio=0.5), 2, 21, 4, 16)
-    assert top <= study.matching_flops(HTTMConfig(spatial_block=8, temporal_block=2), 2, 21, 4, 16)
+    assert m["attention"] == pytest.approx(2 * 4 * 64 * 16 * 20 * 10)
+    # two blocks of 16 (n_t 2 x n_s 8): q: 2 strided dst + 7 more frame-0 anchors = 9 candidates for 7 src
+    assert m["matching"] == pytest.approx(2 * study.matching_flops(cfg.merge, 2, 21, 16, 64))
+    assert study.matching_flops(cfg.merge, 2, 21, 1, 1) == 2 * 2 * (7 * 9 + 6 * 10)   # k: 10 dst, 6 src
+    # top-r: the dot products are those of the candidate (match) plan, not of the cluster layout
+    from httm_jax.ops.httm import httm_plan
+
+    top_cfg = HTTMConfig(spatial_block=8, temporal_block=2, dst_ratio=0.5)
+    plan = httm_plan(2, 21, 1, top_cfg)
+    want = sum(int(((t.match.dst_id < 0).sum(1) * t.match.num_clusters).sum())
+               for t in (plan.q_top_r[0], plan.k_top_r[0]))
+    assert study.matching_flops(top_cfg, 2, 21, 1, 1) == 2 * want

@@ -152,6 +152,6 @@ def with_keep_fractions(config: HTTMConfig, q: float, kv: float) -> HTTMConfig:
             raise ValueError(f"kept fraction {name}={val!r} is out of range: it must lie in (0, 1]")
     q0, _ = keep_fractions(config)
     share = config.q_outlier_ratio / q0 if q0 > 0 else 0.0
-    out = q * share
-    return dataclasses.replace(config, q_merge_ratio=min(1.0 - (q - out), 1.0 - 1e-9), q_outlier_ratio=out,
-                               kv_merge_ratio=min(1.0 - kv, 1.0 - 1e-9))
+    out = round(q * share, 12)  # rounded: the paper's (0.2, 0.3) gives exactly HTTMConfig()'s ratios
+    return dataclasses.replace(config, q_merge_ratio=min(round(1.0 - (q - out), 12), 1.0 - 1e-9),
+                               q_outlier_ratio=out, kv_merge_ratio=min(round(1.0 - kv, 12), 1.0 - 1e-9))
