@@ -286,7 +286,9 @@ def test_study_cli(tmp_path, TINY, capsys):
     r = res["rows"][0]
     assert set(r["error"]) >= {"depth", "points", "pose_enc"} and all(v >= 0 for v in r["error"].values())
     assert len(r["q_kept"]) == len(r["layers"]) and r["flops"]["total"] < res["dense"]["flops"]["total"]
-    assert res["rows"][1]["q_kept"] == r["q_kept"]          # top-r keeps the paper's token count
+    # top-r keeps the paper's token count: keys exactly; query rows up to clusters emptied by their outliers
+    assert res["rows"][1]["k_kept"] == r["k_kept"]
+    np.testing.assert_allclose(res["rows"][1]["q_kept"], r["q_kept"], atol=1.0)
     assert out.with_suffix(".png").exists()
     assert res["summary"]["paper"] == "paper q=0.2 kv=0.3"
     assert cli.main(argv) == 1                              # an existing --out needs --force
