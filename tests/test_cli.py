@@ -242,3 +242,27 @@ def test_bench_argument_errors(capsys):
     assert cli.main(["bench", "--merge", "tome"]) == 1
     assert cli.main(["bench", "--height", "30"]) == 1
     assert cli.main(["bench", "--repeats", "0"]) == 1
+
+
+def test_study_cli(tmp_path, TINY, capsys):
+    """`httm-vggt study` (issue 17): dense + two configs on two small frames: JSON, plot, summary."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(2):
+        _frame(frames / f"f{i}.png", 56, 42, seed=i)
+    out = tmp_path / "s.json"
+    argv = ["study", str(frames), *TINY, "--grid", "q=0.2", "kv=0.3", "--options", "paper", "dst_ratio=0.5",
+            "--out", str(out), "--width", "56", "--repeats", "1", "--no-point-head", "--quiet"]
+    assert cli.main(argv) == 0
+    res = json.loads(out.read_text())
+    assert [r["name"] for r in res["rows"]] == ["paper q=0.2 kv=0.3", "dst_ratio=0.5 q=0.2 kv=0.3"]
+    r = res["rows"][0]
+    assert set(r["error"]) >= {"depth", "points", "pose_enc"} and all(v >= 0 for v in r["error"].values())
+    assert len(r["q_kept"]) == len(r["layers"]) and r["flops"]["total"] < res["dense"]["flops"]["total"]
+    # top-r keeps the paper's token count: keys exactly; query rows up to clusters emptied by their outliers
+    assert res["rows"][1]["k_kept"] == r["k_kept"]
+    np.testing.assert_allclose(res["rows"][1]["q_kept"], r["q_kept"], atol=1.0)
+    assert out.with_suffix(".png").exists()
+    assert res["summary"]["paper"] == "paper q=0.2 kv=0.3"
+    assert cli.main(argv) == 1                              # an existing --out needs --force
+    assert "--force" in capsys.readouterr().err
