@@ -1,6 +1,6 @@
 """Frame-sharded VGGT: bytes moved per global-attention layer (the main figure) and wall time vs one device.
 
-1. Communication volume (analytic, `httm_jax.sharding.communication_bytes`) of ONE global layer of VGGT-1B
+1. Communication volume (analytic, `httm_jax.analysis.comm.communication_bytes`) of ONE global layer of VGGT-1B
    (C 1024, 16 heads, bf16) at 518x392 for dense / fastvggt / httm, over frames and device counts. HTTM's
    temporal block is the paper's 30 made shard-aligned (`aligned_temporal_block`).
 2. Validation: one global layer at VGGT-1B head sizes is compiled on `--cpu-devices` fake CPU devices and
@@ -53,7 +53,8 @@ def gpu_note() -> str:
     """What a multi-GPU user runs, with the interconnect time the volume table implies (arithmetic)."""
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.ops.config import HTTMConfig
-    from httm_jax.sharding import aligned_temporal_block, communication_bytes
+    from httm_jax.analysis.comm import communication_bytes
+    from httm_jax.sharding import aligned_temporal_block
 
     s, d, link = 1000, 8, 450e9  # frames, GPUs, NVLink bytes/s per direction (H100 SXM)
     dense = communication_bytes(VGGTConfig(dtype="bfloat16"), s, 28, 37, "dense", d)["per_device_bytes"]
@@ -77,7 +78,8 @@ def gpu_note() -> str:
 def volume_table(args) -> list[dict]:
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
-    from httm_jax.sharding import aligned_temporal_block, communication_bytes
+    from httm_jax.analysis.comm import communication_bytes
+    from httm_jax.sharding import aligned_temporal_block
 
     h, w = 392 // 14, 518 // 14
     rows = []
@@ -119,7 +121,7 @@ def _layer_inputs(frames, h, w, heads, e, dtype, batch=1, seed=0):
 def _layer_fn(merge, frames, hw, axis="frames"):
     import jax
 
-    from httm_jax.sharding import frame_sharded_attention
+    from httm_jax.ops.sharded import frame_sharded_attention
 
     return jax.jit(lambda q, k, v, x: frame_sharded_attention(q, k, v, x, merge=merge, num_frames=frames,
                                                               patch_hw=hw, axis=axis))
@@ -149,8 +151,8 @@ def validation(args) -> list[dict]:
 
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
-    from httm_jax.sharding import (aligned_temporal_block, communication_bytes, frame_mesh, hlo_collectives,
-                                   received_bytes)
+    from httm_jax.analysis.comm import communication_bytes, hlo_collectives, received_bytes
+    from httm_jax.sharding import aligned_temporal_block, frame_mesh
 
     d = jax.device_count()
     s = args.layer_frames

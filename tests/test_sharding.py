@@ -1,4 +1,4 @@
-"""Frame-sharded execution (httm_jax.sharding).
+"""Frame-sharded execution (httm_jax.sharding, httm_jax.ops.sharded) and its accounting (httm_jax.analysis.comm).
 
 The multi-device checks need several devices, which a CPU jax only fakes when XLA_FLAGS is set before jax
 starts; the test process already started jax with one device, so they run in a subprocess: this file run as
@@ -52,6 +52,7 @@ def _worker(out_path: str) -> None:
     from safetensors.numpy import load_file
 
     from httm_jax import sharding as sh
+    from httm_jax.analysis import comm
     from httm_jax.models.vggt import VGGT, VGGTConfig
     from httm_jax.ops.attention import dense_attention
     from httm_jax.ops.config import HTTMConfig
@@ -82,10 +83,10 @@ def _worker(out_path: str) -> None:
             ref = jax.jit(lambda q, k, v: httm_attention(q, k, v, num_frames=frames, return_stats=True,
                                                          config=sh.shard_local_config(merge, frames, NUM_DEVICES)))
             want, stats = ref(q, k, v)
-        cols = sh.hlo_collectives(hlo)
+        cols = comm.hlo_collectives(hlo)
         cfg = type("Cfg", (), dict(num_heads=4, embed_dim=64, num_register_tokens=4,
                                    compute_dtype=jnp.float32, merge=merge))()
-        ana = sh.communication_bytes(cfg, frames, gh, gw, "dense" if merge is None else "httm", NUM_DEVICES,
+        ana = comm.communication_bytes(cfg, frames, gh, gw, "dense" if merge is None else "httm", NUM_DEVICES,
                                      batch=batch)
         res[name] = {
             "max_abs_diff": float(jnp.max(jnp.abs(got - want))),
@@ -144,7 +145,7 @@ def _worker(out_path: str) -> None:
     # nothing per frame. Same program as above, so the compile comes from the persistent cache.
     with jax.set_mesh(mesh):
         hlo = sh.sharded_forward_fn(base, mesh).lower(params, sh.shard_frames(images8, mesh), queries).compile()
-    cols = sh.hlo_collectives(hlo.as_text())
+    cols = comm.hlo_collectives(hlo.as_text())
     attn = [c for c in cols if "shard_map" in c["op_name"] and "attend" in c["op_name"]]
     tracker = [c for c in cols if "tracker" in c["op_name"]]
     res["model_dense_collectives"] = {
@@ -203,6 +204,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from httm_jax import sharding as sh  # noqa: E402
+from httm_jax.analysis import comm  # noqa: E402
 from httm_jax.models.vggt import VGGTConfig  # noqa: E402
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig  # noqa: E402
 
@@ -344,7 +346,7 @@ def _cfg(**kw):
 
 
 def test_communication_bytes_dense_formula():
-    r = sh.communication_bytes(_cfg(), 100, 28, 37, "dense", 4)
+    r = comm.communication_bytes(_cfg(), 100, 28, 37, "dense", 4)
     l_tok = 100 * (5 + 28 * 37)
     assert r["tokens"] == l_tok
     assert r["all_gather_bytes"] == 2 * 16 * l_tok * 64 * 2         # k and v, bf16
@@ -355,15 +357,15 @@ def test_communication_bytes_dense_formula():
 def test_communication_bytes_ordering():
     """HTTM moves about 30% of dense's k/v; FastVGGT (global matching) moves more than HTTM even at its lower
     bound, and its static scheme (f32 partial cluster sums all-reduced) more than dense."""
-    dense = sh.communication_bytes(_cfg(), 120, 28, 37, "dense", 4)["per_device_bytes"]
-    httm = sh.communication_bytes(_cfg(merge=HTTMConfig()), 120, 28, 37, "httm", 4)
-    fast = sh.communication_bytes(_cfg(merge=FastVGGTConfig()), 120, 28, 37, "fastvggt", 4)
+    dense = comm.communication_bytes(_cfg(), 120, 28, 37, "dense", 4)["per_device_bytes"]
+    httm = comm.communication_bytes(_cfg(merge=HTTMConfig()), 120, 28, 37, "httm", 4)
+    fast = comm.communication_bytes(_cfg(merge=FastVGGTConfig()), 120, 28, 37, "fastvggt", 4)
     assert 0.28 < httm["per_device_bytes"] / dense < 0.36, httm
     assert httm["per_device_bytes"] < fast["lower_bound_per_device_bytes"] < dense < fast["per_device_bytes"]
     with pytest.raises(ValueError, match="method="):
-        sh.communication_bytes(_cfg(), 8, 4, 5, "ring", 4)
+        comm.communication_bytes(_cfg(), 8, 4, 5, "ring", 4)
     with pytest.raises(ValueError, match="cannot be split evenly"):
-        sh.communication_bytes(_cfg(), 10, 4, 5, "dense", 4)
+        comm.communication_bytes(_cfg(), 10, 4, 5, "dense", 4)
 
 
 def test_hlo_collectives_parser():
@@ -374,8 +376,8 @@ def test_hlo_collectives_parser():
   %agd = bf16[32]{0} all-gather-done(%ags)
   %add = f32[4]{0} add(%p, %q)
 """
-    cols = sh.hlo_collectives(text)
+    cols = comm.hlo_collectives(text)
     assert [(c["kind"], c["bytes"]) for c in cols] == [("all-gather", 51200), ("all-reduce", 8 + 16384),
                                                       ("all-gather", 64)]
     assert cols[0]["op_name"] == "a/b"
-    assert sh.received_bytes(cols[:1], 4) == 38400
+    assert comm.received_bytes(cols[:1], 4) == 38400

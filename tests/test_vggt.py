@@ -9,8 +9,6 @@ Tolerances (fp32, highest matmul precision; only float32 summation order differs
 
 import dataclasses
 import json
-import sys
-import types
 
 import jax
 import jax.numpy as jnp
@@ -177,17 +175,13 @@ def test_merge_routing(tiny, fixtures_dir, monkeypatch):
     """A merge config reaches merge_attention in the chosen global blocks only, with frame count and grid."""
     calls = []
 
-    def fake_merge_attention(q, k, v, x, *, merge, num_frames, patch_hw):
+    def fake_merge_attention(q, k, v, x, *, merge, num_frames, patch_hw, return_stats=False):
         calls.append((q.shape, x.shape, merge, num_frames, patch_hw))
         return dense_attention(q, k, v)
 
-    try:
-        import httm_jax.ops.merge as merge_mod  # noqa: PLC0415
-        monkeypatch.setattr(merge_mod, "merge_attention", fake_merge_attention)
-    except ImportError:
-        fake = types.ModuleType("httm_jax.ops.merge")
-        fake.merge_attention = fake_merge_attention
-        monkeypatch.setitem(sys.modules, "httm_jax.ops.merge", fake)
+    import httm_jax.ops.merge as merge_mod  # noqa: PLC0415
+
+    monkeypatch.setattr(merge_mod, "merge_attention", fake_merge_attention)
 
     cfg, params, _ = tiny
     merge = HTTMConfig()
@@ -197,7 +191,9 @@ def test_merge_routing(tiny, fixtures_dir, monkeypatch):
     case = np.load(fixtures_dir / "tiny" / "case_crop.npz")
     out = jax.jit(VGGT(merged).apply)(sub, np.moveaxis(case["images"], 2, -1))
     p = 5 + 10 * 13
-    assert calls == [((1, 4, 4 * p, 16), (1, 4 * p, 64), merge, 4, (10, 13))]  # traced once: one merged run
+    # traced once per run of layers: dense (0), merged (1, 2), dense (3); the merge reaches layers 1-2 only
+    assert [c for c in calls if c[2] is not None] == [((1, 4, 4 * p, 16), (1, 4 * p, 64), merge, 4, (10, 13))]
+    assert len(calls) == 3, calls
     # the fake merge is dense attention, so the golden (dense) poses must come out
     assert rel_err(out["pose_enc"], case["pose_enc"]) < RTOL_POSE
     assert jax.tree_util.tree_structure(abstract_params(merged)) == jax.tree_util.tree_structure(sub)

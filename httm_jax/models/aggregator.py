@@ -50,27 +50,34 @@ class Aggregator(nn.Module):
     """images [B, S, H, W, 3] in [0, 1] -> {layer i: [B, S, P, 2C]} for i in `output_layers`.
 
     P = 1 + R + (H/p)(W/p) (camera, registers, patches). Layer i's output is concat(frame block i output,
-    global block i output) on channels. `config` is a VGGTConfig.
+    global block i output) on channels. `config` is a VGGTConfig. `global_attention` (a
+    `httm_jax.ops.merge.GlobalAttention`; default `config.global_attention()`) is what the global blocks
+    run: its merge on the layers of `config.merge_layers`, `global_attention.without_merge()` on the others;
+    the frame blocks run dense attention.
     """
 
     config: Any
     output_layers: tuple[int, ...]
     collect_stats: bool = False  # also return the merging global blocks' per-call stats (see __call__)
+    global_attention: Any = None
 
     @property
     def compute_dtype(self):
         return jnp.bfloat16 if self.config.dtype == "bfloat16" else jnp.float32
 
-    def block(self, merge: Any = None, frame_axis: Any = None) -> Block:
+    def attention(self) -> Any:
+        """The global blocks' attention strategy (a GlobalAttention)."""
+        return self.config.global_attention() if self.global_attention is None else self.global_attention
+
+    def block(self, attention_fn: Any = None, merges: bool = False) -> Block:
         c = self.config
         return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=c.qk_norm, init_values=c.init_values,
-                     norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=self.compute_dtype, merge=merge,
-                     collect_stats=self.collect_stats and merge is not None, frame_axis=frame_axis,
-                     parent=None)
+                     norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=self.compute_dtype,
+                     attention_fn=attention_fn, collect_stats=self.collect_stats and merges, parent=None)
 
     def merged_layers(self) -> tuple[bool, ...]:
         c = self.config
-        if c.merge is None:
+        if self.attention().merge is None:
             return (False,) * c.depth
         chosen = set(range(c.depth) if c.merge_layers is None else c.merge_layers)
         return tuple(i in chosen for i in range(c.depth))
@@ -121,8 +128,12 @@ class Aggregator(nn.Module):
         frame_block = self.block()
         buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), jnp.float32)
         run_stats = []
+        attention = self.attention()
         for start, stop in merge_runs(stop_at, merged):
-            global_block = self.block(c.merge if merged[start] else None, c.frame_axis)
+            if merged[start]:
+                global_block = self.block(attention, merges=True)
+            else:
+                global_block = self.block(attention.without_merge())
             sow = global_block.collect_stats
 
             def layer(carry, xs, global_block=global_block, sow=sow):

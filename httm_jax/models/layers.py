@@ -9,7 +9,7 @@ LayerScale and the residual stream always run in float32, parameters are stored 
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -67,13 +67,13 @@ class Attention(nn.Module):
     q_norm/k_norm are LayerNorm(head_dim) shared by all heads; RoPE (when `pos` is given) is applied after
     the norms; the kernel runs on [B, H, L, E] tensors with scale 1/sqrt(E).
 
-    The attention kernel is chosen in ONE place (`attend`): `merge=None` runs dense attention; a merge
-    config (HTTMConfig / FastVGGTConfig) routes the call through `httm_jax.ops.merge.merge_attention`,
-    which sees q, k, v, the block's normalised input x, the frame count and the patch grid. With
-    `collect_stats`, a merging call sows its per-call stats as intermediates `merge_stats`.
-    `qkv_only=True` returns (q, k, v) [B, H, L, E] as the kernel would see them (for merge-quality studies).
-    `frame_axis` (a mesh axis name) runs that kernel frame-sharded over the context mesh
-    (`httm_jax.sharding.frame_sharded_attention`: only k/v, merged when merging, are all-gathered).
+    The attention kernel is handed down (`attention_fn`, as Flax attention modules take one) and called in
+    ONE place (`attend`): None runs dense attention; otherwise `attention_fn(q, k, v, x, num_frames=S,
+    patch_hw=(h, w), return_stats=...)`, e.g. a `httm_jax.ops.merge.GlobalAttention` (dense, HTTM or
+    FastVGGT, on one device or frame-sharded), which sees q, k, v, the block's normalised input x, the
+    frame count and the patch grid. With `collect_stats`, the call sows its per-call stats as intermediates
+    `merge_stats`. `qkv_only=True` returns (q, k, v) [B, H, L, E] as the kernel would see them (for
+    merge-quality studies).
     """
 
     num_heads: int
@@ -81,9 +81,8 @@ class Attention(nn.Module):
     qk_norm_eps: float = 1e-5
     rope_freq: float = 100.0
     dtype: Any = jnp.float32
-    merge: Any = None
+    attention_fn: Optional[Callable[..., Any]] = None
     collect_stats: bool = False
-    frame_axis: Optional[str] = None
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
@@ -111,23 +110,11 @@ class Attention(nn.Module):
     def attend(self, q: Array, k: Array, v: Array, x: Array, *, num_frames: int,
                patch_hw: Optional[tuple[int, int]]) -> Array:
         """q, k, v [B, H, L, E]; x [B, L, C] the normalised block input -> [B, H, L, E]."""
-        if self.frame_axis is not None:
-            from httm_jax.sharding import frame_sharded_attention  # noqa: PLC0415
-
-            if self.collect_stats:
-                raise ValueError("merge stats (return_stats=True) are not collected under frame sharding: "
-                                 "run the single-device model for stats, or drop return_stats")
-
-            return frame_sharded_attention(q, k, v, x, merge=self.merge, num_frames=num_frames,
-                                           patch_hw=patch_hw, axis=self.frame_axis)
-        if self.merge is None:
+        if self.attention_fn is None:
             return dense_attention(q, k, v)
-        from httm_jax.ops.merge import merge_attention  # noqa: PLC0415 (optional, heavier dependency)
-
         if not self.collect_stats:
-            return merge_attention(q, k, v, x, merge=self.merge, num_frames=num_frames, patch_hw=patch_hw)
-        out, stats = merge_attention(q, k, v, x, merge=self.merge, num_frames=num_frames, patch_hw=patch_hw,
-                                     return_stats=True)
+            return self.attention_fn(q, k, v, x, num_frames=num_frames, patch_hw=patch_hw)
+        out, stats = self.attention_fn(q, k, v, x, num_frames=num_frames, patch_hw=patch_hw, return_stats=True)
         self.sow("intermediates", "merge_stats", {k_: jnp.asarray(v_) for k_, v_ in stats.items()})
         return out
 
@@ -146,9 +133,8 @@ class Block(nn.Module):
     norm_eps: float = 1e-5
     rope_freq: float = 100.0
     dtype: Any = jnp.float32
-    merge: Any = None
+    attention_fn: Optional[Callable[..., Any]] = None  # see Attention
     collect_stats: bool = False
-    frame_axis: Optional[str] = None
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
@@ -157,7 +143,7 @@ class Block(nn.Module):
         x = x.astype(jnp.float32)
         y = layer_norm("norm1", self.norm_eps)(x)
         y = Attention(self.num_heads, qk_norm=self.qk_norm, rope_freq=self.rope_freq, dtype=self.dtype,
-                      merge=self.merge, collect_stats=self.collect_stats, frame_axis=self.frame_axis,
+                      attention_fn=self.attention_fn, collect_stats=self.collect_stats,
                       name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw)
         x = x + self._scale("ls1", y)
         y = layer_norm("norm2", self.norm_eps)(x)

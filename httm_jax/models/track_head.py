@@ -113,7 +113,12 @@ class TrackHead(nn.Module):
 
     def __call__(self, tokens_by_layer: Mapping[int, jax.Array], images: jax.Array, patch_start_idx: int,
                  query_points: jax.Array, iters: int | None = None):
-        cfg = self.config
+        self.check_inputs(images, query_points)
+        fmaps = self.feature_extractor(tokens_by_layer, images, patch_start_idx)  # [B, S, H/2, W/2, C]
+        return self.track(query_points, fmaps, iters)
+
+    def check_inputs(self, images: jax.Array, query_points: jax.Array) -> None:
+        """ValueError unless images is [B, S, H, W, 3] and query_points [B, N >= 1, 2]."""
         if images.ndim != 5 or images.shape[-1] != 3:
             raise ValueError(f"images must be [B, S, H, W, 3] (channels-last), got shape {tuple(images.shape)}")
         b = images.shape[0]
@@ -124,10 +129,13 @@ class TrackHead(nn.Module):
                              f"got shape {qshape}{hint}")
         if qshape[1] < 1:
             raise ValueError("query_points holds no points (N = 0): pass at least one [x, y]")
+
+    def track(self, query_points: jax.Array, fmaps: jax.Array, iters: int | None = None):
+        """The tracker on the feature maps fmaps [B, S, H/2, W/2, C] (see the class doc for the outputs)."""
+        cfg = self.config
         iters = cfg.iters if iters is None else iters
         if not isinstance(iters, (int, np.integer)) or isinstance(iters, bool) or iters < 1:
             raise ValueError(f"iters={iters!r} must be a static integer >= 1")
-        fmaps = self.feature_extractor(tokens_by_layer, images, patch_start_idx)  # [B, S, H/2, W/2, C]
         query_points = jnp.asarray(query_points, jnp.result_type(fmaps.dtype, jnp.float32))
         preds, vis, conf = self.tracker(query_points, fmaps, int(iters))
         return [preds[i] for i in range(int(iters))], vis, conf

@@ -23,6 +23,8 @@ from httm_jax.models.aggregator import Aggregator
 from httm_jax.models.camera_head import CameraHead, CameraHeadConfig
 from httm_jax.models.dino import DinoConfig
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig, check_int
+from httm_jax.ops.merge import GlobalAttention
+from httm_jax.ops.sharded import FrameSharding
 
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
 
@@ -49,7 +51,8 @@ class VGGTConfig:
     bf16 recipe: matmuls and attention in bf16, LayerNorms / residual stream / heads in fp32).
     dpt_frames_chunk: frames per DPT chunk. merge: None (dense), HTTMConfig or FastVGGTConfig, applied to
     the global blocks listed in merge_layers (None: all of them). frame_axis: None, or the name of the
-    mesh axis the frames are sharded over (global attention then runs frame-sharded; see httm_jax.sharding).
+    context-mesh axis the frames are sharded over: global attention then runs frame-sharded and the DPT
+    heads per shard (`frame_sharding()`; see httm_jax.ops.sharded and httm_jax.sharding.sharded_apply).
     """
 
     img_size: int = 518
@@ -115,8 +118,7 @@ class VGGTConfig:
             bad = [i for i in idx if not (isinstance(i, int) and 0 <= i < self.depth)]
             if on and bad:
                 raise ValueError(f"{name}.intermediate_layer_idx has layers {bad} outside 0..{self.depth - 1}")
-        if self.merge is not None and not isinstance(self.merge, (HTTMConfig, FastVGGTConfig)):
-            raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(self.merge).__name__}")
+        self.global_attention()  # validates merge and frame_axis
         if self.merge_layers is not None:
             if not isinstance(self.merge_layers, tuple):
                 raise ValueError(f"merge_layers must be a tuple of global block indices or None, got "
@@ -124,8 +126,6 @@ class VGGTConfig:
             bad = [i for i in self.merge_layers if not (isinstance(i, int) and 0 <= i < self.depth)]
             if bad:
                 raise ValueError(f"merge_layers has layers {bad} outside 0..{self.depth - 1}")
-        if self.frame_axis is not None and not (isinstance(self.frame_axis, str) and self.frame_axis):
-            raise ValueError(f"frame_axis={self.frame_axis!r} is invalid: it must be None or a mesh axis name")
 
     # ---------------------------------------------------------------- derived
     @property
@@ -141,6 +141,14 @@ class VGGTConfig:
         """Point head: 4 channels (xyz, conf), sign * expm1(|x|) / 1 + exp."""
         return dataclasses.replace(self.dpt, patch_size=self.patch_size, output_dim=4, activation="inv_log",
                                    conf_activation="expp1", feature_only=False, down_ratio=1, pos_embed=True)
+
+    def global_attention(self) -> GlobalAttention:
+        """The attention strategy of the merging global blocks (merge, on one device or frame-sharded)."""
+        return GlobalAttention(self.merge, self.frame_axis)
+
+    def frame_sharding(self) -> Optional[FrameSharding]:
+        """The frame-sharding rule (None on one device)."""
+        return None if self.frame_axis is None else FrameSharding(self.frame_axis)
 
     def output_layers(self) -> tuple[int, ...]:
         """Aggregator layers the enabled heads read (the camera head reads the last one)."""
@@ -289,26 +297,32 @@ class VGGT(nn.Module):
         return_aggregator: add `aggregator` = {layer: [B, S, P, 2C]} (the layers the heads read)."""
         cfg = self.config
         images, query_points = check_inputs(images, query_points, cfg.patch_size)
-        agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, name="aggregator")(images)
+        agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, global_attention=cfg.global_attention(),
+                         name="aggregator")(images)
         tokens, merge_stats = agg if return_stats else (agg, None)
         preds: dict[str, Any] = {}
-        if cfg.enable_camera:
+        if cfg.enable_camera:  # the trunk attends over the S frames: global view (XLA partitions it if sharded)
             poses = CameraHead(cfg.camera_head, name="camera_head")(tokens[cfg.depth - 1])
             preds["pose_enc"] = poses[-1]
             preds["pose_enc_list"] = poses
         psi = 1 + cfg.num_register_tokens
-        if cfg.enable_depth:
-            depth, depth_conf = DPTHead(cfg.depth_head_config(), name="depth_head")(
-                tokens, images, psi, frames_chunk=cfg.dpt_frames_chunk)
-            preds["depth"], preds["depth_conf"] = depth, depth_conf
-        if cfg.enable_point:
-            points, points_conf = DPTHead(cfg.point_head_config(), name="point_head")(
-                tokens, images, psi, frames_chunk=cfg.dpt_frames_chunk)
-            preds["world_points"], preds["world_points_conf"] = points, points_conf
+        for on, name, head_cfg, keys in (
+                (cfg.enable_depth, "depth_head", cfg.depth_head_config(), ("depth", "depth_conf")),
+                (cfg.enable_point, "point_head", cfg.point_head_config(), ("world_points", "world_points_conf"))):
+            if on:
+                read = {i: tokens[i] for i in head_cfg.intermediate_layer_idx}
+                preds[keys[0]], preds[keys[1]] = self.per_frame(
+                    DPTHead(head_cfg, name=name), read, images,
+                    lambda m, t, i: m(t, i, psi, frames_chunk=cfg.dpt_frames_chunk))
         if cfg.enable_track and (query_points is not None or self.is_initializing()):
             # init without query points still creates the track head's params (from one dummy point)
             queries = jnp.zeros((images.shape[0], 1, 2), jnp.float32) if query_points is None else query_points
-            tracks, vis, conf = TrackHead(cfg.track_head, name="track_head")(tokens, images, psi, queries)
+            track = TrackHead(cfg.track_head, name="track_head")
+            read = {i: tokens[i] for i in cfg.track_head.intermediate_layer_idx}
+            track.check_inputs(images, queries)
+            fmaps = self.per_frame(track, read, images, lambda m, t, i: m.feature_extractor(t, i, psi))
+            # the tracker attends over time and samples frame 0's features: global view
+            tracks, vis, conf = track.track(queries, fmaps)
             if query_points is not None:
                 preds["track"], preds["vis"], preds["conf"] = tracks[-1], vis, conf
         preds["images"] = images
@@ -317,6 +331,18 @@ class VGGT(nn.Module):
         if return_aggregator:
             preds["aggregator"] = tokens
         return preds
+
+
+    def per_frame(self, head: nn.Module, tokens: Any, images: Array, call: Any) -> Any:
+        """call(head, tokens, images) for a per-frame head (tokens {layer: [B, S, P, 2C]}, images
+        [B, S, H, W, 3]; every output [B, S, ...]). Under frame sharding it runs on every shard's frames
+        inside shard_map (`FrameSharding.per_frame`: no communication); otherwise, and at init, directly."""
+        sharding = self.config.frame_sharding()
+        if sharding is None or self.is_initializing():
+            return call(head, tokens, images)
+        unbound = head.clone(parent=None, name=None)
+        return sharding.per_frame(lambda p, t, i: unbound.apply({"params": p}, t, i, method=call),
+                                  self.variables["params"][head.name], tokens, images)
 
 
 def abstract_params(config: VGGTConfig) -> dict:

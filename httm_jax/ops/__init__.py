@@ -12,10 +12,11 @@ from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 from httm_jax.ops.fastvggt import fastvggt_attention
 from httm_jax.ops.httm import httm_attention
 from httm_jax.ops.matching import match_blocks, select_dst
-from httm_jax.ops.merge import merge_attention
+from httm_jax.ops.merge import GlobalAttention, merge_attention
 from httm_jax.ops.reorder import TemporalReorder, block_classes, temporal_reorder_index
 
 __all__ = [
+    "GlobalAttention",
     "HTTMConfig",
     "FastVGGTConfig",
     "dense_attention",

@@ -1,0 +1,311 @@
+"""Frame-sharded global attention: the shard_map kernels behind `GlobalAttention(frame_axis=...)`.
+
+The frames (axis S of images [B, S, H, W, 3]) are split into D contiguous shards of S/D frames (device d
+holds frames d*S/D .. (d+1)*S/D - 1); with L = S * P frame-major tokens, a contiguous L shard is a frame
+shard. Global attention, whose keys span the whole sequence, moves data inside `jax.shard_map` with
+`jax.lax.all_gather` along the frame axis; queries and outputs never leave their device:
+
+  * dense: every device all-gathers the full k and v ([B, H, L, E] each) and attends its own queries;
+  * HTTM: merging blocks live inside temporal groups of n_t frames. With the groups aligned to the shards
+    every device matches and merges its own tokens, and only the merged keys/values (about 30% of the
+    patch tokens, plus the special tokens, plus device 0's frame-0 anchors) are all-gathered. The outlier
+    threshold is one quantile over all heads and tokens of the layer: each device offers its largest
+    deviations (an all-gather of at most budget floats per device, or a psum of histograms), and, when a
+    head can exceed its capacity, its per-head largest ones; the selection equals the single-device one.
+  * FastVGGT: its matching is global (every candidate is compared with the dst tokens of the whole sequence,
+    its top-r rank is global, and a cluster can hold tokens of any device). It runs the global-view op and
+    leaves the partitioning to XLA.
+The bytes each moves: `httm_jax.analysis.comm.communication_bytes` (checked against the compiled HLO by
+tests/test_sharding.py).
+
+Frame 0 (the reference frame: its own camera/register tokens, first-frame anchoring) lives on device 0.
+The special tokens are chosen in the global view before attention, so frame 0 keeps its own tokens.
+Other shards see frame 0 only through the gathered keys/values: under HTTM with anchoring, every frame-0
+token is its own cluster (merged with nothing) on device 0 and arrives unchanged in the gathered merged
+keys/values. Anchoring applies only in device 0's first temporal group (the other devices merge without
+it, inside a lax.cond on the device index), exactly as on one device; the shards' merged key sets then
+differ in length, so they are padded to the longest and the padding is masked out of the softmax.
+
+Temporal groups (HTTM) are formed per shard. The result equals the single-device model when S/D is a
+multiple of n_t (same groups); when n_t >= S/D every shard is one group, which equals the single-device
+model with temporal_block = S/D (`shard_local_config` returns that equivalent config; n_t is clipped to the
+sequence on one device the same way). Otherwise groups would straddle shards and a ValueError names the
+temporal blocks that fit (`aligned_temporal_block`). dst_mode "random" is refused (its seeds are global
+block numbers). S must be a multiple of D: a ValueError says so (frames are not padded, since padded
+frames would take part in global attention).
+
+`FrameSharding` is the shard rule the model takes (`VGGTConfig.frame_axis`): per-frame work (the DPT heads)
+runs on every shard inside shard_map with `per_frame`; the mesh is the context mesh (`jax.set_mesh`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import PartitionSpec as P
+
+from httm_jax.ops import aggregate as agg
+from httm_jax.ops import httm as ht
+from httm_jax.ops.attention import dense_attention
+from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
+from httm_jax.ops.fastvggt import fastvggt_attention
+
+Array = jax.Array
+DEFAULT_AXIS = "frames"
+
+
+def check_frames(frames: int, num_devices: int) -> int:
+    """Frames per shard S / D; ValueError when S is not a multiple of D."""
+    if frames % num_devices:
+        lo, hi = frames - frames % num_devices, frames + num_devices - frames % num_devices
+        raise ValueError(
+            f"{frames} frames cannot be split evenly over {num_devices} devices: frame sharding needs S to be a "
+            f"multiple of the device count (use {lo} or {hi} frames, or a mesh whose size divides {frames}; "
+            "frames are not padded because padded frames would take part in global attention)")
+    return frames // num_devices
+
+
+def _mesh_axis_size(axis: str) -> int:
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or axis not in mesh.axis_names:
+        raise ValueError(
+            f"frame_axis={axis!r} is set but the context mesh {tuple(mesh.axis_names) if not mesh.empty else '()'} "
+            f"has no axis {axis!r}: run under `with jax.set_mesh(frame_mesh(axis={axis!r})):` or call "
+            "httm_jax.sharding.sharded_apply")
+    return mesh.shape[axis]
+
+
+
+# ------------------------------------------------------------------------------- HTTM shard rule
+def shard_local_config(merge: Any, frames: int, num_devices: int) -> Any:
+    """The single-device merge config equivalent to running `merge` frame-sharded (see the module doc).
+
+    HTTM groups are formed per shard of S/D frames. When n_t >= S/D each shard is one group: the equivalent
+    single-device config has temporal_block = S/D. When S/D is a multiple of n_t the config is unchanged.
+    Otherwise (n_t < S/D, not a divisor) the shards' last groups are shorter than n_t and no single-device
+    config with uniform groups matches: a ValueError says how to fix n_t. None / FastVGGT pass through.
+    """
+    if not isinstance(merge, HTTMConfig):
+        return merge
+    local = check_frames(frames, num_devices)
+    if merge.dst_mode == "random" and num_devices > 1:
+        raise ValueError("HTTM dst_mode='random' seeds every merging block by its global block number, which a "
+                         "shard does not know: frame-sharded HTTM supports dst_mode='strided' only")
+    n_t = merge.temporal_block
+    if n_t >= local:
+        return dataclasses.replace(merge, temporal_block=local) if n_t > local else merge
+    if local % n_t:
+        divisors = [d for d in range(1, local + 1) if local % d == 0]
+        raise ValueError(
+            f"HTTM temporal_block={n_t} does not divide the {local} frames of a shard ({frames} frames over "
+            f"{num_devices} devices): groups would straddle shards. Choose a temporal_block that divides {local} "
+            f"(one of {divisors}; aligned_temporal_block({n_t}, {frames}, {num_devices}) = "
+            f"{aligned_temporal_block(n_t, frames, num_devices)}) or >= {local} (one group per shard)")
+    return merge
+
+
+def aligned_temporal_block(n_t: int, frames: int, num_devices: int) -> int:
+    """The temporal_block nearest below n_t that keeps HTTM groups inside shards: S/D when n_t >= S/D, else
+    the largest divisor of S/D that is <= n_t (e.g. n_t 30, 1000 frames over 8 devices -> 25)."""
+    local = check_frames(frames, num_devices)
+    if n_t >= local:
+        return local
+    return max(d for d in range(1, n_t + 1) if local % d == 0)
+
+
+# ------------------------------------------------------------------------------- attention hook
+def _spec(axis: str) -> P:
+    return P(None, None, axis, None)  # [B, H, L, E] with L split
+
+
+def frame_sharded_attention(q: Array, k: Array, v: Array, x: Array, *, merge: Any, num_frames: int,
+                            patch_hw: Optional[tuple[int, int]], axis: str) -> Array:
+    """Global attention with the frames sharded over mesh axis `axis` of the context mesh.
+
+    q, k, v [B, H, L, E] (L = S * P, frame-major, so contiguous L shards are frame shards); x [B, L, C] the
+    block's normalised input. Returns [B, H, L, E] sharded like q. Run by `httm_jax.ops.merge.GlobalAttention` when its
+    `frame_axis` is set; must run under a mesh context (`jax.set_mesh`) that has `axis`.
+    """
+    d = _mesh_axis_size(axis)
+    b, h, l, e = q.shape
+    check_frames(num_frames, d)
+    if l % num_frames:
+        raise ValueError(f"global attention got L={l} tokens for {num_frames} frames: L must be S * P")
+    if isinstance(merge, FastVGGTConfig):
+        # Global matching: run the global-view op and let XLA partition it (it gathers what it needs).
+        return fastvggt_attention(q, k, v, x, num_frames=num_frames, patch_hw=patch_hw, config=merge)
+    # check_vma=False: the attention ops (lax.cond inside packed / chunked attention) are not typed for
+    # varying manual axes; every collective here is explicit, so nothing relies on that typing.
+    if merge is None:
+        local = functools.partial(_dense_local, axis=axis)
+        return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
+                             axis_names=frozenset({axis}), check_vma=False)(q, k, v)
+    if isinstance(merge, HTTMConfig):
+        shard_local_config(merge, num_frames, d)  # validates the group alignment
+        local = functools.partial(_httm_local, axis=axis, merge=merge, frames=num_frames // d,
+                                  patch_hw=patch_hw, num_devices=d)
+        return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
+                             axis_names=frozenset({axis}), check_vma=False)(q, k, v)
+    raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(merge).__name__}")
+
+
+def _dense_local(q: Array, k: Array, v: Array, *, axis: str) -> Array:
+    """Per device: local q [B, H, L/D, E] against the all-gathered k, v [B, H, L, E]."""
+    k = jax.lax.all_gather(k, axis, axis=2, tiled=True)
+    v = jax.lax.all_gather(v, axis, axis=2, tiled=True)
+    return dense_attention(q, k, v)
+
+
+def _shard_configs(merge: HTTMConfig, num_devices: int) -> tuple[HTTMConfig, HTTMConfig]:
+    """(config of device 0, config of the other devices): anchoring only where frame 0 lives."""
+    return merge, dataclasses.replace(merge, first_frame_anchor=False)
+
+
+def select_outliers_sharded(dev: Array, budget: int, capacity: int, quantile: str, axis: str,
+                            num_devices: int):
+    """`httm_jax.ops.aggregate.select_outliers` over a slot axis split across the devices of `axis`.
+
+    dev [B, H, M/D] (this device's slots); budget / capacity: the GLOBAL budget and per-head capacity.
+    exact: every device offers its top min(budget, H*M/D) deviations (one all-gather of [B, D*that] f32);
+    the global top-budget of those is the single-device selection. histogram: the histograms are summed
+    over devices (psum). Per-head capacity: when a head may overflow, each device offers its top
+    min(C, M/D) selected deviations of every head (all-gather [B, H, D*that]) and a head keeps its C
+    largest. Returns Outliers with this device's slots, C_local = min(C, M/D) rows per head; selected /
+    overflow / tau are global (equal on every device). Ties at a threshold may resolve differently from
+    one device (measure zero for real-valued deviations).
+    """
+    b, h, m = dev.shape
+    cap_loc = min(capacity, m)
+    if budget <= 0 or capacity <= 0:
+        return agg.select_outliers(dev, 0, 0, quantile)
+    flat = jnp.where(dev > 0.0, dev, -jnp.inf).reshape(b, h * m)
+    bi = jnp.arange(b)[:, None]
+    if quantile == "exact":
+        kc = min(budget, h * m)
+        vals, idx = jax.lax.top_k(flat, kc)                                   # local candidates
+        every = jax.lax.all_gather(vals, axis, axis=1, tiled=True)            # [B, D * kc]
+        gv, gi = jax.lax.top_k(every, budget)
+        tau = gv[:, -1]
+        gsel = jnp.zeros(every.shape, bool).at[bi, gi].set(jnp.isfinite(gv))
+        mine = jax.lax.dynamic_slice_in_dim(gsel, jax.lax.axis_index(axis) * kc, kc, axis=1)
+        sel = jnp.zeros((b, h * m), bool).at[bi, idx].set(mine)
+    elif quantile == "histogram":
+        tau = agg._histogram_threshold(flat, budget, reduce_sum=lambda t: jax.lax.psum(t, axis),
+                                       reduce_max=lambda t: jax.lax.pmax(t, axis))
+        sel = jnp.isfinite(flat) & (flat >= tau[:, None])
+    else:
+        raise ValueError(f"quantile={quantile!r} is unknown: choose exact or histogram")
+    sel = sel.reshape(b, h, m)
+    selected = jax.lax.psum(jnp.sum(sel, axis=-1, dtype=jnp.int32), axis)     # [B, H] global
+    top, slots = jax.lax.top_k(jnp.where(sel, dev, -jnp.inf), cap_loc)        # [B, H, C_local]
+    keep = jnp.isfinite(top)
+    if quantile != "exact" or capacity < budget:                             # a head may overflow
+        offered = jax.lax.all_gather(top, axis, axis=2, tiled=True)           # [B, H, D * C_local]
+        tau_h = jax.lax.top_k(offered, capacity)[0][..., -1]                  # C-th largest per head
+        keep = keep & (top >= tau_h[..., None])
+    overflow = selected - jax.lax.psum(jnp.sum(keep, axis=-1, dtype=jnp.int32), axis)
+    return agg.Outliers(slots.astype(jnp.int32), keep, selected, overflow, tau)
+
+
+def _pad_axis(x: Array, size: int, axis: int, value: float = 0.0) -> Array:
+    extra = size - x.shape[axis]
+    if extra == 0:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, extra)
+    return jnp.pad(x, widths, constant_values=value)
+
+
+def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, frames: int,
+                patch_hw: Any, num_devices: int) -> Array:
+    """Per device (inside shard_map): HTTM on this shard's `frames` frames, q, k, v [B, H, L/D, E].
+
+    1. match (reorder + head-wise block matching) locally, with anchoring only on device 0 (lax.cond);
+    2. outlier selection with the GLOBAL budget and capacity (`select_outliers_sharded`);
+    3. aggregation locally; the merged key/value sets are padded to the largest shard's (device 0 holds
+       the extra frame-0 anchors) and the padded keys are masked with a -inf bias;
+    4. all-gather of the merged k, v (and of the log cluster sizes with proportional attention);
+    5. attention of this device's query set on every merged key, unmerge locally.
+    """
+    d = num_devices
+    b, h, l_loc, e = q.shape
+    p_tok = l_loc // frames
+    nsp = merge.num_special_tokens
+    cfg0, cfg1 = _shard_configs(merge, d)
+    anchored = d > 1 and merge.first_frame_anchor
+    plans = [ht.httm_plan(frames, p_tok, h, c) for c in ((cfg0, cfg1) if anchored else (cfg0, cfg0))]
+    first = jax.lax.axis_index(axis) == 0
+    n_patch = frames * d * (p_tok - nsp)
+    budget = agg.outlier_budget(merge.q_outlier_ratio, h, n_patch)
+    capacity = agg.outlier_capacity(budget, h, merge.outlier_capacity, n_patch)
+
+    def branch(fn):
+        if anchored:
+            return jax.lax.cond(first, lambda: fn(cfg0), lambda: fn(cfg1))
+        return fn(cfg0)
+
+    def match(cfg):
+        m = ht.httm_match(q, k, num_frames=frames, config=cfg)
+        return m, ht.httm_deviations(m, num_frames=frames, config=cfg)
+
+    matched, dev = branch(match)
+    out = select_outliers_sharded(dev, budget, capacity, merge.quantile, axis, d)
+    ns = plans[0].num_special
+    kq = max(pl.num_q_clusters for pl in plans)
+    kk = max(pl.num_k_clusters for pl in plans)
+    ragged = anchored and plans[0].num_k_clusters != plans[1].num_k_clusters
+    need_bias = merge.proportional_attention or ragged
+
+    def aggregate(cfg):
+        mg = ht.httm_aggregate(q, k, v, matched, num_frames=frames, config=cfg, outliers=out)
+        rows = ns + kq + out.slots.shape[-1]
+        bias = mg.bias
+        if need_bias:
+            bias = jnp.zeros(mg.k_set.shape[:3], jnp.float32) if bias is None else bias
+            bias = _pad_axis(bias, ns + kk, 2, -jnp.inf)
+        return (_pad_axis(mg.q_set, rows, 2), mg.q_count, _pad_axis(mg.k_set, ns + kk, 2),
+                _pad_axis(mg.v_set, ns + kk, 2), bias, mg.row)
+
+    q_set, q_count, k_set, v_set, bias, row = branch(aggregate)
+    k_all = jax.lax.all_gather(k_set, axis, axis=2, tiled=True)               # [B, H, D * (Ns + Kk), E]
+    v_all = jax.lax.all_gather(v_set, axis, axis=2, tiled=True)
+    bias_all = None
+    if merge.proportional_attention:
+        bias_all = jax.lax.all_gather(bias, axis, axis=2, tiled=True)
+    elif ragged:  # only the padding mask: static, nothing to gather
+        valid = np.zeros((d, ns + kk), bool)
+        valid[0, :ns + plans[0].num_k_clusters] = True
+        valid[1:, :ns + plans[1].num_k_clusters] = True
+        bias_all = jnp.broadcast_to(jnp.where(jnp.asarray(valid.reshape(-1)), 0.0, -jnp.inf), (b, h, valid.size))
+    merged = ht.Merged(q_set, q_count, k_all, v_all, bias_all, row, {})
+    return ht.httm_attend(merged, num_frames=frames, config=merge)
+
+
+
+
+# ------------------------------------------------------------------------------- per-frame work
+@dataclasses.dataclass(frozen=True)
+class FrameSharding:
+    """The frame-sharding rule of a model: frames (axis 1 of [B, S, ...]) split over mesh axis `axis` of the
+    context mesh (`jax.set_mesh(frame_mesh(...))`). Hashable, static under jit."""
+
+    axis: str = DEFAULT_AXIS
+
+    def __post_init__(self):
+        if not (isinstance(self.axis, str) and self.axis):
+            raise ValueError(f"frame_axis={self.axis!r} is invalid: it must be None or a mesh axis name")
+
+    def per_frame(self, fn: Callable[..., Any], params: Any, *frame_args: Any) -> Any:
+        """fn(params, *frame_args) on every shard's S/D frames inside shard_map (no communication).
+
+        params replicated; every leaf of frame_args and of the result is [B, S, ...] with S split over `axis`
+        (fn must treat frames independently, as the DPT heads do).
+        """
+        frames = P(None, self.axis)
+        return jax.shard_map(fn, in_specs=(P(),) + (frames,) * len(frame_args), out_specs=frames,
+                             axis_names=frozenset({self.axis}))(params, *frame_args)
