@@ -96,7 +96,7 @@ def check_checkpoint(src: str | os.PathLike | Source, config: Any = None) -> Che
     target = abstract_target(config)
     error = None
     try:
-        weights.plan(target, source.shapes())
+        weights.key_mapping(target, source.shapes())
     except weights.CheckpointMismatchError as e:
         error = e
     n_leaves, n_params = expected_counts(target)
@@ -154,12 +154,12 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
         raise FileExistsError(f"{dst} already exists: pass --force to replace it, or choose another destination")
     source = open_source(src)
     source.require_complete()
-    leaf_plan = weights.plan(abstract_target(config), source.shapes())
+    mapping = weights.key_mapping(abstract_target(config), source.shapes())
     if on_start is not None:
         on_start(len(source.tensors), source.nbytes)
     with ckpt.atomic_folder(dst, force=force) as tmp:
         # convert_tensors copies each tensor into its output leaf at once, so one read buffer serves all
-        tree = weights.convert_tensors(source.iter_tensors(reuse_buffer=True), leaf_plan, dtype=out_dtype,
+        tree = weights.convert_tensors(source.iter_tensors(reuse_buffer=True), mapping, dtype=out_dtype,
                                        on_tensor=on_tensor)
         variables = {"params": tree}
         n_params = sum(math.prod(np.shape(v)) for v in _leaves(tree))

@@ -33,7 +33,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from httm_jax.weights import flatten_tree, unflatten_tree
+from flax.traverse_util import flatten_dict as flatten_tree, unflatten_dict as unflatten_tree
 
 FORMAT = "httm-jax-vggt-checkpoint/1"
 CONFIG_FILE = "config.json"

@@ -18,6 +18,9 @@ import dataclasses
 from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
+from flax import traverse_util
+
+from httm_jax.models.vggt import abstract_params
 
 _WEIGHT_ALIASES = ("kernel", "scale", "weight")
 
@@ -138,29 +141,7 @@ def _resolve(tree: Mapping[str, Any], key: str) -> tuple[tuple[str, ...], int | 
     raise KeyError(key)
 
 
-def flatten_tree(tree: Mapping[str, Any], prefix: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
-    """Nested dict -> {path tuple: leaf} (keys as strings)."""
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, Mapping):
-            out.update(flatten_tree(v, prefix + (str(k),)))
-        else:
-            out[prefix + (str(k),)] = v
-    return out
-
-
-def unflatten_tree(flat: Mapping[tuple[str, ...], Any]) -> dict:
-    """Inverse of `flatten_tree`."""
-    out: dict = {}
-    for path, v in flat.items():
-        node = out
-        for p in path[:-1]:
-            node = node.setdefault(p, {})
-        node[path[-1]] = v
-    return out
-
-
-def plan(target: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]) -> dict[str, LeafTarget]:
+def key_mapping(target: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]) -> dict[str, LeafTarget]:
     """Map every torch key (name -> shape) onto the target params tree; raise one error listing all faults.
 
     target: a Linen params tree (the dict under "params", or including it), leaves with `.shape`.
@@ -168,7 +149,7 @@ def plan(target: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]) -> di
     """
     if "params" in target and len(target) == 1:
         target = target["params"]
-    flat = flatten_tree(target)
+    flat = traverse_util.flatten_dict(target)
     filled: dict[tuple[tuple[str, ...], int | None], str] = {}
     stack_seen: dict[tuple[str, ...], set[int]] = {}
     result: dict[str, LeafTarget] = {}
@@ -211,21 +192,21 @@ def plan(target: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]) -> di
 
 def convert_tensors(
     tensors: Iterable[tuple[str, np.ndarray]] | Mapping[str, np.ndarray],
-    leaf_plan: Mapping[str, LeafTarget],
+    mapping: Mapping[str, LeafTarget],
     *,
     dtype: Any = None,
     on_tensor: Callable[[str, np.ndarray], None] | None = None,
 ) -> dict:
     """Fill a params tree one tensor at a time (streaming: peak memory ~ the output's size).
 
-    tensors: (torch key, array) pairs, consumed lazily; leaf_plan: from `plan`.
+    tensors: (torch key, array) pairs, consumed lazily; mapping: from `key_mapping`.
     dtype: output dtype (default: each tensor's own); on_tensor: progress callback.
     """
     if isinstance(tensors, Mapping):
         tensors = tensors.items()
     out: dict[tuple[str, ...], np.ndarray] = {}
     for key, arr in tensors:
-        t = leaf_plan[key]
+        t = mapping[key]
         arr = np.asarray(arr)
         dt = np.dtype(dtype) if dtype is not None else arr.dtype
         if t.index is None:
@@ -239,7 +220,7 @@ def convert_tensors(
         _copy_into(dst, arr, t.transform)
         if on_tensor is not None:
             on_tensor(key, arr)
-    return unflatten_tree(out)
+    return traverse_util.unflatten_dict(out)
 
 
 def from_torch_state_dict(state_dict: Mapping[str, Any], config: Any = None, *, target: Any = None,
@@ -251,12 +232,10 @@ def from_torch_state_dict(state_dict: Mapping[str, Any], config: Any = None, *, 
     Raises CheckpointMismatchError listing every missing, unexpected and mis-shaped key.
     """
     if target is None:
-        from httm_jax.models.vggt import abstract_params
-
         target = abstract_params(config)
     arrays = {k: _as_numpy(v) for k, v in state_dict.items()}
-    leaf_plan = plan(target, {k: v.shape for k, v in arrays.items()})
-    return {"params": convert_tensors(arrays, leaf_plan, dtype=dtype)}
+    mapping = key_mapping(target, {k: v.shape for k, v in arrays.items()})
+    return {"params": convert_tensors(arrays, mapping, dtype=dtype)}
 
 
 def _as_numpy(v: Any) -> np.ndarray:

@@ -11,7 +11,7 @@ from safetensors.numpy import load_file
 
 from httm_jax.models.track_head import TrackHead, TrackHeadConfig
 from httm_jax.models.track_utils import bilinear_sample, corr_offsets, sample_correlation
-from httm_jax.weights import convert_tensors, plan
+from httm_jax.weights import convert_tensors, key_mapping
 
 PREFIX = "track_head."
 
@@ -36,8 +36,8 @@ def tiny(fixtures_dir):
     tokens, images, psi, query = _inputs(case)
     weights = load_file(str(fixtures_dir / "tiny" / "weights.safetensors"))
     sd = {k[len(PREFIX):]: v for k, v in weights.items() if k.startswith(PREFIX)}
-    leaf_plan = plan(_abstract(model, tokens, images, psi, query), {k: v.shape for k, v in sd.items()})
-    params = {"params": convert_tensors(sd, leaf_plan)}
+    mapping = key_mapping(_abstract(model, tokens, images, psi, query), {k: v.shape for k, v in sd.items()})
+    params = {"params": convert_tensors(sd, mapping)}
     fwd = jax.jit(functools.partial(model.apply, patch_start_idx=psi))
     preds, vis, conf = fwd(params, tokens, images, query_points=query)
     return dict(model=model, params=params, case=case, inputs=(tokens, images, psi, query),
@@ -104,8 +104,8 @@ def test_1b_naming(fixtures_dir):
     images = jax.ShapeDtypeStruct((b, s, h, w, 3), jnp.float32)
     query = jax.ShapeDtypeStruct((b, 3, 2), jnp.float32)
     abstract = jax.eval_shape(lambda t, i, q: model.init(jax.random.PRNGKey(0), t, i, 5, q), tokens, images, query)
-    leaf_plan = plan(abstract["params"], shapes)
-    assert len(leaf_plan) == len(shapes)
+    mapping = key_mapping(abstract["params"], shapes)
+    assert len(mapping) == len(shapes)
     n_params = sum(int(np.prod(v)) for v in shapes.values())
     assert n_params == sum(x.size for x in jax.tree_util.tree_leaves(abstract["params"]))
 

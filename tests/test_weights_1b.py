@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from httm_jax.models.vggt import VGGTConfig, abstract_params
-from httm_jax.weights import CheckpointMismatchError, plan
+from httm_jax.weights import CheckpointMismatchError, key_mapping
 
 N_KEYS = 1797
 N_PARAMS = 1_256_537_516
@@ -29,16 +29,16 @@ def target_1b():
 def test_every_1b_key_maps(keys_1b, target_1b):
     leaves = jax.tree_util.tree_leaves(target_1b)
     assert all(isinstance(x, jax.ShapeDtypeStruct) for x in leaves)
-    leaf_plan = plan(target_1b, keys_1b)  # raises listing every missing / unexpected / mis-shaped key
-    assert len(keys_1b) == len(leaf_plan) == N_KEYS
+    mapping = key_mapping(target_1b, keys_1b)  # raises listing every missing / unexpected / mis-shaped key
+    assert len(keys_1b) == len(mapping) == N_KEYS
     assert sum(int(np.prod(x.shape)) for x in leaves) == N_PARAMS
     assert sum(int(np.prod(s)) for s in keys_1b.values()) == N_PARAMS
     # spot checks of the layout rules
-    assert leaf_plan["aggregator.frame_blocks.23.attn.qkv.weight"].path == (
+    assert mapping["aggregator.frame_blocks.23.attn.qkv.weight"].path == (
         "aggregator", "frame_blocks", "attn", "qkv", "kernel")
-    assert leaf_plan["aggregator.frame_blocks.23.attn.qkv.weight"].index == 23
-    assert leaf_plan["aggregator.patch_embed.patch_embed.proj.weight"].transform == "conv"
-    assert leaf_plan["camera_head.poseLN_modulation.1.weight"].path[:2] == ("camera_head", "poseLN_modulation_1")
+    assert mapping["aggregator.frame_blocks.23.attn.qkv.weight"].index == 23
+    assert mapping["aggregator.patch_embed.patch_embed.proj.weight"].transform == "conv"
+    assert mapping["camera_head.poseLN_modulation.1.weight"].path[:2] == ("camera_head", "poseLN_modulation_1")
 
 
 def test_heads_disabled_drop_their_keys(keys_1b):
@@ -46,6 +46,6 @@ def test_heads_disabled_drop_their_keys(keys_1b):
     target = abstract_params(cfg)
     assert set(target["params"]) == {"aggregator", "camera_head"}
     kept = {k: v for k, v in keys_1b.items() if k.startswith(("aggregator.", "camera_head."))}
-    assert len(plan(target, kept)) == len(kept)
+    assert len(key_mapping(target, kept)) == len(kept)
     with pytest.raises(CheckpointMismatchError, match="unexpected"):
-        plan(target, keys_1b)
+        key_mapping(target, keys_1b)
