@@ -46,7 +46,7 @@ from httm_jax.ops import HTTMConfig  # noqa: E402
 from httm_jax.ops import aggregate as xagg  # noqa: E402
 from httm_jax.ops import httm  # noqa: E402
 
-# Paper, A100, one global layer at 1000 frames (HTTM_SPEC.md).
+# Paper, A100, one global layer at 1000 frames (docs/HTTM.md).
 PAPER_S = {"matching": 0.12, "aggregation": 0.41, "attention": 2.95}
 SWEEP = [  # (block_k, block_n, num_warps, num_stages); the first is the default
     (64, 64, 4, 3), (64, 128, 4, 3), (128, 64, 8, 3), (64, 64, 8, 3), (128, 128, 8, 2), (32, 64, 4, 3),
@@ -194,38 +194,6 @@ def aggregation_parts(impl, plan, q):
     return jax.jit(q_pass1), jax.jit(q_pass2), jax.jit(kv_means)
 
 
-def kernel_extras(plan, q, v):
-    """Kernel entries that h-ops' httm_aggregate does not use (yet): k and v means in one kernel, and pass 2
-    written straight into the packed query set [specials; centroids; outliers]."""
-    b, h, _, e = q.shape
-    ri, ns = plan.ri, plan.num_special
-
-    def kv_multi(kb, ka, v):
-        outs = []
-        for c, cls in enumerate(plan.classes):
-            xk, a = _flat(kb[c]), _flat(ka[c])
-            xv = _flat(httm.ro.to_blocks(v, ri, cls))
-            outs.append(kagg.cluster_means_multi((xk, xv), a, jnp.ones(a.shape, bool),
-                                                 plan.k_dst[c].max_clusters))
-        return outs
-
-    def q_packed(qb, qa, is_out, q_set):
-        buf = q_set.reshape(b * h, -1, e)
-        counts = []
-        for c, cls in enumerate(plan.classes):
-            x, a = _flat(qb[c]), _flat(qa[c])
-            off, n = plan.slot_offset[c], cls.size
-            o = is_out[..., off:off + cls.num_blocks * n].reshape(-1, n)
-            cmp = plan.q_compact[c]
-            rows = np.where(cmp >= 0, ns + cmp, -1).reshape(cls.num_blocks, plan.q_dst[c].max_clusters)
-            buf, cnt = kagg.pass2_packed(x, a, jnp.ones(a.shape, bool), o, plan.q_dst[c].max_clusters,
-                                         jnp.asarray(rows), buf)
-            counts.append(cnt)
-        return buf.reshape(q_set.shape), counts
-
-    return jax.jit(kv_multi), jax.jit(q_packed)
-
-
 def dev_from_pass1(p1, b, h):
     devs = [d.reshape(b, h, -1) for (_, _, d) in p1]
     return jnp.concatenate(devs, axis=-1) if len(devs) > 1 else devs[0]
@@ -290,16 +258,6 @@ def run(args):
             is_out = is_outlier(state["out"], dev.shape[-1])  # the same outliers for both paths
             state[f"p2_{name}"] = bench.time(f"q_pass2[{name}]", p2, m.q_blocks, m.q_assign, is_out)
             state[f"kv_{name}"] = bench.time(f"kv_means[{name}]", kv, m.k_blocks, m.k_assign, v)
-            if name == "pallas":
-                pk, pq = kernel_extras(plan, q, v)
-                bench.time("kv_means[pallas, k+v in one kernel]", pk, m.k_blocks, m.k_assign, v)
-                ref = state["merged_xla"].q_set
-                ns, n_q = plan.num_special, plan.num_q_clusters
-                blank = jax.block_until_ready(ref.at[:, :, ns:ns + n_q].set(jnp.nan))  # rows to be written
-                packed, _ = bench.time("q_pass2[pallas, packed into q_set]", pq, m.q_blocks, m.q_assign,
-                                       is_out, blank)
-                err = jnp.abs(packed.astype(jnp.float32) - ref.astype(jnp.float32))
-                rep["agreement"]["max_abs_diff_q_set_packed_vs_xla"] = float(jnp.max(err))  # NaN: a row missed
 
     def s_attend():
         f = jax.jit(lambda mg: httm.httm_attend(mg, num_frames=frames, config=cfg_x))
@@ -335,8 +293,7 @@ def run(args):
         ag["attention_rel_rms_diff"] = float(jnp.sqrt(jnp.mean(err ** 2) / jnp.mean(o_x ** 2)))
         ag["attention_frac_tokens_diff_gt_1e-2"] = float(jnp.mean(jnp.max(err, axis=-1) > 1e-2))
         tol = 1e-2 if args.dtype == "bfloat16" else 1e-4
-        packed_ok = ag.get("max_abs_diff_q_set_packed_vs_xla", 0.0) <= tol  # NaN (a row missed) fails
-        ag["ok"] = bool(counts_equal and packed_ok and all(d_ <= tol for d_ in diffs.values()))
+        ag["ok"] = bool(counts_equal and all(d_ <= tol for d_ in diffs.values()))
         print("  agreement", json.dumps(ag), flush=True)
 
     def s_sweep():
@@ -389,8 +346,6 @@ def summarize(bench):
           f"{1e3 * PAPER_S['aggregation']:.0f} |")
     for part in ("q_pass1", "q_pass2", "kv_means"):
         print(f"| - {part} | {ms(part + '[xla]')} | {ms(part + '[pallas]')} | |")
-    print(f"| - kv_means, k+v in one kernel | | {ms('kv_means[pallas, k+v in one kernel]')} | |")
-    print(f"| - q_pass2, packed into q_set | | {ms('q_pass2[pallas, packed into q_set]')} | |")
     for th in ("exact top_k", "h-ops histogram", "radix 16+15 bits"):
         print(f"| - threshold ({th}) | {ms('threshold[' + th + ']')} | | |")
     print(f"| attention + unmerge | {ms('attention')} | (same) | {1e3 * PAPER_S['attention']:.0f} |")

@@ -46,8 +46,14 @@ def make_case(seed, g, n, e, k, *, n_real=None, dtype=np.float32):
     return x, assign, valid
 
 
+def _pass1(x, assign, valid, k, **kw):
+    """Pass 1 as the ops run it: cluster means and counts, then the deviations."""
+    means, counts = agg.cluster_means(x, assign, valid, k, interpret=True, **kw)
+    return means, counts, agg.deviations(x, assign, valid, means, counts, interpret=True)
+
+
 def _run_pass1(x, assign, valid, k, dtype=jnp.float32, **kw):
-    out = agg.pass1(jnp.asarray(x, dtype), jnp.asarray(assign), jnp.asarray(valid), k, interpret=True, **kw)
+    out = _pass1(jnp.asarray(x, dtype), jnp.asarray(assign), jnp.asarray(valid), k, **kw)
     return [np.asarray(o) for o in out]
 
 
@@ -149,8 +155,8 @@ def test_pass2_outliers_no_outlier_head_and_all_outlier_head():
     rng = np.random.RandomState(2)
     outlier[4:6] = rng.rand(2, n) < 0.3
     outlier[4:6] |= np.isin(assign[4:6], [0, 5, 7])               # clusters emptied by the outliers
-    means, counts = agg.pass2(jnp.asarray(x), jnp.asarray(assign), jnp.asarray(valid), jnp.asarray(outlier),
-                              k, interpret=True)
+    means, counts = agg.centroids_without_outliers(jnp.asarray(x), jnp.asarray(assign), jnp.asarray(valid),
+                                                   jnp.asarray(outlier), k, interpret=True)
     means, counts = np.asarray(means), np.asarray(counts)
     r_means, r_counts, _ = reference(x, assign, valid & ~outlier, k)
     np.testing.assert_array_equal(counts, r_counts)
@@ -161,29 +167,12 @@ def test_pass2_outliers_no_outlier_head_and_all_outlier_head():
     np.testing.assert_array_equal(counts[0:2], p1_counts[0:2])
     assert np.all(counts[2:4] == 0) and np.all(means[2:4] == 0)
     assert np.all(counts[4:6][:, [0, 5, 7]] == 0) and np.all(means[4:6][:, [0, 5, 7]] == 0)
-    # centroids_without_outliers is the same computation under its agreed name
-    m2, c2 = agg.centroids_without_outliers(jnp.asarray(x), jnp.asarray(assign), jnp.asarray(valid),
-                                            jnp.asarray(outlier), k, interpret=True)
-    np.testing.assert_array_equal(np.asarray(m2), means)
-    np.testing.assert_array_equal(np.asarray(c2), counts)
-
-
-def test_separate_entries_equal_pass1():
-    g, n, e, k = 2, 130, 64, 17
-    x, assign, valid = make_case(9, g, n, e, k)
-    xs, a, v = jnp.asarray(x), jnp.asarray(assign), jnp.asarray(valid)
-    means, counts = agg.cluster_means(xs, a, v, k, interpret=True)
-    dev = agg.deviations(xs, a, v, means, counts, interpret=True)
-    p_means, p_counts, p_dev = _run_pass1(x, assign, valid, k)
-    np.testing.assert_array_equal(np.asarray(means), p_means)
-    np.testing.assert_array_equal(np.asarray(counts), p_counts)
-    np.testing.assert_array_equal(np.asarray(dev), p_dev)
 
 
 def test_deterministic_and_jittable():
     g, n, e, k = 2, 100, 64, 11
     x, assign, valid = make_case(13, g, n, e, k)
-    f = jax.jit(lambda x, a, v: agg.pass1(x, a, v, k, interpret=True))
+    f = jax.jit(lambda x, a, v: _pass1(x, a, v, k))
     args = (jnp.asarray(x), jnp.asarray(assign), jnp.asarray(valid))
     first = [np.asarray(o) for o in f(*args)]
     second = [np.asarray(o) for o in f(*args)]
@@ -196,9 +185,9 @@ def test_bad_inputs_raise_clear_errors():
     a = jnp.zeros((2, 8), jnp.int32)
     v = jnp.ones((2, 8), bool)
     with pytest.raises(ValueError, match="x must be"):
-        agg.pass1(x[0], a, v, 4)
+        agg.cluster_means(x[0], a, v, 4)
     with pytest.raises(ValueError, match="assign must be"):
-        agg.pass1(x, a[:, :4], v, 4)
+        agg.deviations(x, a[:, :4], v, jnp.zeros((2, 4, 16)), jnp.zeros((2, 4)))
     with pytest.raises(ValueError, match="num_clusters"):
         agg.cluster_means(x, a, v, 0)
     with pytest.raises(ValueError, match="block_k"):
@@ -206,7 +195,7 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="f32_dot"):
         agg.cluster_means(x, a, v, 4, f32_dot="tf32")
     with pytest.raises(ValueError, match="outlier must be"):
-        agg.pass2(x, a, v, v[:, :3], 4)
+        agg.centroids_without_outliers(x, a, v, v[:, :3], 4)
 
 
 def test_interpret_defaults_to_true_off_gpu():
@@ -230,7 +219,7 @@ def test_kernels_match_xla_path(dtype, g, n, e, k):
     r_means, r_counts = xla_agg.cluster_means(xs, a, v, k)
     r_dev = xla_agg.deviations(xs, a, v, r_means, r_counts)
     r2_means, r2_counts = xla_agg.centroids_without_outliers(xs, a, v, outlier, k)
-    means, counts, dev = agg.pass1(xs, a, v, k, interpret=True)
+    means, counts, dev = _pass1(xs, a, v, k)
     m2, c2 = agg.centroids_without_outliers(xs, a, v, outlier, k, interpret=True)
     np.testing.assert_array_equal(np.asarray(counts), np.asarray(r_counts))
     np.testing.assert_array_equal(np.asarray(c2), np.asarray(r2_counts))
@@ -267,78 +256,3 @@ def test_httm_attention_pallas_equals_xla():
     np.testing.assert_array_equal(np.asarray(st_p["outliers"]), np.asarray(st_x["outliers"]))
     assert int(np.asarray(st_x["outliers"]).sum()) > 0
     np.testing.assert_allclose(np.asarray(o_p), np.asarray(o_x), atol=1e-5, rtol=0)
-
-
-def test_multi_input_means_equal_single_calls():
-    g, n, e, k = 3, 150, 64, 21
-    x, assign, valid = make_case(17, g, n, e, k)
-    y = np.random.RandomState(18).randn(g, n, 32).astype(np.float32)
-    xs, ys, a, v = jnp.asarray(x), jnp.asarray(y, jnp.bfloat16), jnp.asarray(assign), jnp.asarray(valid)
-    (mx, my), counts = agg.cluster_means_multi((xs, ys), a, v, k, interpret=True)
-    sx, cx = agg.cluster_means(xs, a, v, k, interpret=True)
-    sy, _ = agg.cluster_means(ys, a, v, k, interpret=True)
-    np.testing.assert_array_equal(np.asarray(mx), np.asarray(sx))
-    np.testing.assert_array_equal(np.asarray(my), np.asarray(sy))
-    np.testing.assert_array_equal(np.asarray(counts), np.asarray(cx))
-
-
-def test_packed_sets_match_httm_aggregate():
-    # The kernels write the centroids straight into h-ops' packed sets: q_set [specials; centroids;
-    # outliers] (pass 2, outliers removed) and k_set / v_set [specials; centroids] (one kernel for k and v).
-    from httm_jax.ops import HTTMConfig
-    from httm_jax.ops import httm
-
-    rng = np.random.RandomState(3)
-    b, h, s, p, e = 1, 2, 4, 5 + 40, 64
-    q, k, v = (jnp.asarray(rng.randn(b, h, s * p, e), jnp.float32) for _ in range(3))
-    cfg = HTTMConfig(spatial_block=16, temporal_block=3, aggregation="xla")
-    plan = httm.httm_plan(s, p, h, cfg)
-    ns, kq = plan.num_special, plan.num_q_clusters
-    flat = lambda t: t.reshape(-1, *t.shape[3:])  # noqa: E731
-
-    @jax.jit
-    def reference(q, k, v):
-        m = httm.httm_match(q, k, num_frames=s, config=cfg)
-        merged = httm.httm_aggregate(q, k, v, m, num_frames=s, config=cfg)
-        # the outliers exactly as httm_aggregate selects them
-        devs = []
-        for c in range(len(plan.classes)):
-            xq, aq = flat(m.q_blocks[c]), flat(m.q_assign[c])
-            ones = jnp.ones(aq.shape, bool)
-            mc, cc = xla_agg.cluster_means(xq, aq, ones, plan.q_dst[c].max_clusters)
-            devs.append(xla_agg.deviations(xq, aq, ones, mc, cc).reshape(b, h, -1))
-        dev = jnp.concatenate(devs, axis=-1)
-        out = xla_agg.select_outliers(dev, plan.budget, plan.capacity, cfg.quantile)
-        drop = jnp.where(out.keep, out.slots, dev.shape[-1])
-        is_out = jnp.zeros(dev.shape, bool).at[jnp.arange(b)[:, None, None], jnp.arange(h)[None, :, None],
-                                               drop].set(True, mode="drop")
-        return m, merged, is_out
-
-    @jax.jit
-    def packed(m, merged, is_out, v):
-        # sets with the centroid rows blanked, then filled by the kernels
-        q_buf = merged.q_set.at[:, :, ns:ns + kq].set(jnp.nan).reshape(b * h, -1, e)
-        k_buf = merged.k_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
-        v_buf = merged.v_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
-        for c, cls in enumerate(plan.classes):
-            nb, n = cls.num_blocks, cls.size
-            dq, dk = plan.q_dst[c].max_clusters, plan.k_dst[c].max_clusters
-            rows_q = np.where(plan.q_compact[c] >= 0, ns + plan.q_compact[c], -1).reshape(nb, dq)
-            rows_k = np.where(plan.k_compact[c] >= 0, ns + plan.k_compact[c], -1).reshape(nb, dk)
-            xq, aq = flat(m.q_blocks[c]), flat(m.q_assign[c])
-            ones = jnp.ones(aq.shape, bool)
-            off = plan.slot_offset[c]
-            o = is_out[..., off:off + nb * n].reshape(-1, n)
-            q_buf, _ = agg.pass2_packed(xq, aq, ones, o, dq, rows_q, q_buf, interpret=True)
-            xk, ak = flat(m.k_blocks[c]), flat(m.k_assign[c])
-            xv = flat(httm.ro.to_blocks(v, plan.ri, cls))
-            (k_buf, v_buf), _ = agg.pack_cluster_means((xk, xv), ak, ones, dk, rows_k, (k_buf, v_buf),
-                                                       interpret=True)
-        return q_buf, k_buf, v_buf
-
-    m, merged, is_out = reference(q, k, v)
-    assert int(is_out.sum()) > 0
-    for mine, ref in zip(packed(m, merged, is_out, v), (merged.q_set, merged.k_set, merged.v_set)):
-        mine = np.asarray(mine).reshape(ref.shape)
-        assert not np.isnan(mine).any()   # every centroid row was written
-        np.testing.assert_allclose(mine, np.asarray(ref), atol=ATOL, rtol=0)

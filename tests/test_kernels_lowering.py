@@ -40,10 +40,15 @@ def test_abstract_mesh_is_an_h100():
     assert "H100" in mesh.abstract_device.device_kind
 
 
+def _pass1(x, a, v, k):
+    means, counts = agg.cluster_means(x, a, v, k, interpret=False)
+    return means, counts, agg.deviations(x, a, v, means, counts, interpret=False)
+
+
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float32])
 def test_pass1_lowers_to_two_triton_calls(dtype):
     k = 512
-    low = lowering.lower_for_gpu(lambda x, a, v: agg.pass1(x, a, v, k, interpret=False), *_avals(dtype))
+    low = lowering.lower_for_gpu(lambda x, a, v: _pass1(x, a, v, k), *_avals(dtype))
     text = low.as_text()
     assert lowering.triton_call_count(text) == 2
     assert "httm_cluster_sums" in text and "httm_deviations" in text
@@ -59,7 +64,8 @@ def test_pass2_lowers_to_one_triton_call():
     k = 1280  # keys: 0.3 * n_b + 128 anchors
     outlier = jax.ShapeDtypeStruct((G, N), jnp.bool_)
     low = lowering.lower_for_gpu(
-        lambda x, a, v, o: agg.pass2(x, a, v, o, k, interpret=False), *_avals(jnp.bfloat16), outlier)
+        lambda x, a, v, o: agg.centroids_without_outliers(x, a, v, o, k, interpret=False), *_avals(jnp.bfloat16),
+        outlier)
     text = low.as_text()
     assert lowering.triton_call_count(text) == 1
     assert "httm_deviations" not in text
@@ -68,7 +74,7 @@ def test_pass2_lowers_to_one_triton_call():
 def test_triton_module_uses_tensor_core_dots():
     # The TTIR of the sums kernel contracts the one-hot with x by tt.dot on bf16 operands (three of them
     # for fp32 input: the exact hi/mid/lo split; a fourth counts the members), never a TF32 dot.
-    mods = lowering.triton_modules(lambda x, a, v: agg.pass1(x, a, v, 64, interpret=False),
+    mods = lowering.triton_modules(lambda x, a, v: _pass1(x, a, v, 64),
                                    *_avals(jnp.float32, g=8, n=300))
     assert len(mods) == 2
     sums, dev = mods

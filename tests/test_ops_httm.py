@@ -1,4 +1,4 @@
-"""HTTM_SPEC.md invariants of httm_attention, one test each, plus stats, bf16, tracing and validation.
+"""docs/HTTM.md invariants of httm_attention, one test each, plus stats, bf16, tracing and validation.
 
 Tolerances: outputs are O(1) fp32 attention values; equal-to-dense checks allow 2e-6 absolute (the merged
 path sums keys in a different order than dense attention).
@@ -188,21 +188,12 @@ def test_merge_attention_dispatch_and_errors():
         httm_attention(q[:, :, :35], k[:, :, :35], v[:, :, :35], num_frames=7, config=c)
 
 
-def test_aggregation_dispatch(monkeypatch):
+def test_aggregation_dispatch():
+    from httm_jax.kernels import aggregation as kernels
+
     assert agg.aggregation_impl("xla").name == "xla"
-    kernels = agg._kernel_module()
-    if isinstance(kernels, Exception):
-        with pytest.raises(ValueError, match="aggregation='pallas'"):
-            agg.aggregation_impl("pallas")
-    else:
-        assert agg.aggregation_impl("pallas").cluster_means is kernels.cluster_means
-    on_gpu = jax.default_backend() == "gpu" and not isinstance(kernels, Exception)
-    assert agg.aggregation_impl("auto").name == ("pallas" if on_gpu else "xla")
-    # a missing kernel module: "pallas" is a clear error, "auto" falls back to XLA
-    monkeypatch.setattr(agg, "_kernel_module", lambda: ImportError("no module named httm_jax.kernels.aggregation"))
-    with pytest.raises(ValueError, match="aggregation='pallas'"):
-        agg.aggregation_impl("pallas")
-    assert agg.aggregation_impl("auto").name == "xla"
+    assert agg.aggregation_impl("pallas").cluster_means is kernels.cluster_means
+    assert agg.aggregation_impl("auto").name == ("pallas" if jax.default_backend() == "gpu" else "xla")
     with pytest.raises(ValueError, match="unknown"):
         agg.aggregation_impl("cuda")
 

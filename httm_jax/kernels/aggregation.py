@@ -1,6 +1,6 @@
 """Pallas (Triton backend) kernels of HTTM's block aggregation with adaptive outlier filtering.
 
-HTTM_SPEC steps 3-4, per merging block g (G = batch * heads * blocks, N tokens, K clusters, E features):
+docs/HTTM.md steps 3-4, per merging block g (G = batch * heads * blocks, N tokens, K clusters, E features):
 
     pass 1: cluster means and counts of the valid members, then every token's deviation
             ||x - mean[assign]||_2 (0 for invalid slots and for tokens alone in their cluster);
@@ -9,9 +9,9 @@ HTTM_SPEC steps 3-4, per merging block g (G = batch * heads * blocks, N tokens, 
 
 The XLA path in httm_jax.ops.aggregate is the reference; `cluster_means`, `deviations` and
 `centroids_without_outliers` have its signatures and semantics (h-ops dispatches to them through
-`aggregation_impl`), `pass1` / `pass2` are the two passes. Beyond the XLA path: `cluster_means_multi`
-(k and v with one one-hot) and `pack_cluster_means` / `pass2_packed` (centroids written straight into the
-packed [specials; centroids; outliers] sets of httm_jax.ops.httm). Every entry takes `interpret`: None
+`aggregation_impl`; pass 1 is cluster_means then deviations, pass 2 centroids_without_outliers). These
+three are the module's entries: variants without a measured win (a fused pass 1, k and v in one kernel,
+centroids scattered straight into the attention's sets) were removed. Every entry takes `interpret`: None
 (the default) runs the kernel natively on a GPU backend (or when traced under an abstract GPU mesh) and
 in Pallas' interpreter elsewhere (CPU tests).
 
@@ -21,8 +21,7 @@ Kernels (two `pl.pallas_call`s, both with explicit `pltriton.CompilerParams`):
   [block_n, E] on the tensor cores with fp32 accumulation (member counts: one-hot @ ones). The one-hot
   is exact in bf16, so a bf16 x is summed exactly in fp32; an fp32 x is split into three bf16 parts
   (hi + mid + lo == x exactly) and summed with three bf16 dots (``f32_dot="bf16x3"``, fp32-exact
-  products), or with one IEEE fp32 dot (``f32_dot="ieee"``, precision HIGHEST). Never TF32. Packed:
-  the centroid rows are scattered by pointer-indexed stores into the aliased set buffers.
+  products), or with one IEEE fp32 dot (``f32_dot="ieee"``, precision HIGHEST). Never TF32.
 - `_dev_kernel`, grid (ceil(N / block_n), G): loads a token tile, gathers its clusters' means and
   counts by pointer-indexed loads (index refs, no jnp.take) and writes the L2 deviation.
 Ragged N and K are masked (N = 3840, the paper's block size, is tiled by power-of-two tiles); E is
@@ -40,16 +39,12 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
 from httm_jax.ops.backend import targets_gpu
+from httm_jax.ops.config import check_int
 
 __all__ = [
     "cluster_means",
     "deviations",
     "centroids_without_outliers",
-    "pass1",
-    "pass2",
-    "cluster_means_multi",
-    "pack_cluster_means",
-    "pass2_packed",
     "default_interpret",
 ]
 
@@ -116,20 +111,14 @@ def _split_bf16(x: jax.Array):
     return hi, mid, lo
 
 
-def _sums_kernel(*refs, nx, n, k, block_k, block_n, f32_dot, packed):
+def _sums_kernel(*refs, nx, n, k, block_k, block_n, f32_dot):
     """Program (t, g): the sums of clusters [t*TK, (t+1)*TK) of block g, for nx inputs sharing one one-hot.
 
-    refs: x_1..x_nx [N, Ep] (x dtype), a [N] int32 (-1: no member), then when packed: rows [K] int32 and
-    the nx aliased buffers (inputs, never read); then outputs: means_1..means_nx ([K, Ep] f32, or the
-    packed buffers [R, Ep]) and counts [K] f32.
+    refs: x_1..x_nx [N, Ep] (x dtype), a [N] int32 (-1: no member); then outputs: means_1..means_nx
+    [K, Ep] f32 and counts [K] f32.
     """
     x_refs, a_ref = refs[:nx], refs[nx]
-    i = nx + 1
-    rows_ref = None
-    if packed:
-        rows_ref = refs[i]
-        i += 1 + nx
-    out_refs, counts_ref = refs[i:i + nx], refs[i + nx]
+    out_refs, counts_ref = refs[nx + 1:2 * nx + 1], refs[2 * nx + 1]
     kt = pl.program_id(0)
     kid = kt * block_k + jnp.arange(block_k, dtype=jnp.int32)  # [TK] cluster ids of this program
 
@@ -168,51 +157,24 @@ def _sums_kernel(*refs, nx, n, k, block_k, block_n, f32_dot, packed):
     cnt = jnp.max(cnt, axis=1)  # [TK]: the columns are equal
     kmask = kid < k
     inv = 1.0 / jnp.maximum(cnt, 1.0)
-    if packed:
-        dest = pltriton.load(rows_ref.at[pl.ds(kt * block_k, block_k)], mask=kmask, other=-1)
-        ok = kmask & (dest >= 0)
     for acc, out_ref in zip(accs, out_refs):
         means = acc * inv[:, None]
-        if packed:
-            # Pointer-indexed scatter of the centroid rows. Masked lanes point one past the buffer: the
-            # GPU skips them; Pallas' interpreter drops out-of-range scatter indices.
-            r = jnp.where(ok, dest, out_ref.shape[0])
-            cols = jnp.arange(out_ref.shape[-1], dtype=jnp.int32)
-            pltriton.store(out_ref.at[r[:, None], cols[None, :]], means.astype(out_ref.dtype),
-                           mask=ok[:, None])
-        else:
-            pltriton.store(out_ref.at[pl.ds(kt * block_k, block_k), :], means, mask=kmask[:, None])
+        pltriton.store(out_ref.at[pl.ds(kt * block_k, block_k), :], means, mask=kmask[:, None])
     pltriton.store(counts_ref.at[pl.ds(kt * block_k, block_k)], cnt, mask=kmask)
 
 
 def _cluster_sums_call(xs, a_eff, num_clusters, *, block_k, block_n, num_warps, num_stages, f32_dot,
-                       interpret, rows=None, bufs=None):
-    """xs: tuple of [G, N, Ep_i], a_eff [G, N] int32 -> (tuple of means [G, K, Ep_i] f32, counts [G, K] f32).
-
-    Packed (rows [nb, K] int32, bufs: tuple of [Rl, R, Ep_i], G = Rl * nb): the means of cluster k of
-    block g = r * nb + j go to bufs[i][r, rows[j, k]] (in the buffers' dtype; rows < 0: not written) and the
-    updated buffers are returned instead of the means (the buffers are aliased: updated in place).
-    """
+                       interpret):
+    """xs: tuple of [G, N, Ep_i], a_eff [G, N] int32 -> (tuple of means [G, K, Ep_i] f32, counts [G, K] f32)."""
     g, n, _ = xs[0].shape
     k, nx = num_clusters, len(xs)
-    packed = rows is not None
     kernel = functools.partial(_sums_kernel, nx=nx, n=n, k=k, block_k=block_k, block_n=block_n,
-                               f32_dot=f32_dot, packed=packed)
+                               f32_dot=f32_dot)
     x_specs = [pl.BlockSpec((None, n, x.shape[-1]), lambda t, i: (i, 0, 0)) for x in xs]
     in_specs = x_specs + [pl.BlockSpec((None, n), lambda t, i: (i, 0))]
     operands = (*xs, a_eff)
-    aliases = {}
-    if packed:
-        nb = rows.shape[0]
-        buf_specs = [pl.BlockSpec((None, *b.shape[1:]), lambda t, i: (i // nb, 0, 0)) for b in bufs]
-        in_specs += [pl.BlockSpec((None, k), lambda t, i: (i % nb, 0))] + buf_specs
-        operands += (rows, *bufs)
-        aliases = {nx + 2 + j: j for j in range(nx)}
-        out_shape = tuple(jax.ShapeDtypeStruct(b.shape, b.dtype) for b in bufs)
-        out_specs = list(buf_specs)
-    else:
-        out_shape = tuple(jax.ShapeDtypeStruct((g, k, x.shape[-1]), jnp.float32) for x in xs)
-        out_specs = [pl.BlockSpec((None, k, x.shape[-1]), lambda t, i: (i, 0, 0)) for x in xs]
+    out_shape = tuple(jax.ShapeDtypeStruct((g, k, x.shape[-1]), jnp.float32) for x in xs)
+    out_specs = [pl.BlockSpec((None, k, x.shape[-1]), lambda t, i: (i, 0, 0)) for x in xs]
     out = pl.pallas_call(
         kernel,
         out_shape=(*out_shape, jax.ShapeDtypeStruct((g, k), jnp.float32)),
@@ -221,7 +183,6 @@ def _cluster_sums_call(xs, a_eff, num_clusters, *, block_k, block_n, num_warps, 
         grid=(pl.cdiv(k, block_k), g),
         in_specs=in_specs,
         out_specs=(*out_specs, pl.BlockSpec((None, k), lambda t, i: (i, 0))),
-        input_output_aliases=aliases,
         compiler_params=pltriton.CompilerParams(num_warps=num_warps, num_stages=num_stages),
         interpret=interpret,
         name="httm_cluster_sums",
@@ -289,8 +250,7 @@ def _check_tiles(block_k, block_n, f32_dot):
 
 
 def _check_k(num_clusters, fn):
-    if not isinstance(num_clusters, int) or isinstance(num_clusters, bool) or num_clusters < 1:
-        raise ValueError(f"{fn}: num_clusters={num_clusters!r} must be a static integer >= 1")
+    check_int(f"{fn}: num_clusters", num_clusters, 1)
 
 
 @functools.partial(jax.jit, static_argnames=("num_clusters", "interpret", "block_k", "block_n",
@@ -354,132 +314,3 @@ def centroids_without_outliers(x, assign, valid, outlier, num_clusters, *, inter
         raise ValueError(f"centroids_without_outliers: outlier must be [G, N] = {valid.shape}, "
                          f"got {outlier.shape}")
     return cluster_means(x, assign, valid & ~outlier, num_clusters, interpret=interpret, **tiles)
-
-
-def pass1(x, assign, valid, num_clusters, *, interpret=None, block_k=64, block_n=64, dev_block_n=128,
-          num_warps=4, num_stages=3, f32_dot="bf16x3"):
-    """Pass 1 of the aggregation: (means [G, K, E] f32, counts [G, K] f32, dev [G, N] f32).
-
-    Two kernels back to back (cluster sums, then the deviation gather); x is read twice, which at the
-    paper's shapes costs far less than the one-hot matmul.
-    """
-    _check_inputs(x, assign, valid, "pass1")
-    _check_k(num_clusters, "pass1")
-    _check_tiles(block_k, block_n, f32_dot)
-    _check_pow2("dev_block_n", dev_block_n)
-    return _pass1_impl(x, _member_assign(assign, valid), num_clusters=num_clusters,
-                       interpret=_resolve_interpret(interpret), block_k=block_k, block_n=block_n,
-                       dev_block_n=dev_block_n, num_warps=num_warps, num_stages=num_stages,
-                       f32_dot=f32_dot)
-
-
-@functools.partial(jax.jit, static_argnames=("num_clusters", "interpret", "block_k", "block_n",
-                                             "dev_block_n", "num_warps", "num_stages", "f32_dot"))
-def _pass1_impl(x, a_eff, *, num_clusters, interpret, block_k, block_n, dev_block_n, num_warps,
-                num_stages, f32_dot):
-    e = x.shape[-1]
-    xp = _pad_features(x)
-    (means,), counts = _cluster_sums_call(
-        (xp,), a_eff, num_clusters, block_k=block_k, block_n=block_n, num_warps=num_warps,
-        num_stages=num_stages, f32_dot=f32_dot, interpret=interpret)
-    dev = _deviations_call(xp, a_eff, means, counts, block_n=dev_block_n, num_warps=num_warps,
-                           num_stages=2, interpret=interpret)
-    return means[..., :e], counts, dev
-
-
-def pass2(x, assign, valid, outlier, num_clusters, *, interpret=None, **tiles):
-    """Pass 2 of the aggregation: centroids and counts without the outliers (see
-    centroids_without_outliers)."""
-    return centroids_without_outliers(x, assign, valid, outlier, num_clusters, interpret=interpret,
-                                      **tiles)
-
-
-
-# ---------------------------------------------------------------------------------------------------
-# Several inputs sharing one assignment (keys and values), and the packed layout of the attention.
-
-
-def _check_many(xs, assign, valid, fn):
-    if not isinstance(xs, (tuple, list)) or not xs:
-        raise ValueError(f"{fn}: xs must be a non-empty tuple of [G, N, E] arrays")
-    for x in xs:
-        _check_inputs(x, assign, valid, fn)
-    return tuple(xs)
-
-
-@functools.partial(jax.jit, static_argnames=("num_clusters", "interpret", "block_k", "block_n",
-                                             "num_warps", "num_stages", "f32_dot"))
-def _multi_impl(xs, a_eff, *, num_clusters, interpret, block_k, block_n, num_warps, num_stages, f32_dot):
-    means, counts = _cluster_sums_call(
-        tuple(_pad_features(x) for x in xs), a_eff, num_clusters, block_k=block_k, block_n=block_n,
-        num_warps=num_warps, num_stages=num_stages, f32_dot=f32_dot, interpret=interpret)
-    return tuple(m[..., :x.shape[-1]] for m, x in zip(means, xs)), counts
-
-
-def cluster_means_multi(xs, assign, valid, num_clusters, *, interpret=None, block_k=64, block_n=64,
-                        num_warps=4, num_stages=3, f32_dot="bf16x3"):
-    """cluster_means of several inputs with one assignment (v uses k's clusters) in one kernel: the
-    one-hot of a tile is built once for all inputs.
-
-    xs: tuple of [G, N, E_i] arrays; assign, valid [G, N]. Returns (tuple of means [G, K, E_i] f32,
-    counts [G, K] f32); each mean equals cluster_means of that input bit for bit.
-    """
-    xs = _check_many(xs, assign, valid, "cluster_means_multi")
-    _check_k(num_clusters, "cluster_means_multi")
-    _check_tiles(block_k, block_n, f32_dot)
-    return _multi_impl(xs, _member_assign(assign, valid), num_clusters=num_clusters,
-                       interpret=_resolve_interpret(interpret), block_k=block_k, block_n=block_n,
-                       num_warps=num_warps, num_stages=num_stages, f32_dot=f32_dot)
-
-
-@functools.partial(jax.jit, static_argnames=("num_clusters", "interpret", "block_k", "block_n",
-                                             "num_warps", "num_stages", "f32_dot"))
-def _pack_impl(xs, a_eff, rows, bufs, *, num_clusters, interpret, block_k, block_n, num_warps,
-               num_stages, f32_dot):
-    return _cluster_sums_call(
-        xs, a_eff, num_clusters, block_k=block_k, block_n=block_n, num_warps=num_warps,
-        num_stages=num_stages, f32_dot=f32_dot, interpret=interpret, rows=rows, bufs=bufs)
-
-
-def pack_cluster_means(xs, assign, valid, num_clusters, rows, bufs, *, interpret=None, block_k=64,
-                       block_n=64, num_warps=4, num_stages=3, f32_dot="bf16x3"):
-    """Cluster means written straight into the packed sets the attention consumes.
-
-    xs: tuple of [G, N, E] inputs sharing assign / valid [G, N]; G = Rl * nb blocks, block g = r * nb + j
-    (r: the (batch, head) row, j: its block). rows [nb, K] int32: the row of cluster k of block j in its
-    set (-1: not written, e.g. a padded cluster). bufs: tuple of [Rl, R, E] sets, one per input (any float
-    dtype, e.g. [specials; centroids; outliers] of the queries with the special and outlier rows already
-    filled). Returns (tuple of the sets with every centroid row written as mean.astype(set dtype), the
-    other rows unchanged; counts [G, K] f32). The sets are aliased to the kernel outputs: XLA updates
-    them in place when the caller does not use the old value again.
-    E must be a power of two >= 16 (the set rows are written whole).
-    """
-    xs = _check_many(xs, assign, valid, "pack_cluster_means")
-    _check_k(num_clusters, "pack_cluster_means")
-    _check_tiles(block_k, block_n, f32_dot)
-    if not isinstance(bufs, (tuple, list)) or len(bufs) != len(xs):
-        raise ValueError(f"pack_cluster_means: bufs must be a tuple of {len(xs)} [Rl, R, E] sets, one per input")
-    g, _, _ = xs[0].shape
-    if rows.ndim != 2 or rows.shape[1] != num_clusters or g % rows.shape[0]:
-        raise ValueError(f"pack_cluster_means: rows must be [nb, K={num_clusters}] with nb dividing G={g}, "
-                         f"got {rows.shape}")
-    rl = g // rows.shape[0]
-    for x, b in zip(xs, bufs):
-        e = x.shape[-1]
-        if e < 16 or e & (e - 1):
-            raise ValueError(f"pack_cluster_means: E={e} must be a power of two >= 16")
-        if b.ndim != 3 or b.shape[0] != rl or b.shape[2] != e:
-            raise ValueError(f"pack_cluster_means: a set must be [Rl={rl}, R, E={e}], got {b.shape}")
-    return _pack_impl(xs, _member_assign(assign, valid), jnp.asarray(rows, jnp.int32), tuple(bufs),
-                      num_clusters=num_clusters, interpret=_resolve_interpret(interpret), block_k=block_k,
-                      block_n=block_n, num_warps=num_warps, num_stages=num_stages, f32_dot=f32_dot)
-
-
-def pass2_packed(x, assign, valid, outlier, num_clusters, rows, buf, *, interpret=None, **tiles):
-    """Pass 2 straight into the query set: the centroids without the outliers of block g = r * nb + j,
-    cluster k, written to buf[r, rows[j, k]] (see pack_cluster_means). Returns (buf, counts [G, K] f32)."""
-    if outlier.shape != valid.shape:
-        raise ValueError(f"pass2_packed: outlier must be [G, N] = {valid.shape}, got {outlier.shape}")
-    (buf,), counts = pack_cluster_means((x,), assign, valid & ~outlier, num_clusters, rows, (buf,),
-                                        interpret=interpret, **tiles)
-    return buf, counts

@@ -1,4 +1,4 @@
-"""HTTM steps 3-4: cluster aggregation and adaptive outlier filtering (XLA reference), HTTM_SPEC.md.
+"""HTTM steps 3-4: cluster aggregation and adaptive outlier filtering (XLA reference), docs/HTTM.md.
 
 Block functions work on G flattened groups (batch * heads * blocks) of N slots:
     cluster_means(x, assign, valid, num_clusters) -> (means [G, K, E] f32, counts [G, K] f32)
@@ -69,34 +69,21 @@ def centroids_without_outliers(x, assign, valid, outlier, num_clusters: int):
 # ------------------------------------------------------------------------------------------------ dispatch
 
 
-def _kernel_module():
-    try:
-        return importlib.import_module("httm_jax.kernels.aggregation")
-    except ImportError as err:  # the kernel lives on another branch until merged
-        return err
-
-
 _XLA = types.SimpleNamespace(cluster_means=cluster_means, deviations=deviations,
                              centroids_without_outliers=centroids_without_outliers, name="xla")
 
 
 def aggregation_impl(aggregation: str):
     """The namespace (cluster_means, deviations, centroids_without_outliers) of config.aggregation:
-    "xla" -> this module; "pallas" -> httm_jax.kernels.aggregation (error if it cannot be imported);
-    "auto" -> the Pallas kernels only on a GPU backend when they import, else XLA."""
+    "xla" -> this module; "pallas" -> httm_jax.kernels.aggregation; "auto" -> the Pallas kernels on a GPU
+    backend, else XLA."""
     if aggregation == "xla":
         return _XLA
     if aggregation in ("pallas", "auto"):
         if aggregation == "auto" and not targets_gpu():
             return _XLA
-        mod = _kernel_module()
-        if isinstance(mod, Exception):
-            if aggregation == "auto":
-                return _XLA
-            raise ValueError(
-                "aggregation='pallas' needs the Pallas kernels in httm_jax.kernels.aggregation, which could "
-                f"not be imported ({mod}); use aggregation='xla' or 'auto'"
-            ) from mod
+        from httm_jax.kernels import aggregation as mod  # noqa: PLC0415 (Pallas is imported only when chosen)
+
         return types.SimpleNamespace(cluster_means=mod.cluster_means, deviations=mod.deviations,
                                      centroids_without_outliers=mod.centroids_without_outliers,
                                      name="pallas")
