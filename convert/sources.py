@@ -19,6 +19,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from httm_jax import safetensors_io as st
+from httm_jax.utils.errors import first_line as _first_line
 
 TORCH_EXTRA_HINT = 'pip install "httm-jax[torch]"'
 _PT_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
@@ -215,11 +216,6 @@ def _unwrap_state_dict(obj: Any) -> dict | None:
             if is_sd(obj.get(key)):
                 return dict(obj[key])
     return None
-
-
-def _first_line(e: BaseException, limit: int = 300) -> str:
-    lines = str(e).strip().splitlines()
-    return (lines[0] if lines else "")[:limit]
 
 
 def open_source(path: str | os.PathLike) -> Source:

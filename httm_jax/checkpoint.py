@@ -32,8 +32,9 @@ import uuid
 from typing import Any, Mapping
 
 import numpy as np
-
 from flax.traverse_util import flatten_dict as flatten_tree, unflatten_dict as unflatten_tree
+
+from httm_jax.utils.errors import first_line as _first_line
 
 FORMAT = "httm-jax-vggt-checkpoint/1"
 CONFIG_FILE = "config.json"
@@ -436,10 +437,4 @@ def _stored_dtype(name: str) -> Any:
 
         return ml_dtypes.bfloat16
     return name
-
-
-def _first_line(e: BaseException, limit: int = 300) -> str:
-    s = str(e).strip().splitlines()
-    s = s[0] if s else ""
-    return s[:limit]
 

@@ -10,14 +10,9 @@ import pytest
 from safetensors.numpy import load_file
 
 from httm_jax import weights
-from httm_jax.models.dpt_head import (
-    DPTHead,
-    DPTHeadConfig,
-    depth_head_config,
-    point_head_config,
-    track_feature_config,
-    uv_pos_embed,
-)
+from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig, uv_pos_embed
+from httm_jax.models.track_head import TrackHeadConfig
+from httm_jax.models.vggt import VGGTConfig
 from httm_jax.models.resize import align_corners_matrix, resize_bilinear_align_corners
 
 PATCH_START = 5
@@ -32,7 +27,8 @@ def tiny(fixtures_dir):
     assert int(case["patch_start_idx"]) == PATCH_START
     images = jnp.asarray(case["images"].transpose(0, 1, 3, 4, 2))  # torch [B,S,3,H,W] -> [B,S,H,W,3]
     tokens = {i: jnp.asarray(case[f"aggregator_layer{i}"]) for i in kw["intermediate_layer_idx"]}
-    return dict(kw=kw, case=case, images=images, tokens=tokens,
+    vggt = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json")  # the heads' recipes
+    return dict(kw=kw, vggt=vggt, case=case, images=images, tokens=tokens,
                 state=load_file(str(fixtures_dir / "tiny" / "weights.safetensors")))
 
 
@@ -46,7 +42,7 @@ def _load(tiny, cfg, prefix):
     model, target = _abstract(cfg, tiny["tokens"], tiny["images"])
     sd = {k[len(prefix):]: v for k, v in tiny["state"].items() if k.startswith(prefix)}
     assert sd, prefix
-    params = weights.convert_tensors(sd, weights.plan(target, {k: v.shape for k, v in sd.items()}))
+    params = weights.convert_tensors(sd, weights.key_mapping(target, {k: v.shape for k, v in sd.items()}))
     return model, {"params": params}
 
 
@@ -61,7 +57,7 @@ def _run(model, params, tiny, chunk=8):
 
 @pytest.fixture(scope="module")
 def depth(tiny):
-    model, params = _load(tiny, depth_head_config(**tiny["kw"]), "depth_head.")
+    model, params = _load(tiny, tiny["vggt"].depth_head_config(), "depth_head.")
     return model, params, _run(model, params, tiny)
 
 
@@ -83,7 +79,7 @@ def test_depth_head_matches_golden(tiny, depth):
 
 
 def test_point_head_matches_golden(tiny):
-    model, params = _load(tiny, point_head_config(**tiny["kw"]), "point_head.")
+    model, params = _load(tiny, tiny["vggt"].point_head_config(), "point_head.")
     pts, conf = _run(model, params, tiny)
     _check_close(pts, tiny["case"]["world_points"], "world_points")  # [1,4,140,182,3]
     _check_close(conf, tiny["case"]["world_points_conf"], "world_points_conf")
@@ -111,9 +107,8 @@ def test_list_input_and_chunked_init(tiny, depth):
 
 
 def test_feature_only_smoke(tiny):
-    cfg = track_feature_config(dim_in=tiny["kw"]["dim_in"], features=32,
-                               out_channels=tiny["kw"]["out_channels"],
-                               intermediate_layer_idx=tiny["kw"]["intermediate_layer_idx"])
+    cfg = TrackHeadConfig(dim_in=tiny["kw"]["dim_in"], features=32, out_channels=tiny["kw"]["out_channels"],
+                          intermediate_layer_idx=tiny["kw"]["intermediate_layer_idx"]).feature_extractor_config()
     assert cfg.feature_only and cfg.down_ratio == 2 and not cfg.pos_embed
     model, params = _load(tiny, cfg, "track_head.feature_extractor.")
     feats = _run(model, params, tiny, 8)
@@ -128,9 +123,9 @@ def test_feature_only_smoke(tiny):
 
 
 @pytest.mark.parametrize("prefix,make", [
-    ("depth_head.", depth_head_config),
-    ("point_head.", point_head_config),
-    ("track_head.feature_extractor.", track_feature_config),
+    ("depth_head.", lambda: VGGTConfig().depth_head_config()),
+    ("point_head.", lambda: VGGTConfig().point_head_config()),
+    ("track_head.feature_extractor.", lambda: TrackHeadConfig().feature_extractor_config()),
 ])
 def test_vggt_1b_naming(fixtures_dir, prefix, make):
     keys = json.loads((fixtures_dir / "vggt_1b_keys.json").read_text())
@@ -140,8 +135,8 @@ def test_vggt_1b_naming(fixtures_dir, prefix, make):
     toks = {i: jax.ShapeDtypeStruct((1, 1, PATCH_START + 4, 2048), jnp.float32)
             for i in cfg.intermediate_layer_idx}
     _, target = _abstract(cfg, toks, jax.ShapeDtypeStruct((1, 1, 28, 28, 3), jnp.float32))
-    leaf_plan = weights.plan(target, shapes)  # raises on any missing / unexpected / mis-shaped key
-    assert len(leaf_plan) == len(shapes)
+    mapping = weights.key_mapping(target, shapes)  # raises on any missing / unexpected / mis-shaped key
+    assert len(mapping) == len(shapes)
 
 
 def test_resize_matches_pointwise_formula():
@@ -206,7 +201,7 @@ def test_config_validation():
 
 
 def test_call_validation(tiny):
-    cfg = depth_head_config(**tiny["kw"])
+    cfg = tiny["vggt"].depth_head_config()
     model = DPTHead(cfg)
     init = functools.partial(model.init, patch_start_idx=PATCH_START)
     toks = dict(tiny["tokens"])

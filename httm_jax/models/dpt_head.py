@@ -1,6 +1,6 @@
 """DPT dense-prediction head of VGGT (depth, world points, and the track head's feature extractor), Flax Linen.
 
-Pipeline per frame (frames are independent; see VGGT_FACTS.md "DPT heads"):
+Pipeline per frame (frames are independent; see docs/VGGT_PORT.md "DPT heads"):
   patch tokens of 4 aggregator layers -> LayerNorm -> 1x1 conv projection -> (+0.1 * UV sincos pos-embed)
   -> resize to 4x / 2x / 1x / 0.5x of the patch grid -> 3x3 conv to `features` -> RefineNet fusion (coarse to
   fine, bilinear align_corners=True upsampling) -> 3x3 output conv -> bilinear resize to the image size
@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from httm_jax.models._validate import check_config_int, int_tuple
+from httm_jax.models._validate import int_tuple
+from httm_jax.ops.config import check_int
 from httm_jax.models.resize import resize_bilinear_align_corners
 
 ACTIVATIONS = ("norm_exp", "norm", "exp", "relu", "inv_log", "xy_inv_log", "sigmoid", "linear")
@@ -34,7 +35,7 @@ _HEAD_FEATURES_2 = 32  # hidden width of output_conv2, fixed in VGGT
 
 
 def _check_pos_int(name: str, value, lo: int = 1) -> None:
-    check_config_int("DPTHeadConfig", name, value, lo)
+    check_int(f"DPTHeadConfig.{name}", value, lo)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,27 +107,6 @@ class DPTHeadConfig:
     def pred_channels(self) -> int:
         """Channels of the activated prediction (output_dim minus the confidence channel)."""
         return self.output_dim - 1
-
-
-def depth_head_config(dim_in: int = 2048, **overrides) -> DPTHeadConfig:
-    """VGGT's depth head: output_dim 2 (depth + conf), exp / expp1. Defaults give VGGT-1B."""
-    kw = dict(dim_in=dim_in, output_dim=2, activation="exp", conf_activation="expp1")
-    kw.update(overrides)
-    return DPTHeadConfig(**kw)
-
-
-def point_head_config(dim_in: int = 2048, **overrides) -> DPTHeadConfig:
-    """VGGT's point head: output_dim 4 (xyz + conf), inv_log / expp1. Defaults give VGGT-1B."""
-    kw = dict(dim_in=dim_in, output_dim=4, activation="inv_log", conf_activation="expp1")
-    kw.update(overrides)
-    return DPTHeadConfig(**kw)
-
-
-def track_feature_config(dim_in: int = 2048, features: int = 128, **overrides) -> DPTHeadConfig:
-    """The track head's feature extractor: feature_only, down_ratio 2, no pos-embed. Defaults give VGGT-1B."""
-    kw = dict(dim_in=dim_in, features=features, feature_only=True, down_ratio=2, pos_embed=False)
-    kw.update(overrides)
-    return DPTHeadConfig(**kw)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -442,5 +422,4 @@ class DPTHead(nn.Module):
 
 
 def _check_pos_int_arg(name: str, value, lo: int = 1) -> None:
-    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < lo:
-        raise ValueError(f"{name}={value!r} is invalid: it must be a static Python integer >= {lo}")
+    check_int(name, value, lo)  # static (Python or numpy) integer

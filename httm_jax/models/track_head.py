@@ -14,13 +14,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from httm_jax.models._validate import check_config_int, int_tuple
+from httm_jax.models._validate import int_tuple
+from httm_jax.ops.config import check_int
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig
 from httm_jax.models.track_modules import TrackerPredictor
 
 
 def _positive_int(name: str, value, lo: int = 1) -> None:
-    check_config_int("TrackHeadConfig", name, value, lo)
+    check_int(f"TrackHeadConfig.{name}", value, lo)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,8 +135,7 @@ class TrackHead(nn.Module):
         """The tracker on the feature maps fmaps [B, S, H/2, W/2, C] (see the class doc for the outputs)."""
         cfg = self.config
         iters = cfg.iters if iters is None else iters
-        if not isinstance(iters, (int, np.integer)) or isinstance(iters, bool) or iters < 1:
-            raise ValueError(f"iters={iters!r} must be a static integer >= 1")
+        check_int("iters", iters, 1)
         query_points = jnp.asarray(query_points, jnp.result_type(fmaps.dtype, jnp.float32))
         preds, vis, conf = self.tracker(query_points, fmaps, int(iters))
         return [preds[i] for i in range(int(iters))], vis, conf

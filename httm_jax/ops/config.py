@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 _AGGREGATIONS = ("auto", "xla", "pallas")
 _QUANTILES = ("exact", "histogram")
 _DST = ("strided", "random")
@@ -16,8 +18,10 @@ def _check_ratio(name: str, value: float, *, hi_open: bool = True) -> None:
         raise ValueError(f"{name}={value!r} is out of range: it must lie in {rng}")
 
 
-def check_int(name: str, value: int, lo: int) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+def check_int(name: str, value: int, lo: int = 1) -> None:
+    """The project's one integer check: a ValueError naming `name` unless value is a Python or numpy integer
+    (never a bool) >= lo."""
+    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < lo:
         raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= {lo}")
 
 
@@ -28,7 +32,7 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class HTTMConfig:
-    """HTTM (head-wise temporal token merging) settings; see HTTM_SPEC.md.
+    """HTTM (head-wise temporal token merging) settings; see docs/HTTM.md.
 
     spatial_block (n_s): patch tokens of one frame per merging block.
     temporal_block (n_t): frames per temporal group (clipped to the sequence length).

@@ -1,4 +1,4 @@
-"""HTTM step 1: the static temporal reordering of a global-attention sequence (HTTM_SPEC.md).
+"""HTTM step 1: the static temporal reordering of a global-attention sequence (docs/HTTM.md).
 
 A sequence holds S frames of P tokens, frame-major; the first `num_special_tokens` tokens of every frame are
 special (camera, registers) and never merge. The Np = P - num_special patch tokens of a frame (row-major)
@@ -21,6 +21,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+
+from httm_jax.ops.config import check_int
 
 
 class TemporalReorder(NamedTuple):
@@ -103,8 +105,7 @@ def _readonly(*arrays):
 
 def _check_shape(num_frames, tokens_per_frame, num_special):
     for name, val in (("num_frames", num_frames), ("tokens_per_frame", tokens_per_frame)):
-        if not isinstance(val, (int, np.integer)) or isinstance(val, bool) or val < 1:
-            raise ValueError(f"{name}={val!r} is invalid: it must be an integer >= 1")
+        check_int(name, val, 1)
     if tokens_per_frame <= num_special:
         raise ValueError(
             f"tokens_per_frame={tokens_per_frame} leaves no patch token after the {num_special} special "
