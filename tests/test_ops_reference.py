@@ -1,5 +1,5 @@
 """Plain-numpy references of every HTTM step (reorder, matching, aggregation, quantile mask, unmerge) and of
-FastVGGT, written from HTTM_SPEC.md with loops, compared with the jitted ops on small ragged cases:
+FastVGGT, written from docs/HTTM.md with loops, compared with the jitted ops on small ragged cases:
 tokens per frame not a multiple of n_s, frames not a multiple of n_t, S < n_t, S = 1.
 
 Tolerances: fp32 ops against float64 numpy; 2e-5 absolute on attention outputs (O(1) values, sums of a

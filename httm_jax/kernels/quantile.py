@@ -1,4 +1,4 @@
-"""Global outlier threshold of HTTM's adaptive filtering (HTTM_SPEC step 4), fast path: a radix histogram.
+"""Global outlier threshold of HTTM's adaptive filtering (docs/HTTM.md step 4), fast path: a radix histogram.
 
 The threshold tau of a batch element is chosen so that the queries with deviation > tau are its
 `budget` largest deviations (the (1 - outlier_ratio) quantile over all heads and patch tokens).

@@ -1,4 +1,4 @@
-"""FastVGGT's token merging (the baseline), in the same interface as HTTM (HTTM_SPEC.md, VGGT_FACTS.md).
+"""FastVGGT's token merging (the baseline), in the same interface as HTTM (docs/HTTM.md, docs/VGGT_PORT.md).
 
 One assignment shared by all heads, from the cosine similarity of the block's normalised input x [B, L, C]
 over the whole sequence (global matching):

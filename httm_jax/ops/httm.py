@@ -1,4 +1,4 @@
-"""HTTM: head-wise temporal token merging around one global-attention call (HTTM_SPEC.md, steps 1-6).
+"""HTTM: head-wise temporal token merging around one global-attention call (docs/HTTM.md, steps 1-6).
 
 `httm_attention(q, k, v, num_frames=S, config=HTTMConfig())` with q, k, v [B, H, L, E] after RoPE returns
 [B, H, L, E] like dense attention. It is the composition of three stages, also public so that benchmarks can

@@ -1,4 +1,4 @@
-"""HTTM step 2: block-wise, head-wise bipartite matching (BlockwiseToMe), HTTM_SPEC.md.
+"""HTTM step 2: block-wise, head-wise bipartite matching (BlockwiseToMe), docs/HTTM.md.
 
 In a block of n real tokens, k = max(1, round((1 - merge_ratio) * n)) dst tokens sit at evenly strided
 positions floor(i * n / k) of the block's real slots (or at k random positions, seeded per block); with

@@ -1,0 +1,135 @@
+"""The layering of the package: no import cycle, and every import points down (docs/ARCHITECTURE.md).
+
+Layers, bottom to top (a module may import its own layer and the layers below it, never above):
+  0  httm_jax.ops, httm_jax.kernels, httm_jax.utils   pure functions (ops and kernels call each other)
+  1  httm_jax.models                                  Flax Linen port of VGGT
+  2  httm_jax.weights, httm_jax.safetensors_io, httm_jax.analysis, httm_jax.sharding
+  3  everything else (checkpoint, cli, pipeline, the convert/ package)
+The graph holds every `import` in the source, module level or inside a function, so a deferred import
+cannot hide an upward arrow.
+"""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PACKAGES = ("httm_jax", "convert")
+LAYER_OF_PREFIX = (
+    ("httm_jax.ops", 0), ("httm_jax.kernels", 0), ("httm_jax.utils", 0),
+    ("httm_jax.models", 1),
+    ("httm_jax.weights", 2), ("httm_jax.safetensors_io", 2), ("httm_jax.analysis", 2), ("httm_jax.sharding", 2),
+)
+
+
+def _modules() -> dict[str, pathlib.Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+def _resolve(name: str, modules: dict) -> str | None:
+    """The project module `name` refers to (a module, or the package of an imported attribute)."""
+    while name and name not in modules:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+def _imports(mod: str, path: pathlib.Path, modules: dict) -> set[str]:
+    tree = ast.parse(path.read_text(), str(path))
+    is_pkg = path.name == "__init__.py"
+    found = set()
+    for node in ast.walk(tree):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = mod.split(".") if is_pkg else mod.split(".")[:-1]
+                anchor = anchor[:len(anchor) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            names = [f"{base}.{a.name}" for a in node.names] + [base]
+        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) ==
+              "import_module" and node.args and isinstance(node.args[0], ast.Constant)):
+            names = [str(node.args[0].value)]
+        for name in names:
+            target = _resolve(name, modules)
+            if target and target != mod:
+                found.add(target)
+    return found
+
+
+def _graph():
+    modules = _modules()
+    return modules, {m: _imports(m, p, modules) for m, p in modules.items()}
+
+
+def _layer(mod: str) -> int:
+    for prefix, layer in LAYER_OF_PREFIX:
+        if mod == prefix or mod.startswith(prefix + "."):
+            return layer
+    return 3
+
+
+def _is_package_edge(src: str, dst: str) -> bool:
+    """An import of a package's own __init__ by one of its modules (e.g. `from httm_jax.ops import aggregate`
+    resolves to the package first): not an arrow between modules."""
+    return src.startswith(dst + ".")
+
+
+def test_no_import_cycle():
+    _, graph = _graph()
+    edges = {m: {d for d in ds if not _is_package_edge(m, d)} for m, ds in graph.items()}
+    state, stack = {}, []
+
+    def visit(m):
+        state[m] = "open"
+        stack.append(m)
+        for d in sorted(edges[m]):
+            if state.get(d) == "open":
+                cycle = stack[stack.index(d):] + [d]
+                raise AssertionError("import cycle: " + " -> ".join(cycle))
+            if d not in state:
+                visit(d)
+        stack.pop()
+        state[m] = "done"
+
+    for m in sorted(edges):
+        if m not in state:
+            visit(m)
+
+
+def test_every_import_points_down():
+    _, graph = _graph()
+    upward = [f"{m} (layer {_layer(m)}) imports {d} (layer {_layer(d)})"
+              for m, ds in sorted(graph.items()) for d in sorted(ds)
+              if _layer(d) > _layer(m) and not _is_package_edge(m, d)]
+    assert not upward, "imports that point up:\n" + "\n".join(upward)
+
+
+def test_ops_and_kernels_never_import_models():
+    _, graph = _graph()
+    bad = [(m, d) for m, ds in graph.items() for d in ds
+           if m.startswith(("httm_jax.ops", "httm_jax.kernels")) and d.startswith("httm_jax.models")]
+    assert not bad, bad
+
+
+def test_every_module_imports_in_a_fresh_interpreter_bottom_up():
+    """Import every module, lowest layer first (each in its own fresh interpreter would cost ~10 s apiece on
+    2 cores; one interpreter importing bottom-up fails the same way on a cycle that bites at import time)."""
+    modules, graph = _graph()
+    order = sorted(modules, key=lambda m: (_layer(m), m.count("."), m))
+    script = "import importlib\nfor m in %r:\n    importlib.import_module(m)\n" % (order,)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True,
+                          env={"PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"},
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-4000:]
