@@ -96,7 +96,7 @@ def check_checkpoint(src: str | os.PathLike | Source, config: Any = None) -> Che
     target = abstract_target(config)
     error = None
     try:
-        weights.plan(target, source.shapes())
+        weights.key_mapping(target, source.shapes())
     except weights.CheckpointMismatchError as e:
         error = e
     n_leaves, n_params = expected_counts(target)
@@ -155,14 +155,14 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
     source = open_source(src)
     source.require_complete()
     require_float_tensors(source)
-    leaf_plan = weights.plan(abstract_target(config), source.shapes())
+    mapping = weights.key_mapping(abstract_target(config), source.shapes())
     if on_start is not None:
         on_start(len(source.tensors), source.nbytes)
     with ckpt.atomic_folder(dst, force=force, inputs=[src]) as tmp:
         # convert_tensors copies each tensor into its output leaf at once, so one read buffer serves all
         non_finite: list[tuple[str, int]] = []
         tree = weights.convert_tensors(_finite_checked(source.iter_tensors(reuse_buffer=True), non_finite),
-                                       leaf_plan, dtype=out_dtype, on_tensor=on_tensor)
+                                       mapping, dtype=out_dtype, on_tensor=on_tensor)
         if non_finite:
             names = ", ".join(f"{k} ({n:,} values)" for k, n in non_finite[:5])
             more = f" and {len(non_finite) - 5} more" if len(non_finite) > 5 else ""
