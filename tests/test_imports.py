@@ -1,7 +1,7 @@
 """The layering of the package: no import cycle, and every import points down (docs/ARCHITECTURE.md).
 
 Layers, bottom to top (a module may import its own layer and the layers below it, never above):
-  0  httm_jax.ops, httm_jax.kernels, httm_jax.utils   pure functions (ops and kernels call each other)
+  0  httm_jax.ops, httm_jax.kernels, httm_jax.utils, httm_jax.safety   pure functions / stdlib-only helpers
   1  httm_jax.models                                  Flax Linen port of VGGT
   2  httm_jax.weights, httm_jax.safetensors_io, httm_jax.analysis, httm_jax.sharding
   3  everything else (checkpoint, cli, pipeline, the convert/ package)
@@ -19,7 +19,7 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("httm_jax", "convert")
 LAYER_OF_PREFIX = (
-    ("httm_jax.ops", 0), ("httm_jax.kernels", 0), ("httm_jax.utils", 0),
+    ("httm_jax.ops", 0), ("httm_jax.kernels", 0), ("httm_jax.utils", 0), ("httm_jax.safety", 0),
     ("httm_jax.models", 1),
     ("httm_jax.weights", 2), ("httm_jax.safetensors_io", 2), ("httm_jax.analysis", 2), ("httm_jax.sharding", 2),
 )
