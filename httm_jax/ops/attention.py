@@ -128,8 +128,13 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
     if bias is None:
         bias = jnp.zeros((b, h, lk), jnp.float32)
 
+    half = q.dtype in (jnp.bfloat16, jnp.float16) and q.dtype == k.dtype == v.dtype
+    dtype = q.dtype
+
     def per_head(args):
         qh, kh, vh, bh, n = args
+        if half:  # see below: the steps take the uint16 bits of q, k, v
+            qh, kh, vh = (jax.lax.bitcast_convert_type(t, dtype) for t in (qh, kh, vh))
 
         def step(i, out):
             qi = jax.lax.dynamic_slice_in_dim(qh, i * chunk, chunk, axis=0)
@@ -139,5 +144,8 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
         return jax.lax.fori_loop(0, n, step, jnp.zeros((rp, e), q.dtype))
 
     flat = lambda x: x.reshape(b * h, *x.shape[2:])  # noqa: E731
-    out = jax.lax.map(per_head, (flat(q), flat(k), flat(v), flat(bias), nch.reshape(-1)))
+    # XLA CPU upcasts a half-precision dynamic slice to f32 and hoists that convert out of the loop (an f32
+    # copy of q, k, v: twice their size); slicing their uint16 bits keeps the loop's inputs as they are.
+    bits = (lambda x: jax.lax.bitcast_convert_type(x, jnp.uint16)) if half else (lambda x: x)  # noqa: E731
+    out = jax.lax.map(per_head, (bits(flat(q)), bits(flat(k)), bits(flat(v)), flat(bias), nch.reshape(-1)))
     return out.reshape(b, h, rp, e)[:, :, :r]

@@ -36,7 +36,7 @@ from httm_jax.ops import reorder as ro
 from httm_jax.ops.backend import targets_gpu
 from httm_jax.ops.attention import dense_attention, ragged_attention
 from httm_jax.ops.config import HTTMConfig
-from httm_jax.ops.matching import DstPlan, match_blocks, select_dst
+from httm_jax.ops.matching import DstPlan, match_class, select_dst
 
 
 class HTTMPlan(NamedTuple):
@@ -160,40 +160,73 @@ class Merged(NamedTuple):
 
 
 def httm_match(q, k, *, num_frames: int, config: HTTMConfig) -> Matched:
-    """Steps 1-2: reorder q, k [B, H, L, E] into block classes and match each head's blocks."""
+    """Steps 1-2: reorder q, k [B, H, L, E] into block classes and match each head's blocks.
+
+    The matching reads its blocks straight from q and k (`match_class`); q_blocks / k_blocks are the
+    reordered copies for callers that want them (inside `httm_attention` nothing reads them, so XLA drops
+    them)."""
     plan = _check(q, k, k, num_frames, config)
     qb, kb, aq, ak, sq, sk = [], [], [], [], [], []
     for c, cls in enumerate(plan.classes):
-        xq = ro.to_blocks(q, plan.ri, cls)
-        xk = ro.to_blocks(k, plan.ri, cls)
-        a, s = match_blocks(xq, plan.q_dst[c])
-        aq.append(a), sq.append(s), qb.append(xq)
-        a, s = match_blocks(xk, plan.k_dst[c])
-        ak.append(a), sk.append(s), kb.append(xk)
+        a, s = match_class(q, plan.ri, cls, plan.q_dst[c])
+        aq.append(a), sq.append(s), qb.append(ro.to_blocks(q, plan.ri, cls))
+        a, s = match_class(k, plan.ri, cls, plan.k_dst[c])
+        ak.append(a), sk.append(s), kb.append(ro.to_blocks(k, plan.ri, cls))
     return Matched(tuple(qb), tuple(kb), tuple(aq), tuple(ak), tuple(sq), tuple(sk))
 
 
-def _flat(x):
-    """[B, H, nb, n, ...] -> [B*H*nb, n, ...]."""
-    return x.reshape(-1, *x.shape[3:])
+def _box(cls, rows: int, e: int):
+    """Streaming steps over one class's [rows, G, J] blocks (reorder.chunk_box)."""
+    return ro.chunk_box(rows, cls.groups, cls.spatial, cls.size * e * 4)
+
+
+def _grid(a, cls):
+    """[B, H, nb, n, ...] or [B, H, nb * n] (a class's slots) -> [B * H, G, J, n, ...] for reorder.take_box."""
+    rest = a.shape[4:] if a.ndim >= 4 else ()
+    return a.reshape(a.shape[0] * a.shape[1], cls.groups, cls.spatial, cls.size, *rest)
+
+
+def _reader(x, ri, cls, box):
+    """read(i) -> step i's blocks [box.blocks, n, E] of x [B, H, L, E] (original order)."""
+    xr = x.reshape(-1, *x.shape[2:])
+    return lambda i: ro.read_box(xr, ri, cls, box, i)
+
+
+def _class_deviations(read, assign, box, num_clusters: int, impl):
+    """Deviation of every slot of one class, streamed: read(i) -> blocks, assign [R, G, J, n]
+    -> [R, nb, n] f32."""
+    def step(i):
+        x = read(i)
+        a = ro.take_box(assign, box, i)
+        valid = jnp.ones(a.shape, bool)
+        means, counts = impl.cluster_means(x, a, valid, num_clusters)
+        return impl.deviations(x, a, valid, means, counts)
+
+    return ro.map_box(step, box)
+
+
+def _deviations(plan: HTTMPlan, readers, q_assign, b: int, h: int, impl):
+    devs = []
+    for c, cls in enumerate(plan.classes):
+        read, box = readers[c]
+        dev = _class_deviations(read, _grid(q_assign[c], cls), box, plan.q_dst[c].max_clusters, impl)
+        devs.append(dev.reshape(b, h, -1))
+    return jnp.concatenate(devs, axis=-1) if len(devs) > 1 else devs[0]
 
 
 def httm_deviations(matched: Matched, *, num_frames: int, config: HTTMConfig):
     """Step 4, first half: deviation ||q - centroid|| of every (head, patch slot) -> [B, H, num_patch] f32
-    (slots in class order, the slot axis of `agg.select_outliers`)."""
+    (slots in class order, the slot axis of `agg.select_outliers`). Streamed over matched.q_blocks."""
     qb0 = matched.q_blocks[0]
-    b, h = qb0.shape[:2]
+    b, h, e = qb0.shape[0], qb0.shape[1], qb0.shape[-1]
     plan = httm_plan(num_frames, _tokens_per_frame(matched, num_frames, config), h, config)
     impl = agg.aggregation_impl(config.aggregation)
-    devs = []
+    readers = []
     for c, cls in enumerate(plan.classes):
-        d = plan.q_dst[c].max_clusters
-        x = _flat(matched.q_blocks[c])
-        a = _flat(matched.q_assign[c])
-        valid = jnp.ones(a.shape, bool)
-        means, counts = impl.cluster_means(x, a, valid, d)
-        devs.append(impl.deviations(x, a, valid, means, counts).reshape(b, h, -1))
-    return jnp.concatenate(devs, axis=-1) if len(devs) > 1 else devs[0]
+        box = _box(cls, b * h, e)
+        grid = _grid(matched.q_blocks[c], cls)
+        readers.append((functools.partial(lambda g, bx, i: ro.take_box(g, bx, i), grid, box), box))
+    return _deviations(plan, readers, matched.q_assign, b, h, impl)
 
 
 def _tokens_per_frame(matched: Matched, num_frames: int, config: HTTMConfig) -> int:
@@ -211,9 +244,13 @@ def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMCo
     dtype = q.dtype
     ri = plan.ri
 
+    # one streaming box per class; every step reads its blocks straight from q, k, v
+    boxes = [_box(cls, b * h, e) for cls in plan.classes]
+    q_readers = [(_reader(q, ri, cls, box), box) for cls, box in zip(plan.classes, boxes)]
+
     # global outlier selection over the query deviations
     if outliers is None:
-        dev = httm_deviations(matched, num_frames=num_frames, config=config)   # [B, H, num_patch]
+        dev = _deviations(plan, q_readers, matched.q_assign, b, h, impl)        # [B, H, num_patch]
         outliers = agg.select_outliers(dev, plan.budget, plan.capacity, config.quantile)
     out = outliers
     n_slots = ri.num_patch
@@ -224,27 +261,33 @@ def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMCo
         jnp.broadcast_to(jnp.arange(drop.shape[-1], dtype=jnp.int32), drop.shape), mode="drop")
     is_out = rank >= 0
 
-    # centroids without outliers; key/value clusters (v uses k's clusters)
+    # centroids without outliers; key/value clusters (v uses k's clusters), streamed per class
     qm, qc = [], []
     km, kc, vm = [], [], []
     q_row_parts = []
     for c, cls in enumerate(plan.classes):
         nb, n = cls.num_blocks, cls.size
         dq, dk = plan.q_dst[c].max_clusters, plan.k_dst[c].max_clusters
-        x = _flat(matched.q_blocks[c])
-        a = _flat(matched.q_assign[c])
-        valid = jnp.ones(a.shape, bool)
+        read_q, box = q_readers[c]
+        read_k, read_v = _reader(k, ri, cls, box), _reader(v, ri, cls, box)
         off = plan.slot_offset[c]
-        o = is_out[..., off:off + nb * n].reshape(-1, n)
-        means, counts = impl.centroids_without_outliers(x, a, valid, o, dq)
+        o_grid = _grid(is_out[..., off:off + nb * n], cls)
+        aq_grid, ak_grid = _grid(matched.q_assign[c], cls), _grid(matched.k_assign[c], cls)
+
+        def step(i, read_q=read_q, read_k=read_k, read_v=read_v, box=box, o_grid=o_grid, aq_grid=aq_grid,
+                 ak_grid=ak_grid, dq=dq, dk=dk):
+            a = ro.take_box(aq_grid, box, i)
+            valid = jnp.ones(a.shape, bool)
+            means, counts = impl.centroids_without_outliers(read_q(i), a, valid, ro.take_box(o_grid, box, i), dq)
+            ak = ro.take_box(ak_grid, box, i)
+            kmean, kcount = impl.cluster_means(read_k(i), ak, valid, dk)
+            vmean, _ = impl.cluster_means(read_v(i), ak, valid, dk)
+            return means.astype(dtype), counts, kmean.astype(dtype), kcount, vmean.astype(dtype)
+
+        means, counts, kmean, kcount, vmean = ro.map_box(step, box)          # [R, nb, d, ...]
         keep = plan.q_keep[c]
         qm.append(means.reshape(b, h, nb * dq, e)[:, :, keep])
         qc.append(counts.reshape(b, h, nb * dq)[:, :, keep])
-        xk = _flat(matched.k_blocks[c])
-        ak = _flat(matched.k_assign[c])
-        xv = _flat(ro.to_blocks(v, ri, cls))
-        kmean, kcount = impl.cluster_means(xk, ak, valid, dk)
-        vmean, _ = impl.cluster_means(xv, ak, valid, dk)
         keep = plan.k_keep[c]
         km.append(kmean.reshape(b, h, nb * dk, e)[:, :, keep])
         kc.append(kcount.reshape(b, h, nb * dk)[:, :, keep])

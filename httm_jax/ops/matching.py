@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from httm_jax.ops import reorder as ro
+
 # Bytes of one similarity tile [rows, d] f32 of `match_blocks` (large enough to keep both cores of a small
 # CPU busy in one matmul; measured 12 MiB best of 1.5..48 MiB on the 2-core dev machine).
 DEFAULT_TILE_BYTES = 12 * 2**20
@@ -137,58 +139,100 @@ def first_argmax(s, axis=-1):
     return jnp.squeeze(m, axis), jnp.minimum(idx.astype(jnp.int32), d - 1)  # (a NaN row never exceeds d - 1)
 
 
-def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE_BYTES):
-    """Head-wise block matching.
-
-    x [..., nb, n, E], plan: the blocks' DstPlan ([nb, ...] numpy),
-    valid: optional [nb, n] bool (padded slots; they get assign 0 and score 0).
-    Returns assign [..., nb, n] int32 (cluster id in [0, plan.max_clusters)) and score [..., nb, n] f32, the
-    cosine of each src to its dst (1 for a dst). The leading dims and blocks are flattened into G groups.
-    Only the src rows are compared with the (normalised) dst, in row tiles of about `tile_bytes`
-    ([rows, d] f32) under one `lax.map`: a plain 2-D matmul, then max / first-argmax; the src
-    norm only rescales the best score (it does not change the argmax). fp32 inputs: fp32 dot products;
-    bf16/fp16 inputs: the dots take half-precision operands (the dst normalised in fp32, then rounded) and
-    accumulate in fp32, like FastVGGT's bf16 similarity.
-    """
-    *lead, nb, n, e = x.shape
-    d = plan.max_clusters
-    reps = int(np.prod(lead, dtype=np.int64))
-    g = reps * nb
-    x = x.reshape(g, n, e)
-    dst_pos = np.broadcast_to(plan.dst_pos, (reps, nb, d)).reshape(g, d)
-    cdt = x.dtype if x.dtype in (jnp.bfloat16, jnp.float16) else jnp.float32
-    dst = _normalise(jnp.take_along_axis(x, jnp.asarray(dst_pos)[..., None], axis=1))
-    dst_t = dst.swapaxes(1, 2).astype(cdt)                                               # [G, E, d]
-    neg = jnp.asarray(np.where(plan.dst_valid, 0.0, -np.inf).astype(np.float32))          # [nb, d]
+def _tables(plan: DstPlan, rows: int):
+    """Per-block static tables of `plan` for `_match_chunk` (numpy): dst_pos [nb, d], neg [nb, d] (-inf
+    for padded clusters), src_pos [nb, nt * rows] (padded to whole tiles), src_index [nb, n], dst_id [nb, n]."""
     m = plan.src_pos.shape[1]
-    rows = _row_tile(m, d, tile_bytes)
     nt = -(-m // rows)
-    src_pos = np.zeros((nb, nt * rows), np.int32)
+    src_pos = np.zeros((plan.src_pos.shape[0], nt * rows), np.int32)
     src_pos[:, :m] = plan.src_pos
-    src_pos = np.broadcast_to(src_pos, (reps, nb, nt * rows)).reshape(g, nt * rows)
-    xs = jnp.take_along_axis(x, jnp.asarray(src_pos)[..., None], axis=1).reshape(g * nt, rows, e)
-    grp = jnp.asarray(np.repeat(np.arange(g, dtype=np.int32), nt))
+    neg = np.where(plan.dst_valid, 0.0, -np.inf).astype(np.float32)
+    return plan.dst_pos, neg, src_pos, plan.src_index, plan.dst_id
+
+
+def _match_chunk(x, dst_pos, neg, src_pos, src_index, dst_id, rows: int):
+    """Matching of c blocks: x [c, n, E] and the blocks' `_tables` rows ([c, ...]) -> assign [c, n] int32,
+    score [c, n] f32. The src rows are compared with the normalised dst in tiles of `rows` rows under one
+    `lax.map` (a 2-D matmul, then max / first-argmax)."""
+    c, n, e = x.shape
+    cdt = x.dtype if x.dtype in (jnp.bfloat16, jnp.float16) else jnp.float32
+    dst = _normalise(jnp.take_along_axis(x, dst_pos[..., None], axis=1))
+    dst_t = dst.swapaxes(1, 2).astype(cdt)                                               # [c, E, d]
+    nt = src_pos.shape[1] // rows
+    xs = jnp.take_along_axis(x, src_pos[..., None], axis=1).reshape(c * nt, rows, e)
+    grp = jnp.arange(c * nt, dtype=jnp.int32) // nt
 
     def body(args):
         xc, gi = args
-        sim = jnp.dot(xc.astype(cdt), dst_t[gi], preferred_element_type=jnp.float32) + neg[gi % nb]
+        sim = jnp.dot(xc.astype(cdt), dst_t[gi], preferred_element_type=jnp.float32) + neg[gi]
         best, idx = first_argmax(sim)                                                    # sim [rows, d]
         xf = xc.astype(jnp.float32)
         inv = jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, axis=-1), 1e-24))
         return best * inv, idx
 
-    best, idx = jax.lax.map(body, (xs, grp))                                             # [G * nt, rows]
-    best = best.reshape(g, nt * rows)
-    idx = idx.reshape(g, nt * rows)
-    src_index = jnp.asarray(np.broadcast_to(plan.src_index, (reps, nb, n)).reshape(g, n))
-    idx = jnp.take_along_axis(idx, src_index, axis=1)
-    best = jnp.take_along_axis(best, src_index, axis=1)
-    dst_id = jnp.asarray(np.broadcast_to(plan.dst_id, (reps, nb, n)).reshape(g, n))
+    best, idx = jax.lax.map(body, (xs, grp))                                             # [c * nt, rows]
+    best = jnp.take_along_axis(best.reshape(c, nt * rows), src_index, axis=1)
+    idx = jnp.take_along_axis(idx.reshape(c, nt * rows), src_index, axis=1)
     is_dst = dst_id >= 0
-    assign = jnp.where(is_dst, dst_id, idx).reshape(*lead, nb, n)
-    score = jnp.where(is_dst, 1.0, best).reshape(*lead, nb, n)
+    return jnp.where(is_dst, dst_id, idx), jnp.where(is_dst, 1.0, best)
+
+
+def _streamed(read, tables, box, rows: int):
+    """`_match_chunk` over the steps of `box` (reorder.Box); read(i) -> the step's blocks [c, n, E];
+    tables: `_tables` reshaped to [1, G, J, ...]. Returns assign, score [R, G * J, n]."""
+    tabs = [jnp.asarray(t) for t in tables]
+
+    def step(i):
+        return _match_chunk(read(i), *[ro.take_box(t, box, i) for t in tabs], rows=rows)
+
+    return ro.map_box(step, box)
+
+
+def match_blocks(x, plan: DstPlan, valid=None, *, tile_bytes: int = DEFAULT_TILE_BYTES,
+                 chunk_bytes: int | None = None):
+    """Head-wise block matching.
+
+    x [..., nb, n, E], plan: the blocks' DstPlan ([nb, ...] numpy),
+    valid: optional [nb, n] bool (padded slots; they get assign 0 and score 0).
+    Returns assign [..., nb, n] int32 (cluster id in [0, plan.max_clusters)) and score [..., nb, n] f32, the
+    cosine of each src to its dst (1 for a dst). The leading dims (R rows) x blocks are streamed under a
+    `lax.map` in steps of about `chunk_bytes` of f32 block data (`reorder.chunk_box`); inside a step only
+    the src rows are compared with the (normalised) dst, in row tiles of about `tile_bytes` ([rows, d]
+    f32): a plain 2-D matmul, then max / first-argmax; the src norm only rescales the best score (it does not
+    change the argmax). fp32 inputs: fp32 dot products; bf16/fp16 inputs: the dots take half-precision
+    operands (the dst normalised in fp32, then rounded) and accumulate in fp32, like FastVGGT's bf16
+    similarity.
+    """
+    *lead, nb, n, e = x.shape
+    reps = int(np.prod(lead, dtype=np.int64))
+    rows = _row_tile(plan.src_pos.shape[1], plan.max_clusters, tile_bytes)
+    tables = [t.reshape(1, 1, nb, *t.shape[1:]) for t in _tables(plan, rows)]
+    box = ro.chunk_box(reps, 1, nb, n * e * 4, chunk_bytes)
+    xg = x.reshape(reps, 1, nb, n, e)
+    assign, score = _streamed(lambda i: ro.take_box(xg, box, i), tables, box, rows)
+    assign = assign.reshape(*lead, nb, n)
+    score = score.reshape(*lead, nb, n)
     if valid is not None:
         valid = jnp.asarray(valid)
         assign = jnp.where(valid, assign, 0)
         score = jnp.where(valid, score, 0.0)
     return assign, score
+
+
+def match_class(x, ri, cls, plan: DstPlan, *, tile_bytes: int = DEFAULT_TILE_BYTES,
+                chunk_bytes: int | None = None):
+    """`match_blocks` of the blocks of one reorder.BlockClass read straight from the sequence.
+
+    x [..., L, E] in the original order (ri: its reorder.TemporalReorder), plan: the class's DstPlan.
+    Returns assign, score [..., cls.num_blocks, cls.size] == match_blocks(reorder.to_blocks(x, ri, cls),
+    plan), without the reordered copy of x: every step reads its blocks with one dynamic slice.
+    """
+    *lead, l_, e = x.shape
+    reps = int(np.prod(lead, dtype=np.int64))
+    n = cls.size
+    rows = _row_tile(plan.src_pos.shape[1], plan.max_clusters, tile_bytes)
+    tables = [t.reshape(1, cls.groups, cls.spatial, *t.shape[1:]) for t in _tables(plan, rows)]
+    box = ro.chunk_box(reps, cls.groups, cls.spatial, n * e * 4, chunk_bytes)
+    xr = x.reshape(reps, l_, e)
+    assign, score = _streamed(lambda i: ro.read_box(xr, ri, cls, box, i), tables, box, rows)
+    return assign.reshape(*lead, cls.num_blocks, n), score.reshape(*lead, cls.num_blocks, n)

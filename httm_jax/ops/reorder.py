@@ -12,6 +12,9 @@ Everything here is numpy, computed once per (S, P, n_s, n_t, num_special) and ca
 - `block_classes` splits the blocks into at most four classes of equal shape (full / last temporal group x
   full / last spatial block). The jitted ops move tokens into and out of a class with slices, reshapes and
   transposes only (`to_blocks`, `from_blocks`): no gather of the whole sequence and no padded slots.
+- `chunk_box` / `read_box` / `take_box` / `stack_box` stream a class through a `lax.map` over boxes of
+  (rows, groups, spatial blocks): each step reads its blocks straight from the [R, L, F] sequence with one
+  dynamic slice, so no reordered copy of the whole sequence (nor an f32 copy of it) is ever live.
 """
 
 from __future__ import annotations
@@ -19,8 +22,17 @@ from __future__ import annotations
 import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+from httm_jax.ops.backend import targets_gpu
+
+# f32 bytes of the block data of one streamed step (`chunk_box`): small enough that the temporaries of a
+# step are a rounding error next to q/k/v at thousands of frames, large enough that the steps stay few (on
+# GPU every step is a few kernel launches).
+CHUNK_BYTES_CPU = 32 * 2**20
+CHUNK_BYTES_GPU = 512 * 2**20
 
 
 class TemporalReorder(NamedTuple):
@@ -247,3 +259,116 @@ def from_blocks(parts, special, ri: TemporalReorder):
 def class_positions(ri: TemporalReorder, cls: BlockClass) -> np.ndarray:
     """Original positions of the class's slots [nb_c, size_c] (numpy; == ri.blocks[cls.block_ids] cut to size)."""
     return ri.blocks[cls.block_ids, :cls.size]
+
+
+# ------------------------------------------------------------------------------------------ streamed boxes
+
+
+class Box(NamedTuple):
+    """A `lax.map` over a grid [R, G, J] of blocks (R rows = batch * heads, G groups, J spatial blocks of a
+    class) in steps of r x g x j blocks (each dividing its axis); step i covers box (i // (ng * nj),
+    (i // nj) % ng, i % nj)."""
+
+    rows: int
+    groups: int
+    spatial: int
+    r: int
+    g: int
+    j: int
+
+    @property
+    def steps(self) -> int:
+        return (self.rows // self.r) * (self.groups // self.g) * (self.spatial // self.j)
+
+    @property
+    def blocks(self) -> int:
+        """Blocks of one step (r * g * j)."""
+        return self.r * self.g * self.j
+
+
+def _divisor(n: int, limit: int) -> int:
+    """Largest divisor of n that is <= limit (>= 1)."""
+    for d in range(max(1, min(n, limit)), 0, -1):
+        if n % d == 0:
+            return d
+    return 1
+
+
+def chunk_bytes() -> int:
+    """Default f32 bytes of a streamed step's blocks (CHUNK_BYTES_GPU when targeting a GPU)."""
+    return CHUNK_BYTES_GPU if targets_gpu() else CHUNK_BYTES_CPU
+
+
+def chunk_box(rows: int, groups: int, spatial: int, block_bytes: int, max_bytes: int | None = None) -> Box:
+    """Steps over a [rows, groups, spatial] grid of blocks of `block_bytes` each, about max_bytes a step:
+    whole (row, all groups) slabs when they fit, else groups of one row, else spatial blocks of one group."""
+    max_bytes = chunk_bytes() if max_bytes is None else max_bytes
+    nmax = max(1, max_bytes // max(1, block_bytes))
+    if groups * spatial <= nmax:
+        return Box(rows, groups, spatial, _divisor(rows, nmax // (groups * spatial)), groups, spatial)
+    if spatial <= nmax:
+        return Box(rows, groups, spatial, 1, _divisor(groups, nmax // spatial), spatial)
+    return Box(rows, groups, spatial, 1, 1, _divisor(spatial, nmax))
+
+
+def _start(box: Box, i):
+    ng, nj = box.groups // box.g, box.spatial // box.j
+    return (i // (ng * nj)) * box.r, ((i // nj) % ng) * box.g, (i % nj) * box.j
+
+
+def _bits(dtype):
+    """The unsigned integer type of a half-precision float (None for other dtypes)."""
+    return jnp.uint16 if dtype in (jnp.bfloat16, jnp.float16) else None
+
+
+def read_box(x, ri: TemporalReorder, cls: BlockClass, box: Box, i):
+    """Blocks of step i (traced) of class `cls`, read from x [R, L, F] (original order) with one dynamic
+    slice -> [box.blocks, cls.size, F], in the order of `to_blocks(x, ri, cls)` within the box.
+
+    Half-precision x is sliced as its uint16 bits: XLA CPU upcasts a bf16 dynamic slice to f32 and hoists
+    that convert out of the loop, i.e. an f32 copy of the whole sequence per array (2x its size)."""
+    rows, f = x.shape[0], x.shape[-1]
+    dtype, bits = x.dtype, _bits(x.dtype)
+    x = x.reshape(rows, ri.num_frames, ri.tokens_per_frame, f)
+    if bits is not None:
+        x = jax.lax.bitcast_convert_type(x, bits)
+    r0, g0, j0 = _start(box, i)
+    t, w = cls.frames, cls.width
+    zero = jnp.zeros((), jnp.int32)
+    y = jax.lax.dynamic_slice(
+        x, (r0, cls.frame_start + g0 * t, ri.num_special + cls.token_start + j0 * w, zero),
+        (box.r, box.g * t, box.j * w, f))
+    y = y.reshape(box.r, box.g, t, box.j, w, f).transpose(0, 1, 3, 2, 4, 5).reshape(box.blocks, t * w, f)
+    return jax.lax.bitcast_convert_type(y, dtype) if bits is not None else y
+
+
+def take_box(a, box: Box, i):
+    """Entries of step i of a grid array a [R or 1, G, J, ...] -> [box.blocks, ...] (an R of 1 is shared
+    by every row: per-block static tables). Half precision is sliced as uint16 bits (see `read_box`)."""
+    r0, g0, j0 = _start(box, i)
+    dtype, bits = a.dtype, _bits(a.dtype)
+    if bits is not None:
+        a = jax.lax.bitcast_convert_type(a, bits)
+    shared = a.shape[0] == 1
+    starts = (0 if shared else r0, g0, j0) + (0,) * (a.ndim - 3)
+    sizes = (1 if shared else box.r, box.g, box.j) + a.shape[3:]
+    y = jax.lax.dynamic_slice(a, starts, sizes)
+    y = jnp.broadcast_to(y, (box.r, box.g, box.j) + a.shape[3:]).reshape(box.blocks, *a.shape[3:])
+    return jax.lax.bitcast_convert_type(y, dtype) if bits is not None else y
+
+
+def stack_box(y, box: Box):
+    """Outputs of all steps y [steps, box.blocks, ...] -> [R, G * J, ...] in class block order."""
+    rest = y.shape[2:]
+    nr, ng, nj = box.rows // box.r, box.groups // box.g, box.spatial // box.j
+    y = y.reshape(nr, ng, nj, box.r, box.g, box.j, *rest)
+    k = len(rest)
+    y = y.transpose(0, 3, 1, 4, 2, 5, *range(6, 6 + k))
+    return y.reshape(box.rows, box.groups * box.spatial, *rest)
+
+
+def map_box(fn, box: Box):
+    """lax.map of fn(i) over the steps of `box`; every output leaf [box.blocks, ...] is stacked back to
+    [R, G * J, ...] (class block order)."""
+    out = jax.lax.map(fn, jnp.arange(box.steps, dtype=jnp.int32))
+    return jax.tree_util.tree_map(lambda y: stack_box(y, box), out)
