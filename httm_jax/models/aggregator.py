@@ -7,6 +7,7 @@ Params under `aggregator`: `patch_embed` (DinoViT), `camera_token` [1, 2, 1, C],
 Memory (as FastVGGT's VGGT*): only the layers the heads read are kept. The depth loop is one `lax.scan`
 (one per run of layers with the same merge setting) that writes each requested layer into a carried
 buffer in place; no other layer is stacked, and layers after the last requested one are never computed.
+The buffer's dtype is `config.kept_layers_dtype` (bf16 halves it; the heads read the rounded tokens).
 """
 
 from __future__ import annotations
@@ -119,7 +120,8 @@ class Aggregator(nn.Module):
         slot_of[wanted] = np.arange(len(wanted), dtype=np.int32)
         merged = self.merged_layers()
         frame_block = self.block()
-        buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), jnp.float32)
+        kept = jnp.dtype(getattr(c, "kept_layers_dtype", "float32"))  # VGGTConfig.kept_layers_dtype
+        buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), kept)
         run_stats = []
         for start, stop in merge_runs(stop_at, merged):
             global_block = self.block(c.merge if merged[start] else None, c.frame_axis)
@@ -136,7 +138,7 @@ class Aggregator(nn.Module):
                     g, state = g
                     stats = state["intermediates"]["attn"]["merge_stats"][0]
                 both = jnp.concatenate([f.reshape(b, s, n_tok, dim), g.reshape(b, s, n_tok, dim)], axis=-1)
-                out = jax.lax.dynamic_update_index_in_dim(out, both, slot, axis=0)
+                out = jax.lax.dynamic_update_index_in_dim(out, both.astype(out.dtype), slot, axis=0)
                 return (g.reshape(b * s, n_tok, dim), out), stats
 
             xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop),

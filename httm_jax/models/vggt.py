@@ -47,7 +47,9 @@ class VGGTConfig:
     not read.
     enable_*: which heads exist (their params and outputs). dtype "float32" or "bfloat16" (the official
     bf16 recipe: matmuls and attention in bf16, LayerNorms / residual stream / heads in fp32).
-    dpt_frames_chunk: frames per DPT chunk. merge: None (dense), HTTMConfig or FastVGGTConfig, applied to
+    dpt_frames_chunk: frames per DPT chunk. kept_layers_dtype: storage of the aggregator layers the heads
+    read ("float32", or "bfloat16": half the memory of the largest per-frame buffer, the heads still compute
+    in fp32 from the rounded tokens; see benchmarks/memory_plan.py). merge: None (dense), HTTMConfig or FastVGGTConfig, applied to
     the global blocks listed in merge_layers (None: all of them). frame_axis: None, or the name of the
     mesh axis the frames are sharded over (global attention then runs frame-sharded; see httm_jax.sharding).
     """
@@ -72,6 +74,7 @@ class VGGTConfig:
     enable_track: bool = True
     dtype: str = "float32"
     dpt_frames_chunk: int = 8
+    kept_layers_dtype: str = "float32"
     merge: MergeConfig = None
     merge_layers: Optional[tuple[int, ...]] = None
     frame_axis: Optional[str] = None
@@ -88,6 +91,9 @@ class VGGTConfig:
         head_dim = self.embed_dim // self.num_heads
         if self.rope_freq > 0 and head_dim % 4:
             raise ValueError(f"2D RoPE needs a head dim divisible by 4; embed_dim / num_heads = {head_dim}")
+        if self.kept_layers_dtype not in _DTYPES:
+            raise ValueError(f"kept_layers_dtype={self.kept_layers_dtype!r} is unknown: choose one of "
+                             f"{', '.join(_DTYPES)}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"dtype={self.dtype!r} is unknown: choose one of {', '.join(_DTYPES)}")
         for name, cls in _NESTED.items():

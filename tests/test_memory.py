@@ -1,0 +1,107 @@
+"""Memory: the temporaries of one merged global-attention call stay near its q/k/v (XLA's buffer assignment,
+nothing allocated), the streamed matching equals the block-layout matching, and the bf16 kept-layers option
+(VGGTConfig.kept_layers_dtype) of the aggregator."""
+
+import dataclasses
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from httm_jax.ops import HTTMConfig, attention, dense_attention, httm_attention
+from httm_jax.ops import matching as mt
+from httm_jax.ops import reorder as ro
+
+FIXTURE = pathlib.Path(__file__).parent / "fixtures" / "tiny"
+
+
+def _temp(fn, *shapes):
+    return jax.jit(fn).lower(*shapes).compile().memory_analysis().temp_size_in_bytes
+
+
+@pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float32])
+def test_httm_temporaries_near_qkv(dtype, monkeypatch):
+    """60 frames of 1041 tokens, 4 heads: one httm call's scratch is at most 1.5x its q/k/v (it was 4.9x
+    in bf16 before the streamed matching/aggregation); the dense CPU path's too. The streamed steps are
+    shrunk to 2 MiB so that their fixed scratch stays small next to these small q/k/v, as the default
+    32 MiB is next to q/k/v of hundreds of frames (measured there, H=16: httm 1.21x at 100 frames, 1.14x
+    at 300; dense 1.15x, 1.12x)."""
+    monkeypatch.setattr(ro, "CHUNK_BYTES_CPU", 2 * 2**20)
+    monkeypatch.setattr(attention, "RAGGED_LOGITS_BYTES", 2 * 2**20)  # the dense path's logits tile, alike
+    s, p, h, e = 60, 1041, 4, 64
+    sd = jax.ShapeDtypeStruct((1, h, s * p, e), dtype)
+    qkv = 3 * sd.size * sd.dtype.itemsize
+    t = _temp(lambda q, k, v: httm_attention(q, k, v, num_frames=s, config=HTTMConfig()), sd, sd, sd)
+    assert t <= 1.5 * qkv, (t / qkv)
+    t = _temp(lambda q, k, v: dense_attention(q, k, v), sd, sd, sd)
+    assert t <= 1.5 * qkv, (t / qkv)
+
+
+@pytest.mark.parametrize("chunk", [None, 1])
+def test_match_class_equals_block_layout(chunk):
+    """match_class (reads the blocks from the sequence, streamed in boxes) == match_blocks(to_blocks(x))
+    (same assignments; scores to 1 ulp), for every block class of a ragged shape; chunk=1 byte forces one
+    block per step."""
+    cfg = HTTMConfig(spatial_block=4, temporal_block=3, num_special_tokens=2)
+    s, p = 7, 13
+    ri = ro.temporal_reorder_index(s, p, cfg)
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 3, s * p, 8), jnp.float32)
+    for cls in ro.block_classes(ri):
+        valid = np.ones((cls.num_blocks, cls.size), bool)
+        f0 = np.zeros_like(valid)
+        plan = mt.select_dst(valid, f0, cls.block_ids, merge_ratio=0.6, anchor=False)
+        ref = jax.jit(lambda a: mt.match_blocks(ro.to_blocks(a, ri, cls), plan, chunk_bytes=10**9))(x)
+        got = jax.jit(lambda a: mt.match_class(a, ri, cls, plan, chunk_bytes=chunk))(x)
+        np.testing.assert_array_equal(np.asarray(ref[0]), np.asarray(got[0]))     # assignments: exact
+        # scores: XLA vectorises other step shapes differently (1 ulp of fp32)
+        np.testing.assert_allclose(np.asarray(ref[1]), np.asarray(got[1]), rtol=1e-6, atol=1e-7)
+
+
+def test_box_roundtrip():
+    """read_box + stack_box over every step give to_blocks (the streamed layout), any box shape."""
+    cfg = HTTMConfig(spatial_block=3, temporal_block=2, num_special_tokens=1)
+    s, p = 6, 10
+    ri = ro.temporal_reorder_index(s, p, cfg)
+    x = jnp.arange(4 * s * p, dtype=jnp.int32).reshape(4, s * p, 1).astype(jnp.bfloat16)
+    for cls in ro.block_classes(ri):
+        for nbytes in (1, cls.size * 4, cls.size * 4 * cls.spatial, 10**9):
+            box = ro.chunk_box(4, cls.groups, cls.spatial, cls.size * 4, nbytes)
+            got = ro.map_box(lambda i: ro.read_box(x, ri, cls, box, i), box)
+            np.testing.assert_array_equal(np.asarray(got, np.float32),
+                                          np.asarray(ro.to_blocks(x, ri, cls), np.float32))
+
+
+def _tiny():
+    from safetensors.numpy import load_file
+
+    from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights import from_torch_state_dict
+
+    cfg = VGGTConfig.from_reference_json(FIXTURE / "config.json", enable_track=False)
+    sd = {k: v for k, v in load_file(str(FIXTURE / "weights.safetensors")).items()
+          if not k.startswith("track_head.")}
+    return cfg, from_torch_state_dict(sd, cfg)
+
+
+def test_kept_layers_bf16_option():
+    """kept_layers_dtype: "float32" (default) is the model as before; "bfloat16" stays within 2e-2 relative
+    of it on the tiny golden weights (the heads read tokens rounded to bf16: ~3 significant digits)."""
+    from httm_jax.models.vggt import VGGT
+
+    cfg, params = _tiny()
+    assert cfg.kept_layers_dtype == "float32"
+    images = jax.random.uniform(jax.random.PRNGKey(1), (1, 3, cfg.img_size, cfg.img_size, 3))
+    ref = jax.jit(lambda p, x: VGGT(cfg).apply(p, x))(params, images)
+    half = jax.jit(lambda p, x: VGGT(dataclasses.replace(cfg, kept_layers_dtype="bfloat16")).apply(p, x))(
+        params, images)
+    for key in ("depth", "world_points", "pose_enc"):
+        if key not in ref:
+            continue
+        a, b = np.asarray(ref[key]), np.asarray(half[key])
+        err = np.abs(a - b).max() / max(np.abs(a).max(), 1e-6)
+        assert err < 2e-2, (key, err)
+    with pytest.raises(ValueError, match="kept_layers_dtype"):
+        dataclasses.replace(cfg, kept_layers_dtype="float16")
