@@ -1,0 +1,144 @@
+"""Multi-process frame sharding (httm_jax.distributed): 2 processes x 2 CPU devices on 127.0.0.1 with JAX's
+own distributed runtime (gloo collectives), equal to the single-device model on the tiny golden weights.
+
+The workers are this file run as a script (`python tests/test_distributed.py --worker PID PORT DIR`); each
+restores the orbax checkpoint with the replicated target sharding, feeds only its own frames and writes its
+outputs (its own frames, and every frame via the all-gather) to DIR/out_PID.npz.
+Tolerance: as tests/test_sharding.py, max |sharded - single| <= 1e-5 * max |single| per output (fp32,
+highest precision; only the summation order of attention over the gathered keys differs).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+FIXTURE = ROOT / "tests" / "fixtures" / "tiny"
+NUM_PROCESSES, DEVICES_PER_PROCESS, FRAMES = 2, 2, 4
+HEIGHT, WIDTH = 56, 70
+RTOL = 1e-5
+KEYS = ("pose_enc", "depth", "depth_conf")
+HEADS = {"enable_track": False, "enable_point": False}  # the point head is the depth head's twin: skipped
+
+
+def _worker(pid: int, port: int, folder: str) -> None:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={DEVICES_PER_PROCESS}")
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    import jax
+
+    jax.config.update("jax_platforms", "cpu")
+    jax.config.update("jax_default_matmul_precision", "highest")
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    import numpy as np
+
+    from httm_jax import distributed as dist
+
+    dist.initialize(f"127.0.0.1:{port}", NUM_PROCESSES, pid)
+    mesh = dist.global_frame_mesh()
+    images = np.load(os.path.join(folder, "images.npy"))
+    model, params = dist.load_params(os.path.join(folder, "ckpt"), mesh, overrides=HEADS)
+    mine = dist.local_frames(FRAMES, mesh)
+    out = dist.distributed_apply(model, params, images[:, mine], FRAMES, mesh, gather="none")
+    local = dist.gather_outputs(out, FRAMES, mesh, gather="local")
+    full = dist.gather_outputs(out, FRAMES, mesh, gather="all")
+    try:
+        dist.local_frames(FRAMES + 1, mesh)
+        err = ""
+    except ValueError as e:
+        err = str(e)
+    res = {"start": mine.start, "stop": mine.stop, "devices": len(jax.devices()),
+           "local_devices": len(jax.local_devices()), "error": err}
+    for k in KEYS:
+        res["local_" + k] = local[k]
+        res["all_" + k] = full[k]
+    np.savez(os.path.join(folder, f"out_{pid}.npz"), **res)
+    jax.distributed.shutdown()
+
+
+# ============================================================================================== test side
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_equal_single_device(tmp_path):
+    import jax
+    import numpy as np
+    import pytest
+    from safetensors.numpy import load_file
+
+    from httm_jax.checkpoint import save_pretrained
+    from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.weights import from_torch_state_dict
+
+    if not (FIXTURE / "weights.safetensors").exists():
+        pytest.skip("tiny fixture weights are absent")
+    cfg = VGGTConfig.from_reference_json(FIXTURE / "config.json", **HEADS)
+    sd = {k: v for k, v in load_file(str(FIXTURE / "weights.safetensors")).items()
+          if not k.startswith(("track_head.", "point_head."))}
+    params = from_torch_state_dict(sd, cfg)
+    save_pretrained(tmp_path / "ckpt", params, cfg)
+    images = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (1, FRAMES, HEIGHT, WIDTH, 3)), np.float32)
+    np.save(tmp_path / "images.npy", images)
+
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("XLA_FLAGS", None)
+    procs = [subprocess.Popen([sys.executable, __file__, "--worker", str(pid), str(port), str(tmp_path)],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for pid in range(NUM_PROCESSES)]
+    logs = []
+    for p in procs:
+        try:
+            logs.append(p.communicate(timeout=300)[0])
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+    for p, log in zip(procs, logs):
+        assert p.returncode == 0, log[-3000:]
+
+    ref = jax.jit(VGGT(cfg).apply)(params, images)
+    per = FRAMES // NUM_PROCESSES
+    for pid in range(NUM_PROCESSES):
+        got = np.load(tmp_path / f"out_{pid}.npz")
+        assert int(got["devices"]) == NUM_PROCESSES * DEVICES_PER_PROCESS
+        assert int(got["local_devices"]) == DEVICES_PER_PROCESS
+        assert (int(got["start"]), int(got["stop"])) == (pid * per, (pid + 1) * per)
+        assert "cannot be split evenly over 2 processes" in str(got["error"])
+        for k in KEYS:
+            want = np.asarray(ref[k])
+            scale = np.abs(want).max()
+            full = got["all_" + k]
+            assert full.shape == want.shape, (k, full.shape)
+            assert np.abs(full - want).max() <= RTOL * scale, k
+            local = got["local_" + k]
+            np.testing.assert_array_equal(local, full[:, pid * per:(pid + 1) * per])
+
+
+def test_bad_process_arguments():
+    import pytest
+
+    from httm_jax import distributed as dist
+
+    with pytest.raises(ValueError, match="process_id"):
+        dist.initialize("127.0.0.1:1", 2, 2)
+    with pytest.raises(ValueError, match="num_processes"):
+        dist.initialize("127.0.0.1:1", 0, 0)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "--worker":
+        _worker(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
+    else:
+        raise SystemExit("usage: python tests/test_distributed.py --worker PID PORT DIR")
