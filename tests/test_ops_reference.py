@@ -96,7 +96,6 @@ def ref_httm(q, k, v, S, cfg):
     special = np.array([f * P + i for f in range(S) for i in range(nsp)], int)
     n_patch = S * (P - nsp)
     budget = half_up(cfg.q_outlier_ratio * H * n_patch)
-    cap = 0 if budget == 0 else max(1, min(math.ceil(cfg.outlier_capacity * budget / H - 1e-9), n_patch, budget))
     out = np.zeros_like(q)
     n_out = np.zeros((B, H), int)
     for b in range(B):
@@ -113,12 +112,11 @@ def ref_httm(q, k, v, S, cfg):
                 dev[counts[a] <= 1] = 0.0
                 qinfo[h, bi] = (dq, a)
                 devs += [(dev[i], h, bi, i) for i in range(len(pos))]
-        # global quantile: the budget largest positive deviations; each head keeps its largest `cap`
+        # global quantile (paper, step 3): the budget largest positive deviations over all heads, no cap
         cands = sorted([d for d in devs if d[0] > 0], key=lambda d: -d[0])[:budget]
-        per_head = {h: sorted([d for d in cands if d[1] == h], key=lambda d: -d[0])[:cap] for h in range(H)}
-        outlier = {(d[1], d[2], d[3]) for h in range(H) for d in per_head[h]}
+        outlier = {(d[1], d[2], d[3]) for d in cands}
         for h in range(H):
-            n_out[b, h] = len(per_head[h])
+            n_out[b, h] = sum(1 for d in cands if d[1] == h)
             keys = [k[b, h, special]]
             vals = [v[b, h, special]]
             bias = [np.zeros(len(special))]
@@ -263,65 +261,77 @@ def test_aggregation_matches_reference():
     np.testing.assert_allclose(mb, means, atol=2e-2)
 
 
-@pytest.mark.parametrize("ratio,factor", [(0.1, 2.0), (0.25, 1.0), (0.1, 3.0)])
-def test_quantile_mask_matches_reference(ratio, factor):
+@pytest.mark.parametrize("ratio,skew", [(0.1, 1.0), (0.25, 1.0), (0.1, 50.0)])
+def test_quantile_mask_matches_reference(ratio, skew):
+    """The budget largest deviations over all heads, however they fall: skew 50 puts every outlier in the
+    last head (no per-head cap)."""
     rng = np.random.default_rng(1)
     B, H, M = 2, 4, 50
-    dev = rng.random((B, H, M)).astype(np.float32) * (1 + np.arange(H))[None, :, None]   # heads differ
+    scale = (1 + np.arange(H)) * np.where(np.arange(H) == H - 1, skew, 1.0)
+    dev = rng.random((B, H, M)).astype(np.float32) * scale[None, :, None]
     dev[:, :, :5] = 0.0                                                                  # singletons
     budget = agg.outlier_budget(ratio, H, M)
-    cap = agg.outlier_capacity(budget, H, factor, M)
-    out = jax.jit(lambda d: agg.select_outliers(d, budget, cap))(jnp.asarray(dev))
+    out = jax.jit(lambda d: agg.select_outliers(d, budget))(jnp.asarray(dev))
     for b in range(B):
         flat = [(dev[b, h, i], h, i) for h in range(H) for i in range(M) if dev[b, h, i] > 0]
         top = sorted(flat, key=lambda t: -t[0])[:budget]
         for h in range(H):
-            mine = sorted([t for t in top if t[1] == h], key=lambda t: -t[0])
-            kept = {t[2] for t in mine[:cap]}
-            got = set(np.asarray(out.slots[b, h])[np.asarray(out.keep[b, h])].tolist())
-            assert got == kept
-            assert int(out.selected[b, h]) == len(mine)
-            assert int(out.overflow[b, h]) == max(0, len(mine) - cap)
-        assert int(out.selected[b].sum()) == budget
+            mine = {t[2] for t in top if t[1] == h}
+            assert set(np.flatnonzero(np.asarray(out.mask[b, h])).tolist()) == mine
+            assert int(out.count[b, h]) == len(mine)
+        assert int(out.count[b].sum()) == budget
+        # the packed index list: head-major ascending, padded with H * M
+        want = sorted(t[1] * M + t[2] for t in top)
+        np.testing.assert_array_equal(np.asarray(out.index[b]), want + [H * M] * (out.index.shape[1] - budget))
+    if skew > 1:
+        assert int(out.count[:, -1].min()) == budget                 # one head holds the whole budget
 
 
-def test_histogram_quantile_approximates_exact():
+def test_histogram_quantile_matches_exact():
+    """One histogram algorithm (httm_jax.kernels.quantile): with distinct deviations, the same selection
+    as top_k."""
     rng = np.random.default_rng(2)
     B, H, M = 2, 4, 3000
     dev = jnp.asarray(rng.gamma(2.0, 1.0, (B, H, M)).astype(np.float32))
     budget = agg.outlier_budget(0.1, H, M)
-    ex = agg.select_outliers(dev, budget, budget, "exact")
-    flat = dev.reshape(B, -1)
-    # the XLA fallback: two 2048-bin passes, tau <= the exact one, overshoot only inside the last bin
-    tau = np.asarray(jax.jit(lambda d: agg._histogram_threshold(d, budget))(flat))
-    for b in range(B):
-        n = int((np.asarray(flat[b]) >= tau[b]).sum())
-        assert budget <= n <= budget * 1.01 + 2 and tau[b] <= float(ex.tau[b]) + 1e-6
-    # select_outliers(histogram) with whichever threshold is installed: about the budget, and a threshold
-    hi = jax.jit(lambda d: agg.select_outliers(d, budget, budget, "histogram"))(dev)
-    for b in range(B):
-        n = int(hi.selected[b].sum())
-        assert abs(n - budget) <= budget * 0.01 + 2
-        sel = np.zeros((H, M), bool)
-        for h in range(H):
-            sel[h, np.asarray(hi.slots[b, h])[np.asarray(hi.keep[b, h])]] = True
-        d = np.asarray(dev[b])
-        assert d[sel].min() >= d[~sel].max()              # every selected >= every other
+    ex = jax.jit(lambda d: agg.select_outliers(d, budget, "exact"))(dev)
+    hi = jax.jit(lambda d: agg.select_outliers(d, budget, "histogram"))(dev)
+    np.testing.assert_array_equal(np.asarray(hi.mask), np.asarray(ex.mask))
+    np.testing.assert_array_equal(np.asarray(hi.index), np.asarray(ex.index))
+    np.testing.assert_array_equal(np.asarray(hi.count).sum(-1), [budget] * B)
 
 
 @pytest.mark.parametrize("S,P,n_s,n_t,nsp", CASES)
 def test_httm_matches_numpy_reference(S, P, n_s, n_t, nsp):
     """Whole call (reorder, matching, aggregation, quantile mask, centroids without outliers, proportional
     attention, unmerge, inverse permutation) against the loop reference."""
+    _check_httm(S, P, n_s, n_t, nsp, proportional=True)
+
+
+@pytest.mark.parametrize("S,P,n_s,n_t,nsp", CASES[:2])
+def test_httm_default_non_proportional_matches_numpy_reference(S, P, n_s, n_t, nsp):
+    """The default proportional_attention=False against the same reference."""
+    _check_httm(S, P, n_s, n_t, nsp, proportional=False)
+
+
+def test_httm_one_noisy_head_takes_most_outliers():
+    """No per-head cap: a head with 4x larger queries holds most of the global budget (reference agrees)."""
+    n_out = _check_httm(7, 23, 4, 3, 5, proportional=False, noisy_head=4.0)
+    assert (n_out[:, -1] > 0.6 * n_out.sum(-1)).all()
+
+
+def _check_httm(S, P, n_s, n_t, nsp, proportional, noisy_head=1.0):
     cfg = cfg_of(n_s, n_t, nsp, q_merge_ratio=0.6, kv_merge_ratio=0.5, q_outlier_ratio=0.15,
-                 proportional_attention=True, outlier_capacity=1.5)
+                 proportional_attention=proportional)
     B, H, E = 2, 3, 8
     q, k, v = (rand((B, H, S * P, E), s) for s in (10, 11, 12))
+    q = q.at[:, -1].multiply(noisy_head)
     out, stats = jax.jit(lambda q, k, v: ht.httm_attention(q, k, v, num_frames=S, config=cfg,
                                                            return_stats=True))(q, k, v)
     ref, n_out = ref_httm(q, k, v, S, cfg)
     np.testing.assert_allclose(np.asarray(out), ref, atol=2e-5)
     np.testing.assert_array_equal(np.asarray(stats["outliers"]), n_out)
+    return n_out
 
 
 def test_fastvggt_matches_numpy_reference():

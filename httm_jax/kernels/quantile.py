@@ -24,7 +24,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-__all__ = ["histogram_threshold", "histogram_threshold_ge", "exact_threshold", "histogram_final_bin"]
+__all__ = ["histogram_threshold", "histogram_threshold_ge", "threshold_ge", "exact_threshold", "histogram_final_bin"]
 
 _TOTAL_BITS = 31  # nonnegative float32: the sign bit is always 0
 
@@ -53,10 +53,11 @@ def _as_bits(values, valid):
     return u, ok
 
 
-def _radix_select(values, valid, *, budget, bits):
+def _radix_select(values, valid, *, budget, bits, reduce_sum=None):
     """Digits of the rank-`budget` (0-based, descending) valid value (traced inside a jit).
 
-    Returns (prefix [B] uint32: its resolved top bits, shift: the static number of unresolved low bits,
+    reduce_sum: combines the per-row histograms of a row split across devices (e.g. a lax.psum over a
+    mesh axis inside shard_map); None: the row is whole. Returns (prefix [B] uint32: its resolved top bits, shift: the static number of unresolved low bits,
     above [B] int32: count of valid values above the final bin)."""
     u, ok = _as_bits(values, valid)
     b = values.shape[0]
@@ -76,6 +77,8 @@ def _radix_select(values, valid, *, budget, bits):
             cand = ok & ((u >> top_shift) == prefix[:, None])
         digit = ((u >> shift) & (nbins - 1)).astype(jnp.int32)
         hist = jnp.zeros((b, nbins), jnp.int32).at[rows, digit].add(cand.astype(jnp.int32))
+        if reduce_sum is not None:
+            hist = reduce_sum(hist)
         # from_top[d] = count of candidates with a digit > d.
         from_top = jnp.cumsum(hist[:, ::-1], axis=1)[:, ::-1] - hist
         # The selected digit: the largest d with from_top[d] <= rank < from_top[d] + hist[d].
@@ -165,6 +168,23 @@ def histogram_threshold_ge(dev, budget, *, bits: tuple[int, ...] = (16, 15)):
 
 @functools.partial(jax.jit, static_argnames=("bits",))
 def _histogram_threshold_ge(dev, *, budget, bits):
+    return threshold_ge(dev, budget, bits=bits)
+
+
+def threshold_ge(dev, budget, *, bits: tuple[int, ...] = (16, 15), reduce_sum=None):
+    """The one histogram threshold of HTTM (traced; call it inside a jit or shard_map).
+
+    dev [B, M] f32, slots <= 0 (or -inf) never count; returns tau [B] f32 such that the selection
+    dev >= tau holds at most `budget` slots per row (exactly the budget largest with the default digits
+    when the values are distinct). reduce_sum: how per-device partial histograms and counts of a row
+    split over devices combine (lax.psum over the mesh axis); None when the row is whole.
+    """
     cand = dev > 0
-    tau = _histogram_threshold(dev, cand, budget=budget, bits=bits)
+    prefix, shift, _ = _radix_select(dev, cand, budget=budget, bits=bits, reduce_sum=reduce_sum)
+    low = jnp.uint32((1 << shift) - 1)
+    tau = jax.lax.bitcast_convert_type((prefix << shift) | low, jnp.float32)
+    count = jnp.sum(cand, axis=1, dtype=jnp.int32)
+    if reduce_sum is not None:
+        count = reduce_sum(count)
+    tau = jnp.where(count > budget, tau, -jnp.inf)
     return jnp.nextafter(tau, jnp.float32(jnp.inf))

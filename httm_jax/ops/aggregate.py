@@ -8,7 +8,8 @@ The Pallas kernels in `httm_jax.kernels.aggregation` implement the same signatur
 picks one of the two from `HTTMConfig.aggregation`.
 
 `select_outliers` is the global quantile (BlockAggregateQuantile) over all heads and patch tokens of one
-batch element under a static per-head capacity: exact (top_k) or a two-pass histogram approximation.
+batch element, with no per-head cap: exact (top_k) or the radix histogram of httm_jax.kernels.quantile,
+on one device or with the slot axis split over the devices of a mesh axis.
 """
 
 from __future__ import annotations
@@ -107,15 +108,16 @@ def aggregation_impl(aggregation: str):
 
 
 class Outliers(NamedTuple):
-    """Outliers of one call. slots [B, H, C] int32: slot index (into the per-head slot axis) of each of a
-    head's C capacity entries; keep [B, H, C] bool: entry holds an outlier (largest deviations first);
-    selected [B, H] int32: the head's share of the global budget; overflow [B, H] int32: of those, the ones
-    beyond the capacity (they stay merged); tau [B] f32: the threshold (smallest selected deviation)."""
+    """The outliers of one call (of one device's slots when the slot axis is split over devices).
 
-    slots: jnp.ndarray
-    keep: jnp.ndarray
-    selected: jnp.ndarray
-    overflow: jnp.ndarray
+    mask [B, H, M] bool: the (head, slot) is an outlier; count [B, H] int32: outliers per head (any split:
+    one head may hold all of them); index [B, C] int32: the outliers as flat indices head * M + slot in
+    ascending order (head-major, so every head's outliers are contiguous), H * M past the last one, with
+    C = min(budget, H * M) (static); tau [B] f32: the threshold (the smallest selected deviation)."""
+
+    mask: jnp.ndarray
+    count: jnp.ndarray
+    index: jnp.ndarray
     tau: jnp.ndarray
 
 
@@ -124,85 +126,51 @@ def outlier_budget(ratio: float, heads: int, num_patch: int) -> int:
     return int(math.floor(ratio * heads * num_patch + 0.5))
 
 
-def outlier_capacity(budget: int, heads: int, factor: float, slots: int) -> int:
-    """Per-head capacity: ceil(factor * budget / H), at most the head's slots (and the budget)."""
-    if budget <= 0:
-        return 0
-    cap = int(math.ceil(factor * budget / heads - 1e-9))
-    return max(1, min(cap, slots, budget))
+def _exact_selection(flat, budget: int, axis):
+    """flat [B, N] (-inf: never) -> (sel [B, N] bool: the budget largest, ties by position; tau [B])."""
+    b, n = flat.shape
+    rows = jnp.arange(b)[:, None]
+    kc = min(budget, n)
+    vals, idx = jax.lax.top_k(flat, kc)                                       # this row's (shard's) best
+    if axis is None:
+        mine, tau = jnp.isfinite(vals), vals[:, -1]
+    else:  # every device offers its best kc; the global top-budget of those is the selection
+        every = jax.lax.all_gather(vals, axis, axis=1, tiled=True)            # [B, D * kc]
+        top, pick = jax.lax.top_k(every, budget)
+        chosen = jnp.zeros(every.shape, bool).at[rows, pick].set(jnp.isfinite(top))
+        mine = jax.lax.dynamic_slice_in_dim(chosen, jax.lax.axis_index(axis) * kc, kc, axis=1)
+        tau = top[:, -1]
+    return jnp.zeros((b, n), bool).at[rows, idx].set(mine), tau
 
 
-def _histogram_threshold(dev, budget: int, bins: int = 2048, passes: int = 2, reduce_sum=None, reduce_max=None):
-    """Approximate tau per row of dev [B, M] (non-candidates are -inf): `passes` histogram passes, each
-    over the bin of the previous one ([0, max] first); tau = the lower edge of the finest bin at which the
-    count of candidates >= that edge first reaches the budget (counting from the top).
-    reduce_sum / reduce_max: combine the counts / the maximum over the shards of a row split across
-    devices (e.g. lax.psum / lax.pmax over a mesh axis); default: the row is whole."""
-    reduce_sum = reduce_sum or (lambda t: t)
-    reduce_max = reduce_max or (lambda t: t)
-    cand = jnp.isfinite(dev)
-    top = reduce_max(jnp.max(jnp.where(cand, dev, 0.0), axis=-1))
-    lo = jnp.zeros_like(top)
-    hi = top * (1.0 + 1e-6) + 1e-30                                       # every candidate < hi
+def select_outliers(dev, budget: int, quantile: str = "exact", *, axis: str | None = None) -> Outliers:
+    """Global outlier selection (BlockAggregateQuantile, HTTM_SPEC step 4): no per-head cap.
 
-    def hist_row(bb, m):
-        return jax.ops.segment_sum(m.astype(jnp.int32), bb, bins)
-
-    for _ in range(passes):  # static, 2 passes
-        width = (hi - lo) / bins
-        inside = cand & (dev >= lo[:, None]) & (dev < hi[:, None])
-        above = reduce_sum(jnp.sum(cand & (dev >= hi[:, None]), axis=-1))
-        bi = jnp.clip(jnp.floor((dev - lo[:, None]) / width[:, None]), 0, bins - 1).astype(jnp.int32)
-        hist = reduce_sum(jax.vmap(hist_row)(bi, inside))                 # [B, bins]
-        from_top = jnp.cumsum(hist[:, ::-1], axis=-1)[:, ::-1] + above[:, None]   # count(dev >= edge_i)
-        ok = from_top >= budget
-        idx = jnp.where(ok.any(-1), bins - 1 - jnp.argmax(ok[:, ::-1], axis=-1), 0)
-        lo = lo + idx * width
-        hi = lo + width
-    return lo
-
-
-def histogram_tau():
-    """The threshold function of quantile="histogram": (dev [B, M], -inf for non-candidates; budget) ->
-    tau [B], selection dev >= tau. `httm_jax.kernels.quantile.histogram_threshold_ge` (radix histogram,
-    exact with its default digits) when that module imports, else this module's two-pass 2048-bin
-    approximation `_histogram_threshold`."""
-    try:
-        mod = importlib.import_module("httm_jax.kernels.quantile")
-        return mod.histogram_threshold_ge
-    except (ImportError, AttributeError):
-        return _histogram_threshold
-
-
-def select_outliers(dev, budget: int, capacity: int, quantile: str = "exact") -> Outliers:
-    """Global outlier selection (BlockAggregateQuantile) with a static per-head capacity.
-
-    dev [B, H, M] f32: deviations of every (head, slot) of a batch element; slots with dev <= 0 (padded,
-    singletons) are never outliers. The budget largest deviations over all heads are the outliers (exact:
-    top_k; ties broken by position), i.e. the ones above the (1 - ratio) quantile tau; "histogram" finds tau
-    with histogram passes instead (`histogram_tau`; the fallback may select slightly more than the budget,
-    the radix kernel of httm_jax.kernels.quantile at most the budget). Each head then
-    keeps at most `capacity` of its selected slots (largest first); the rest are counted as overflow.
+    dev [B, H, M] f32: deviations of every (head, slot) of a batch element; slots with dev <= 0 (singletons)
+    are never outliers. The `budget` largest deviations over all heads are the outliers, however they fall
+    over the heads. "exact": top_k (ties broken by position); "histogram": the radix-histogram threshold of
+    httm_jax.kernels.quantile (exact for distinct values, at most the budget on ties).
+    axis: None when dev holds every slot of the layer; inside shard_map, the mesh axis over which the slot
+    axis M is split (each device passes its own slots; exact: every device offers its top min(budget, H*M)
+    deviations, one all-gather; histogram: the histograms are summed with lax.psum). The selection equals
+    the single-device one (up to ties at the threshold).
     """
+    from httm_jax.kernels import quantile as qt  # noqa: PLC0415 (plain XLA, no Pallas)
+
     b, h, m = dev.shape
-    if budget <= 0 or capacity <= 0:
-        z = jnp.zeros((b, h, max(capacity, 0)), jnp.int32)
-        zi = jnp.zeros((b, h), jnp.int32)
-        return Outliers(z, z.astype(bool), zi, zi, jnp.full((b,), jnp.inf, jnp.float32))
+    cap = min(budget, h * m)
+    if cap <= 0:
+        return Outliers(jnp.zeros((b, h, m), bool), jnp.zeros((b, h), jnp.int32),
+                        jnp.zeros((b, 0), jnp.int32), jnp.full((b,), jnp.inf, jnp.float32))
     flat = jnp.where(dev > 0.0, dev, -jnp.inf).reshape(b, h * m)
     if quantile == "exact":
-        vals, idx = jax.lax.top_k(flat, budget)                               # [B, budget]
-        tau = vals[:, -1]
-        sel = jnp.zeros((b, h * m), bool).at[jnp.arange(b)[:, None], idx].set(jnp.isfinite(vals))
+        sel, tau = _exact_selection(flat, budget, axis)
     elif quantile == "histogram":
-        tau = histogram_tau()(flat, budget)
+        psum = None if axis is None else (lambda t: jax.lax.psum(t, axis))
+        tau = qt.threshold_ge(flat, budget, reduce_sum=psum)
         sel = jnp.isfinite(flat) & (flat >= tau[:, None])
     else:
         raise ValueError(f"quantile={quantile!r} is unknown: choose exact or histogram")
-    sel = sel.reshape(b, h, m)
-    score = jnp.where(sel, dev, -jnp.inf)
-    top, slots = jax.lax.top_k(score, capacity)                               # [B, H, C]
-    keep = jnp.isfinite(top)
-    selected = jnp.sum(sel, axis=-1, dtype=jnp.int32)
-    overflow = selected - jnp.sum(keep, axis=-1, dtype=jnp.int32)
-    return Outliers(slots.astype(jnp.int32), keep, selected, overflow, tau)
+    index = jax.vmap(lambda r: jnp.nonzero(r, size=cap, fill_value=h * m)[0])(sel).astype(jnp.int32)
+    mask = sel.reshape(b, h, m)
+    return Outliers(mask, jnp.sum(mask, axis=-1, dtype=jnp.int32), index, tau)

@@ -4,7 +4,10 @@
   at a time in query chunks whose f32 logits stay under 16 MiB (f32 logits and softmax, any dtype).
 - `ragged_attention`: the per-head query sets of HTTM have different lengths (centroids + a head's share
   of the outliers); every head runs only the query chunks it uses, so padded capacity rows cost nothing.
-  Used off GPU.
+  Kept for `dense_attention`'s per-head steps.
+- `packed_attention`: HTTM's packed query buffer (every head's rows padded to a tile, each tile tagged with
+  its head); only the tiles in use run. The XLA path of httm_jax.ops.httm off GPU (on GPU the Pallas
+  kernel httm_jax.kernels.packed_attention does the same work).
 """
 
 from __future__ import annotations
@@ -141,3 +144,35 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
     flat = lambda x: x.reshape(b * h, *x.shape[2:])  # noqa: E731
     out = jax.lax.map(per_head, (flat(q), flat(k), flat(v), flat(bias), nch.reshape(-1)))
     return out.reshape(b, h, rp, e)[:, :, :r]
+
+
+def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None):
+    """Attention of packed query tiles, each against the keys of its own head (HTTM's query buffer).
+
+    q [B, R, E] with R = tiles * T; tile_head [B, tiles] int32: the head of every tile; used_tiles [B]
+    int32: tiles in use (the rest are padding); k, v [B, H, Lk, E]; bias: optional per-key bias
+    [B, H, Lk]. Each batch element runs its used tiles one after the other (a `fori_loop` with a traced
+    trip count), so the work is the used tiles only. Returns [B, R, E] in q's dtype (rows of unused
+    tiles are 0).
+    """
+    b, r, e = q.shape
+    tiles = tile_head.shape[1]
+    if tile_head.shape[0] != b or r % tiles or k.shape != v.shape or k.shape[0] != b or k.shape[3] != e:
+        raise ValueError(f"packed_attention needs q [B, tiles * T, E], tile_head [B, tiles], k, v [B, H, Lk, E];"
+                         f" got {q.shape}, {tile_head.shape}, {k.shape}, {v.shape}")
+    tile = r // tiles
+    if bias is None:
+        bias = jnp.zeros(k.shape[:3], jnp.float32)
+
+    def per_batch(args):
+        qb, heads, n, kb, vb, bb = args
+
+        def step(t, out):
+            head = heads[t]
+            qi = jax.lax.dynamic_slice_in_dim(qb, t * tile, tile, axis=0)
+            o = attend(qi, kb[head], vb[head], bb[head][None, :])
+            return jax.lax.dynamic_update_slice_in_dim(out, o, t * tile, axis=0)
+
+        return jax.lax.fori_loop(0, n, step, jnp.zeros((r, e), q.dtype))
+
+    return jax.lax.map(per_batch, (q, tile_head, used_tiles, k, v, bias))

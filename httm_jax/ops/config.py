@@ -37,10 +37,11 @@ class HTTMConfig:
     first_frame_anchor: every frame-0 token of a block is a dst (kept as its own cluster).
     proportional_attention: add log(cluster size) of each merged key to the logits.
     num_special_tokens: per-frame tokens (camera + registers) that never merge.
-    outlier_capacity: per-head outlier slots as a multiple of the mean per-head budget (>= 1).
     dst_mode: "strided" (deterministic) or "random" (seeded by `seed`).
     aggregation: "auto" (Pallas on GPU, XLA elsewhere), "xla" or "pallas".
-    quantile: "exact" (top_k) or "histogram" (two-pass approximation).
+    quantile: "exact" (top_k) or "histogram" (radix histogram; exact for distinct deviations).
+    There is no per-head outlier cap (the former `outlier_capacity` is gone): the budget largest
+    deviations over all heads are the outliers, however they fall over the heads.
     """
 
     spatial_block: int = 128
@@ -51,7 +52,6 @@ class HTTMConfig:
     first_frame_anchor: bool = True
     proportional_attention: bool = False
     num_special_tokens: int = 5
-    outlier_capacity: float = 2.0
     dst_mode: str = "strided"
     seed: int = 0
     aggregation: str = "auto"
@@ -64,11 +64,6 @@ class HTTMConfig:
         _check_ratio("kv_merge_ratio", self.kv_merge_ratio)
         _check_ratio("q_outlier_ratio", self.q_outlier_ratio)
         check_int("num_special_tokens", self.num_special_tokens, 0)
-        if not (isinstance(self.outlier_capacity, (int, float)) and self.outlier_capacity >= 1.0):
-            raise ValueError(
-                f"outlier_capacity={self.outlier_capacity!r} is invalid: it must be a number >= 1 "
-                "(a multiple of the mean per-head outlier budget)"
-            )
         _check_choice("dst_mode", self.dst_mode, _DST)
         _check_choice("aggregation", self.aggregation, _AGGREGATIONS)
         _check_choice("quantile", self.quantile, _QUANTILES)

@@ -6,10 +6,11 @@ time them as separately jitted functions:
 
     httm_match(q, k)            reorder (slices + transposes) and head-wise block matching of q and of k
     httm_aggregate(q, k, v, m)  cluster means, deviations, global outlier selection, centroids without the
-                                outliers, the compact query set [specials; centroids; outliers] and key/value
-                                set [specials; centroids] (+ log cluster size bias), the unmerge row index
-    httm_attend(merged)         attention of the query set on the key set, then unmerge (one gather, which
-                                also undoes the reordering)
+                                outliers, the packed query buffer (every head's [specials; centroids; its
+                                outliers], padded to a whole tile) and the key/value set [specials;
+                                centroids] (+ log cluster size bias), the unmerge row index
+    httm_attend(merged)         attention of every query tile on its head's keys, then unmerge (one gather,
+                                which also undoes the reordering)
 
 `httm_deviations(matched)` is the first half of `httm_aggregate` (query deviations), and `httm_aggregate`
 accepts an outlier selection made elsewhere (`outliers=`): frame-sharded execution (httm_jax.sharding)
@@ -18,8 +19,14 @@ selects the outliers over all devices between the two.
 Static layout (numpy, cached per (S, P, config)): `httm_plan`. Blocks are processed per `BlockClass` (at most
 four classes of equal block shape), so ragged blocks cost no padded slots; the cluster count of a class is
 padded to its largest block (only first-frame anchors differ) and compacted before attention.
-Off GPU each head attends with only its used query rows (`ragged_attention`: the heads hold different numbers
-of outliers); on GPU the padded sets go to cuDNN flash attention.
+
+Outliers have no per-head cap (one head may hold the whole budget), so the query rows differ per head. The
+query sets are packed into one buffer per batch element: head h's segment holds its Ns + Kq shared rows
+and its own outliers, padded to a multiple of the attention tile T; every tile belongs to one head
+(`tile_head`). Static size: floor((H * (Ns + Kq) + budget + H * (T - 1)) / T) tiles, so at most
+H * (T - 1) + T padded rows whatever the split. Off GPU, `packed_attention` (XLA) runs only the tiles in
+use; on GPU the Pallas flash-attention kernel `httm_jax.kernels.packed_attention` runs one program per tile
+(unused tiles return at once).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ import numpy as np
 from httm_jax.ops import aggregate as agg
 from httm_jax.ops import reorder as ro
 from httm_jax.ops.backend import targets_gpu
-from httm_jax.ops.attention import dense_attention, ragged_attention
+from httm_jax.ops.attention import auto_chunk, packed_attention, RAGGED_LOGITS_BYTES
 from httm_jax.ops.config import HTTMConfig
 from httm_jax.ops.matching import DstPlan, match_blocks, select_dst
 
@@ -46,7 +53,7 @@ class HTTMPlan(NamedTuple):
     the real clusters (gather order = compact order); slot_offset: start of the class in the slot axis
     (classes back to back, each block frame-major). slot_pos [num_patch]: original position of every slot."""
 
-    ri: ro.TemporalReorder
+    reorder: ro.TemporalReorder
     classes: tuple
     q_dst: tuple
     k_dst: tuple
@@ -59,11 +66,10 @@ class HTTMPlan(NamedTuple):
     num_special: int      # Ns = S * num_special_tokens
     num_q_clusters: int   # Kq (all classes)
     num_k_clusters: int   # Kk
-    budget: int           # global outlier budget per batch element
-    capacity: int         # per-head outlier slots
+    budget: int           # global outlier budget per batch element (no per-head cap)
 
 
-def _class_frame0(ri, cls):
+def _class_frame0(cls):
     slot = np.arange(cls.size)
     first = np.zeros(cls.num_blocks, bool)
     if cls.frame_start == 0:
@@ -72,39 +78,39 @@ def _class_frame0(ri, cls):
 
 
 def _compact(plan: DstPlan, offset: int):
+    """(compact row of every (block, cluster) [nb * d] (-1: padded cluster), flat indices of the real ones)."""
     flat = plan.dst_valid.reshape(-1)
-    idx = np.full(flat.size, -1, np.int32)
-    idx[flat] = offset + np.arange(int(flat.sum()), dtype=np.int32)
-    keep = np.flatnonzero(flat).astype(np.int32)
-    return idx, keep
+    rows = np.full(flat.size, -1, np.int32)
+    rows[flat] = offset + np.arange(int(flat.sum()), dtype=np.int32)
+    real = np.flatnonzero(flat).astype(np.int32)
+    return rows, real
 
 
 @functools.lru_cache(maxsize=64)
 def _plan(num_frames: int, tokens_per_frame: int, heads: int, config: HTTMConfig) -> HTTMPlan:
-    ri = ro.temporal_reorder_index(num_frames, tokens_per_frame, config)
-    classes = ro.block_classes(ri)
-    q_dst, k_dst, q_cmp, k_cmp, q_keep, k_keep, offs, pos = [], [], [], [], [], [], [], []
-    kq = kk = off = 0
+    reorder = ro.temporal_reorder_index(num_frames, tokens_per_frame, config)
+    classes = ro.block_classes(reorder)
+    q_dst, k_dst, q_compact, k_compact, q_keep, k_keep, offsets, positions = [], [], [], [], [], [], [], []
+    q_total = k_total = slot_offset = 0
     for cls in classes:
         valid = np.ones((cls.num_blocks, cls.size), bool)
-        f0 = _class_frame0(ri, cls)
+        frame0 = _class_frame0(cls)
         common = dict(anchor=config.first_frame_anchor, mode=config.dst_mode, seed=config.seed)
-        pq = select_dst(valid, f0, cls.block_ids, merge_ratio=config.q_merge_ratio, stream=0, **common)
-        pk = select_dst(valid, f0, cls.block_ids, merge_ratio=config.kv_merge_ratio, stream=1, **common)
-        cq, keq = _compact(pq, kq)
-        ck, kek = _compact(pk, kk)
-        kq += keq.size
-        kk += kek.size
-        q_dst.append(pq), k_dst.append(pk), q_cmp.append(cq), k_cmp.append(ck)
-        q_keep.append(keq), k_keep.append(kek), offs.append(off)
-        off += cls.num_blocks * cls.size
-        pos.append(ro.class_positions(ri, cls).reshape(-1))
-    slot_pos = np.concatenate(pos).astype(np.int32)
-    budget = agg.outlier_budget(config.q_outlier_ratio, heads, ri.num_patch)
-    capacity = agg.outlier_capacity(budget, heads, config.outlier_capacity, ri.num_patch)
-    return HTTMPlan(ri, classes, tuple(q_dst), tuple(k_dst), tuple(q_cmp), tuple(k_cmp), tuple(q_keep),
-                    tuple(k_keep), tuple(offs), slot_pos, num_frames * config.num_special_tokens, kq, kk,
-                    budget, capacity)
+        q_plan = select_dst(valid, frame0, cls.block_ids, merge_ratio=config.q_merge_ratio, stream=0, **common)
+        k_plan = select_dst(valid, frame0, cls.block_ids, merge_ratio=config.kv_merge_ratio, stream=1, **common)
+        q_rows, q_real = _compact(q_plan, q_total)
+        k_rows, k_real = _compact(k_plan, k_total)
+        q_total += q_real.size
+        k_total += k_real.size
+        q_dst.append(q_plan), k_dst.append(k_plan), q_compact.append(q_rows), k_compact.append(k_rows)
+        q_keep.append(q_real), k_keep.append(k_real), offsets.append(slot_offset)
+        slot_offset += cls.num_blocks * cls.size
+        positions.append(ro.class_positions(reorder, cls).reshape(-1))
+    slot_pos = np.concatenate(positions).astype(np.int32)
+    budget = agg.outlier_budget(config.q_outlier_ratio, heads, reorder.num_patch)
+    return HTTMPlan(reorder, classes, tuple(q_dst), tuple(k_dst), tuple(q_compact), tuple(k_compact),
+                    tuple(q_keep), tuple(k_keep), tuple(offsets), slot_pos,
+                    num_frames * config.num_special_tokens, q_total, k_total, budget)
 
 
 def httm_plan(num_frames: int, tokens_per_frame: int, heads: int, config: HTTMConfig) -> HTTMPlan:
@@ -118,15 +124,15 @@ def _check(q, k, v, num_frames, config):
     if q.ndim != 4 or q.shape != k.shape or q.shape != v.shape:
         raise ValueError(f"httm_attention needs q, k, v of one shape [B, H, L, E]; got {q.shape}, {k.shape}, "
                          f"{v.shape}")
-    l_ = q.shape[2]
-    if not isinstance(num_frames, (int, np.integer)) or num_frames < 1 or l_ % num_frames:
+    length = q.shape[2]
+    if not isinstance(num_frames, (int, np.integer)) or num_frames < 1 or length % num_frames:
         raise ValueError(f"num_frames={num_frames!r} must be a positive integer dividing the sequence length "
-                         f"L={l_} (L = frames * tokens per frame)")
-    p_ = l_ // num_frames
-    if p_ <= config.num_special_tokens:
-        raise ValueError(f"tokens per frame {p_} (L / num_frames) must exceed num_special_tokens="
+                         f"L={length} (L = frames * tokens per frame)")
+    per_frame = length // num_frames
+    if per_frame <= config.num_special_tokens:
+        raise ValueError(f"tokens per frame {per_frame} (L / num_frames) must exceed num_special_tokens="
                          f"{config.num_special_tokens}")
-    return httm_plan(num_frames, p_, q.shape[1], config)
+    return httm_plan(num_frames, per_frame, q.shape[1], config)
 
 
 # ---------------------------------------------------------------------------------------------------- stages
@@ -145,10 +151,14 @@ class Matched(NamedTuple):
 
 
 class Merged(NamedTuple):
-    """Output of `httm_aggregate`: q_set [B, H, Ns + Kq + C, E] ([specials; centroids; outliers], the kept
-    outliers first among the C capacity rows), q_count [B, H] used rows, k_set / v_set [B, H, Ns + Kk, E],
-    bias [B, H, Ns + Kk] f32 or None, row [B, H, L] int32: the q_set row whose output each original token
-    copies; stats: dict of per-head counts."""
+    """Output of `httm_aggregate`.
+
+    q_set [B, R, E]: the packed query rows, R = tiles * T; head h's segment starts at a multiple of T and
+    holds [specials (Ns); centroids (Kq); its outliers], then zero padding to the next tile.
+    tile_head [B, tiles] int32: the head of every tile (tiles past `used_tiles` are padding);
+    used_tiles [B] int32; q_count [B, H] int32: query rows each head uses (Ns + Kq + its outliers);
+    k_set / v_set [B, H, Ns + Kk, E]; bias [B, H, Ns + Kk] f32 or None; row [B, H, L] int32: the q_set
+    row whose output each original token copies; stats: dict of per-head counts."""
 
     q_set: jnp.ndarray
     q_count: jnp.ndarray
@@ -157,20 +167,23 @@ class Merged(NamedTuple):
     bias: object
     row: jnp.ndarray
     stats: dict
+    tile_head: jnp.ndarray
+    used_tiles: jnp.ndarray
 
 
 def httm_match(q, k, *, num_frames: int, config: HTTMConfig) -> Matched:
     """Steps 1-2: reorder q, k [B, H, L, E] into block classes and match each head's blocks."""
     plan = _check(q, k, k, num_frames, config)
-    qb, kb, aq, ak, sq, sk = [], [], [], [], [], []
+    q_blocks, k_blocks, q_assign, k_assign, q_score, k_score = [], [], [], [], [], []
     for c, cls in enumerate(plan.classes):
-        xq = ro.to_blocks(q, plan.ri, cls)
-        xk = ro.to_blocks(k, plan.ri, cls)
-        a, s = match_blocks(xq, plan.q_dst[c])
-        aq.append(a), sq.append(s), qb.append(xq)
-        a, s = match_blocks(xk, plan.k_dst[c])
-        ak.append(a), sk.append(s), kb.append(xk)
-    return Matched(tuple(qb), tuple(kb), tuple(aq), tuple(ak), tuple(sq), tuple(sk))
+        q_block = ro.to_blocks(q, plan.reorder, cls)
+        k_block = ro.to_blocks(k, plan.reorder, cls)
+        assign, score = match_blocks(q_block, plan.q_dst[c])
+        q_assign.append(assign), q_score.append(score), q_blocks.append(q_block)
+        assign, score = match_blocks(k_block, plan.k_dst[c])
+        k_assign.append(assign), k_score.append(score), k_blocks.append(k_block)
+    return Matched(tuple(q_blocks), tuple(k_blocks), tuple(q_assign), tuple(k_assign), tuple(q_score),
+                   tuple(k_score))
 
 
 def _flat(x):
@@ -181,18 +194,17 @@ def _flat(x):
 def httm_deviations(matched: Matched, *, num_frames: int, config: HTTMConfig):
     """Step 4, first half: deviation ||q - centroid|| of every (head, patch slot) -> [B, H, num_patch] f32
     (slots in class order, the slot axis of `agg.select_outliers`)."""
-    qb0 = matched.q_blocks[0]
-    b, h = qb0.shape[:2]
+    b, h = matched.q_blocks[0].shape[:2]
     plan = httm_plan(num_frames, _tokens_per_frame(matched, num_frames, config), h, config)
     impl = agg.aggregation_impl(config.aggregation)
     devs = []
-    for c, cls in enumerate(plan.classes):
-        d = plan.q_dst[c].max_clusters
+    for c, _ in enumerate(plan.classes):
+        clusters = plan.q_dst[c].max_clusters
         x = _flat(matched.q_blocks[c])
-        a = _flat(matched.q_assign[c])
-        valid = jnp.ones(a.shape, bool)
-        means, counts = impl.cluster_means(x, a, valid, d)
-        devs.append(impl.deviations(x, a, valid, means, counts).reshape(b, h, -1))
+        assign = _flat(matched.q_assign[c])
+        valid = jnp.ones(assign.shape, bool)
+        means, counts = impl.cluster_means(x, assign, valid, clusters)
+        devs.append(impl.deviations(x, assign, valid, means, counts).reshape(b, h, -1))
     return jnp.concatenate(devs, axis=-1) if len(devs) > 1 else devs[0]
 
 
@@ -201,145 +213,200 @@ def _tokens_per_frame(matched: Matched, num_frames: int, config: HTTMConfig) -> 
     return slots // num_frames + config.num_special_tokens
 
 
+def attention_tile(rows_per_head: int, key_rows: int, gpu: bool | None = None) -> int:
+    """Query rows T of one attention tile (a power of two): on GPU the Pallas kernel's block
+    (`packed_attention.BLOCK_Q`); off GPU the CPU chunk of <= 16 MiB of f32 logits, at most half a head's
+    mean query rows (a head pads less than one tile)."""
+    if targets_gpu() if gpu is None else gpu:
+        from httm_jax.kernels.packed_attention import BLOCK_Q  # noqa: PLC0415
+        return BLOCK_Q
+    half = max(8, rows_per_head // 2)
+    return min(auto_chunk(1, key_rows, RAGGED_LOGITS_BYTES), 1 << (half.bit_length() - 1))
+
+
+def num_tiles(heads: int, shared_rows: int, outlier_rows: int, tile: int) -> int:
+    """Static tile count of the packed query buffer: every split of `outlier_rows` outliers over `heads`
+    segments of `shared_rows` + own outliers, each padded to a multiple of `tile`, fits."""
+    return max(1, (heads * shared_rows + outlier_rows + heads * (tile - 1)) // tile)
+
+
+def pack_queries(shared, q, outliers: agg.Outliers, slot_pos, tile: int):
+    """The packed query buffer of `Merged`.
+
+    shared [B, H, Rs, E]: every head's first Rs rows (specials and centroids); q [B, H, L, E]: the
+    outliers' own query vectors; outliers: the selection (index [B, C], count [B, H]); slot_pos [M] int32:
+    original position of every slot; tile: T. Returns (q_set [B, tiles * T, E], tile_head [B, tiles],
+    used_tiles [B], segment start [B, H]) with tiles = `num_tiles(H, Rs, C, T)`.
+    """
+    b, h, shared_rows, e = shared.shape
+    length = q.shape[2]
+    slots = slot_pos.shape[0]
+    capacity = outliers.index.shape[1]
+    tiles = num_tiles(h, shared_rows, capacity, tile)
+    seg_len = shared_rows + outliers.count                                      # [B, H]
+    seg_tiles = (seg_len + tile - 1) // tile
+    seg_start = (jnp.cumsum(seg_tiles, axis=-1) - seg_tiles) * tile             # [B, H] multiples of T
+    out_start = jnp.cumsum(outliers.count, axis=-1) - outliers.count            # first outlier of a head
+    tile_start = jnp.arange(tiles, dtype=jnp.int32) * tile
+    tile_head = jax.vmap(lambda st: jnp.searchsorted(st, tile_start, side="right") - 1)(seg_start)
+    tile_head = tile_head.astype(jnp.int32)
+    used = jnp.sum(seg_tiles, axis=-1, dtype=jnp.int32)
+    rows = jnp.arange(tiles * tile, dtype=jnp.int32)
+    head = jnp.repeat(tile_head, tile, axis=1)                                  # [B, R]
+    take = lambda t, i: jnp.take_along_axis(t, i, axis=1)                        # noqa: E731
+    local = rows[None, :] - take(seg_start, head)
+    in_shared = local < shared_rows
+    in_seg = local < take(seg_len, head)
+    which = jnp.clip(take(out_start, head) + local - shared_rows, 0, max(capacity - 1, 0))
+    if capacity:
+        flat = take(outliers.index, which)                                      # head * M + slot
+        pos = jnp.asarray(slot_pos)[jnp.minimum(flat % slots, slots - 1)]
+    else:
+        pos = jnp.zeros_like(rows)[None].repeat(b, 0)
+    own = take(q.reshape(b, h * length, e), (head * length + pos)[..., None])
+    common = take(shared.reshape(b, h * shared_rows, e),
+                  (head * shared_rows + jnp.clip(local, 0, shared_rows - 1))[..., None])
+    q_set = jnp.where(in_shared[..., None], common, jnp.where(in_seg[..., None], own, 0).astype(q.dtype))
+    return q_set.astype(q.dtype), tile_head, used, seg_start
+
+
 def httm_aggregate(q, k, v, matched: Matched, *, num_frames: int, config: HTTMConfig,
-                   outliers: agg.Outliers | None = None) -> Merged:
-    """Steps 3-4 and the unmerge index: see `Merged`. `outliers`: a selection made elsewhere (slots of this
-    call's slot axis, any capacity C; default `agg.select_outliers` of `httm_deviations`)."""
+                   outliers: agg.Outliers | None = None, tile: int | None = None) -> Merged:
+    """Steps 3-4 and the unmerge index: see `Merged`. q, k, v [B, H, L, E]. `outliers`: a selection made
+    elsewhere over this call's slot axis (default `agg.select_outliers` of `httm_deviations` with the
+    plan's global budget); tile: query rows per attention tile (default `attention_tile`)."""
     plan = _check(q, k, v, num_frames, config)
     impl = agg.aggregation_impl(config.aggregation)
-    b, h, l_, e = q.shape
+    b, h, _, e = q.shape
     dtype = q.dtype
-    ri = plan.ri
+    reorder = plan.reorder
 
-    # global outlier selection over the query deviations
     if outliers is None:
         dev = httm_deviations(matched, num_frames=num_frames, config=config)   # [B, H, num_patch]
-        outliers = agg.select_outliers(dev, plan.budget, plan.capacity, config.quantile)
-    out = outliers
-    n_slots = ri.num_patch
-    bi = jnp.arange(b)[:, None, None]
-    hi = jnp.arange(h)[None, :, None]
-    drop = jnp.where(out.keep, out.slots, n_slots)                           # dropped when not kept
-    rank = jnp.full((b, h, n_slots), -1, jnp.int32).at[bi, hi, drop].set(
-        jnp.broadcast_to(jnp.arange(drop.shape[-1], dtype=jnp.int32), drop.shape), mode="drop")
-    is_out = rank >= 0
+        outliers = agg.select_outliers(dev, plan.budget, config.quantile)
+    is_out = outliers.mask                                                    # [B, H, num_patch]
+    rank = jnp.cumsum(is_out, axis=-1, dtype=jnp.int32) - 1                   # outlier's row among a head's
 
     # centroids without outliers; key/value clusters (v uses k's clusters)
-    qm, qc = [], []
-    km, kc, vm = [], [], []
-    q_row_parts = []
+    q_means, q_sizes, k_means, k_sizes, v_means, q_cluster_row = [], [], [], [], [], []
     for c, cls in enumerate(plan.classes):
-        nb, n = cls.num_blocks, cls.size
-        dq, dk = plan.q_dst[c].max_clusters, plan.k_dst[c].max_clusters
+        blocks, size = cls.num_blocks, cls.size
+        q_clusters, k_clusters = plan.q_dst[c].max_clusters, plan.k_dst[c].max_clusters
         x = _flat(matched.q_blocks[c])
-        a = _flat(matched.q_assign[c])
-        valid = jnp.ones(a.shape, bool)
-        off = plan.slot_offset[c]
-        o = is_out[..., off:off + nb * n].reshape(-1, n)
-        means, counts = impl.centroids_without_outliers(x, a, valid, o, dq)
-        keep = plan.q_keep[c]
-        qm.append(means.reshape(b, h, nb * dq, e)[:, :, keep])
-        qc.append(counts.reshape(b, h, nb * dq)[:, :, keep])
-        xk = _flat(matched.k_blocks[c])
-        ak = _flat(matched.k_assign[c])
-        xv = _flat(ro.to_blocks(v, ri, cls))
-        kmean, kcount = impl.cluster_means(xk, ak, valid, dk)
-        vmean, _ = impl.cluster_means(xv, ak, valid, dk)
-        keep = plan.k_keep[c]
-        km.append(kmean.reshape(b, h, nb * dk, e)[:, :, keep])
-        kc.append(kcount.reshape(b, h, nb * dk)[:, :, keep])
-        vm.append(vmean.reshape(b, h, nb * dk, e)[:, :, keep])
+        assign = _flat(matched.q_assign[c])
+        valid = jnp.ones(assign.shape, bool)
+        offset = plan.slot_offset[c]
+        outlier = is_out[..., offset:offset + blocks * size].reshape(-1, size)
+        means, counts = impl.centroids_without_outliers(x, assign, valid, outlier, q_clusters)
+        real = plan.q_keep[c]
+        q_means.append(means.reshape(b, h, blocks * q_clusters, e)[:, :, real])
+        q_sizes.append(counts.reshape(b, h, blocks * q_clusters)[:, :, real])
+        k_block = _flat(matched.k_blocks[c])
+        k_assign = _flat(matched.k_assign[c])
+        v_block = _flat(ro.to_blocks(v, reorder, cls))
+        k_mean, k_count = impl.cluster_means(k_block, k_assign, valid, k_clusters)
+        v_mean, _ = impl.cluster_means(v_block, k_assign, valid, k_clusters)
+        real = plan.k_keep[c]
+        k_means.append(k_mean.reshape(b, h, blocks * k_clusters, e)[:, :, real])
+        k_sizes.append(k_count.reshape(b, h, blocks * k_clusters)[:, :, real])
+        v_means.append(v_mean.reshape(b, h, blocks * k_clusters, e)[:, :, real])
         # compact row of each slot's cluster: table [nb, dq] gathered by (block, assign)
-        table = jnp.asarray(plan.q_compact[c].reshape(nb, dq))
-        blk = jnp.arange(nb)[:, None]
-        q_row_parts.append(table[blk, matched.q_assign[c]])                  # [B, H, nb, n]
+        table = jnp.asarray(plan.q_compact[c].reshape(blocks, q_clusters))
+        block = jnp.arange(blocks)[:, None]
+        q_cluster_row.append(table[block, matched.q_assign[c]])               # [B, H, nb, n]
 
-    ns, kq = plan.num_special, plan.num_q_clusters
-    q_sp = ro.specials(q, ri)
-    k_sp = ro.specials(k, ri)
-    v_sp = ro.specials(v, ri)
-    pos = jnp.asarray(plan.slot_pos)[out.slots]                              # [B, H, C] original positions
-    q_out = jnp.take_along_axis(q, pos[..., None], axis=2)
+    specials, clusters = plan.num_special, plan.num_q_clusters
     cat = lambda xs: jnp.concatenate(xs, axis=2) if len(xs) > 1 else xs[0]  # noqa: E731
-    q_set = jnp.concatenate([q_sp, cat(qm).astype(dtype), q_out], axis=2)
-    k_set = jnp.concatenate([k_sp, cat(km).astype(dtype)], axis=2)
-    v_set = jnp.concatenate([v_sp, cat(vm).astype(dtype)], axis=2)
-    k_counts = cat(kc)
+    shared = jnp.concatenate([ro.specials(q, reorder), cat(q_means).astype(dtype)], axis=2)
+    k_set = jnp.concatenate([ro.specials(k, reorder), cat(k_means).astype(dtype)], axis=2)
+    v_set = jnp.concatenate([ro.specials(v, reorder), cat(v_means).astype(dtype)], axis=2)
     bias = None
     if config.proportional_attention:
-        bias = jnp.concatenate([jnp.zeros((b, h, ns), jnp.float32), jnp.log(jnp.maximum(k_counts, 1.0))], -1)
-    n_out = jnp.sum(out.keep, axis=-1, dtype=jnp.int32)
-    q_count = ns + kq + n_out
+        bias = jnp.concatenate([jnp.zeros((b, h, specials), jnp.float32),
+                                jnp.log(jnp.maximum(cat(k_sizes), 1.0))], -1)
+    shared_rows = specials + clusters
+    if tile is None:
+        mean_rows = shared_rows + -(-outliers.index.shape[1] // h)
+        tile = attention_tile(mean_rows, k_set.shape[2])
+    q_set, tile_head, used_tiles, seg_start = pack_queries(shared, q, outliers, plan.slot_pos, tile)
 
-    # unmerge index: special -> own row; outlier -> its outlier row; else its cluster's row
+    # unmerge index: special -> own row; outlier -> its outlier row; else its cluster's row (in its segment)
     slot_row = []
     for c, cls in enumerate(plan.classes):
-        nb, n = cls.num_blocks, cls.size
-        off = plan.slot_offset[c]
-        r = rank[..., off:off + nb * n].reshape(b, h, nb, n)
-        slot_row.append(jnp.where(r >= 0, ns + kq + r, ns + q_row_parts[c])[..., None])
-    sp_row = jnp.broadcast_to(jnp.arange(ns, dtype=jnp.int32)[:, None], (b, h, ns, 1))
-    row = ro.from_blocks(slot_row, sp_row, ri)[..., 0]
+        blocks, size = cls.num_blocks, cls.size
+        offset = plan.slot_offset[c]
+        own = is_out[..., offset:offset + blocks * size].reshape(b, h, blocks, size)
+        own_rank = rank[..., offset:offset + blocks * size].reshape(b, h, blocks, size)
+        slot_row.append(jnp.where(own, shared_rows + own_rank, specials + q_cluster_row[c])[..., None])
+    special_row = jnp.broadcast_to(jnp.arange(specials, dtype=jnp.int32)[:, None], (b, h, specials, 1))
+    row = ro.from_blocks(slot_row, special_row, reorder)[..., 0] + seg_start[..., None]
 
-    q_counts = cat(qc)
+    n_out = outliers.count
     stats = {
-        "q_kept": ns + jnp.sum(q_counts > 0, axis=-1, dtype=jnp.int32) + n_out,
-        "k_kept": jnp.full((b, h), ns + plan.num_k_clusters, jnp.int32),
+        "q_kept": specials + jnp.sum(cat(q_sizes) > 0, axis=-1, dtype=jnp.int32) + n_out,
+        "k_kept": jnp.full((b, h), specials + plan.num_k_clusters, jnp.int32),
         "outliers": n_out,
-        "overflow": out.overflow,
-        "outlier_threshold": out.tau,
+        "outlier_threshold": outliers.tau,
     }
-    return Merged(q_set, q_count, k_set, v_set, bias, row.astype(jnp.int32), stats)
+    return Merged(q_set, shared_rows + n_out, k_set, v_set, bias, row.astype(jnp.int32), stats, tile_head,
+                  used_tiles)
 
 
-def _use_ragged(dtype) -> bool:
-    del dtype
-    return not targets_gpu()
+def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, impl: str | None = None):
+    """Steps 5-6: attention of every packed query tile on its head's merged keys/values, then unmerge
+    -> [B, H, L, E].
 
-
-def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, ragged: bool | None = None):
-    """Steps 5-6: attention of the query set on the merged keys/values, then unmerge -> [B, H, L, E].
-
-    ragged (default: off GPU): each head runs only its used query rows (`ragged_attention`); else the
-    padded query sets go to `dense_attention` (cuDNN flash attention on GPU in bf16/fp16)."""
+    impl: "pallas" (the flash-attention kernel `httm_jax.kernels.packed_attention`; the default when the
+    program targets a GPU, Pallas' interpreter elsewhere) or "xla" (`packed_attention`: only the tiles in
+    use, the default off GPU). Both do work in proportion to the rows each head uses."""
     del num_frames, config  # the layout is carried by `merged`
-    q_set, k_set, v_set = merged.q_set, merged.k_set, merged.v_set
-    if ragged is None:
-        ragged = _use_ragged(q_set.dtype)
-    if ragged:
-        o = ragged_attention(q_set, merged.q_count, k_set, v_set, bias=merged.bias)
+    if impl is None:
+        impl = "pallas" if targets_gpu() else "xla"
+    if impl == "pallas":
+        from httm_jax.kernels import packed_attention as pk  # noqa: PLC0415
+        o = pk.packed_attention(merged.q_set, merged.tile_head, merged.used_tiles, merged.k_set, merged.v_set,
+                                bias=merged.bias)
+    elif impl == "xla":
+        o = packed_attention(merged.q_set, merged.tile_head, merged.used_tiles, merged.k_set, merged.v_set,
+                             bias=merged.bias)
     else:
-        bias = None if merged.bias is None else merged.bias[:, :, None, :]
-        o = dense_attention(q_set, k_set, v_set, bias=bias)
-    return jnp.take_along_axis(o, merged.row[..., None], axis=2)
+        raise ValueError(f"impl={impl!r} is unknown: choose xla or pallas")
+    b, h, length = merged.row.shape
+    o = jnp.take_along_axis(o, merged.row.reshape(b, h * length)[..., None], axis=1)
+    return o.reshape(b, h, length, o.shape[-1])
 
 
 def httm_attention(q, k, v, *, num_frames: int, config: HTTMConfig = HTTMConfig(), return_stats: bool = False):
     """HTTM global attention. q, k, v [B, H, L, E] after RoPE, L = num_frames * tokens per frame (special
     tokens first in every frame). Returns [B, H, L, E] in q's dtype, and with return_stats a dict:
-    q_kept / k_kept / outliers / overflow [B, H] int32, outlier_threshold [B], q_merge_quality /
-    k_merge_quality [B] (10th percentile of the cosine between merged src tokens and their dst; NaN when
-    nothing merges), budget and capacity (ints). jit it with num_frames, config and return_stats static."""
+    q_kept / k_kept / outliers [B, H] int32, outlier_threshold [B], q_merge_quality / k_merge_quality [B]
+    (10th percentile of the cosine between merged src tokens and their dst; NaN when nothing merges),
+    q_rows / k_rows [B, H] f32 (query / key rows each head attends with, / L), padded_rows [B] int32 (query
+    rows of the packed buffer beyond the used ones) and budget (int). jit it with num_frames, config and
+    return_stats static."""
     plan = _check(q, k, v, num_frames, config)
-    m = httm_match(q, k, num_frames=num_frames, config=config)
-    merged = httm_aggregate(q, k, v, m, num_frames=num_frames, config=config)
+    matched = httm_match(q, k, num_frames=num_frames, config=config)
+    merged = httm_aggregate(q, k, v, matched, num_frames=num_frames, config=config)
     out = httm_attend(merged, num_frames=num_frames, config=config)
     if not return_stats:
         return out
+    length = q.shape[2]
     stats = dict(merged.stats)
-    stats["q_merge_quality"] = _merge_quality(m.q_score, plan.q_dst, q.shape[:2])
-    stats["k_merge_quality"] = _merge_quality(m.k_score, plan.k_dst, q.shape[:2])
+    stats["q_merge_quality"] = _merge_quality(matched.q_score, plan.q_dst, q.shape[:2])
+    stats["k_merge_quality"] = _merge_quality(matched.k_score, plan.k_dst, q.shape[:2])
+    stats["q_rows"] = merged.q_count.astype(jnp.float32) / length
+    stats["k_rows"] = jnp.full(q.shape[:2], merged.k_set.shape[2] / length, jnp.float32)
+    stats["padded_rows"] = merged.q_set.shape[1] - jnp.sum(merged.q_count, axis=-1, dtype=jnp.int32)
     stats["budget"] = plan.budget
-    stats["capacity"] = plan.capacity
     return out, stats
 
 
 def _merge_quality(scores, dsts, bh):
     """10th percentile over heads and src slots of the src-to-dst cosine, per batch element [B]."""
-    b, h = bh
-    vals = []
-    for s, d in zip(scores, dsts):
-        src = jnp.asarray(d.dst_id < 0)                                      # [nb, n]
-        vals.append(jnp.where(src, s, jnp.nan).reshape(b, -1))
-    allv = jnp.concatenate(vals, axis=-1) if len(vals) > 1 else vals[0]
-    return jnp.nanpercentile(allv, 10.0, axis=-1)
+    b, _ = bh
+    values = []
+    for score, dst in zip(scores, dsts):
+        src = jnp.asarray(dst.dst_id < 0)                                    # [nb, n]
+        values.append(jnp.where(src, score, jnp.nan).reshape(b, -1))
+    every = jnp.concatenate(values, axis=-1) if len(values) > 1 else values[0]
+    return jnp.nanpercentile(every, 10.0, axis=-1)
