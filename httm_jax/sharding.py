@@ -11,9 +11,10 @@ queries and outputs never leave their device:
   * HTTM: merging blocks live inside temporal groups of n_t frames. With the groups aligned to the shards
     every device matches and merges its own tokens, and only the merged keys/values (about 30% of the
     patch tokens, plus the special tokens, plus device 0's frame-0 anchors) are all-gathered. The outlier
-    threshold is one quantile over all heads and tokens of the layer: each device offers its largest
-    deviations (an all-gather of at most budget floats per device, or a psum of histograms), and, when a
-    head can exceed its capacity, its per-head largest ones; the selection equals the single-device one.
+    threshold is one quantile over all heads and tokens of the layer (no per-head cap): each device offers
+    its largest deviations (an all-gather of at most budget floats per device, or a psum of the radix
+    histograms); `httm_jax.ops.aggregate.select_outliers(..., axis=)` is the single-device selection with
+    the cross-device reduction, and it equals the single-device one.
   * FastVGGT: its matching is global (every candidate is compared with the dst tokens of the whole sequence,
     its top-r rank is global, and a cluster can hold tokens of any device). It runs the global-view op and
     leaves the partitioning to XLA; `communication_bytes(..., "fastvggt", ...)` states what must move.
@@ -200,54 +201,6 @@ def _shard_configs(merge: HTTMConfig, num_devices: int) -> tuple[HTTMConfig, HTT
     return merge, dataclasses.replace(merge, first_frame_anchor=False)
 
 
-def select_outliers_sharded(dev: Array, budget: int, capacity: int, quantile: str, axis: str,
-                            num_devices: int):
-    """`httm_jax.ops.aggregate.select_outliers` over a slot axis split across the devices of `axis`.
-
-    dev [B, H, M/D] (this device's slots); budget / capacity: the GLOBAL budget and per-head capacity.
-    exact: every device offers its top min(budget, H*M/D) deviations (one all-gather of [B, D*that] f32);
-    the global top-budget of those is the single-device selection. histogram: the histograms are summed
-    over devices (psum). Per-head capacity: when a head may overflow, each device offers its top
-    min(C, M/D) selected deviations of every head (all-gather [B, H, D*that]) and a head keeps its C
-    largest. Returns Outliers with this device's slots, C_local = min(C, M/D) rows per head; selected /
-    overflow / tau are global (equal on every device). Ties at a threshold may resolve differently from
-    one device (measure zero for real-valued deviations).
-    """
-    from httm_jax.ops import aggregate as agg  # noqa: PLC0415
-
-    b, h, m = dev.shape
-    cap_loc = min(capacity, m)
-    if budget <= 0 or capacity <= 0:
-        return agg.select_outliers(dev, 0, 0, quantile)
-    flat = jnp.where(dev > 0.0, dev, -jnp.inf).reshape(b, h * m)
-    bi = jnp.arange(b)[:, None]
-    if quantile == "exact":
-        kc = min(budget, h * m)
-        vals, idx = jax.lax.top_k(flat, kc)                                   # local candidates
-        every = jax.lax.all_gather(vals, axis, axis=1, tiled=True)            # [B, D * kc]
-        gv, gi = jax.lax.top_k(every, budget)
-        tau = gv[:, -1]
-        gsel = jnp.zeros(every.shape, bool).at[bi, gi].set(jnp.isfinite(gv))
-        mine = jax.lax.dynamic_slice_in_dim(gsel, jax.lax.axis_index(axis) * kc, kc, axis=1)
-        sel = jnp.zeros((b, h * m), bool).at[bi, idx].set(mine)
-    elif quantile == "histogram":
-        tau = agg._histogram_threshold(flat, budget, reduce_sum=lambda t: jax.lax.psum(t, axis),
-                                       reduce_max=lambda t: jax.lax.pmax(t, axis))
-        sel = jnp.isfinite(flat) & (flat >= tau[:, None])
-    else:
-        raise ValueError(f"quantile={quantile!r} is unknown: choose exact or histogram")
-    sel = sel.reshape(b, h, m)
-    selected = jax.lax.psum(jnp.sum(sel, axis=-1, dtype=jnp.int32), axis)     # [B, H] global
-    top, slots = jax.lax.top_k(jnp.where(sel, dev, -jnp.inf), cap_loc)        # [B, H, C_local]
-    keep = jnp.isfinite(top)
-    if quantile != "exact" or capacity < budget:                             # a head may overflow
-        offered = jax.lax.all_gather(top, axis, axis=2, tiled=True)           # [B, H, D * C_local]
-        tau_h = jax.lax.top_k(offered, capacity)[0][..., -1]                  # C-th largest per head
-        keep = keep & (top >= tau_h[..., None])
-    overflow = selected - jax.lax.psum(jnp.sum(keep, axis=-1, dtype=jnp.int32), axis)
-    return agg.Outliers(slots.astype(jnp.int32), keep, selected, overflow, tau)
-
-
 def _pad_axis(x: Array, size: int, axis: int, value: float = 0.0) -> Array:
     extra = size - x.shape[axis]
     if extra == 0:
@@ -262,7 +215,7 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
     """Per device (inside shard_map): HTTM on this shard's `frames` frames, q, k, v [B, H, L/D, E].
 
     1. match (reorder + head-wise block matching) locally, with anchoring only on device 0 (lax.cond);
-    2. outlier selection with the GLOBAL budget and capacity (`select_outliers_sharded`);
+    2. outlier selection with the GLOBAL budget (`agg.select_outliers` over the mesh axis);
     3. aggregation locally; the merged key/value sets are padded to the largest shard's (device 0 holds
        the extra frame-0 anchors) and the padded keys are masked with a -inf bias;
     4. all-gather of the merged k, v (and of the log cluster sizes with proportional attention);
@@ -281,7 +234,6 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
     first = jax.lax.axis_index(axis) == 0
     n_patch = frames * d * (p_tok - nsp)
     budget = agg.outlier_budget(merge.q_outlier_ratio, h, n_patch)
-    capacity = agg.outlier_capacity(budget, h, merge.outlier_capacity, n_patch)
 
     def branch(fn):
         if anchored:
@@ -293,24 +245,26 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
         return m, ht.httm_deviations(m, num_frames=frames, config=cfg)
 
     matched, dev = branch(match)
-    out = select_outliers_sharded(dev, budget, capacity, merge.quantile, axis, d)
+    out = agg.select_outliers(dev, budget, merge.quantile, axis=axis)       # this device's outliers
     ns = plans[0].num_special
     kq = max(pl.num_q_clusters for pl in plans)
     kk = max(pl.num_k_clusters for pl in plans)
     ragged = anchored and plans[0].num_k_clusters != plans[1].num_k_clusters
     need_bias = merge.proportional_attention or ragged
+    local_budget = out.index.shape[1]
+    tile = ht.attention_tile(ns + kq + -(-local_budget // h), d * (ns + kk))
+    tiles = ht.num_tiles(h, ns + kq, local_budget, tile)                       # the larger branch's
 
     def aggregate(cfg):
-        mg = ht.httm_aggregate(q, k, v, matched, num_frames=frames, config=cfg, outliers=out)
-        rows = ns + kq + out.slots.shape[-1]
+        mg = ht.httm_aggregate(q, k, v, matched, num_frames=frames, config=cfg, outliers=out, tile=tile)
         bias = mg.bias
         if need_bias:
             bias = jnp.zeros(mg.k_set.shape[:3], jnp.float32) if bias is None else bias
             bias = _pad_axis(bias, ns + kk, 2, -jnp.inf)
-        return (_pad_axis(mg.q_set, rows, 2), mg.q_count, _pad_axis(mg.k_set, ns + kk, 2),
-                _pad_axis(mg.v_set, ns + kk, 2), bias, mg.row)
+        return (_pad_axis(mg.q_set, tiles * tile, 1), mg.q_count, _pad_axis(mg.k_set, ns + kk, 2),
+                _pad_axis(mg.v_set, ns + kk, 2), bias, mg.row, _pad_axis(mg.tile_head, tiles, 1), mg.used_tiles)
 
-    q_set, q_count, k_set, v_set, bias, row = branch(aggregate)
+    q_set, q_count, k_set, v_set, bias, row, tile_head, used_tiles = branch(aggregate)
     k_all = jax.lax.all_gather(k_set, axis, axis=2, tiled=True)               # [B, H, D * (Ns + Kk), E]
     v_all = jax.lax.all_gather(v_set, axis, axis=2, tiled=True)
     bias_all = None
@@ -321,7 +275,7 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
         valid[0, :ns + plans[0].num_k_clusters] = True
         valid[1:, :ns + plans[1].num_k_clusters] = True
         bias_all = jnp.broadcast_to(jnp.where(jnp.asarray(valid.reshape(-1)), 0.0, -jnp.inf), (b, h, valid.size))
-    merged = ht.Merged(q_set, q_count, k_all, v_all, bias_all, row, {})
+    merged = ht.Merged(q_set, q_count, k_all, v_all, bias_all, row, {}, tile_head, used_tiles)
     return ht.httm_attend(merged, num_frames=frames, config=merge)
 
 
@@ -519,10 +473,8 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
             col.append(("log cluster sizes", "all-gather", batch * nh * slots * 4))
         if lay["tau_candidates"]:
             col.append(("outlier threshold candidates", "all-gather", batch * d * lay["tau_candidates"] * 4))
-        if lay["budget"] > 0 and merge.quantile == "histogram":
-            col.append(("outlier threshold histograms", "all-reduce", 2 * batch * (2048 + 1) * 4 + batch * 4))
-        if lay["capacity_offers"]:
-            col.append(("per-head capacity candidates", "all-gather", batch * d * lay["capacity_offers"] * 4))
+        if lay["budget"] > 0 and merge.quantile == "histogram":  # radix digits (16, 15) + the count
+            col.append(("outlier threshold histograms", "all-reduce", batch * ((1 << 16) + (1 << 15) + 1) * 4))
         moved = slots
     else:
         merge = config.merge if isinstance(config.merge, FastVGGTConfig) else FastVGGTConfig(
@@ -552,9 +504,8 @@ def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, spec
     """Static sizes of one shard's HTTM merge (from the same plans `_httm_local` uses).
 
     kv_slots: merged keys per device after padding (specials + the largest shard's clusters);
-    kv_real: real merged keys over all devices; q_rows: query rows per head per device;
-    tau_candidates: deviations each device offers for the global outlier threshold (exact quantile);
-    capacity_offers: per-head deviations each device offers when a head may overflow (0 otherwise).
+    kv_real: real merged keys over all devices; q_rows: rows of a device's packed query buffer (all heads);
+    tau_candidates: deviations each device offers for the global outlier threshold (exact quantile).
     """
     from httm_jax.ops import aggregate as agg  # noqa: PLC0415
     from httm_jax.ops import httm as ht  # noqa: PLC0415
@@ -571,15 +522,14 @@ def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, spec
     n_patch = local_frames * num_devices * h * w
     m = local_frames * h * w
     budget = agg.outlier_budget(merge.q_outlier_ratio, heads, n_patch)
-    capacity = agg.outlier_capacity(budget, heads, merge.outlier_capacity, n_patch)
-    cap_loc = min(capacity, m)
-    overflow_possible = merge.quantile != "exact" or capacity < budget
+    local_budget = min(budget, heads * m)
+    shared = ns + max(pl.num_q_clusters for pl in plans)
+    tile = ht.attention_tile(shared + -(-local_budget // heads), num_devices * (ns + kk))
     return {"kv_slots": ns + kk,
             "kv_real": num_devices * ns + plans[0].num_k_clusters + (num_devices - 1) * plans[1].num_k_clusters,
-            "q_rows": ns + max(pl.num_q_clusters for pl in plans) + cap_loc,
-            "tau_candidates": min(budget, heads * m) if budget > 0 and merge.quantile == "exact" else 0,
-            "capacity_offers": heads * cap_loc if budget > 0 and overflow_possible else 0,
-            "budget": budget, "capacity": capacity}
+            "q_rows": ht.num_tiles(heads, shared, local_budget, tile) * tile,
+            "tau_candidates": local_budget if budget > 0 and merge.quantile == "exact" else 0,
+            "budget": budget}
 
 
 def fastvggt_layout(merge: FastVGGTConfig, frames: int, h: int, w: int) -> dict:

@@ -334,49 +334,98 @@ def _check_httm(S, P, n_s, n_t, nsp, proportional, noisy_head=1.0):
     return n_out
 
 
-def test_fastvggt_matches_numpy_reference():
+# ------------------------------------------------------------------ FastVGGT, re-derived from its repository
+
+
+def ref_fastvggt_layout(S, ph, pw, nsp, cell, pick, random_dst=True):
+    """(dst, protected, src) positions as FastVGGT's merging/merge.py builds them: a per-token flag
+    sequence (-1 dst, 0 src), frame 0 and every frame's specials dst, each other frame's cell grid pattern
+    copied contiguously from its first patch token; protected = int(0.1 N) positions of stride N // that."""
+    P = nsp + ph * pw
+    N = S * P
+    flag = np.zeros(N, int)
+    flag[:P] = -1
+    cr, cc = cell
+    for f in range(1, S):
+        flag[f * P:f * P + nsp] = -1
+        if random_dst:
+            grid = np.zeros((ph // cr * cr, pw // cc * cc), int)
+            for y in range(ph // cr):
+                for x in range(pw // cc):
+                    c = pick[f - 1, y, x]
+                    grid[y * cr + c // cc, x * cc + c % cc] = -1
+            flag[f * P + nsp:f * P + nsp + grid.size] = grid.reshape(-1)
+    n_prot = int(N * 0.1)
+    prot = np.arange(0, N, max(1, N // n_prot))[:n_prot]
+    return np.flatnonzero(flag == -1), prot, np.flatnonzero(flag == 0)
+
+
+def bf16(a):
+    import ml_dtypes  # noqa: PLC0415 (installed with jax)
+
+    return np.asarray(a, np.float32).astype(ml_dtypes.bfloat16).astype(np.float64)
+
+
+def ref_fastvggt(q, k, v, x, S, ph, pw, nsp, merge_ratio, pick, random_dst=True):
+    """Whole FastVGGT call: bf16 similarity, merge of the r best valid edges, rows cat([unm, dst, protected]),
+    unmerge with protected positions written last (their raw rows). Returns (out [B, H, L, E], rows)."""
+    dst, prot, src = ref_fastvggt_layout(S, ph, pw, nsp, (2, 2), pick, random_dst)
+    B, H, L, E = q.shape
+    r = int(L * merge_ratio)
+    out = np.zeros((B, H, L, E))
+    for b in range(B):
+        xn = np.asarray(x[b], np.float32)
+        xn = bf16(xn / np.linalg.norm(xn, axis=-1, keepdims=True))
+        sim = bf16(xn[src] @ xn[dst].T)                               # bf16 scores
+        node_max, node_idx = sim.max(1), sim.argmax(1)
+        edges = np.argsort(-node_max, kind="stable")
+        valid = [e for e in edges if src[e] not in set(prot.tolist())]
+        r_act = min(r, len(valid))
+        merged, unm = valid[:r_act], valid[r_act:]
+        groups = [[src[e]] for e in unm] + [[d] for d in dst]
+        for e in merged:
+            groups[len(unm) + node_idx[e]].append(src[e])
+        groups += [[p] for p in prot]
+        mean = lambda t: np.stack([np.asarray(t, np.float64)[b][:, g].mean(1) for g in groups], 1)  # noqa: E731
+        o = np.stack([ref_softmax_attn(a, c, d, 0.0) for a, c, d in zip(mean(q), mean(k), mean(v))])
+        for gi, g in enumerate(groups[:len(unm) + len(dst)]):
+            out[b][:, g] = o[:, gi:gi + 1]                           # dst cluster rows (src included)
+        for j, p in enumerate(prot):
+            out[b][:, p] = o[:, len(unm) + len(dst) + j]               # protected: the raw row, written last
+    return out, len(groups)
+
+
+@pytest.mark.parametrize("merge_ratio,random_dst", [(0.9, True), (0.3, True), (0.9, False)])
+def test_fastvggt_matches_repository_reference(merge_ratio, random_dst):
     S, ph, pw, nsp = 4, 4, 5, 5
     P = nsp + ph * pw
     L = S * P
-    cfg = FastVGGTConfig(merge_ratio=0.5, num_special_tokens=nsp, seed=1)
-    plan = fv.fastvggt_plan(S, (ph, pw), cfg)
-    dst = set(plan.dst_idx.tolist())
-    # dst = frame 0 + specials + exactly one token of every complete 2x2 cell of the other frames
-    assert set(range(P)) <= dst
-    assert all(f * P + i in dst for f in range(S) for i in range(nsp))
-    for f in range(1, S):
-        for cy in range(ph // 2):
-            for cx in range(pw // 2):
-                cell = {f * P + nsp + (2 * cy + a) * pw + 2 * cx + c for a in range(2) for c in range(2)}
-                assert len(cell & dst) == 1
-        assert all(f * P + nsp + r * pw + (pw - 1) not in dst for r in range(ph))   # incomplete column
-    n_prot = int(L * cfg.protected_ratio)
-    prot = set(range(0, L, L // n_prot)[:n_prot])
-    assert set(plan.prot_idx.tolist()) == prot - dst
-    assert set(plan.cand_idx.tolist()) == set(range(L)) - dst - prot
-    # numpy reference of the merge
+    cfg = FastVGGTConfig(merge_ratio=merge_ratio, num_special_tokens=nsp, seed=1, random_dst=random_dst)
+    pick = np.random.default_rng(5).integers(0, 4, size=(S - 1, ph // 2, pw // 2))
+    plan = fv.fastvggt_plan(S, (ph, pw), cfg, pick)
+    dst, prot, src = ref_fastvggt_layout(S, ph, pw, nsp, (2, 2), pick, random_dst)
+    np.testing.assert_array_equal(plan.dst_idx, dst)
+    np.testing.assert_array_equal(plan.prot_idx, prot)               # dst duplicates included
+    np.testing.assert_array_equal(plan.cand_idx, np.setdiff1d(src, prot))
+    assert np.intersect1d(prot, dst).size > 0                        # the case the unmerge must handle
+    for f in range(1, S):                                            # the contiguous layout: last 4 never dst
+        assert not np.isin(f * P + nsp + np.arange(16, 20), dst).any()
+        assert np.isin(f * P + nsp + np.arange(16), dst).sum() == (4 if random_dst else 0)
     B, H, E, C = 2, 2, 8, 12
     q, k, v = (rand((B, H, L, E), s) for s in (1, 2, 3))
     x = rand((B, L, C), 4)
-    out = jax.jit(lambda q, k, v, x: fv.fastvggt_attention(q, k, v, x, num_frames=S, patch_hw=(ph, pw),
-                                                           config=cfg))(q, k, v, x)
-    xs = np.asarray(x, np.float64)
-    xs = xs / np.linalg.norm(xs, axis=-1, keepdims=True)
-    dl, cl, pl = sorted(dst), list(plan.cand_idx), list(plan.prot_idx)
-    r = min(len(cl), int(cfg.merge_ratio * L))
-    for b in range(B):
-        sim = xs[b, cl] @ xs[b, dl].T
-        best, arg = sim.max(1), sim.argmax(1)
-        order = np.argsort(-best, kind="stable")
-        groups = [[d] for d in dl] + [[p] for p in pl]
-        for j in order[:r]:
-            groups[arg[j]].append(cl[j])
-        groups += [[cl[j]] for j in order[r:]]
-        assert len(groups) == plan.num_rows
-        qa, ka, va = (np.asarray(t, np.float64)[b] for t in (q, k, v))
-        mean = lambda t: np.stack([t[:, g].mean(1) for g in groups], 1)   # noqa: E731
-        o = np.stack([ref_softmax_attn(a, c, d, 0.0) for a, c, d in zip(mean(qa), mean(ka), mean(va))])
-        ref = np.zeros((H, L, E))
-        for gi, g in enumerate(groups):
-            ref[:, g] = o[:, gi:gi + 1]
-        np.testing.assert_allclose(np.asarray(out[b]), ref, atol=2e-5)
+    out, st = jax.jit(lambda q, k, v, x: fv.fastvggt_attention(q, k, v, x, num_frames=S, patch_hw=(ph, pw),
+                                                               config=cfg, pick=pick, return_stats=True))(q, k, v, x)
+    ref, rows = ref_fastvggt(q, k, v, x, S, ph, pw, nsp, merge_ratio, pick, random_dst)
+    assert rows == plan.num_rows == int(st["kept"][0])
+    np.testing.assert_allclose(np.asarray(out), ref, atol=2e-5)
+
+
+def test_fastvggt_vggt_shape_row_fraction():
+    """At VGGT's 28 x 37 patches and 100 frames the repository keeps about 0.354 L rows (dst 26,484 +
+    protected 10,410 of L = 104,100)."""
+    plan = fv.fastvggt_plan(100, (28, 37), FastVGGTConfig())
+    assert plan.dst_idx.size == 1041 + 99 * (5 + 14 * 18)
+    assert plan.prot_idx.size == 10410 and plan.r == plan.cand_idx.size
+    assert plan.num_rows == plan.dst_idx.size + plan.prot_idx.size
+    assert abs(plan.num_rows / plan.num_tokens - 0.3544) < 1e-3

@@ -96,7 +96,6 @@ def _worker(out_path: str) -> None:
             "analytic_all_gather_bytes": ana["all_gather_bytes"],
             "analytic_all_reduce_bytes": ana["all_reduce_bytes"],
             "dense_kv_bytes": 2 * batch * 4 * frames * p_tok * 16 * 4,
-            "overflow": int(np.asarray(stats.get("overflow", 0)).sum()),
             "outliers": int(np.asarray(stats.get("outliers", 0)).sum()),
         }
 
@@ -106,9 +105,8 @@ def _worker(out_path: str) -> None:
     # histogram quantile (psum of histograms), batch 2
     layer("layer_httm_aligned", 16, HTTMConfig(spatial_block=8, temporal_block=2, quantile="histogram"), batch=2)
     # n_t = 30 >= S/D = 2: one group per shard (== single device with temporal_block = 2); exact quantile,
-    # per-head capacity overflow, proportional attention (gathered log sizes)
-    layer("layer_httm_long_group", 8, HTTMConfig(spatial_block=7, temporal_block=30, proportional_attention=True,
-                                                 outlier_capacity=1.0))
+    # proportional attention (gathered log sizes)
+    layer("layer_httm_long_group", 8, HTTMConfig(spatial_block=7, temporal_block=30, proportional_attention=True))
     res["timings"]["layers"] = {"wall_s": time.time() - t, "cpu_s": time.process_time() - c}
 
     # ---------------------------------------------------------------- the tiny model
@@ -241,9 +239,9 @@ def test_layer_matches_single_device_and_analytic_bytes(worker, name):
         assert r["hlo_all_gather_bytes"] < r["dense_kv_bytes"], r
 
 
-def test_layer_cases_exercise_outliers_and_overflow(worker):
+def test_layer_cases_exercise_outliers(worker):
     assert worker["layer_httm_aligned"]["outliers"] > 0
-    assert worker["layer_httm_long_group"]["overflow"] > 0  # capacity 1.0: the per-head cap binds
+    assert worker["layer_httm_long_group"]["outliers"] > 0   # no per-head cap: outliers per head vary freely
 
 
 @pytest.mark.parametrize("name", ["model_dense", "model_httm_b2"])

@@ -81,13 +81,16 @@ class FastVGGTConfig:
     merge_ratio: r = min(#candidates, int(merge_ratio * L)) of the candidate src tokens (the most similar to
         their dst) merge, as in FastVGGT (0.9 merges every candidate: about a third of the tokens remain).
     protected_ratio: fraction of positions (evenly strided) that are never merged.
-    cell: (rows, cols) of the patch cells from which one random dst token is drawn.
+    cell: (rows, cols) of the patch cells from which one random dst token is drawn (laid out contiguously
+        as the repository does: see httm_jax.ops.fastvggt).
+    random_dst: False is the repository's deterministic `no_rand` variant (no per-cell dst at all).
     seed: PRNG seed of the per-cell dst choice (fixed: deterministic).
     """
 
     merge_ratio: float = 0.9
     protected_ratio: float = 0.1
     cell: tuple[int, int] = (2, 2)
+    random_dst: bool = True
     num_special_tokens: int = 5
     seed: int = 0
 

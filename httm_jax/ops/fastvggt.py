@@ -1,15 +1,27 @@
-"""FastVGGT's token merging (the baseline), in the same interface as HTTM (HTTM_SPEC.md, VGGT_FACTS.md).
+"""FastVGGT's token merging (the baseline) as its repository runs it, in the same interface as HTTM
+(HTTM_SPEC.md "Baselines", VGGT_FACTS.md). Written from a reading of the repository (mystorm16/FastVGGT,
+merging/merge.py and the attention layer that calls it); none of its code.
 
 One assignment shared by all heads, from the cosine similarity of the block's normalised input x [B, L, C]
 over the whole sequence (global matching):
 - dst (kept, receive merges): every token of frame 0, the special tokens of every frame, and in every other
-  frame one random token (fixed seed) of every complete cell of `cell` = (rows, cols) patches;
-- protected: int(protected_ratio * L) positions, evenly strided (stride L // count) over the whole sequence,
-  are never merged (a protected dst stays a dst);
-- every other token is a candidate src: the r = min(#candidates, int(merge_ratio * L)) candidates most similar
-  to their best dst merge into it (mean of the cluster, dst included); the rest stay as their own tokens.
-q, k and v are merged with the same clusters, attention runs on the merged tokens, and every token copies
-its cluster's output (unmerge; equivalent to unmerging after the output projection, which is per token).
+  frame one random token per cell of `cell` = (rows, cols) patches, laid out as the repository does: the
+  pattern of the (rows // cr * cr) x (cols // cc * cc) cell grid is written contiguously, row-major, from
+  the frame's first patch token (with VGGT's 28 x 37 patches: a 28 x 36 pattern in rows of 37 tokens, so
+  the cells are not the geometric 2 x 2 regions and the last 28 tokens of a frame are never dst).
+  `random_dst=False` is the repository's deterministic `no_rand` variant: no dst outside frame 0 and the
+  special tokens;
+- protected: int(protected_ratio * L) positions, stride L // count, each its own row holding its raw token,
+  dst positions included (such a position is then both a dst row, which receives merges, and a protected
+  row); the unmerge gives every protected position its protected row's output;
+- every other token is a candidate src: the r = min(#candidates, int(merge_ratio * L)) candidates most
+  similar to their best dst merge into it (mean of the cluster, dst included); the rest stay as own rows.
+The similarity is computed in bf16 (normalised in f32, bf16 operands, scores rounded to bf16, first
+maximum on ties) as in the repository. The per-cell random draw uses numpy with `seed` (the repository
+seeds torch with 33: the pattern is of the same law, not the same draw; `fastvggt_plan(..., pick=)` takes
+an explicit draw, e.g. the repository's, for tests).
+q, k and v are merged with the same clusters, attention runs on the merged rows, and every token copies its
+row's output (unmerge; equivalent to unmerging after the output projection, which is per token).
 
 Stages (public for the benchmark): `fastvggt_match` -> `fastvggt_aggregate` -> `fastvggt_attend`.
 """
@@ -32,15 +44,18 @@ SIM_BYTES = 16 * 2**20
 
 
 class FastVGGTPlan(NamedTuple):
-    """Static layout (numpy). Rows of the merged sequence: [dst (D); protected src (Pp); unmerged src (U)].
-    dst_idx [D], prot_idx [Pp], cand_idx [Nc]: original positions; base_assign [L]: row of every dst and
-    protected token (-1 for candidates); r: candidates that merge."""
+    """Static layout (numpy). Rows of the merged sequence: [dst (D); protected (Pp); unmerged src (U)].
+    dst_idx [D], prot_idx [Pp] (every protected position, dst ones included), cand_idx [Nc]: original
+    positions; base_assign [L]: the cluster row of every dst (its dst row) and protected src (its
+    protected row), -1 for candidates; out_row [L]: the row whose output a dst or protected position
+    copies (a protected position: its protected row), -1 for candidates; r: candidates that merge."""
 
     num_tokens: int
     dst_idx: np.ndarray
     prot_idx: np.ndarray
     cand_idx: np.ndarray
     base_assign: np.ndarray
+    out_row: np.ndarray
     r: int
 
     @property
@@ -48,8 +63,23 @@ class FastVGGTPlan(NamedTuple):
         return self.dst_idx.size + self.prot_idx.size + self.cand_idx.size - self.r
 
 
+def cell_layout(num_frames: int, ph: int, pw: int, cell, nsp: int, pick) -> np.ndarray:
+    """Positions of the per-cell dst of frames 1..S-1 in the repository's contiguous layout.
+
+    pick [S - 1, ph // cr, pw // cc] int: the chosen token of every cell (row-major in the cell). The
+    cell grid's pattern [(ph // cr) * cr, (pw // cc) * cc] is flattened row-major and written from the
+    frame's first patch token on. Returns the sorted original positions [(S - 1) * cells]."""
+    cr, cc = cell
+    hc, wc = ph // cr, pw // cc
+    rows = np.arange(hc)[None, :, None] * cr + pick // cc
+    cols = np.arange(wc)[None, None, :] * cc + pick % cc
+    flat = rows * (wc * cc) + cols                                           # index in the pattern
+    frame = np.arange(1, num_frames)[:, None, None] * (nsp + ph * pw) + nsp
+    return np.sort((frame + flat).reshape(-1))
+
+
 @functools.lru_cache(maxsize=32)
-def _plan(num_frames: int, ph: int, pw: int, config: FastVGGTConfig) -> FastVGGTPlan:
+def _plan(num_frames: int, ph: int, pw: int, config: FastVGGTConfig, pick_bytes: bytes | None) -> FastVGGTPlan:
     nsp = config.num_special_tokens
     p_ = nsp + ph * pw
     l_ = num_frames * p_
@@ -57,39 +87,44 @@ def _plan(num_frames: int, ph: int, pw: int, config: FastVGGTConfig) -> FastVGGT
     is_dst[:p_] = True
     frame = np.arange(num_frames)[:, None] * p_
     is_dst[(frame + np.arange(nsp)[None, :]).reshape(-1)] = True
-    cy, cx = config.cell
-    hc, wc = ph // cy, pw // cx
-    if num_frames > 1 and hc and wc:
-        rng = np.random.default_rng(config.seed)
-        pick = rng.integers(0, cy * cx, size=(num_frames - 1, hc, wc))
-        rows = np.arange(hc)[None, :, None] * cy + pick // cx
-        cols = np.arange(wc)[None, None, :] * cx + pick % cx
-        pos = (np.arange(1, num_frames)[:, None, None] * p_ + nsp + rows * pw + cols).reshape(-1)
-        is_dst[pos] = True
+    cr, cc = config.cell
+    hc, wc = ph // cr, pw // cc
+    if num_frames > 1 and hc and wc and config.random_dst:
+        if pick_bytes is None:
+            pick = np.random.default_rng(config.seed).integers(0, cr * cc, size=(num_frames - 1, hc, wc))
+        else:
+            pick = np.frombuffer(pick_bytes, np.int64).reshape(num_frames - 1, hc, wc)
+        is_dst[cell_layout(num_frames, ph, pw, config.cell, nsp, pick)] = True
     protected = np.zeros(l_, bool)
     n_prot = int(l_ * config.protected_ratio)
     if n_prot > 0:
         step = max(1, l_ // n_prot)
         protected[np.arange(0, l_, step)[:n_prot]] = True
     dst_idx = np.flatnonzero(is_dst)
-    prot_idx = np.flatnonzero(protected & ~is_dst)
+    prot_idx = np.flatnonzero(protected)
     cand_idx = np.flatnonzero(~protected & ~is_dst)
     r = min(cand_idx.size, int(config.merge_ratio * l_))
+    prot_row = dst_idx.size + np.arange(prot_idx.size)
     base = np.full(l_, -1, np.int32)
-    base[dst_idx] = np.arange(dst_idx.size)
-    base[prot_idx] = dst_idx.size + np.arange(prot_idx.size)
-    for a in (dst_idx, prot_idx, cand_idx, base):
+    base[prot_idx] = prot_row                 # protected src: its own row ...
+    base[dst_idx] = np.arange(dst_idx.size)   # ... a protected dst still heads its dst cluster
+    out_row = base.copy()
+    out_row[prot_idx] = prot_row              # the unmerge points every protected position at its raw row
+    for a in (dst_idx, prot_idx, cand_idx, base, out_row):
         a.setflags(write=False)
-    return FastVGGTPlan(l_, dst_idx, prot_idx, cand_idx, base, r)
+    return FastVGGTPlan(l_, dst_idx, prot_idx, cand_idx, base, out_row, r)
 
 
-def fastvggt_plan(num_frames: int, patch_hw: tuple[int, int], config: FastVGGTConfig) -> FastVGGTPlan:
-    """The static (numpy) dst / protected / candidate layout; cached."""
+def fastvggt_plan(num_frames: int, patch_hw: tuple[int, int], config: FastVGGTConfig,
+                  pick=None) -> FastVGGTPlan:
+    """The static (numpy) dst / protected / candidate layout; cached. pick: an explicit per-cell draw
+    [S - 1, rows // cr, cols // cc] (default: numpy with config.seed)."""
     ph, pw = (int(v) for v in patch_hw)
-    return _plan(int(num_frames), ph, pw, config)
+    pick_bytes = None if pick is None else np.ascontiguousarray(pick, np.int64).tobytes()
+    return _plan(int(num_frames), ph, pw, config, pick_bytes)
 
 
-def _check(q, k, v, x, num_frames, patch_hw, config):
+def _check(q, k, v, x, num_frames, patch_hw, config, pick=None):
     if not isinstance(config, FastVGGTConfig):
         raise ValueError(f"config must be a FastVGGTConfig, got {type(config).__name__}")
     if q.ndim != 4 or q.shape != k.shape or q.shape != v.shape:
@@ -105,32 +140,35 @@ def _check(q, k, v, x, num_frames, patch_hw, config):
     if x is None or x.ndim != 3 or x.shape[:2] != (b, l_):
         raise ValueError(f"fastvggt needs x, the block's normalised input [B, L, C] = [{b}, {l_}, C]; got "
                          f"{None if x is None else x.shape}")
-    return fastvggt_plan(num_frames, patch_hw, config)
+    return fastvggt_plan(num_frames, patch_hw, config, pick)
 
 
 class FastMatched(NamedTuple):
-    """assign [B, L] int32: merged row of every token; score [B, Nc] f32: best dst cosine of each candidate;
-    merged [B, Nc] bool: the candidate merged."""
+    """assign [B, L] int32: the cluster row of every token (a protected dst: its dst cluster); score
+    [B, Nc] f32: best dst cosine of each candidate (bf16-rounded); merged [B, Nc] bool: the candidate
+    merged; row [B, L] int32: the merged row whose output every token copies (protected: its raw row)."""
 
     assign: jnp.ndarray
     score: jnp.ndarray
     merged: jnp.ndarray
+    row: jnp.ndarray
 
 
-def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig) -> FastMatched:
-    """Global matching on x [B, L, C]: every candidate's most similar dst, then the r most similar merge."""
+def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig, pick=None) -> FastMatched:
+    """Global matching on x [B, L, C]: every candidate's most similar dst (bf16 scores, as the repository),
+    then the r most similar merge. pick: see `fastvggt_plan`."""
     b, l_, c = x.shape
-    plan = fastvggt_plan(num_frames, patch_hw, config)
+    plan = fastvggt_plan(num_frames, patch_hw, config, pick)
     xf = x.astype(jnp.float32)
     xn = xf * jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, -1, keepdims=True), 1e-24))
-    # bf16/fp16 inputs: half-precision operands, fp32 accumulation (FastVGGT computes it in bf16)
-    xn = xn.astype(x.dtype if x.dtype in (jnp.bfloat16, jnp.float16) else jnp.float32)
+    xn = xn.astype(jnp.bfloat16)                                            # bf16 operands, f32 sums
     dst_t = xn[:, plan.dst_idx].swapaxes(1, 2)                               # [B, C, D]
     cand = xn[:, plan.cand_idx]                                              # [B, Nc, C]
     nd, nc = plan.dst_idx.size, plan.cand_idx.size
+    fixed = jnp.broadcast_to(jnp.asarray(plan.base_assign), (b, l_))
+    fixed_row = jnp.broadcast_to(jnp.asarray(plan.out_row), (b, l_))
     if nc == 0:
-        return FastMatched(jnp.broadcast_to(jnp.asarray(plan.base_assign), (b, l_)),
-                           jnp.zeros((b, 0), jnp.float32), jnp.zeros((b, 0), bool))
+        return FastMatched(fixed, jnp.zeros((b, 0), jnp.float32), jnp.zeros((b, 0), bool), fixed_row)
     chunk = int(max(1, min(nc, SIM_BYTES // max(1, 4 * nd))))
     n = -(-nc // chunk)
     cand = jnp.pad(cand, ((0, 0), (0, n * chunk - nc), (0, 0))).reshape(b * n, chunk, c)
@@ -139,7 +177,7 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig) -> F
     def body(args):
         ci, bi = args
         sim = jnp.dot(ci, dst_t[bi], preferred_element_type=jnp.float32)    # [chunk, D], a 2-D matmul
-        return first_argmax(sim)
+        return first_argmax(sim.astype(jnp.bfloat16).astype(jnp.float32))   # scores rounded to bf16
 
     best, idx = jax.lax.map(body, (cand, bidx))                              # [B * n, chunk]
     best = best.reshape(b, -1)[:, :nc]
@@ -153,9 +191,9 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig) -> F
     else:
         merged = jnp.ones((b, nc), bool)
         cand_row = idx
-    assign = jnp.broadcast_to(jnp.asarray(plan.base_assign), (b, l_))
-    assign = assign.at[:, plan.cand_idx].set(cand_row)
-    return FastMatched(assign, best, merged)
+    assign = fixed.at[:, plan.cand_idx].set(cand_row)
+    row = fixed_row.at[:, plan.cand_idx].set(cand_row)
+    return FastMatched(assign, best, merged, row)
 
 
 def _cluster_mean(t, assign, m):
@@ -167,31 +205,43 @@ def _cluster_mean(t, assign, m):
     return jax.vmap(one)(t, assign)
 
 
-def fastvggt_aggregate(q, k, v, matched: FastMatched, *, num_frames: int, patch_hw, config: FastVGGTConfig):
-    """Means of q, k, v [B, H, L, E] over the shared clusters -> three [B, H, M, E] arrays in q's dtype."""
-    m = fastvggt_plan(num_frames, patch_hw, config).num_rows
-    return tuple(_cluster_mean(t, matched.assign, m).astype(q.dtype) for t in (q, k, v))
+def fastvggt_aggregate(q, k, v, matched: FastMatched, *, num_frames: int, patch_hw, config: FastVGGTConfig,
+                       pick=None):
+    """Rows of q, k, v [B, H, L, E] -> three [B, H, M, E] arrays in q's dtype: cluster means over the
+    shared clusters, and every protected row its raw token."""
+    plan = fastvggt_plan(num_frames, patch_hw, config, pick)
+    m = plan.num_rows
+    start, prot = plan.dst_idx.size, jnp.asarray(plan.prot_idx)
+
+    def rows(t):
+        means = _cluster_mean(t, matched.assign, m)
+        return means.at[:, :, start:start + prot.size].set(t[:, :, prot].astype(jnp.float32)).astype(q.dtype)
+
+    return tuple(rows(t) for t in (q, k, v))
 
 
 def fastvggt_attend(qm, km, vm, matched: FastMatched):
-    """Attention on the merged tokens, then every token copies its cluster's output -> [B, H, L, E]."""
+    """Attention on the merged rows, then every token copies its row's output -> [B, H, L, E]."""
     o = dense_attention(qm, km, vm)
-    return jnp.take_along_axis(o, matched.assign[:, None, :, None], axis=2)
+    return jnp.take_along_axis(o, matched.row[:, None, :, None], axis=2)
 
 
 def fastvggt_attention(q, k, v, x, *, num_frames: int, patch_hw, config: FastVGGTConfig = FastVGGTConfig(),
-                       return_stats: bool = False):
+                       return_stats: bool = False, pick=None):
     """FastVGGT global attention. q, k, v [B, H, L, E] after RoPE; x [B, L, C] the block's normalised input;
     patch_hw = (rows, cols) of a frame's patch grid (P = num_special_tokens + rows * cols).
     Returns [B, H, L, E] (and with return_stats: kept [B] rows, merge_quality [B] = 10th percentile of the
-    cosine of the merged candidates to their dst). jit with num_frames, patch_hw, config static."""
-    plan = _check(q, k, v, x, num_frames, patch_hw, config)
-    mt = fastvggt_match(x, num_frames=num_frames, patch_hw=patch_hw, config=config)
-    qm, km, vm = fastvggt_aggregate(q, k, v, mt, num_frames=num_frames, patch_hw=patch_hw, config=config)
+    cosine of the merged candidates to their dst, rows [B] = kept / L). pick: an explicit per-cell dst draw
+    (`fastvggt_plan`; numpy, static). jit with num_frames, patch_hw, config static."""
+    plan = _check(q, k, v, x, num_frames, patch_hw, config, pick)
+    mt = fastvggt_match(x, num_frames=num_frames, patch_hw=patch_hw, config=config, pick=pick)
+    qm, km, vm = fastvggt_aggregate(q, k, v, mt, num_frames=num_frames, patch_hw=patch_hw, config=config,
+                                    pick=pick)
     out = fastvggt_attend(qm, km, vm, mt)
     if not return_stats:
         return out
     b = q.shape[0]
     quality = jnp.nanpercentile(jnp.where(mt.merged, mt.score, jnp.nan), 10.0, axis=-1) if mt.score.size \
         else jnp.full((b,), jnp.nan)
-    return out, {"kept": jnp.full((b,), plan.num_rows, jnp.int32), "merge_quality": quality}
+    return out, {"kept": jnp.full((b,), plan.num_rows, jnp.int32), "merge_quality": quality,
+                 "rows": jnp.full((b,), plan.num_rows / plan.num_tokens, jnp.float32)}
