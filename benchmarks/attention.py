@@ -10,12 +10,20 @@ matching / aggregation / attention, each stage jitted on its own with the previo
             global outlier quantile, centroids without outliers, query/key sets; attend = attention + unmerge.
   fastvggt: match = global cosine matching on x [B, L, 1024]; aggregate = shared cluster means of q, k, v;
             attend = attention + unmerge.
+FastVGGT is the repository's merge (contiguous cell dst layout, protected rows with dst duplicates, bf16
+similarity); HTTM has no per-head outlier cap (packed query buffer, only the used tiles attend).
+Sizes from --dense-estimate-from frames on (default 64) time dense attention on 1/16 of the query rows
+against all keys and scale by 16 (marked "estimated"). Every method's call also gets its FLOP count
+(matching + aggregation + attention, `flops`) and its achieved GFLOP/s, next to a plain f32 matmul timed in
+the same run: [4096 x 64] @ [64 x 32768] (the shape of one attention logits tile) and [2048]^3.
+Rows used per layer (/ L): httm query rows (mean over heads) and key rows; fastvggt rows.
 Writes JSON to benchmarks/results/attention.json (or --out) and prints a table.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -81,19 +89,59 @@ def timeit(fn, args, repeats: int) -> float:
     return statistics.median(ts)
 
 
+def httm_flops(frames: int, heads: int, dim: int, cfg: HTTMConfig, q_rows_total: int) -> dict:
+    """FLOPs of one HTTM call (batch 1): block matching of q and k (n x d x E x 2 per block and head),
+    aggregation (segment sums of q twice, k, v; deviations: about 7 L H E), attention (4 E per query-key
+    pair of every head's used rows)."""
+    plan = ht.httm_plan(frames, P, heads, cfg)
+    match = sum(2 * c.num_blocks * c.size * (plan.q_dst[i].max_clusters + plan.k_dst[i].max_clusters) * dim
+                for i, c in enumerate(plan.classes)) * heads
+    aggregate = 7 * frames * P * heads * dim
+    attend = 4 * q_rows_total * (plan.num_special + plan.num_k_clusters) * dim
+    return {"match": match, "aggregate": aggregate, "attend": attend, "total": match + aggregate + attend}
+
+
+def fastvggt_flops(frames: int, heads: int, dim: int, channels: int, cfg: FastVGGTConfig) -> dict:
+    """FLOPs of one FastVGGT call: global matching (candidates x dst x C x 2), cluster means (3 L H E),
+    attention on the merged rows (4 E M^2 per head)."""
+    plan = fv.fastvggt_plan(frames, PATCH_HW, cfg)
+    match = 2 * plan.cand_idx.size * plan.dst_idx.size * channels
+    aggregate = 3 * frames * P * heads * dim
+    attend = 4 * heads * plan.num_rows ** 2 * dim
+    return {"match": match, "aggregate": aggregate, "attend": attend, "total": match + aggregate + attend}
+
+
+def matmul_rates(repeats: int) -> dict:
+    """GFLOP/s of plain f32 matmuls timed in this run (the machine's reference rate)."""
+    out = {}
+    rng = np.random.default_rng(0)
+    for name, (m, kk, n) in {"4096x64x32768": (4096, 64, 32768), "2048^3": (2048, 2048, 2048)}.items():
+        a = jnp.asarray(rng.standard_normal((m, kk)), jnp.float32)
+        b = jnp.asarray(rng.standard_normal((kk, n)), jnp.float32)
+        t = timeit(jax.jit(jnp.dot), (a, b), max(3, repeats))
+        out[name] = {"seconds": t, "gflops": 2 * m * kk * n / t / 1e9}
+    return out
+
+
 def bench_size(frames: int, args, cfg_h: HTTMConfig, cfg_f: FastVGGTConfig) -> dict:
     dtype = jnp.dtype(args.dtype)
     q, k, v, x = make_inputs(frames, args.heads, args.dim, args.heads * args.dim, dtype)
     res = {"frames": frames, "L": frames * P}
     methods = args.methods.split(",")
+    repeats = args.repeats if frames < args.dense_estimate_from else 1
     if "dense" in methods:
         f = jax.jit(dense_attention)
-        res["dense"] = {"total": timeit(f, (q, k, v), args.repeats)}
+        if frames < args.dense_estimate_from:
+            res["dense"] = {"total": timeit(f, (q, k, v), repeats)}
+        else:  # 1/16 of the query rows against every key, scaled by 16
+            part = q[:, :, : q.shape[2] // 16]
+            res["dense"] = {"total": 16 * timeit(f, (part, k, v), repeats), "estimated": True}
+        res["dense"]["flops"] = 4 * args.heads * (frames * P) ** 2 * args.dim
     if "fastvggt" in methods:
         kw = dict(num_frames=frames, patch_hw=PATCH_HW, config=cfg_f)
         full = jax.jit(lambda q, k, v, x: fv.fastvggt_attention(q, k, v, x, **kw))
-        r = {"total": timeit(full, (q, k, v, x), args.repeats)}
-        if not args.no_split:
+        r = {"total": timeit(full, (q, k, v, x), repeats)}
+        if not args.no_split and frames < args.dense_estimate_from:
             f1 = jax.jit(lambda x: fv.fastvggt_match(x, **kw))
             f2 = jax.jit(lambda q, k, v, m: fv.fastvggt_aggregate(q, k, v, m, **kw))
             f3 = jax.jit(fv.fastvggt_attend)
@@ -103,12 +151,15 @@ def bench_size(frames: int, args, cfg_h: HTTMConfig, cfg_f: FastVGGTConfig) -> d
             r["aggregate"] = timeit(f2, (q, k, v, m), args.repeats)
             r["attend"] = timeit(f3, (qm, km, vm, m), args.repeats)
         r["kept"] = int(fv.fastvggt_plan(frames, PATCH_HW, cfg_f).num_rows)
+        r["rows_per_L"] = r["kept"] / (frames * P)
+        r["flops"] = fastvggt_flops(frames, args.heads, args.dim, args.heads * args.dim, cfg_f)
         res["fastvggt"] = r
     if "httm" in methods:
         kw = dict(num_frames=frames, config=cfg_h)
         full = jax.jit(lambda q, k, v: ht.httm_attention(q, k, v, **kw))
-        r = {"total": timeit(full, (q, k, v), args.repeats)}
-        if not args.no_split:
+        r = {"total": timeit(full, (q, k, v), repeats)}
+        stats = jax.jit(lambda q, k, v: ht.httm_attention(q, k, v, return_stats=True, **kw)[1])(q, k, v)
+        if not args.no_split and frames < args.dense_estimate_from:
             f1 = jax.jit(lambda q, k: ht.httm_match(q, k, **kw))
             f2 = jax.jit(lambda q, k, v, m: ht.httm_aggregate(q, k, v, m, **kw))
             f3 = jax.jit(lambda mg: ht.httm_attend(mg, **kw))
@@ -118,9 +169,21 @@ def bench_size(frames: int, args, cfg_h: HTTMConfig, cfg_f: FastVGGTConfig) -> d
             r["aggregate"] = timeit(f2, (q, k, v, m), args.repeats)
             r["attend"] = timeit(f3, (mg,), args.repeats)
         plan = ht.httm_plan(frames, P, args.heads, cfg_h)
-        r["q_rows"] = int(plan.num_special + plan.num_q_clusters + plan.budget / args.heads)
+        q_rows = np.asarray(stats["q_rows"]) * frames * P                   # [1, H] used query rows
+        r["q_rows"] = float(q_rows.mean())
+        r["q_rows_per_head_min_max"] = [int(q_rows.min()), int(q_rows.max())]
         r["k_rows"] = int(plan.num_special + plan.num_k_clusters)
+        r["q_rows_per_L"] = r["q_rows"] / (frames * P)
+        r["k_rows_per_L"] = r["k_rows"] / (frames * P)
+        r["anchor_clusters"] = int(plan.num_q_clusters - ht.httm_plan(
+            frames, P, args.heads, dataclasses.replace(cfg_h, first_frame_anchor=False)).num_q_clusters)
+        r["padded_query_rows"] = int(np.asarray(stats["padded_rows"]).sum())
+        r["flops"] = httm_flops(frames, args.heads, args.dim, cfg_h, int(q_rows.sum()))
         res["httm"] = r
+    for name in ("dense", "fastvggt", "httm"):
+        if name in res:
+            fl = res[name]["flops"]
+            res[name]["gflops_per_s"] = (fl if isinstance(fl, int) else fl["total"]) / res[name]["total"] / 1e9
     return res
 
 
@@ -147,17 +210,21 @@ def print_table(rows):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", default="4k,8k,16k,33k", help="comma list of 4k,8k,16k,33k or frame counts")
+    ap.add_argument("--sizes", default="4k,8k,16k,33k,100", help="comma list of 4k,8k,16k,33k or frame counts")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--methods", default="dense,fastvggt,httm")
     ap.add_argument("--heads", type=int, default=16)
     ap.add_argument("--dim", type=int, default=64)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     ap.add_argument("--no-split", action="store_true", help="skip the per-stage timings")
+    ap.add_argument("--dense-estimate-from", type=int, default=64,
+                    help="from this many frames: dense estimated from 1/16 of the query rows, one repeat, no split")
     ap.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parent / "results" / "attention.json"))
     args = ap.parse_args(argv)
     cfg_h, cfg_f = HTTMConfig(), FastVGGTConfig()  # paper defaults (aggregation "auto": XLA off GPU)
     rows = []
+    rates = matmul_rates(args.repeats)
+    print("plain f32 matmul GFLOP/s:", {k: round(v["gflops"], 1) for k, v in rates.items()}, flush=True)
     for name, frames in parse_sizes(args.sizes):
         print(f"[{name}] {frames} frames, L={frames * P} ...", flush=True)
         r = bench_size(frames, args, cfg_h, cfg_f)
@@ -165,8 +232,11 @@ def main(argv=None):
         rows.append(r)
         print(json.dumps(r), flush=True)
     print_table(rows)
+    for r in rows:
+        print(f"{r['name']}: GFLOP/s " + ", ".join(f"{m} {r[m]['gflops_per_s']:.1f}" for m in ("dense", "fastvggt", "httm")
+                                              if m in r) + f" (matmul {rates['4096x64x32768']['gflops']:.1f})")
     meta = {
-        "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
+        "matmul": rates, "note": "2-core machine shared with other jobs (under load)", "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
         "cpu_count": os.cpu_count(), "machine": platform.machine(), "heads": args.heads, "dim": args.dim,
         "dtype": args.dtype, "repeats": args.repeats, "tokens_per_frame": P, "httm_config": repr(cfg_h),
         "fastvggt_config": repr(cfg_f),

@@ -308,16 +308,23 @@ def test_packed_sets_match_httm_aggregate():
             mc, cc = xla_agg.cluster_means(xq, aq, ones, plan.q_dst[c].max_clusters)
             devs.append(xla_agg.deviations(xq, aq, ones, mc, cc).reshape(b, h, -1))
         dev = jnp.concatenate(devs, axis=-1)
-        out = xla_agg.select_outliers(dev, plan.budget, plan.capacity, cfg.quantile)
-        drop = jnp.where(out.keep, out.slots, dev.shape[-1])
-        is_out = jnp.zeros(dev.shape, bool).at[jnp.arange(b)[:, None, None], jnp.arange(h)[None, :, None],
-                                               drop].set(True, mode="drop")
+        is_out = xla_agg.select_outliers(dev, plan.budget, cfg.quantile).mask
         return m, merged, is_out
 
+    def shared_rows(merged):
+        """[B, H, Ns + Kq, E]: every head's specials and centroids, read from its packed segment."""
+        tile = merged.q_set.shape[1] // merged.tile_head.shape[1]
+        heads = np.asarray(merged.tile_head)
+        rows = []
+        for bi in range(b):
+            starts = [int(np.argmax(heads[bi] == hi)) * tile for hi in range(h)]
+            rows.append(jnp.stack([merged.q_set[bi, st:st + ns + kq] for st in starts]))
+        return jnp.stack(rows)
+
     @jax.jit
-    def packed(m, merged, is_out, v):
+    def packed(m, merged, shared, is_out, v):
         # sets with the centroid rows blanked, then filled by the kernels
-        q_buf = merged.q_set.at[:, :, ns:ns + kq].set(jnp.nan).reshape(b * h, -1, e)
+        q_buf = shared.at[:, :, ns:ns + kq].set(jnp.nan).reshape(b * h, -1, e)
         k_buf = merged.k_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
         v_buf = merged.v_set.at[:, :, ns:].set(jnp.nan).reshape(b * h, -1, e)
         for c, cls in enumerate(plan.classes):
@@ -331,14 +338,15 @@ def test_packed_sets_match_httm_aggregate():
             o = is_out[..., off:off + nb * n].reshape(-1, n)
             q_buf, _ = agg.pass2_packed(xq, aq, ones, o, dq, rows_q, q_buf, interpret=True)
             xk, ak = flat(m.k_blocks[c]), flat(m.k_assign[c])
-            xv = flat(httm.ro.to_blocks(v, plan.ri, cls))
+            xv = flat(httm.ro.to_blocks(v, plan.reorder, cls))
             (k_buf, v_buf), _ = agg.pack_cluster_means((xk, xv), ak, ones, dk, rows_k, (k_buf, v_buf),
                                                        interpret=True)
         return q_buf, k_buf, v_buf
 
     m, merged, is_out = reference(q, k, v)
     assert int(is_out.sum()) > 0
-    for mine, ref in zip(packed(m, merged, is_out, v), (merged.q_set, merged.k_set, merged.v_set)):
+    shared = shared_rows(merged)
+    for mine, ref in zip(packed(m, merged, shared, is_out, v), (shared, merged.k_set, merged.v_set)):
         mine = np.asarray(mine).reshape(ref.shape)
         assert not np.isnan(mine).any()   # every centroid row was written
         np.testing.assert_allclose(mine, np.asarray(ref), atol=ATOL, rtol=0)
