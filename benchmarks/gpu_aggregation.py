@@ -160,7 +160,7 @@ def _flat(x):
 def aggregation_parts(impl, plan, q):
     """The parts of httm_aggregate for one implementation, each a jitted function of its inputs."""
     b, h = q.shape[:2]
-    ri = plan.ri
+    ri = plan.reorder
 
     def q_pass1(qb, qa):
         outs = []
@@ -198,7 +198,7 @@ def kernel_extras(plan, q, v):
     """Kernel entries that h-ops' httm_aggregate does not use (yet): k and v means in one kernel, and pass 2
     written straight into the packed query set [specials; centroids; outliers]."""
     b, h, _, e = q.shape
-    ri, ns = plan.ri, plan.num_special
+    ri, ns = plan.reorder, plan.num_special
 
     def kv_multi(kb, ka, v):
         outs = []
@@ -232,11 +232,8 @@ def dev_from_pass1(p1, b, h):
 
 
 def is_outlier(out, n_slots):
-    b, h, c = out.slots.shape
-    bi = jnp.arange(b)[:, None, None]
-    hi = jnp.arange(h)[None, :, None]
-    drop = jnp.where(out.keep, out.slots, n_slots)
-    return jnp.zeros((b, h, n_slots), bool).at[bi, hi, drop].set(True, mode="drop")
+    del n_slots
+    return out.mask
 
 
 def run(args):
@@ -252,7 +249,7 @@ def run(args):
                     "classes": [(c.num_blocks, c.size) for c in plan.classes],
                     "q_clusters": [d.max_clusters for d in plan.q_dst],
                     "k_clusters": [d.max_clusters for d in plan.k_dst],
-                    "budget": plan.budget, "capacity": plan.capacity}
+                    "budget": plan.budget}
     print(f"shape {rep['shape']}  device {rep['device']}  interpret={rep['interpret']}", flush=True)
     state = {}
 
@@ -276,7 +273,7 @@ def run(args):
             state[f"p1_{name}"] = r1
             dev = dev_from_pass1(r1, b, h)
             state[f"dev_{name}"] = dev
-            sel = jax.jit(lambda d, quant: xagg.select_outliers(d, plan.budget, plan.capacity, quant),
+            sel = jax.jit(lambda d, quant: xagg.select_outliers(d, plan.budget, quant),
                           static_argnums=1)
             if name == "xla":
                 out = bench.time("threshold[exact top_k]", sel, dev, "exact")
@@ -323,8 +320,8 @@ def run(args):
             counts_equal &= bool(jnp.all(kcx == kcp))
         ag.update({f"max_abs_diff_{k_}": v_ for k_, v_ in diffs.items()})
         ag["counts_equal"] = counts_equal
-        ox = xagg.select_outliers(state["dev_xla"], plan.budget, plan.capacity, "exact")
-        op = xagg.select_outliers(state["dev_pallas"], plan.budget, plan.capacity, "exact")
+        ox = xagg.select_outliers(state["dev_xla"], plan.budget, "exact")
+        op = xagg.select_outliers(state["dev_pallas"], plan.budget, "exact")
         sx, sp = is_outlier(ox, state["dev_xla"].shape[-1]), is_outlier(op, state["dev_xla"].shape[-1])
         ag["outlier_sets_differ"] = int(jnp.sum(sx != sp))
         ag["outliers"] = int(jnp.sum(sx))
