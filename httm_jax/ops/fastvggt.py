@@ -83,6 +83,13 @@ def _plan(num_frames: int, ph: int, pw: int, config: FastVGGTConfig, pick_bytes:
     nsp = config.num_special_tokens
     p_ = nsp + ph * pw
     l_ = num_frames * p_
+    if int(config.merge_ratio * l_) <= 0:  # the repository merges nothing then (no protected rows either)
+        every = np.arange(l_)
+        empty = np.zeros(0, np.int64)
+        ident = every.astype(np.int32)
+        for a in (every, empty, ident):
+            a.setflags(write=False)
+        return FastVGGTPlan(l_, every, empty, empty, ident, ident, 0)
     is_dst = np.zeros(l_, bool)
     is_dst[:p_] = True
     frame = np.arange(num_frames)[:, None] * p_
