@@ -96,7 +96,6 @@ def ref_httm(q, k, v, S, cfg):
     special = np.array([f * P + i for f in range(S) for i in range(nsp)], int)
     n_patch = S * (P - nsp)
     budget = half_up(cfg.q_outlier_ratio * H * n_patch)
-    cap = 0 if budget == 0 else max(1, min(math.ceil(cfg.outlier_capacity * budget / H - 1e-9), n_patch, budget))
     out = np.zeros_like(q)
     n_out = np.zeros((B, H), int)
     for b in range(B):
@@ -113,12 +112,11 @@ def ref_httm(q, k, v, S, cfg):
                 dev[counts[a] <= 1] = 0.0
                 qinfo[h, bi] = (dq, a)
                 devs += [(dev[i], h, bi, i) for i in range(len(pos))]
-        # global quantile: the budget largest positive deviations; each head keeps its largest `cap`
+        # global quantile (paper, step 3): the budget largest positive deviations over all heads, no cap
         cands = sorted([d for d in devs if d[0] > 0], key=lambda d: -d[0])[:budget]
-        per_head = {h: sorted([d for d in cands if d[1] == h], key=lambda d: -d[0])[:cap] for h in range(H)}
-        outlier = {(d[1], d[2], d[3]) for h in range(H) for d in per_head[h]}
+        outlier = {(d[1], d[2], d[3]) for d in cands}
         for h in range(H):
-            n_out[b, h] = len(per_head[h])
+            n_out[b, h] = sum(1 for d in cands if d[1] == h)
             keys = [k[b, h, special]]
             vals = [v[b, h, special]]
             bias = [np.zeros(len(special))]
@@ -263,110 +261,171 @@ def test_aggregation_matches_reference():
     np.testing.assert_allclose(mb, means, atol=2e-2)
 
 
-@pytest.mark.parametrize("ratio,factor", [(0.1, 2.0), (0.25, 1.0), (0.1, 3.0)])
-def test_quantile_mask_matches_reference(ratio, factor):
+@pytest.mark.parametrize("ratio,skew", [(0.1, 1.0), (0.25, 1.0), (0.1, 50.0)])
+def test_quantile_mask_matches_reference(ratio, skew):
+    """The budget largest deviations over all heads, however they fall: skew 50 puts every outlier in the
+    last head (no per-head cap)."""
     rng = np.random.default_rng(1)
     B, H, M = 2, 4, 50
-    dev = rng.random((B, H, M)).astype(np.float32) * (1 + np.arange(H))[None, :, None]   # heads differ
+    scale = (1 + np.arange(H)) * np.where(np.arange(H) == H - 1, skew, 1.0)
+    dev = rng.random((B, H, M)).astype(np.float32) * scale[None, :, None]
     dev[:, :, :5] = 0.0                                                                  # singletons
     budget = agg.outlier_budget(ratio, H, M)
-    cap = agg.outlier_capacity(budget, H, factor, M)
-    out = jax.jit(lambda d: agg.select_outliers(d, budget, cap))(jnp.asarray(dev))
+    out = jax.jit(lambda d: agg.select_outliers(d, budget))(jnp.asarray(dev))
     for b in range(B):
         flat = [(dev[b, h, i], h, i) for h in range(H) for i in range(M) if dev[b, h, i] > 0]
         top = sorted(flat, key=lambda t: -t[0])[:budget]
         for h in range(H):
-            mine = sorted([t for t in top if t[1] == h], key=lambda t: -t[0])
-            kept = {t[2] for t in mine[:cap]}
-            got = set(np.asarray(out.slots[b, h])[np.asarray(out.keep[b, h])].tolist())
-            assert got == kept
-            assert int(out.selected[b, h]) == len(mine)
-            assert int(out.overflow[b, h]) == max(0, len(mine) - cap)
-        assert int(out.selected[b].sum()) == budget
+            mine = {t[2] for t in top if t[1] == h}
+            assert set(np.flatnonzero(np.asarray(out.mask[b, h])).tolist()) == mine
+            assert int(out.count[b, h]) == len(mine)
+        assert int(out.count[b].sum()) == budget
+        # the packed index list: head-major ascending, padded with H * M
+        want = sorted(t[1] * M + t[2] for t in top)
+        np.testing.assert_array_equal(np.asarray(out.index[b]), want + [H * M] * (out.index.shape[1] - budget))
+    if skew > 1:
+        assert int(out.count[:, -1].min()) == budget                 # one head holds the whole budget
 
 
-def test_histogram_quantile_approximates_exact():
+def test_histogram_quantile_matches_exact():
+    """One histogram algorithm (httm_jax.kernels.quantile): with distinct deviations, the same selection
+    as top_k."""
     rng = np.random.default_rng(2)
     B, H, M = 2, 4, 3000
     dev = jnp.asarray(rng.gamma(2.0, 1.0, (B, H, M)).astype(np.float32))
     budget = agg.outlier_budget(0.1, H, M)
-    ex = agg.select_outliers(dev, budget, budget, "exact")
-    flat = dev.reshape(B, -1)
-    # the XLA fallback: two 2048-bin passes, tau <= the exact one, overshoot only inside the last bin
-    tau = np.asarray(jax.jit(lambda d: agg._histogram_threshold(d, budget))(flat))
-    for b in range(B):
-        n = int((np.asarray(flat[b]) >= tau[b]).sum())
-        assert budget <= n <= budget * 1.01 + 2 and tau[b] <= float(ex.tau[b]) + 1e-6
-    # select_outliers(histogram) with whichever threshold is installed: about the budget, and a threshold
-    hi = jax.jit(lambda d: agg.select_outliers(d, budget, budget, "histogram"))(dev)
-    for b in range(B):
-        n = int(hi.selected[b].sum())
-        assert abs(n - budget) <= budget * 0.01 + 2
-        sel = np.zeros((H, M), bool)
-        for h in range(H):
-            sel[h, np.asarray(hi.slots[b, h])[np.asarray(hi.keep[b, h])]] = True
-        d = np.asarray(dev[b])
-        assert d[sel].min() >= d[~sel].max()              # every selected >= every other
+    ex = jax.jit(lambda d: agg.select_outliers(d, budget, "exact"))(dev)
+    hi = jax.jit(lambda d: agg.select_outliers(d, budget, "histogram"))(dev)
+    np.testing.assert_array_equal(np.asarray(hi.mask), np.asarray(ex.mask))
+    np.testing.assert_array_equal(np.asarray(hi.index), np.asarray(ex.index))
+    np.testing.assert_array_equal(np.asarray(hi.count).sum(-1), [budget] * B)
 
 
 @pytest.mark.parametrize("S,P,n_s,n_t,nsp", CASES)
 def test_httm_matches_numpy_reference(S, P, n_s, n_t, nsp):
     """Whole call (reorder, matching, aggregation, quantile mask, centroids without outliers, proportional
     attention, unmerge, inverse permutation) against the loop reference."""
+    _check_httm(S, P, n_s, n_t, nsp, proportional=True)
+
+
+@pytest.mark.parametrize("S,P,n_s,n_t,nsp", CASES[:2])
+def test_httm_default_non_proportional_matches_numpy_reference(S, P, n_s, n_t, nsp):
+    """The default proportional_attention=False against the same reference."""
+    _check_httm(S, P, n_s, n_t, nsp, proportional=False)
+
+
+def test_httm_one_noisy_head_takes_most_outliers():
+    """No per-head cap: a head with 4x larger queries holds most of the global budget (reference agrees)."""
+    n_out = _check_httm(7, 23, 4, 3, 5, proportional=False, noisy_head=4.0)
+    assert (n_out[:, -1] > 0.6 * n_out.sum(-1)).all()
+
+
+def _check_httm(S, P, n_s, n_t, nsp, proportional, noisy_head=1.0):
     cfg = cfg_of(n_s, n_t, nsp, q_merge_ratio=0.6, kv_merge_ratio=0.5, q_outlier_ratio=0.15,
-                 proportional_attention=True, outlier_capacity=1.5)
+                 proportional_attention=proportional)
     B, H, E = 2, 3, 8
     q, k, v = (rand((B, H, S * P, E), s) for s in (10, 11, 12))
+    q = q.at[:, -1].multiply(noisy_head)
     out, stats = jax.jit(lambda q, k, v: ht.httm_attention(q, k, v, num_frames=S, config=cfg,
                                                            return_stats=True))(q, k, v)
     ref, n_out = ref_httm(q, k, v, S, cfg)
     np.testing.assert_allclose(np.asarray(out), ref, atol=2e-5)
     np.testing.assert_array_equal(np.asarray(stats["outliers"]), n_out)
+    return n_out
 
 
-def test_fastvggt_matches_numpy_reference():
+# ------------------------------------------------------------------ FastVGGT, re-derived from its repository
+
+
+def ref_fastvggt_layout(S, ph, pw, nsp, cell, pick, random_dst=True):
+    """(dst, protected, src) positions as FastVGGT's merging/merge.py builds them: a per-token flag
+    sequence (-1 dst, 0 src), frame 0 and every frame's specials dst, each other frame's cell grid pattern
+    copied contiguously from its first patch token; protected = int(0.1 N) positions of stride N // that."""
+    P = nsp + ph * pw
+    N = S * P
+    flag = np.zeros(N, int)
+    flag[:P] = -1
+    cr, cc = cell
+    for f in range(1, S):
+        flag[f * P:f * P + nsp] = -1
+        if random_dst:
+            grid = np.zeros((ph // cr * cr, pw // cc * cc), int)
+            for y in range(ph // cr):
+                for x in range(pw // cc):
+                    c = pick[f - 1, y, x]
+                    grid[y * cr + c // cc, x * cc + c % cc] = -1
+            flag[f * P + nsp:f * P + nsp + grid.size] = grid.reshape(-1)
+    n_prot = int(N * 0.1)
+    prot = np.arange(0, N, max(1, N // n_prot))[:n_prot]
+    return np.flatnonzero(flag == -1), prot, np.flatnonzero(flag == 0)
+
+
+def bf16(a):
+    import ml_dtypes  # noqa: PLC0415 (installed with jax)
+
+    return np.asarray(a, np.float32).astype(ml_dtypes.bfloat16).astype(np.float64)
+
+
+def ref_fastvggt(q, k, v, x, S, ph, pw, nsp, merge_ratio, pick, random_dst=True):
+    """Whole FastVGGT call: bf16 similarity, merge of the r best valid edges, rows cat([unm, dst, protected]),
+    unmerge with protected positions written last (their raw rows). Returns (out [B, H, L, E], rows)."""
+    dst, prot, src = ref_fastvggt_layout(S, ph, pw, nsp, (2, 2), pick, random_dst)
+    B, H, L, E = q.shape
+    r = int(L * merge_ratio)
+    out = np.zeros((B, H, L, E))
+    for b in range(B):
+        xn = np.asarray(x[b], np.float32)
+        xn = bf16(xn / np.linalg.norm(xn, axis=-1, keepdims=True))
+        sim = bf16(xn[src] @ xn[dst].T)                               # bf16 scores
+        node_max, node_idx = sim.max(1), sim.argmax(1)
+        edges = np.argsort(-node_max, kind="stable")
+        valid = [e for e in edges if src[e] not in set(prot.tolist())]
+        r_act = min(r, len(valid))
+        merged, unm = valid[:r_act], valid[r_act:]
+        groups = [[src[e]] for e in unm] + [[d] for d in dst]
+        for e in merged:
+            groups[len(unm) + node_idx[e]].append(src[e])
+        groups += [[p] for p in prot]
+        mean = lambda t: np.stack([np.asarray(t, np.float64)[b][:, g].mean(1) for g in groups], 1)  # noqa: E731
+        o = np.stack([ref_softmax_attn(a, c, d, 0.0) for a, c, d in zip(mean(q), mean(k), mean(v))])
+        for gi, g in enumerate(groups[:len(unm) + len(dst)]):
+            out[b][:, g] = o[:, gi:gi + 1]                           # dst cluster rows (src included)
+        for j, p in enumerate(prot):
+            out[b][:, p] = o[:, len(unm) + len(dst) + j]               # protected: the raw row, written last
+    return out, len(groups)
+
+
+@pytest.mark.parametrize("merge_ratio,random_dst", [(0.9, True), (0.3, True), (0.9, False)])
+def test_fastvggt_matches_repository_reference(merge_ratio, random_dst):
     S, ph, pw, nsp = 4, 4, 5, 5
     P = nsp + ph * pw
     L = S * P
-    cfg = FastVGGTConfig(merge_ratio=0.5, num_special_tokens=nsp, seed=1)
-    plan = fv.fastvggt_plan(S, (ph, pw), cfg)
-    dst = set(plan.dst_idx.tolist())
-    # dst = frame 0 + specials + exactly one token of every complete 2x2 cell of the other frames
-    assert set(range(P)) <= dst
-    assert all(f * P + i in dst for f in range(S) for i in range(nsp))
-    for f in range(1, S):
-        for cy in range(ph // 2):
-            for cx in range(pw // 2):
-                cell = {f * P + nsp + (2 * cy + a) * pw + 2 * cx + c for a in range(2) for c in range(2)}
-                assert len(cell & dst) == 1
-        assert all(f * P + nsp + r * pw + (pw - 1) not in dst for r in range(ph))   # incomplete column
-    n_prot = int(L * cfg.protected_ratio)
-    prot = set(range(0, L, L // n_prot)[:n_prot])
-    assert set(plan.prot_idx.tolist()) == prot - dst
-    assert set(plan.cand_idx.tolist()) == set(range(L)) - dst - prot
-    # numpy reference of the merge
+    cfg = FastVGGTConfig(merge_ratio=merge_ratio, num_special_tokens=nsp, seed=1, random_dst=random_dst)
+    pick = np.random.default_rng(5).integers(0, 4, size=(S - 1, ph // 2, pw // 2))
+    plan = fv.fastvggt_plan(S, (ph, pw), cfg, pick)
+    dst, prot, src = ref_fastvggt_layout(S, ph, pw, nsp, (2, 2), pick, random_dst)
+    np.testing.assert_array_equal(plan.dst_idx, dst)
+    np.testing.assert_array_equal(plan.prot_idx, prot)               # dst duplicates included
+    np.testing.assert_array_equal(plan.cand_idx, np.setdiff1d(src, prot))
+    assert np.intersect1d(prot, dst).size > 0                        # the case the unmerge must handle
+    for f in range(1, S):                                            # the contiguous layout: last 4 never dst
+        assert not np.isin(f * P + nsp + np.arange(16, 20), dst).any()
+        assert np.isin(f * P + nsp + np.arange(16), dst).sum() == (4 if random_dst else 0)
     B, H, E, C = 2, 2, 8, 12
     q, k, v = (rand((B, H, L, E), s) for s in (1, 2, 3))
     x = rand((B, L, C), 4)
-    out = jax.jit(lambda q, k, v, x: fv.fastvggt_attention(q, k, v, x, num_frames=S, patch_hw=(ph, pw),
-                                                           config=cfg))(q, k, v, x)
-    xs = np.asarray(x, np.float64)
-    xs = xs / np.linalg.norm(xs, axis=-1, keepdims=True)
-    dl, cl, pl = sorted(dst), list(plan.cand_idx), list(plan.prot_idx)
-    r = min(len(cl), int(cfg.merge_ratio * L))
-    for b in range(B):
-        sim = xs[b, cl] @ xs[b, dl].T
-        best, arg = sim.max(1), sim.argmax(1)
-        order = np.argsort(-best, kind="stable")
-        groups = [[d] for d in dl] + [[p] for p in pl]
-        for j in order[:r]:
-            groups[arg[j]].append(cl[j])
-        groups += [[cl[j]] for j in order[r:]]
-        assert len(groups) == plan.num_rows
-        qa, ka, va = (np.asarray(t, np.float64)[b] for t in (q, k, v))
-        mean = lambda t: np.stack([t[:, g].mean(1) for g in groups], 1)   # noqa: E731
-        o = np.stack([ref_softmax_attn(a, c, d, 0.0) for a, c, d in zip(mean(qa), mean(ka), mean(va))])
-        ref = np.zeros((H, L, E))
-        for gi, g in enumerate(groups):
-            ref[:, g] = o[:, gi:gi + 1]
-        np.testing.assert_allclose(np.asarray(out[b]), ref, atol=2e-5)
+    out, st = jax.jit(lambda q, k, v, x: fv.fastvggt_attention(q, k, v, x, num_frames=S, patch_hw=(ph, pw),
+                                                               config=cfg, pick=pick, return_stats=True))(q, k, v, x)
+    ref, rows = ref_fastvggt(q, k, v, x, S, ph, pw, nsp, merge_ratio, pick, random_dst)
+    assert rows == plan.num_rows == int(st["kept"][0])
+    np.testing.assert_allclose(np.asarray(out), ref, atol=2e-5)
+
+
+def test_fastvggt_vggt_shape_row_fraction():
+    """At VGGT's 28 x 37 patches and 100 frames the repository keeps about 0.354 L rows (dst 26,484 +
+    protected 10,410 of L = 104,100)."""
+    plan = fv.fastvggt_plan(100, (28, 37), FastVGGTConfig())
+    assert plan.dst_idx.size == 1041 + 99 * (5 + 14 * 18)
+    assert plan.prot_idx.size == 10410 and plan.r == plan.cand_idx.size
+    assert plan.num_rows == plan.dst_idx.size + plan.prot_idx.size
+    assert abs(plan.num_rows / plan.num_tokens - 0.3544) < 1e-3

@@ -109,10 +109,8 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
             col.append(("log cluster sizes", "all-gather", batch * nh * slots * 4))
         if lay["tau_candidates"]:
             col.append(("outlier threshold candidates", "all-gather", batch * d * lay["tau_candidates"] * 4))
-        if lay["budget"] > 0 and merge.quantile == "histogram":
-            col.append(("outlier threshold histograms", "all-reduce", 2 * batch * (2048 + 1) * 4 + batch * 4))
-        if lay["capacity_offers"]:
-            col.append(("per-head capacity candidates", "all-gather", batch * d * lay["capacity_offers"] * 4))
+        if lay["budget"] > 0 and merge.quantile == "histogram":  # radix digits (16, 15) + the count
+            col.append(("outlier threshold histograms", "all-reduce", batch * ((1 << 16) + (1 << 15) + 1) * 4))
         moved = slots
     else:
         merge = config.merge if isinstance(config.merge, FastVGGTConfig) else FastVGGTConfig(
@@ -142,9 +140,8 @@ def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, spec
     """Static sizes of one shard's HTTM merge (from the same plans `_httm_local` uses).
 
     kv_slots: merged keys per device after padding (specials + the largest shard's clusters);
-    kv_real: real merged keys over all devices; q_rows: query rows per head per device;
-    tau_candidates: deviations each device offers for the global outlier threshold (exact quantile);
-    capacity_offers: per-head deviations each device offers when a head may overflow (0 otherwise).
+    kv_real: real merged keys over all devices; q_rows: rows of a device's packed query buffer (all heads);
+    tau_candidates: deviations each device offers for the global outlier threshold (exact quantile).
     """
     if special != merge.num_special_tokens:
         raise ValueError(f"the model has {special} special tokens per frame but HTTMConfig.num_special_tokens="
@@ -158,15 +155,14 @@ def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, spec
     n_patch = local_frames * num_devices * h * w
     m = local_frames * h * w
     budget = agg.outlier_budget(merge.q_outlier_ratio, heads, n_patch)
-    capacity = agg.outlier_capacity(budget, heads, merge.outlier_capacity, n_patch)
-    cap_loc = min(capacity, m)
-    overflow_possible = merge.quantile != "exact" or capacity < budget
+    local_budget = min(budget, heads * m)
+    shared = ns + max(pl.num_q_clusters for pl in plans)
+    tile = ht.attention_tile(shared + -(-local_budget // heads), num_devices * (ns + kk))
     return {"kv_slots": ns + kk,
             "kv_real": num_devices * ns + plans[0].num_k_clusters + (num_devices - 1) * plans[1].num_k_clusters,
-            "q_rows": ns + max(pl.num_q_clusters for pl in plans) + cap_loc,
-            "tau_candidates": min(budget, heads * m) if budget > 0 and merge.quantile == "exact" else 0,
-            "capacity_offers": heads * cap_loc if budget > 0 and overflow_possible else 0,
-            "budget": budget, "capacity": capacity}
+            "q_rows": ht.num_tiles(heads, shared, local_budget, tile) * tile,
+            "tau_candidates": local_budget if budget > 0 and merge.quantile == "exact" else 0,
+            "budget": budget}
 
 
 def fastvggt_layout(merge: FastVGGTConfig, frames: int, h: int, w: int) -> dict:

@@ -41,10 +41,11 @@ class HTTMConfig:
     first_frame_anchor: every frame-0 token of a block is a dst (kept as its own cluster).
     proportional_attention: add log(cluster size) of each merged key to the logits.
     num_special_tokens: per-frame tokens (camera + registers) that never merge.
-    outlier_capacity: per-head outlier slots as a multiple of the mean per-head budget (>= 1).
     dst_mode: "strided" (deterministic) or "random" (seeded by `seed`).
     aggregation: "auto" (Pallas on GPU, XLA elsewhere), "xla" or "pallas".
-    quantile: "exact" (top_k) or "histogram" (two-pass approximation).
+    quantile: "exact" (top_k) or "histogram" (radix histogram; exact for distinct deviations).
+    There is no per-head outlier cap (the former `outlier_capacity` is gone): the budget largest
+    deviations over all heads are the outliers, however they fall over the heads.
 
     Candidates beyond the paper (issue 17; off by default):
     dst_ratio: ToMe-style top-r matching. Of the k = round((1 - ratio) n) clusters a block keeps, only
@@ -64,7 +65,6 @@ class HTTMConfig:
     first_frame_anchor: bool = True
     proportional_attention: bool = False
     num_special_tokens: int = 5
-    outlier_capacity: float = 2.0
     dst_mode: str = "strided"
     seed: int = 0
     aggregation: str = "auto"
@@ -80,11 +80,6 @@ class HTTMConfig:
         _check_ratio("kv_merge_ratio", self.kv_merge_ratio)
         _check_ratio("q_outlier_ratio", self.q_outlier_ratio)
         check_int("num_special_tokens", self.num_special_tokens, 0)
-        if not (isinstance(self.outlier_capacity, (int, float)) and self.outlier_capacity >= 1.0):
-            raise ValueError(
-                f"outlier_capacity={self.outlier_capacity!r} is invalid: it must be a number >= 1 "
-                "(a multiple of the mean per-head outlier budget)"
-            )
         _check_choice("dst_mode", self.dst_mode, _DST)
         _check_choice("aggregation", self.aggregation, _AGGREGATIONS)
         _check_choice("quantile", self.quantile, _QUANTILES)
@@ -120,13 +115,16 @@ class FastVGGTConfig:
     merge_ratio: r = min(#candidates, int(merge_ratio * L)) of the candidate src tokens (the most similar to
         their dst) merge, as in FastVGGT (0.9 merges every candidate: about a third of the tokens remain).
     protected_ratio: fraction of positions (evenly strided) that are never merged.
-    cell: (rows, cols) of the patch cells from which one random dst token is drawn.
+    cell: (rows, cols) of the patch cells from which one random dst token is drawn (laid out contiguously
+        as the repository does: see httm_jax.ops.fastvggt).
+    random_dst: False is the repository's deterministic `no_rand` variant (no per-cell dst at all).
     seed: PRNG seed of the per-cell dst choice (fixed: deterministic).
     """
 
     merge_ratio: float = 0.9
     protected_ratio: float = 0.1
     cell: tuple[int, int] = (2, 2)
+    random_dst: bool = True
     num_special_tokens: int = 5
     seed: int = 0
 
