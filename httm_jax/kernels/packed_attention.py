@@ -1,4 +1,4 @@
-"""Pallas (Triton backend) flash attention over HTTM's packed query buffer (HTTM_SPEC step 5, on GPU).
+"""Pallas (Triton backend) flash attention over HTTM's packed query buffer (docs/HTTM.md step 5, on GPU).
 
 The query rows of one HTTM call differ per head (outliers have no per-head cap), so httm_jax.ops.httm packs
 them into one buffer per batch element: head h's segment [specials; centroids; its outliers] padded to a

@@ -131,7 +131,7 @@ def _exact_selection(flat, budget: int, axis):
 
 
 def select_outliers(dev, budget: int, quantile: str = "exact", *, axis: str | None = None) -> Outliers:
-    """Global outlier selection (BlockAggregateQuantile, HTTM_SPEC step 4): no per-head cap.
+    """Global outlier selection (BlockAggregateQuantile, docs/HTTM.md step 4): no per-head cap.
 
     dev [B, H, M] f32: deviations of every (head, slot) of a batch element; slots with dev <= 0 (singletons)
     are never outliers. The `budget` largest deviations over all heads are the outliers, however they fall
