@@ -208,15 +208,15 @@ _CHILD = textwrap.dedent("""
         ck._orbax_save = slow
         sys.exit(main(sys.argv[3:]))
     else:
-        from httm_jax import cli
+        from httm_jax import cli, pipeline
         safety.install_signal_guard("httm-vggt")
-        real = cli._compile
-        def compile_(*a):
+        real = pipeline.compile_forward
+        def compile_(*a, **k):
             print("READY", flush=True)
-            out = real(*a)
+            out = real(*a, **k)
             time.sleep(60)
             return out
-        cli._compile = compile_
+        pipeline.compile_forward = compile_
         sys.exit(cli.main(sys.argv[3:]))
 """)
 

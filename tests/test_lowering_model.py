@@ -43,26 +43,29 @@ def test_abstract_gpu_mesh_selects_the_gpu_branches():
         assert not targets_gpu()
 
 
-@pytest.mark.parametrize("merge, triton_calls", [(None, 0), (HTTMConfig(), 8)])
-def test_tiny_model_lowers_for_h100(fixtures_dir, merge, triton_calls):
+# dense: frame attention, global attention and the camera trunk are cuDNN; HTTM: the global attention is the
+# Pallas packed flash-attention kernel (issue 11: work in proportion to the rows each head uses), so cuDNN runs
+# the frame attention and the camera trunk, and Triton the 8 aggregation kernels + the attention kernel.
+@pytest.mark.parametrize("merge, cudnn_calls, triton_calls", [(None, 3, 0), (HTTMConfig(), 2, 9)])
+def test_tiny_model_lowers_for_h100(fixtures_dir, merge, cudnn_calls, triton_calls):
     _skip_unless_lowerable()
     cfg = _tiny(fixtures_dir, merge=merge)
     images = jax.ShapeDtypeStruct((1, 4, 140, 182, 3), jnp.float32)
     low = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images)
     text = low.as_text()
-    # frame attention (scanned body), global attention, camera trunk: all cuDNN; no XLA softmax fallback
-    assert lowering.cudnn_call_count(text) >= 3
+    # no XLA softmax fallback: every attention is cuDNN or the packed Pallas kernel
+    assert lowering.cudnn_call_count(text) == cudnn_calls
     assert lowering.triton_call_count(text) == triton_calls
     assert low.out_info["depth"].shape == (1, 4, 140, 182, 1)
 
 
-def test_proportional_attention_lowers_with_cudnn(fixtures_dir):
+def test_proportional_attention_lowers_for_h100(fixtures_dir):
     _skip_unless_lowerable()
     cfg = _tiny(fixtures_dir, merge=HTTMConfig(proportional_attention=True), enable_depth=False,
                 enable_point=False)
     images = jax.ShapeDtypeStruct((1, 3, 70, 98, 3), jnp.float32)
     text = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images).as_text()
-    assert lowering.cudnn_call_count(text) >= 3 and lowering.triton_call_count(text) > 0
+    assert lowering.cudnn_call_count(text) >= 2 and lowering.triton_call_count(text) > 0
 
 
 def test_vggt_1b_httm_lowers_for_h100_at_8_frames():
@@ -71,8 +74,8 @@ def test_vggt_1b_httm_lowers_for_h100_at_8_frames():
     cfg = VGGTConfig(enable_track=False, dtype="bfloat16", merge=HTTMConfig())
     images = jax.ShapeDtypeStruct((1, 8, 392, 518, 3), jnp.float32)
     text = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images).as_text()
-    assert lowering.triton_call_count(text) == 8
-    assert lowering.cudnn_call_count(text) >= 3
+    assert lowering.triton_call_count(text) == 9       # 8 aggregation kernels + the packed attention kernel
+    assert lowering.cudnn_call_count(text) >= 2        # frame attention, camera trunk
 
 
 def test_folded_key_bias_equals_the_bias(monkeypatch):

@@ -99,7 +99,7 @@ def test_top_r_attention_same_kept_count_and_exact_unmerged_rows():
     out = np.asarray(out)
     checked = 0
     for c, cls in enumerate(plan.classes):
-        pos = ro.class_positions(plan.ri, cls)                                  # [nb, n]
+        pos = ro.class_positions(plan.reorder, cls)                                  # [nb, n]
         own = np.asarray(m.q_assign[c]) >= plan.q_top_r[c].match.num_clusters[:, None]
         for hd in range(2):
             p = pos[own[0, hd]]
