@@ -260,7 +260,9 @@ def shared_params(torch, tmodel, cfg) -> dict:
     import jax.numpy as jnp
 
     from httm_jax.models.vggt import abstract_params
-    from httm_jax.weights import convert_tensors, flatten_tree, plan, unflatten_tree
+    from flax.traverse_util import flatten_dict as flatten_tree, unflatten_dict as unflatten_tree
+
+    from httm_jax.weights import convert_tensors, key_mapping as plan
 
     tensors = dict(tmodel.named_parameters())
     tensors.update(dict(tmodel.named_buffers()))

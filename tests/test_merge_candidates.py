@@ -138,21 +138,24 @@ def test_spatial_tile_validation_and_errors():
 
 
 def test_spatial_tile_is_row_major_blocks_on_the_tile_order():
+    # jitted (op-by-op dispatch of the eager calls took a minute); equal up to float rounding: the two programs
+    # see permuted inputs, so XLA may order their reductions differently
+    attention = jax.jit(httm_attention, static_argnames=("num_frames", "config", "patch_hw"))
     s_, hw = 3, (5, 7)
     q, k, v = qkv(s_, 5 + 35)
     tiled = HTTMConfig(spatial_tile=(2, 3), temporal_block=2)
     inner = HTTMConfig(spatial_block=6, temporal_block=2)
     order = ro.tile_order(*hw, (2, 3))
-    got = httm_attention(q, k, v, num_frames=s_, config=tiled, patch_hw=hw)
+    got = attention(q, k, v, num_frames=s_, config=tiled, patch_hw=hw)
     perm = [ro.permute_patches(x, order, s_, 5) for x in (q, k, v)]
-    want = httm_attention(*perm, num_frames=s_, config=inner)
+    want = attention(*perm, num_frames=s_, config=inner)
     inv = ro.sequence_inverse(order, s_, 5)
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(want)[:, :, inv])
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want)[:, :, inv], rtol=0, atol=1e-6)
     # a tile of whole rows is the row-major layout itself
-    rows = httm_attention(q, k, v, num_frames=s_, config=HTTMConfig(spatial_tile=(2, 7), temporal_block=2),
-                          patch_hw=hw)
-    plain = httm_attention(q, k, v, num_frames=s_, config=HTTMConfig(spatial_block=14, temporal_block=2))
-    np.testing.assert_array_equal(np.asarray(rows), np.asarray(plain))
+    rows = attention(q, k, v, num_frames=s_, config=HTTMConfig(spatial_tile=(2, 7), temporal_block=2),
+                     patch_hw=hw)
+    plain = attention(q, k, v, num_frames=s_, config=HTTMConfig(spatial_block=14, temporal_block=2))
+    np.testing.assert_allclose(np.asarray(rows), np.asarray(plain), rtol=0, atol=1e-6)
 
 
 # ------------------------------------------------------------------------------------------------ schedule
