@@ -140,7 +140,10 @@ def test_spatial_tile_validation_and_errors():
 def test_spatial_tile_is_row_major_blocks_on_the_tile_order():
     # jitted (op-by-op dispatch of the eager calls took a minute); equal up to float rounding: the two programs
     # see permuted inputs, so XLA may order their reductions differently
-    attention = jax.jit(httm_attention, static_argnames=("num_frames", "config", "patch_hw"))
+    # (a wrapper: a jit of httm_attention itself would share its trace cache with other tests' jits of it)
+    attention = jax.jit(lambda q, k, v, num_frames, config, patch_hw=None: httm_attention(
+        q, k, v, num_frames=num_frames, config=config, patch_hw=patch_hw),
+        static_argnames=("num_frames", "config", "patch_hw"))
     s_, hw = 3, (5, 7)
     q, k, v = qkv(s_, 5 + 35)
     tiled = HTTMConfig(spatial_tile=(2, 3), temporal_block=2)

@@ -131,11 +131,12 @@ def test_deterministic_and_one_trace_per_shape_and_config():
     np.testing.assert_array_equal(o1, o3)
     # an equal (not identical) config object hits the same cache entry of a static-argument jit
     g = jax.jit(httm_attention, static_argnames=("num_frames", "config", "return_stats"))
+    entries = g._cache_size()          # jits of the same function share one cache: count what this adds
     a = g(q, k, v, num_frames=S, config=cfg(proportional_attention=True))
     b = g(q, k, v, num_frames=S, config=cfg(proportional_attention=True))
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(a, o1)
-    assert g._cache_size() == 1
+    assert g._cache_size() == entries + 1
 
 
 def test_stats_are_consistent():
