@@ -24,19 +24,13 @@ MERGE = "httm"
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
+def ckpt(tiny_source, tmp_path_factory):
     """The tiny golden model converted with the real converter (track head left out: the CLI never uses it)."""
-    from safetensors.numpy import load_file, save_file
-
     from convert.cli import main as convert_main
-    from httm_jax.models.vggt import VGGTConfig
 
+    src, config = tiny_source
     d = tmp_path_factory.mktemp("ckpt")
-    state = {k: v for k, v in load_file(FIX / "weights.safetensors").items() if not k.startswith("track_head.")}
-    save_file(state, d / "tiny.safetensors")
-    cfg = VGGTConfig.from_reference_json(FIX / "config.json", enable_track=False)
-    (d / "config.json").write_text(json.dumps(cfg.to_dict()))
-    assert convert_main([str(d / "tiny.safetensors"), str(d / "tiny"), "--config", str(d / "config.json"), "-q"]) == 0
+    assert convert_main([str(src), str(d / "tiny"), "--config", str(config), "-q"]) == 0
     return d / "tiny"
 
 

@@ -41,18 +41,9 @@ def _strip(s):
 
 
 @pytest.fixture(scope="module")
-def tiny_src(tmp_path_factory):
-    """The tiny golden weights without the track head + our-format config (as test_cli uses them)."""
-    from safetensors.numpy import load_file, save_file
-
-    from httm_jax.models.vggt import VGGTConfig
-
-    d = tmp_path_factory.mktemp("src")
-    state = {k: v for k, v in load_file(FIX / "weights.safetensors").items() if not k.startswith("track_head.")}
-    save_file(state, d / "tiny.safetensors")
-    cfg = VGGTConfig.from_reference_json(FIX / "config.json", enable_track=False)
-    (d / "config.json").write_text(json.dumps(cfg.to_dict()))
-    return d / "tiny.safetensors", d / "config.json"
+def tiny_src(tiny_source):
+    """The tiny golden weights without the track head + our-format config (conftest.tiny_source)."""
+    return tiny_source
 
 
 @pytest.fixture(scope="module")
