@@ -45,11 +45,14 @@ def test_dense_attention_chunking_and_bias():
 def test_balanced_chunk_splits_evenly_within_budget():
     from httm_jax.ops.attention import balanced_chunk
 
-    # VGGT at 518x392: 2082-token global attention, 2 MiB logits budget -> 9 even chunks (not 3 x 1024 rows)
-    c = balanced_chunk(2082, 2082, 2 * 2**20, 128)
-    assert c * 2082 * 4 <= 2 * 2**20 and -(-2082 // c) * c - 2082 < -(-2082 // c)
+    # no exact divisor near the budget: even chunks under it, padding < one row per chunk
+    c = balanced_chunk(2081, 2081, 2 * 2**20, 128)
+    assert c * 2081 * 4 <= 2 * 2**20 and -(-2081 // c) * c - 2081 < -(-2081 // c)
+    # VGGT at 518x392: 1041 / 2082 tokens -> 347-row chunks that divide them (no padded copy of q; 2.9 MB of
+    # logits at 2082 keys, within 1.5x of the 2 MiB budget), not 3 x 1024 rows or 9 x 232 padded ones
     assert balanced_chunk(1041, 1041, 2 * 2**20, 256) == 347
-    assert balanced_chunk(2082, 2082, 2 * 2**20, 256) == 232
+    assert balanced_chunk(2082, 2082, 2 * 2**20, 256) == 347
+    assert balanced_chunk(2082, 2082, 1 * 2**20, 8) == -(-2082 // 17)  # 347 rows > 1.5x a 1 MiB budget: even split
     assert balanced_chunk(100, 33000, 2 * 2**20, 128) == 100  # min_rows wins over a tiny budget
     assert balanced_chunk(1, 10, 1, 1) == 1
 

@@ -41,13 +41,27 @@ def _implementation(q):
     return None
 
 
+def _scaled_query(q):
+    """q * 1/sqrt(E), folded into the queries (a [..., Lq, E] pass instead of a [..., Lq, Lk] one). Exact
+    where the scale is a power of two (E = 4^n, e.g. VGGT's 64) or q is float32; otherwise None: the
+    logits are scaled instead, so half-precision queries are not rounded twice."""
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    if q.dtype == jnp.float32 or math.frexp(scale)[0] == 0.5:
+        return q * jnp.asarray(scale, q.dtype)
+    return None
+
+
 def attend(q, k, v, bias=None):
     """Plain softmax attention, scale 1/sqrt(E), f32 logits/softmax/accumulation.
 
     q [..., Lq, E], k/v [..., Lk, E], bias broadcastable to [..., Lq, Lk] -> [..., Lq, E] in q's dtype.
+    Passes over the [Lq, Lk] logits: the QK product, the row max, exp (+ the row sum), the PV product; the
+    scale rides on q and a bias is added only when one is given (XLA CPU runs each as its own pass).
     """
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    s = jnp.einsum("...qe,...ke->...qk", q, k, preferred_element_type=jnp.float32) * scale
+    qs = _scaled_query(q)
+    s = jnp.einsum("...qe,...ke->...qk", q if qs is None else qs, k, preferred_element_type=jnp.float32)
+    if qs is None:
+        s = s * (1.0 / math.sqrt(q.shape[-1]))
     if bias is not None:
         s = s + bias.astype(jnp.float32)
     m = jnp.max(s, axis=-1, keepdims=True)
@@ -94,9 +108,14 @@ def auto_chunk(rows_per_step_factor: int, lk: int, max_logits_bytes: int) -> int
 
 def balanced_chunk(lq: int, lk: int, max_logits_bytes: int, min_rows: int = 8) -> int:
     """Query rows per step: the fewest steps whose chunks (>= min_rows rows) keep chunk * lk * 4 bytes under
-    the budget, with lq split evenly over them (padding < one row per step, not up to a whole chunk)."""
+    the budget, with lq split evenly over them (padding < one row per step, not up to a whole chunk). Where
+    a chunk within 1.5x of that budget divides lq exactly (VGGT: 347 rows for its 1041 / 2082-token frame /
+    global attention), that one: no padded copy of q at all."""
     rows = max(min_rows, max_logits_bytes // max(1, 4 * lk))
     n = -(-lq // rows)
+    exact = [lq // m for m in range(1, n + 1) if lq % m == 0 and (lq // m) * lk * 4 <= 1.5 * max_logits_bytes]
+    if exact and n > 1:
+        return exact[0]
     return -(-lq // n)
 
 
@@ -142,11 +161,38 @@ def dense_attention(q, k, v, *, bias=None, query_chunk: int | None = None):
 
 
 def _per_head(q, k, v, bias, chunk):
-    """dense attention with steps of `chunk` query rows of a single (batch, head)."""
+    """dense attention with steps of `chunk` query rows of a single (batch, head): q [B, H, Lq, E].
+
+    `lax.map` over the B*H heads, each a `lax.map` over its query chunks (the outputs are stacked, so no
+    output buffer is zeroed and, where chunk divides Lq, no padded copy of q is made)."""
     b, h, lq, e = q.shape
+    lk = k.shape[2]
+    n = -(-lq // chunk)
+    if n * chunk != lq:
+        q = jnp.pad(q, ((0, 0), (0, 0), (0, n * chunk - lq), (0, 0)))
     if bias is not None:
-        bias = jnp.broadcast_to(bias, (b, h, 1, k.shape[2]))[:, :, 0]
-    return ragged_attention(q, jnp.full((b, h), lq, jnp.int32), k, v, bias=bias, chunk=chunk)
+        bias = jnp.broadcast_to(bias, (b, h, 1, lk)).reshape(b * h, 1, lk)
+
+    half = q.dtype in (jnp.bfloat16, jnp.float16) and q.dtype == k.dtype == v.dtype
+    dtype = q.dtype
+    bits, unbits = _half_bits(half, dtype)
+
+    def per_head(args):
+        q_bits, kh, vh, bh = args[0], unbits(args[1]), unbits(args[2]), args[3]
+        return jax.lax.map(lambda qi: bits(attend(unbits(qi), kh, vh, bh)), q_bits.reshape(n, chunk, e))
+
+    flat = lambda x, rows: bits(x.reshape(b * h, rows, e))  # noqa: E731
+    out = jax.lax.map(per_head, (flat(q, n * chunk), flat(k, lk), flat(v, lk), bias))
+    return unbits(out).reshape(b, h, n * chunk, e)[:, :, :lq]
+
+
+def _half_bits(half: bool, dtype):
+    """(to_bits, from_bits): XLA CPU upcasts a half-precision dynamic slice to f32 and hoists that convert out
+    of the loop (an f32 copy of q, k, v: twice their size); the loops therefore slice their uint16 bits."""
+    if not half:
+        return (lambda x: x), (lambda x: x)
+    return (lambda x: jax.lax.bitcast_convert_type(x, jnp.uint16),
+            lambda x: jax.lax.bitcast_convert_type(x, dtype) if x.dtype == jnp.uint16 else x)
 
 
 def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
@@ -168,29 +214,24 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
         q = jnp.pad(q, ((0, 0), (0, 0), (0, rp - r), (0, 0)))
     counts = jnp.minimum(counts.astype(jnp.int32), r)
     nch = (counts + chunk - 1) // chunk
-    if bias is None:
-        bias = jnp.zeros((b, h, lk), jnp.float32)
 
     half = q.dtype in (jnp.bfloat16, jnp.float16) and q.dtype == k.dtype == v.dtype
-    dtype = q.dtype
+    bits, unbits = _half_bits(half, q.dtype)
 
     def per_head(args):
-        qh, kh, vh, bh, n = args
-        if half:  # see below: the steps take the uint16 bits of q, k, v
-            qh, kh, vh = (jax.lax.bitcast_convert_type(t, dtype) for t in (qh, kh, vh))
+        qh, kh, vh = (unbits(t) for t in args[:3])
+        bh, n = args[3:]
 
         def step(i, out):
             qi = jax.lax.dynamic_slice_in_dim(qh, i * chunk, chunk, axis=0)
-            o = attend(qi, kh, vh, bh[None, :])
+            o = attend(qi, kh, vh, None if bh is None else bh[None, :])
             return jax.lax.dynamic_update_slice_in_dim(out, o, i * chunk, axis=0)
 
         return jax.lax.fori_loop(0, n, step, jnp.zeros((rp, e), q.dtype))
 
-    flat = lambda x: x.reshape(b * h, *x.shape[2:])  # noqa: E731
-    # XLA CPU upcasts a half-precision dynamic slice to f32 and hoists that convert out of the loop (an f32
-    # copy of q, k, v: twice their size); slicing their uint16 bits keeps the loop's inputs as they are.
-    bits = (lambda x: jax.lax.bitcast_convert_type(x, jnp.uint16)) if half else (lambda x: x)  # noqa: E731
-    out = jax.lax.map(per_head, (bits(flat(q)), bits(flat(k)), bits(flat(v)), flat(bias), nch.reshape(-1)))
+    flat = lambda x: bits(x.reshape(b * h, *x.shape[2:]))  # noqa: E731
+    out = jax.lax.map(per_head, (flat(q), flat(k), flat(v), None if bias is None else bias.reshape(b * h, lk),
+                                 nch.reshape(-1)))
     return out.reshape(b, h, rp, e)[:, :, :r]
 
 
@@ -209,8 +250,6 @@ def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None):
         raise ValueError(f"packed_attention needs q [B, tiles * T, E], tile_head [B, tiles], k, v [B, H, Lk, E];"
                          f" got {q.shape}, {tile_head.shape}, {k.shape}, {v.shape}")
     tile = r // tiles
-    if bias is None:
-        bias = jnp.zeros(k.shape[:3], jnp.float32)
 
     def per_batch(args):
         qb, heads, n, kb, vb, bb = args
@@ -218,7 +257,7 @@ def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None):
         def step(t, out):
             head = heads[t]
             qi = jax.lax.dynamic_slice_in_dim(qb, t * tile, tile, axis=0)
-            o = attend(qi, kb[head], vb[head], bb[head][None, :])
+            o = attend(qi, kb[head], vb[head], None if bb is None else bb[head][None, :])
             return jax.lax.dynamic_update_slice_in_dim(out, o, t * tile, axis=0)
 
         return jax.lax.fori_loop(0, n, step, jnp.zeros((r, e), q.dtype))
