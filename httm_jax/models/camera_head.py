@@ -84,7 +84,7 @@ class CameraHead(nn.Module):
             source = jnp.broadcast_to(empty, (b, s, POSE_DIM)) if pred is None else pred
             shift, scale, gate = jnp.split(modulation(jax.nn.silu(embed(source))).astype(jnp.float32), 3, -1)
             x = gate * (normed * (1.0 + scale) + shift) + cam
-            x = run_stacked(block, trunk, x)
+            x = run_stacked(block, trunk, x, unroll=True)  # weight-bound: S tokens, 200 MB a block
             delta = branch(trunk_norm(x)).astype(jnp.float32)
             pred = delta if pred is None else pred + delta
             out.append(activate_pose(pred))
