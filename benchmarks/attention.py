@@ -223,6 +223,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     cfg_h, cfg_f = HTTMConfig(), FastVGGTConfig()  # paper defaults (aggregation "auto": XLA off GPU)
     rows = []
+    load_before = os.getloadavg()
     rates = matmul_rates(args.repeats)
     print("plain f32 matmul GFLOP/s:", {k: round(v["gflops"], 1) for k, v in rates.items()}, flush=True)
     for name, frames in parse_sizes(args.sizes):
@@ -236,7 +237,8 @@ def main(argv=None):
         print(f"{r['name']}: GFLOP/s " + ", ".join(f"{m} {r[m]['gflops_per_s']:.1f}" for m in ("dense", "fastvggt", "httm")
                                               if m in r) + f" (matmul {rates['4096x64x32768']['gflops']:.1f})")
     meta = {
-        "matmul": rates, "note": "2-core machine shared with other jobs (under load)", "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
+        "matmul": rates, "load_average_1_5_15_min": {"start": load_before, "end": os.getloadavg()},
+        "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
         "cpu_count": os.cpu_count(), "machine": platform.machine(), "heads": args.heads, "dim": args.dim,
         "dtype": args.dtype, "repeats": args.repeats, "tokens_per_frame": P, "httm_config": repr(cfg_h),
         "fastvggt_config": repr(cfg_f),
