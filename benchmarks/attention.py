@@ -15,7 +15,8 @@ similarity); HTTM has no per-head outlier cap (packed query buffer, only the use
 Sizes from --dense-estimate-from frames on (default 64) time dense attention on 1/16 of the query rows
 against all keys and scale by 16 (marked "estimated"). Every method's call also gets its FLOP count
 (matching + aggregation + attention, `flops`) and its achieved GFLOP/s, next to a plain f32 matmul timed in
-the same run: [4096 x 64] @ [64 x 32768] (the shape of one attention logits tile) and [2048]^3.
+the same run: the two products of one 128-row attention tile against 32k keys (Q K^T and P V, the shapes
+the CPU path runs), [4096 x 64] @ [64 x 32768] (memory-bound) and [2048]^3 (compute-bound).
 Rows used per layer (/ L): httm query rows (mean over heads) and key rows; fastvggt rows.
 Writes JSON to benchmarks/results/attention.json (or --out) and prints a table.
 """
@@ -112,14 +113,23 @@ def fastvggt_flops(frames: int, heads: int, dim: int, channels: int, cfg: FastVG
 
 
 def matmul_rates(repeats: int) -> dict:
-    """GFLOP/s of plain f32 matmuls timed in this run (the machine's reference rate)."""
+    """GFLOP/s of plain f32 matmuls timed in this run (the machine's reference rates): the two products of one
+    attention tile as the CPU path runs it (128 query rows against 32k keys: logits Q K^T, then P V), their
+    combined rate (`attention_tile`: equal FLOPs, so the harmonic mean), a whole-sequence logits product
+    [4096 x 64] @ [64 x 32768] (memory-bound: a 512 MiB result) and the compute-bound [2048]^3."""
     out = {}
     rng = np.random.default_rng(0)
-    for name, (m, kk, n) in {"4096x64x32768": (4096, 64, 32768), "2048^3": (2048, 2048, 2048)}.items():
+    shapes = {"128x64x32768": (128, 64, 32768), "128x32768x64": (128, 32768, 64),
+              "4096x64x32768": (4096, 64, 32768), "2048^3": (2048, 2048, 2048)}
+    for name, (m, kk, n) in shapes.items():
         a = jnp.asarray(rng.standard_normal((m, kk)), jnp.float32)
         b = jnp.asarray(rng.standard_normal((kk, n)), jnp.float32)
-        t = timeit(jax.jit(jnp.dot), (a, b), max(3, repeats))
+        f = jax.jit(jnp.dot)
+        inner = max(1, int(2e9 // (2 * m * kk * n)))  # small products: time a batch of calls
+        t = timeit(lambda a, b: [f(a, b) for _ in range(inner)][-1], (a, b), max(5, repeats)) / inner
         out[name] = {"seconds": t, "gflops": 2 * m * kk * n / t / 1e9}
+    qk, pv = out["128x64x32768"]["gflops"], out["128x32768x64"]["gflops"]
+    out["attention_tile"] = {"gflops": 2 / (1 / qk + 1 / pv)}
     return out
 
 
@@ -235,7 +245,9 @@ def main(argv=None):
     print_table(rows)
     for r in rows:
         print(f"{r['name']}: GFLOP/s " + ", ".join(f"{m} {r[m]['gflops_per_s']:.1f}" for m in ("dense", "fastvggt", "httm")
-                                              if m in r) + f" (matmul {rates['4096x64x32768']['gflops']:.1f})")
+                                              if m in r)
+              + f" (plain matmuls: attention tile {rates['attention_tile']['gflops']:.1f}, [4096x64]@[64x32768] "
+              f"{rates['4096x64x32768']['gflops']:.1f}, 2048^3 {rates['2048^3']['gflops']:.1f})")
     meta = {
         "matmul": rates, "load_average_1_5_15_min": {"start": load_before, "end": os.getloadavg()},
         "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
