@@ -59,7 +59,10 @@ def test_group_constant_tokens_with_proportional_attention_equal_dense(n_s, n_t,
     n_t_eff = min(n_t, S)
     q, k, v = (group_constant(x, S, P, n_t_eff, nsp, s) for s, x in enumerate(qkv(S, P, 5)))
     out = run(q, k, v, S, c)
-    np.testing.assert_allclose(out, dense_attention(q, k, v), atol=2e-6)
+    # Equal up to float32 rounding only: exp(s + log n) against n equal exp(s) terms, summed in an order
+    # that follows the CPU's vector width (on an AVX2-only host the largest gap is 3.5e-6 relative, 5e-6
+    # absolute on outputs of magnitude ~2); any merging error is orders of magnitude larger.
+    np.testing.assert_allclose(out, dense_attention(q, k, v), rtol=1e-5, atol=2e-6)
 
 
 @pytest.mark.parametrize("S,P,n_s,n_t", [(7, 23, 4, 3), (3, 30, 7, 5), (1, 14, 4, 3)])
