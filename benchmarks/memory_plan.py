@@ -61,23 +61,29 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     }
 
 
-def attention_memory(frames: int, method: str, dtype: str, tokens_per_frame: int, heads: int = 16,
-                     head_dim: int = 64) -> dict:
-    """Temporaries of one global-attention call [1, H, S * P, E] of `method`, next to its q/k/v bytes."""
+def attention_memory(frames: int, method: str, dtype: str, patch_hw: tuple[int, int], heads: int = 16,
+                     head_dim: int = 64, num_special: int = 5) -> dict:
+    """Temporaries of one global-attention call [1, H, S * P, E] of `method` (P = num_special + rows * cols
+    of patch_hw), next to its q/k/v bytes. q, k, v (and FastVGGT's similarity input x [1, S * P, H * E]
+    f32, the block's LayerNorm output as the model hands it) are parameters of the measured program."""
     import jax
     import jax.numpy as jnp
 
     from httm_jax.ops import dense_attention, fastvggt_attention, httm_attention
 
     cfg = _method_config(method)
-    sd = jax.ShapeDtypeStruct((1, heads, frames * tokens_per_frame, head_dim), jnp.dtype(dtype))
-    fn = {"dense": lambda q, k, v: dense_attention(q, k, v),
-          "httm": lambda q, k, v: httm_attention(q, k, v, num_frames=frames, config=cfg),
-          "fastvggt": lambda q, k, v: fastvggt_attention(q, k, v, num_frames=frames, config=cfg)}[method]
-    m = jax.jit(fn).lower(sd, sd, sd).compile().memory_analysis()
+    length = frames * (num_special + patch_hw[0] * patch_hw[1])
+    sd = jax.ShapeDtypeStruct((1, heads, length, head_dim), jnp.dtype(dtype))
+    xs = jax.ShapeDtypeStruct((1, length, heads * head_dim), jnp.float32)
+    fn = {"dense": lambda q, k, v, x: dense_attention(q, k, v),
+          "httm": lambda q, k, v, x: httm_attention(q, k, v, num_frames=frames, config=cfg),
+          "fastvggt": lambda q, k, v, x: fastvggt_attention(q, k, v, x, num_frames=frames, patch_hw=patch_hw,
+                                                            config=cfg)}[method]
+    t0 = time.perf_counter()
+    m = jax.jit(fn).lower(sd, sd, sd, xs).compile().memory_analysis()
     qkv = 3 * sd.size * sd.dtype.itemsize
     return {"frames": frames, "method": method, "dtype": dtype, "qkv": qkv, "temp": m.temp_size_in_bytes,
-            "temp_over_qkv": m.temp_size_in_bytes / qkv}
+            "temp_over_qkv": m.temp_size_in_bytes / qkv, "compile_s": time.perf_counter() - t0}
 
 
 def fit(rows: list[dict], key: str = "total") -> tuple[float, float]:
@@ -108,6 +114,7 @@ def main(argv=None) -> dict:
                     help="frame counts of the separate one-call attention measurement")
     ap.add_argument("--kept-layers-dtype", default=None, help="VGGTConfig.kept_layers_dtype override")
     ap.add_argument("--dpt-frames-chunk", type=int, default=None)
+    ap.add_argument("--attention-only", action="store_true", help="only the one-call attention measurement")
     ap.add_argument("--out", default=str(C.RESULTS / "memory_plan_cpu.json"))
     args = ap.parse_args(argv)
     C.setup_jax(cache=False)
@@ -117,30 +124,33 @@ def main(argv=None) -> dict:
     if args.dpt_frames_chunk:
         overrides["dpt_frames_chunk"] = args.dpt_frames_chunk
     gb = 1e9
-    p_tok = 5 + (args.height // 14) * (args.width // 14)
+    patch_hw = (args.height // 14, args.width // 14)
     result = {"machine": C.machine() if hasattr(C, "machine") else None, "height": args.height,
               "width": args.width, "budget_gb": args.budget_gb, "model": [], "attention": [], "plan": []}
     for method in args.methods:
         for dtype in args.dtypes:
             rows = []
-            for s in args.frames:
+            for s in ([] if args.attention_only else args.frames):
                 r = model_memory(s, method, dtype, args.height, args.width, **overrides)
                 rows.append(r)
                 result["model"].append(r)
                 print(f"{method:8s} {dtype:8s} S={s:4d} total {r['total'] / gb:7.2f} GB  weights "
                       f"{r['weights'] / gb:5.2f}  kept {r['kept_layers'] / gb:6.2f}  temp {r['temp'] / gb:7.2f}  "
                       f"(compile {r['compile_s']:.0f} s)", flush=True)
-            icpt, slope = fit(rows)
-            n = max_frames(icpt, slope, args.budget_gb * gb)
-            result["plan"].append({"method": method, "dtype": dtype, "intercept": icpt, "bytes_per_frame": slope,
-                                   "max_frames": n, "overrides": {k: str(v) for k, v in overrides.items()}})
-            print(f"  -> {icpt / gb:.2f} GB + {slope / 1e6:.1f} MB/frame: max {n} frames in {args.budget_gb} GB",
-                  flush=True)
+            if rows:
+                icpt, slope = fit(rows)
+                n = max_frames(icpt, slope, args.budget_gb * gb)
+                result["plan"].append({"method": method, "dtype": dtype, "intercept": icpt,
+                                       "bytes_per_frame": slope, "max_frames": n,
+                                       "overrides": {k: str(v) for k, v in overrides.items()}})
+                print(f"  -> {icpt / gb:.2f} GB + {slope / 1e6:.1f} MB/frame: max {n} frames in "
+                      f"{args.budget_gb} GB", flush=True)
             for s in args.attention_frames:
-                a = attention_memory(s, method, dtype, p_tok)
+                a = attention_memory(s, method, dtype, patch_hw)
                 result["attention"].append(a)
-                print(f"  one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "
-                      f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB)", flush=True)
+                print(f"{method:8s} {dtype:8s} one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "
+                      f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB; compile {a['compile_s']:.0f} s)",
+                      flush=True)
             _write(result, args.out)  # after every (method, dtype): a long run keeps what it measured
     print(f"wrote {args.out}")
     return result

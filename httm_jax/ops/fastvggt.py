@@ -38,9 +38,12 @@ import numpy as np
 from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import FastVGGTConfig
 from httm_jax.ops.matching import first_argmax
+from httm_jax.ops.reorder import step_read
 
-# Bytes of one similarity tile [chunk, D] f32.
+# Bytes of one similarity tile [chunk, D] f32 (its candidate rows are read straight from x).
 SIM_BYTES = 16 * 2**20
+# f32 bytes of one token chunk [H, chunk, E] of the streamed cluster sums.
+MEAN_CHUNK_BYTES = 16 * 2**20
 
 
 class FastVGGTPlan(NamedTuple):
@@ -166,11 +169,7 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig, pick
     then the r most similar merge. pick: see `fastvggt_plan`."""
     b, l_, c = x.shape
     plan = fastvggt_plan(num_frames, patch_hw, config, pick)
-    xf = x.astype(jnp.float32)
-    xn = xf * jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, -1, keepdims=True), 1e-24))
-    xn = xn.astype(jnp.bfloat16)                                            # bf16 operands, f32 sums
-    dst_t = xn[:, plan.dst_idx].swapaxes(1, 2)                               # [B, C, D]
-    cand = xn[:, plan.cand_idx]                                              # [B, Nc, C]
+    dst_t = _normalise(x[:, plan.dst_idx]).swapaxes(1, 2)                   # [B, C, D] bf16
     nd, nc = plan.dst_idx.size, plan.cand_idx.size
     fixed = jnp.broadcast_to(jnp.asarray(plan.base_assign), (b, l_))
     fixed_row = jnp.broadcast_to(jnp.asarray(plan.out_row), (b, l_))
@@ -178,15 +177,20 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig, pick
         return FastMatched(fixed, jnp.zeros((b, 0), jnp.float32), jnp.zeros((b, 0), bool), fixed_row)
     chunk = int(max(1, min(nc, SIM_BYTES // max(1, 4 * nd))))
     n = -(-nc // chunk)
-    cand = jnp.pad(cand, ((0, 0), (0, n * chunk - nc), (0, 0))).reshape(b * n, chunk, c)
-    bidx = jnp.repeat(jnp.arange(b, dtype=jnp.int32), n)
+    # candidate positions of every step (the padded tail repeats position 0; its results are cut off)
+    table = np.zeros(n * chunk, np.int32)
+    table[:nc] = plan.cand_idx
+    table = jnp.asarray(table.reshape(n, chunk))
+    flat = x.reshape(b * l_, c)
 
-    def body(args):
-        ci, bi = args
-        sim = jnp.dot(ci, dst_t[bi], preferred_element_type=jnp.float32)    # [chunk, D], a 2-D matmul
+    def body(i):
+        bi, ci = i // n, i % n
+        pos = bi * l_ + table[ci]
+        rows = step_read(lambda: jnp.take(flat, pos, axis=0), i, b * n, (chunk, c), x.dtype)
+        sim = jnp.dot(_normalise(rows), dst_t[bi], preferred_element_type=jnp.float32)  # [chunk, D]
         return first_argmax(sim.astype(jnp.bfloat16).astype(jnp.float32))   # scores rounded to bf16
 
-    best, idx = jax.lax.map(body, (cand, bidx))                              # [B * n, chunk]
+    best, idx = jax.lax.map(body, jnp.arange(b * n, dtype=jnp.int32))        # [B * n, chunk]
     best = best.reshape(b, -1)[:, :nc]
     idx = idx.reshape(b, -1)[:, :nc]
     if plan.r < nc:
@@ -203,13 +207,36 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig, pick
     return FastMatched(assign, best, merged, row)
 
 
+def _normalise(x):
+    """Rows of x [..., C] divided by their norm (f32), rounded to bf16: the similarity's operands."""
+    xf = x.astype(jnp.float32)
+    return (xf * jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, -1, keepdims=True), 1e-24))).astype(jnp.bfloat16)
+
+
 def _cluster_mean(t, assign, m):
-    """t [B, H, L, E], assign [B, L] -> means [B, H, M, E] f32 (segment sum along L, all heads at once)."""
-    def one(tb, ab):
-        s = jnp.zeros((tb.shape[0], m, tb.shape[2]), jnp.float32).at[:, ab].add(tb.astype(jnp.float32))
-        cnt = jax.ops.segment_sum(jnp.ones(ab.shape, jnp.float32), ab, m)
-        return s / jnp.maximum(cnt, 1.0)[None, :, None]
-    return jax.vmap(one)(t, assign)
+    """t [B, H, L, E], assign [B, L] -> means [B, H, M, E] f32.
+
+    The f32 sums are accumulated over token chunks of about MEAN_CHUNK_BYTES of f32 [H, chunk, E] (a
+    `lax.fori_loop`, each chunk read straight from t), in token order like one scatter-add over L, so no
+    f32 copy of t is made."""
+    bsz, h, l_, e = t.shape
+    chunk = max(1, min(l_, MEAN_CHUNK_BYTES // max(1, 4 * h * e)))
+    while l_ % chunk:
+        chunk -= 1
+    steps = l_ // chunk
+
+    def one(b, acc):
+        def body(j, s):
+            start = j * chunk
+            part = step_read(lambda: jax.lax.dynamic_slice(t, (b, 0, start, 0), (1, h, chunk, e)),
+                             b * steps + j, bsz * steps, (1, h, chunk, e), t.dtype)[0]
+            idx = jax.lax.dynamic_slice(assign, (b, start), (1, chunk))[0]
+            return s.at[:, idx].add(part.astype(jnp.float32))
+        s = jax.lax.fori_loop(0, steps, body, jnp.zeros((h, m, e), jnp.float32))
+        cnt = jax.ops.segment_sum(jnp.ones((l_,), jnp.float32), assign[b], m)
+        return acc.at[b].set(s / jnp.maximum(cnt, 1.0)[None, :, None])
+
+    return jax.lax.fori_loop(0, bsz, one, jnp.zeros((bsz, h, m, e), jnp.float32))
 
 
 def fastvggt_aggregate(q, k, v, matched: FastMatched, *, num_frames: int, patch_hw, config: FastVGGTConfig,

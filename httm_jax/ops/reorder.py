@@ -14,7 +14,8 @@ Everything here is numpy, computed once per (S, P, n_s, n_t, num_special) and ca
   transposes only (`to_blocks`, `from_blocks`): no gather of the whole sequence and no padded slots.
 - `chunk_box` / `read_box` / `take_box` / `stack_box` stream a class through a `lax.map` over boxes of
   (rows, groups, spatial blocks): each step reads its blocks straight from the [R, L, F] sequence with one
-  dynamic slice, so no reordered copy of the whole sequence (nor an f32 copy of it) is ever live.
+  dynamic slice, so no reordered copy of the whole sequence (nor an f32 copy of it) is ever live (half
+  precision on CPU: `step_read`).
 """
 
 from __future__ import annotations
@@ -378,40 +379,50 @@ def _bits(dtype):
     return jnp.uint16 if dtype in (jnp.bfloat16, jnp.float16) else None
 
 
+def step_read(read, i, steps: int, shape, dtype):
+    """read() -> an array of `shape` / `dtype` that reads part of a large loop-invariant operand, called in
+    step i (traced) of a `steps`-step loop; half precision off GPU runs it under a `lax.cond` on `i < steps`
+    (always true).
+
+    XLA CPU has no half-precision dynamic slice or gather: it converts the whole operand (to f32; a
+    bitcast-convert to uint16 is materialised as well) and the loop-invariant code motion hoists that
+    full-size copy out of the loop. Inside a conditional branch the convert stays next to the read, fused
+    with it, and reads only the part. On GPU (native bf16 reads; a conditional would cost a predicate read
+    per step) read() runs as is."""
+    if _bits(jnp.dtype(dtype)) is None or targets_gpu():
+        return read()
+    return jax.lax.cond(i < steps, read, lambda: jnp.zeros(shape, dtype))
+
+
+def _step_slice(x, starts, sizes, i, steps: int):
+    """lax.dynamic_slice(x, starts, sizes) in step i of a `steps`-step loop (see `step_read`)."""
+    return step_read(lambda: jax.lax.dynamic_slice(x, starts, sizes), i, steps, sizes, x.dtype)
+
+
 def read_box(x, ri: TemporalReorder, cls: BlockClass, box: Box, i):
     """Blocks of step i (traced) of class `cls`, read from x [R, L, F] (original order) with one dynamic
     slice -> [box.blocks, cls.size, F], in the order of `to_blocks(x, ri, cls)` within the box.
 
-    Half-precision x is sliced as its uint16 bits: XLA CPU upcasts a bf16 dynamic slice to f32 and hoists
-    that convert out of the loop, i.e. an f32 copy of the whole sequence per array (2x its size)."""
+    Half precision: see `step_read` (no full-size copy of x on CPU)."""
     rows, f = x.shape[0], x.shape[-1]
-    dtype, bits = x.dtype, _bits(x.dtype)
     x = x.reshape(rows, ri.num_frames, ri.tokens_per_frame, f)
-    if bits is not None:
-        x = jax.lax.bitcast_convert_type(x, bits)
     r0, g0, j0 = _start(box, i)
     t, w = cls.frames, cls.width
     zero = jnp.zeros((), jnp.int32)
-    y = jax.lax.dynamic_slice(
-        x, (r0, cls.frame_start + g0 * t, ri.num_special + cls.token_start + j0 * w, zero),
-        (box.r, box.g * t, box.j * w, f))
-    y = y.reshape(box.r, box.g, t, box.j, w, f).transpose(0, 1, 3, 2, 4, 5).reshape(box.blocks, t * w, f)
-    return jax.lax.bitcast_convert_type(y, dtype) if bits is not None else y
+    y = _step_slice(x, (r0, cls.frame_start + g0 * t, ri.num_special + cls.token_start + j0 * w, zero),
+                    (box.r, box.g * t, box.j * w, f), i, box.steps)
+    return y.reshape(box.r, box.g, t, box.j, w, f).transpose(0, 1, 3, 2, 4, 5).reshape(box.blocks, t * w, f)
 
 
 def take_box(a, box: Box, i):
     """Entries of step i of a grid array a [R or 1, G, J, ...] -> [box.blocks, ...] (an R of 1 is shared
-    by every row: per-block static tables). Half precision is sliced as uint16 bits (see `read_box`)."""
+    by every row: per-block static tables). Half precision: see `step_read`."""
     r0, g0, j0 = _start(box, i)
-    dtype, bits = a.dtype, _bits(a.dtype)
-    if bits is not None:
-        a = jax.lax.bitcast_convert_type(a, bits)
     shared = a.shape[0] == 1
     starts = (0 if shared else r0, g0, j0) + (0,) * (a.ndim - 3)
     sizes = (1 if shared else box.r, box.g, box.j) + a.shape[3:]
-    y = jax.lax.dynamic_slice(a, starts, sizes)
-    y = jnp.broadcast_to(y, (box.r, box.g, box.j) + a.shape[3:]).reshape(box.blocks, *a.shape[3:])
-    return jax.lax.bitcast_convert_type(y, dtype) if bits is not None else y
+    y = _step_slice(a, starts, sizes, i, box.steps)
+    return jnp.broadcast_to(y, (box.r, box.g, box.j) + a.shape[3:]).reshape(box.blocks, *a.shape[3:])
 
 
 def stack_box(y, box: Box):
