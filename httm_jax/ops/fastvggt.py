@@ -42,8 +42,10 @@ from httm_jax.ops.reorder import step_read
 
 # Bytes of one similarity tile [chunk, D] f32 (its candidate rows are read straight from x).
 SIM_BYTES = 16 * 2**20
-# f32 bytes of one token chunk [H, chunk, E] of the streamed cluster sums.
+# f32 bytes of one token chunk [h, chunk, E] of the streamed cluster sums, and of the sums [h, M, E] of one
+# group of heads (at least one head).
 MEAN_CHUNK_BYTES = 16 * 2**20
+MEAN_ACC_BYTES = 64 * 2**20
 
 
 class FastVGGTPlan(NamedTuple):
@@ -213,45 +215,56 @@ def _normalise(x):
     return (xf * jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, -1, keepdims=True), 1e-24))).astype(jnp.bfloat16)
 
 
-def _cluster_mean(t, assign, m):
-    """t [B, H, L, E], assign [B, L] -> means [B, H, M, E] f32.
+def _divisor(n: int, limit: int) -> int:
+    d = max(1, min(n, limit))
+    while n % d:
+        d -= 1
+    return d
 
-    The f32 sums are accumulated over token chunks of about MEAN_CHUNK_BYTES of f32 [H, chunk, E] (a
-    `lax.fori_loop`, each chunk read straight from t), in token order like one scatter-add over L, so no
-    f32 copy of t is made."""
+
+def _merged_rows(t, assign, m: int, start: int, prot: np.ndarray):
+    """Rows of t [B, H, L, E] for assign [B, L] -> [B, H, M, E] in t's dtype: cluster means (f32 sums in
+    token order, like one scatter-add over L), rows start .. start + len(prot) the raw tokens at prot.
+
+    Streamed: heads in groups whose f32 sums [h, M, E] fit MEAN_ACC_BYTES, tokens in chunks of about
+    MEAN_CHUNK_BYTES of f32 [h, chunk, E], each read straight from t; every group's rows are written
+    into the output in t's dtype, so neither an f32 copy of t nor f32 sums of every head are ever live."""
     bsz, h, l_, e = t.shape
-    chunk = max(1, min(l_, MEAN_CHUNK_BYTES // max(1, 4 * h * e)))
-    while l_ % chunk:
-        chunk -= 1
-    steps = l_ // chunk
+    hc = _divisor(h, MEAN_ACC_BYTES // max(1, 4 * m * e))
+    chunk = _divisor(l_, MEAN_CHUNK_BYTES // max(1, 4 * hc * e))
+    steps, groups = l_ // chunk, h // hc
+    flat = t.reshape(bsz * h * l_, e)
+    prot = jnp.asarray(prot, jnp.int32)
 
-    def one(b, acc):
-        def body(j, s):
-            start = j * chunk
-            part = step_read(lambda: jax.lax.dynamic_slice(t, (b, 0, start, 0), (1, h, chunk, e)),
-                             b * steps + j, bsz * steps, (1, h, chunk, e), t.dtype)[0]
-            idx = jax.lax.dynamic_slice(assign, (b, start), (1, chunk))[0]
-            return s.at[:, idx].add(part.astype(jnp.float32))
-        s = jax.lax.fori_loop(0, steps, body, jnp.zeros((h, m, e), jnp.float32))
+    def group(gi, out):
+        b, h0 = gi // groups, (gi % groups) * hc
         cnt = jax.ops.segment_sum(jnp.ones((l_,), jnp.float32), assign[b], m)
-        return acc.at[b].set(s / jnp.maximum(cnt, 1.0)[None, :, None])
 
-    return jax.lax.fori_loop(0, bsz, one, jnp.zeros((bsz, h, m, e), jnp.float32))
+        def body(j, acc):
+            i = gi * steps + j
+            part = step_read(lambda: jax.lax.dynamic_slice(t, (b, h0, j * chunk, 0), (1, hc, chunk, e)), i,
+                             bsz * groups * steps, (1, hc, chunk, e), t.dtype)[0]
+            idx = jax.lax.dynamic_slice(assign, (b, j * chunk), (1, chunk))[0]
+            return acc.at[:, idx].add(part.astype(jnp.float32))
+
+        acc = jax.lax.fori_loop(0, steps, body, jnp.zeros((hc, m, e), jnp.float32))
+        means = acc / jnp.maximum(cnt, 1.0)[None, :, None]
+        if prot.size:
+            rows = ((b * h + h0 + jnp.arange(hc, dtype=jnp.int32))[:, None] * l_ + prot[None, :]).reshape(-1)
+            raw = step_read(lambda: jnp.take(flat, rows, axis=0), gi, bsz * groups, (rows.size, e), t.dtype)
+            means = means.at[:, start:start + prot.size].set(raw.reshape(hc, prot.size, e).astype(jnp.float32))
+        return jax.lax.dynamic_update_slice(out, means.astype(t.dtype)[None], (b, h0, 0, 0))
+
+    return jax.lax.fori_loop(0, bsz * groups, group, jnp.zeros((bsz, h, m, e), t.dtype))
 
 
 def fastvggt_aggregate(q, k, v, matched: FastMatched, *, num_frames: int, patch_hw, config: FastVGGTConfig,
                        pick=None):
     """Rows of q, k, v [B, H, L, E] -> three [B, H, M, E] arrays in q's dtype: cluster means over the
-    shared clusters, and every protected row its raw token."""
+    shared clusters, and every protected row its raw token (`_merged_rows`, streamed)."""
     plan = fastvggt_plan(num_frames, patch_hw, config, pick)
-    m = plan.num_rows
-    start, prot = plan.dst_idx.size, jnp.asarray(plan.prot_idx)
-
-    def rows(t):
-        means = _cluster_mean(t, matched.assign, m)
-        return means.at[:, :, start:start + prot.size].set(t[:, :, prot].astype(jnp.float32)).astype(q.dtype)
-
-    return tuple(rows(t) for t in (q, k, v))
+    return tuple(_merged_rows(t.astype(q.dtype), matched.assign, plan.num_rows, plan.dst_idx.size,
+                              plan.prot_idx) for t in (q, k, v))
 
 
 def fastvggt_attend(qm, km, vm, matched: FastMatched):
