@@ -44,11 +44,13 @@ GATHER = ("local", "all", "none")
 
 def initialize(coordinator_address: str, num_processes: int, process_id: int, *,
                local_device_ids: Optional[Any] = None, cpu_collectives: str = "gloo",
-               initialization_timeout: int = 120) -> None:
+               initialization_timeout: int = 120, heartbeat_timeout_seconds: int = 100) -> None:
     """`jax.distributed.initialize` for this process; call it before any other jax call.
 
     cpu_collectives: the cross-process collectives of the CPU backend ("gloo" in jax 0.10 .. 0.12; "mpi"
-    needs an MPI build); ignored on GPU (NCCL). Raises ValueError on a process id outside 0..n-1.
+    needs an MPI build); ignored on GPU (NCCL). heartbeat_timeout_seconds: how long a silent process counts
+    as alive (raise it on an oversubscribed machine, where a starved process misses heartbeats). Raises
+    ValueError on a process id outside 0..n-1.
     """
     if not (isinstance(num_processes, int) and num_processes >= 1):
         raise ValueError(f"num_processes={num_processes!r} is invalid: it must be an integer >= 1")
@@ -58,7 +60,8 @@ def initialize(coordinator_address: str, num_processes: int, process_id: int, *,
         jax.config.update("jax_cpu_collectives_implementation", cpu_collectives)
     jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
                                process_id=process_id, local_device_ids=local_device_ids,
-                               initialization_timeout=initialization_timeout)
+                               initialization_timeout=initialization_timeout,
+                               heartbeat_timeout_seconds=heartbeat_timeout_seconds)
 
 
 def global_frame_mesh(axis: str = sh.DEFAULT_AXIS):

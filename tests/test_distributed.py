@@ -4,8 +4,15 @@ own distributed runtime (gloo collectives), equal to the single-device model on 
 The workers are this file run as a script (`python tests/test_distributed.py --worker PID PORT DIR`); each
 restores the orbax checkpoint with the replicated target sharding, feeds only its own frames and writes its
 outputs (its own frames, and every frame via the all-gather) to DIR/out_PID.npz.
-Tolerance: as tests/test_sharding.py, max |sharded - single| <= 1e-5 * max |single| per output (fp32,
-highest precision; only the summation order of attention over the gathered keys differs).
+The same workers then run the model with HTTM on every global block (8 frames, 2 a device; spatial_block
+8 so the 4 x 5 patch grid of these small images merges; temporal_block 4 >= 2 frames a device, which
+`shard_local_config` makes one temporal group per device) and write its outputs of every frame; the test
+compares them with the single-device model under the same per-device config.
+Tolerance, both runs: as tests/test_sharding.py, max |sharded - single| <= 1e-5 * max |single| per output
+(fp32, highest precision; only the summation order of attention over the gathered keys and of the global
+outlier selection's inputs differs). HTTM's discrete choices (matching argmax, outlier top-k) could flip on a
+near-tie between the two orders; the bound would catch a flip, and the test checks that HTTM changes the
+outputs by far more than the bound (so it does merge).
 """
 
 from __future__ import annotations
@@ -23,6 +30,13 @@ HEIGHT, WIDTH = 56, 70
 RTOL = 1e-5
 KEYS = ("pose_enc", "depth", "depth_conf")
 HEADS = {"enable_track": False, "enable_point": False}  # the point head is the depth head's twin: skipped
+HTTM_FRAMES = 8  # 2 frames a device
+
+
+def _httm_merge():
+    from httm_jax.ops.config import HTTMConfig
+
+    return HTTMConfig(spatial_block=8, temporal_block=4)
 
 
 def _worker(pid: int, port: int, folder: str) -> None:
@@ -40,7 +54,8 @@ def _worker(pid: int, port: int, folder: str) -> None:
 
     from httm_jax import distributed as dist
 
-    dist.initialize(f"127.0.0.1:{port}", NUM_PROCESSES, pid)
+    # a long heartbeat timeout: on a loaded 2-core machine a starved worker misses the default 100 s
+    dist.initialize(f"127.0.0.1:{port}", NUM_PROCESSES, pid, heartbeat_timeout_seconds=900)
     mesh = dist.global_frame_mesh()
     images = np.load(os.path.join(folder, "images.npy"))
     model, params = dist.load_params(os.path.join(folder, "ckpt"), mesh, overrides=HEADS)
@@ -58,6 +73,17 @@ def _worker(pid: int, port: int, folder: str) -> None:
     for k in KEYS:
         res["local_" + k] = local[k]
         res["all_" + k] = full[k]
+    # HTTM across the processes: the same params, the merge config swapped in
+    import dataclasses
+
+    from httm_jax.models.vggt import VGGT
+
+    httm = VGGT(dataclasses.replace(model.config, merge=_httm_merge()))
+    images8 = np.load(os.path.join(folder, "images8.npy"))
+    mine8 = dist.local_frames(HTTM_FRAMES, mesh)
+    out8 = dist.distributed_apply(httm, params, images8[:, mine8], HTTM_FRAMES, mesh, gather="all")
+    for k in KEYS:
+        res["httm_" + k] = out8[k]
     np.savez(os.path.join(folder, f"out_{pid}.npz"), **res)
     jax.distributed.shutdown()
 
@@ -90,6 +116,9 @@ def test_two_processes_equal_single_device(tmp_path):
     save_pretrained(tmp_path / "ckpt", params, cfg)
     images = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (1, FRAMES, HEIGHT, WIDTH, 3)), np.float32)
     np.save(tmp_path / "images.npy", images)
+    images8 = np.asarray(jax.random.uniform(jax.random.PRNGKey(4), (1, HTTM_FRAMES, HEIGHT, WIDTH, 3)),
+                         np.float32)
+    np.save(tmp_path / "images8.npy", images8)
 
     port = _free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -100,7 +129,7 @@ def test_two_processes_equal_single_device(tmp_path):
     logs = []
     for p in procs:
         try:
-            logs.append(p.communicate(timeout=300)[0])
+            logs.append(p.communicate(timeout=900)[0])
         except subprocess.TimeoutExpired:
             for q in procs:
                 q.kill()
@@ -124,6 +153,26 @@ def test_two_processes_equal_single_device(tmp_path):
             assert np.abs(full - want).max() <= RTOL * scale, k
             local = got["local_" + k]
             np.testing.assert_array_equal(local, full[:, pid * per:(pid + 1) * per])
+
+    # HTTM: every process gathered every frame; the single-device model with the per-device config
+    import dataclasses
+
+    from httm_jax.ops.sharded import shard_local_config
+
+    devices = NUM_PROCESSES * DEVICES_PER_PROCESS
+    single = dataclasses.replace(cfg, merge=shard_local_config(_httm_merge(), HTTM_FRAMES, devices))
+    ref8 = jax.jit(VGGT(single).apply)(params, images8)
+    dense8 = jax.jit(VGGT(cfg).apply)(params, images8)
+    for pid in range(NUM_PROCESSES):
+        got = np.load(tmp_path / f"out_{pid}.npz")
+        for k in KEYS:
+            want = np.asarray(ref8[k])
+            scale = np.abs(want).max()
+            assert got["httm_" + k].shape == want.shape, (k, got["httm_" + k].shape)
+            assert np.abs(got["httm_" + k] - want).max() <= RTOL * scale, k
+    # HTTM merges here: it moves the outputs far beyond the bound (depth: the densest output)
+    depth = np.asarray(ref8["depth"])
+    assert np.abs(depth - np.asarray(dense8["depth"])).max() > 100 * RTOL * np.abs(depth).max()
 
 
 def test_bad_process_arguments():
