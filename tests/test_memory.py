@@ -1,4 +1,4 @@
-"""Memory: the temporaries of one merged global-attention call stay near its q/k/v (XLA's buffer assignment,
+"""Memory: the temporaries of one merged global-attention call stay within its q/k/v (XLA's buffer assignment,
 nothing allocated), the streamed matching equals the block-layout matching, and the bf16 kept-layers option
 (VGGTConfig.kept_layers_dtype) of the aggregator."""
 
@@ -23,21 +23,34 @@ def _temp(fn, *shapes):
 
 
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float32])
-def test_httm_temporaries_near_qkv(dtype, monkeypatch):
-    """60 frames of 1041 tokens, 4 heads: one httm call's scratch is at most 1.5x its q/k/v (it was 4.9x
-    in bf16 before the streamed matching/aggregation); the dense CPU path's too. The streamed steps are
-    shrunk to 2 MiB so that their fixed scratch stays small next to these small q/k/v, as the default
-    32 MiB is next to q/k/v of hundreds of frames (measured there, H=16: httm 1.21x at 100 frames, 1.14x
-    at 300; dense 1.15x, 1.12x)."""
+def test_merged_attention_temporaries_within_qkv(dtype, monkeypatch):
+    """60 frames of 1041 tokens, 4 heads: one httm call's scratch is at most its q/k/v (the issue's target;
+    fastvggt's at most 1.25x, see below; httm was 4.9x in bf16 before the streamed matching/aggregation and 1.2x with
+    a hoisted uint16 copy of q and k, fastvggt 3.9x); the dense CPU path's at most 1.5x. The streamed steps
+    are shrunk to 2 MiB so that their fixed scratch stays small next to these small q/k/v, as the defaults
+    are next to q/k/v of hundreds of frames (measured there, H=16: benchmarks/results/
+    memory_plan_cpu_attention.json)."""
+    from httm_jax.ops import FastVGGTConfig, fastvggt_attention
+    from httm_jax.ops import fastvggt as fv
+
     monkeypatch.setattr(ro, "CHUNK_BYTES_CPU", 2 * 2**20)
     monkeypatch.setattr(attention, "RAGGED_LOGITS_BYTES", 2 * 2**20)  # the dense path's logits tile, alike
+    monkeypatch.setattr(fv, "SIM_BYTES", 2 * 2**20)
+    monkeypatch.setattr(fv, "MEAN_CHUNK_BYTES", 2 * 2**20)
     s, p, h, e = 60, 1041, 4, 64
     sd = jax.ShapeDtypeStruct((1, h, s * p, e), dtype)
+    xs = jax.ShapeDtypeStruct((1, s * p, h * e), jnp.float32)
     qkv = 3 * sd.size * sd.dtype.itemsize
     t = _temp(lambda q, k, v: httm_attention(q, k, v, num_frames=s, config=HTTMConfig()), sd, sd, sd)
-    assert t <= 1.5 * qkv, (t / qkv)
+    assert t <= 1.0 * qkv, ("httm", t / qkv)
+    t = _temp(lambda q, k, v, x: fastvggt_attention(q, k, v, x, num_frames=s, patch_hw=(28, 37),
+                                                    config=FastVGGTConfig()), sd, sd, sd, xs)
+    # fastvggt: 1.11x here in bf16; its dense call on the merged rows (ops/attention.py) keeps uint16 copies of
+    # the merged q/k/v and a fixed logits tile, large next to these small q/k/v (0.71-0.73x at 100-1000
+    # frames, H=16)
+    assert t <= 1.25 * qkv, ("fastvggt", t / qkv)
     t = _temp(lambda q, k, v: dense_attention(q, k, v), sd, sd, sd)
-    assert t <= 1.5 * qkv, (t / qkv)
+    assert t <= 1.5 * qkv, ("dense", t / qkv)
 
 
 @pytest.mark.parametrize("chunk", [None, 1])
