@@ -38,9 +38,14 @@ import numpy as np
 from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import FastVGGTConfig
 from httm_jax.ops.matching import first_argmax
+from httm_jax.ops.reorder import step_read
 
-# Bytes of one similarity tile [chunk, D] f32.
+# Bytes of one similarity tile [chunk, D] f32 (its candidate rows are read straight from x).
 SIM_BYTES = 16 * 2**20
+# f32 bytes of one token chunk [h, chunk, E] of the streamed cluster sums, and of the sums [h, M, E] of one
+# group of heads (at least one head).
+MEAN_CHUNK_BYTES = 16 * 2**20
+MEAN_ACC_BYTES = 64 * 2**20
 
 
 class FastVGGTPlan(NamedTuple):
@@ -166,11 +171,7 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig, pick
     then the r most similar merge. pick: see `fastvggt_plan`."""
     b, l_, c = x.shape
     plan = fastvggt_plan(num_frames, patch_hw, config, pick)
-    xf = x.astype(jnp.float32)
-    xn = xf * jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, -1, keepdims=True), 1e-24))
-    xn = xn.astype(jnp.bfloat16)                                            # bf16 operands, f32 sums
-    dst_t = xn[:, plan.dst_idx].swapaxes(1, 2)                               # [B, C, D]
-    cand = xn[:, plan.cand_idx]                                              # [B, Nc, C]
+    dst_t = _normalise(x[:, plan.dst_idx]).swapaxes(1, 2)                   # [B, C, D] bf16
     nd, nc = plan.dst_idx.size, plan.cand_idx.size
     fixed = jnp.broadcast_to(jnp.asarray(plan.base_assign), (b, l_))
     fixed_row = jnp.broadcast_to(jnp.asarray(plan.out_row), (b, l_))
@@ -178,15 +179,20 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig, pick
         return FastMatched(fixed, jnp.zeros((b, 0), jnp.float32), jnp.zeros((b, 0), bool), fixed_row)
     chunk = int(max(1, min(nc, SIM_BYTES // max(1, 4 * nd))))
     n = -(-nc // chunk)
-    cand = jnp.pad(cand, ((0, 0), (0, n * chunk - nc), (0, 0))).reshape(b * n, chunk, c)
-    bidx = jnp.repeat(jnp.arange(b, dtype=jnp.int32), n)
+    # candidate positions of every step (the padded tail repeats position 0; its results are cut off)
+    table = np.zeros(n * chunk, np.int32)
+    table[:nc] = plan.cand_idx
+    table = jnp.asarray(table.reshape(n, chunk))
+    flat = x.reshape(b * l_, c)
 
-    def body(args):
-        ci, bi = args
-        sim = jnp.dot(ci, dst_t[bi], preferred_element_type=jnp.float32)    # [chunk, D], a 2-D matmul
+    def body(i):
+        bi, ci = i // n, i % n
+        pos = bi * l_ + table[ci]
+        rows = step_read(lambda: jnp.take(flat, pos, axis=0), i, b * n, (chunk, c), x.dtype)
+        sim = jnp.dot(_normalise(rows), dst_t[bi], preferred_element_type=jnp.float32)  # [chunk, D]
         return first_argmax(sim.astype(jnp.bfloat16).astype(jnp.float32))   # scores rounded to bf16
 
-    best, idx = jax.lax.map(body, (cand, bidx))                              # [B * n, chunk]
+    best, idx = jax.lax.map(body, jnp.arange(b * n, dtype=jnp.int32))        # [B * n, chunk]
     best = best.reshape(b, -1)[:, :nc]
     idx = idx.reshape(b, -1)[:, :nc]
     if plan.r < nc:
@@ -203,28 +209,62 @@ def fastvggt_match(x, *, num_frames: int, patch_hw, config: FastVGGTConfig, pick
     return FastMatched(assign, best, merged, row)
 
 
-def _cluster_mean(t, assign, m):
-    """t [B, H, L, E], assign [B, L] -> means [B, H, M, E] f32 (segment sum along L, all heads at once)."""
-    def one(tb, ab):
-        s = jnp.zeros((tb.shape[0], m, tb.shape[2]), jnp.float32).at[:, ab].add(tb.astype(jnp.float32))
-        cnt = jax.ops.segment_sum(jnp.ones(ab.shape, jnp.float32), ab, m)
-        return s / jnp.maximum(cnt, 1.0)[None, :, None]
-    return jax.vmap(one)(t, assign)
+def _normalise(x):
+    """Rows of x [..., C] divided by their norm (f32), rounded to bf16: the similarity's operands."""
+    xf = x.astype(jnp.float32)
+    return (xf * jax.lax.rsqrt(jnp.maximum(jnp.sum(xf * xf, -1, keepdims=True), 1e-24))).astype(jnp.bfloat16)
+
+
+def _divisor(n: int, limit: int) -> int:
+    d = max(1, min(n, limit))
+    while n % d:
+        d -= 1
+    return d
+
+
+def _merged_rows(t, assign, m: int, start: int, prot: np.ndarray):
+    """Rows of t [B, H, L, E] for assign [B, L] -> [B, H, M, E] in t's dtype: cluster means (f32 sums in
+    token order, like one scatter-add over L), rows start .. start + len(prot) the raw tokens at prot.
+
+    Streamed: heads in groups whose f32 sums [h, M, E] fit MEAN_ACC_BYTES, tokens in chunks of about
+    MEAN_CHUNK_BYTES of f32 [h, chunk, E], each read straight from t; every group's rows are written
+    into the output in t's dtype, so neither an f32 copy of t nor f32 sums of every head are ever live."""
+    bsz, h, l_, e = t.shape
+    hc = _divisor(h, MEAN_ACC_BYTES // max(1, 4 * m * e))
+    chunk = _divisor(l_, MEAN_CHUNK_BYTES // max(1, 4 * hc * e))
+    steps, groups = l_ // chunk, h // hc
+    flat = t.reshape(bsz * h * l_, e)
+    prot = jnp.asarray(prot, jnp.int32)
+
+    def group(gi, out):
+        b, h0 = gi // groups, (gi % groups) * hc
+        cnt = jax.ops.segment_sum(jnp.ones((l_,), jnp.float32), assign[b], m)
+
+        def body(j, acc):
+            i = gi * steps + j
+            part = step_read(lambda: jax.lax.dynamic_slice(t, (b, h0, j * chunk, 0), (1, hc, chunk, e)), i,
+                             bsz * groups * steps, (1, hc, chunk, e), t.dtype)[0]
+            idx = jax.lax.dynamic_slice(assign, (b, j * chunk), (1, chunk))[0]
+            return acc.at[:, idx].add(part.astype(jnp.float32))
+
+        acc = jax.lax.fori_loop(0, steps, body, jnp.zeros((hc, m, e), jnp.float32))
+        means = acc / jnp.maximum(cnt, 1.0)[None, :, None]
+        if prot.size:
+            rows = ((b * h + h0 + jnp.arange(hc, dtype=jnp.int32))[:, None] * l_ + prot[None, :]).reshape(-1)
+            raw = step_read(lambda: jnp.take(flat, rows, axis=0), gi, bsz * groups, (rows.size, e), t.dtype)
+            means = means.at[:, start:start + prot.size].set(raw.reshape(hc, prot.size, e).astype(jnp.float32))
+        return jax.lax.dynamic_update_slice(out, means.astype(t.dtype)[None], (b, h0, 0, 0))
+
+    return jax.lax.fori_loop(0, bsz * groups, group, jnp.zeros((bsz, h, m, e), t.dtype))
 
 
 def fastvggt_aggregate(q, k, v, matched: FastMatched, *, num_frames: int, patch_hw, config: FastVGGTConfig,
                        pick=None):
     """Rows of q, k, v [B, H, L, E] -> three [B, H, M, E] arrays in q's dtype: cluster means over the
-    shared clusters, and every protected row its raw token."""
+    shared clusters, and every protected row its raw token (`_merged_rows`, streamed)."""
     plan = fastvggt_plan(num_frames, patch_hw, config, pick)
-    m = plan.num_rows
-    start, prot = plan.dst_idx.size, jnp.asarray(plan.prot_idx)
-
-    def rows(t):
-        means = _cluster_mean(t, matched.assign, m)
-        return means.at[:, :, start:start + prot.size].set(t[:, :, prot].astype(jnp.float32)).astype(q.dtype)
-
-    return tuple(rows(t) for t in (q, k, v))
+    return tuple(_merged_rows(t.astype(q.dtype), matched.assign, plan.num_rows, plan.dst_idx.size,
+                              plan.prot_idx) for t in (q, k, v))
 
 
 def fastvggt_attend(qm, km, vm, matched: FastMatched):
