@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import pathlib
 import sys
 import time
 import warnings
-from typing import Any, Optional, Sequence
+from typing import Optional, Sequence
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 MERGES = ("httm", "fastvggt", "none")
@@ -112,9 +111,6 @@ def _merge_config(name: str):
 
 def _load_model(args, log):
     """-> (config, params, random_weights: bool), from --checkpoint or random (hidden --config: architecture)."""
-    import jax
-    import numpy as np
-
     from httm_jax.models.vggt import VGGTConfig
 
     overrides = dict(enable_track=False, dtype=args.dtype)
