@@ -1,21 +1,11 @@
-"""Test-wide JAX settings: CPU only, fp32 with highest matmul precision, a persistent compile cache.
-
-These must be set before jax is imported anywhere, which is why they live at the top of conftest.
+"""Test-wide JAX settings (tests/_jax_env.py: CPU only, fp32 with highest matmul precision, a persistent
+compile cache), set before jax is imported anywhere, which is why they come first in conftest.
 """
-import os
 import pathlib
 
-os.environ["JAX_PLATFORMS"] = "cpu"
-os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_ROOT / ".jax_cache"))
+from _jax_env import configure_jax
 
-import jax  # noqa: E402
-
-jax.config.update("jax_platforms", "cpu")
-jax.config.update("jax_default_matmul_precision", "highest")
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+configure_jax()
 
 import pytest  # noqa: E402
 
@@ -44,3 +34,16 @@ def tiny_source(tmp_path_factory):
     cfg = VGGTConfig.from_reference_json(tiny / "config.json", enable_track=False)
     (d / "config.json").write_text(json.dumps(cfg.to_dict()))
     return d / "tiny.safetensors", d / "config.json"
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_source, tmp_path_factory):
+    """The tiny golden model converted with the real converter (httm-vggt-convert; track head left out: the CLI
+    never uses it): DIR/tiny in a folder of its own. One conversion for test_cli, test_pipeline and test_faults;
+    a test that alters a checkpoint alters a copy."""
+    from convert.cli import main as convert_main
+
+    src, config = tiny_source
+    d = tmp_path_factory.mktemp("ckpt")
+    assert convert_main([str(src), str(d / "tiny"), "--config", str(config), "-q"]) == 0
+    return d / "tiny"

@@ -26,16 +26,9 @@ HEADS = {"enable_track": False, "enable_point": False}  # the point head is the 
 
 
 def _worker(pid: int, port: int, folder: str) -> None:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={DEVICES_PER_PROCESS}")
-    os.environ["JAX_PLATFORMS"] = "cpu"
-    import jax
+    from _jax_env import configure_jax  # tests/ is this script's folder
 
-    jax.config.update("jax_platforms", "cpu")
-    jax.config.update("jax_default_matmul_precision", "highest")
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax = configure_jax(DEVICES_PER_PROCESS)
     import numpy as np
 
     from httm_jax import distributed as dist

@@ -35,16 +35,9 @@ HEIGHT, WIDTH = 56, 70
 
 # ============================================================================================ worker side
 def _worker(out_path: str) -> None:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={NUM_DEVICES}")
-    os.environ["JAX_PLATFORMS"] = "cpu"
-    import jax
+    from _jax_env import configure_jax  # tests/ is this script's folder
 
-    jax.config.update("jax_platforms", "cpu")
-    jax.config.update("jax_default_matmul_precision", "highest")
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax = configure_jax(NUM_DEVICES)
     import jax.numpy as jnp
     import numpy as np
     from jax.sharding import NamedSharding
@@ -194,7 +187,6 @@ if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
 
 
 # ============================================================================================ pytest side
-import dataclasses  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
