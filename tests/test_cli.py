@@ -7,7 +7,6 @@ the bad-input cases are 1036 pixels wide and short, so they preprocess to 518 x 
 """
 import json
 import pathlib
-import types
 
 import numpy as np
 import pytest
@@ -24,14 +23,9 @@ MERGE = "httm"
 
 
 @pytest.fixture(scope="module")
-def ckpt(tiny_source, tmp_path_factory):
-    """The tiny golden model converted with the real converter (track head left out: the CLI never uses it)."""
-    from convert.cli import main as convert_main
-
-    src, config = tiny_source
-    d = tmp_path_factory.mktemp("ckpt")
-    assert convert_main([str(src), str(d / "tiny"), "--config", str(config), "-q"]) == 0
-    return d / "tiny"
+def ckpt(tiny_checkpoint):
+    """The tiny golden model converted with the real converter (conftest.tiny_checkpoint)."""
+    return tiny_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -47,11 +47,9 @@ def tiny_src(tiny_source):
 
 
 @pytest.fixture(scope="module")
-def tiny_ckpt(tiny_src, tmp_path_factory):
-    src, cfg = tiny_src
-    dst = tmp_path_factory.mktemp("ck") / "tiny"
-    assert convert_cli.main([str(src), str(dst), "--config", str(cfg), "-q"]) == 0
-    return dst
+def tiny_ckpt(tiny_checkpoint):
+    """The converted tiny golden model (conftest.tiny_checkpoint)."""
+    return tiny_checkpoint
 
 
 def _convert(src, dst, cfg, *extra):

@@ -18,14 +18,9 @@ FIX = pathlib.Path(__file__).parent / "fixtures" / "tiny"
 
 
 @pytest.fixture(scope="module")
-def ckpt(tiny_source, tmp_path_factory):
-    """The tiny golden model converted with the real converter (as tests/test_cli.py does)."""
-    from convert.cli import main as convert_main
-
-    src, config = tiny_source
-    d = tmp_path_factory.mktemp("ckpt")
-    assert convert_main([str(src), str(d / "tiny"), "--config", str(config), "-q"]) == 0
-    return d / "tiny"
+def ckpt(tiny_checkpoint):
+    """The tiny golden model converted with the real converter (conftest.tiny_checkpoint)."""
+    return tiny_checkpoint
 
 
 def _scene(i, w=1036, h=84):
