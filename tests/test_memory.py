@@ -93,7 +93,9 @@ def test_kept_layers_bf16_option():
 
     cfg, params = _tiny()
     assert cfg.kept_layers_dtype == "float32"
-    images = jax.random.uniform(jax.random.PRNGKey(1), (1, 3, cfg.img_size, cfg.img_size, 3))
+    # 3 frames of 140x182 (10x13 patches): the option is about the dtype of the kept layers, not the image
+    # size, and the depth / point heads cost 13x less here than at 518x518
+    images = jax.random.uniform(jax.random.PRNGKey(1), (1, 3, 140, 182, 3))
     ref = jax.jit(lambda p, x: VGGT(cfg).apply(p, x))(params, images)
     half = jax.jit(lambda p, x: VGGT(dataclasses.replace(cfg, kept_layers_dtype="bfloat16")).apply(p, x))(
         params, images)
