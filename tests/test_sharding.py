@@ -327,7 +327,8 @@ def test_single_device_mesh_runs_sharded_path():
     with jax.set_mesh(mesh):
         got = jax.jit(lambda q, k, v: sh.frame_sharded_attention(q, k, v, None, merge=merge, num_frames=4,
                                                                  patch_hw=(4, 5), axis="frames"))(q, k, v)
-    want = httm_attention(q, k, v, num_frames=4, config=merge)
+    # jitted like the sharded call (one compile instead of dispatching the op's primitives one by one)
+    want = jax.jit(lambda q, k, v: httm_attention(q, k, v, num_frames=4, config=merge))(q, k, v)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6, rtol=0)
 
 
