@@ -35,16 +35,9 @@ HEIGHT, WIDTH = 56, 70
 
 # ============================================================================================ worker side
 def _worker(out_path: str) -> None:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={NUM_DEVICES}")
-    os.environ["JAX_PLATFORMS"] = "cpu"
-    import jax
+    from _jax_env import configure_jax  # tests/ is this script's folder
 
-    jax.config.update("jax_platforms", "cpu")
-    jax.config.update("jax_default_matmul_precision", "highest")
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax = configure_jax(NUM_DEVICES)
     import jax.numpy as jnp
     import numpy as np
     from jax.sharding import NamedSharding
@@ -194,7 +187,6 @@ if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
 
 
 # ============================================================================================ pytest side
-import dataclasses  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -335,7 +327,8 @@ def test_single_device_mesh_runs_sharded_path():
     with jax.set_mesh(mesh):
         got = jax.jit(lambda q, k, v: sh.frame_sharded_attention(q, k, v, None, merge=merge, num_frames=4,
                                                                  patch_hw=(4, 5), axis="frames"))(q, k, v)
-    want = httm_attention(q, k, v, num_frames=4, config=merge)
+    # jitted like the sharded call (one compile instead of dispatching the op's primitives one by one)
+    want = jax.jit(lambda q, k, v: httm_attention(q, k, v, num_frames=4, config=merge))(q, k, v)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6, rtol=0)
 
 
