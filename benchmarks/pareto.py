@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
+
+from httm_jax.ops.config import HTTMConfig
 
 try:
     from benchmarks._common import RESULTS, machine, setup_jax
@@ -41,6 +44,11 @@ def main(argv=None):
     ap.add_argument("--full-grid", action="store_true",
                     help="run every option set on the whole grid (default: the grid for the paper options only, "
                          "the other option sets at the paper setting q 0.2 / kv 0.3: equal kept tokens)")
+    ap.add_argument("--base", default="paper",
+                    help="HTTMConfig fields of the paper setting itself, e.g. spatial_block=48 (merge block sizes "
+                         "that fit a reduced resolution; the option sets apply on top of it)")
+    ap.add_argument("--grid-options", nargs="*", default=[],
+                    help="option sets (from --options) that also run on the whole grid, not only at q 0.2 / kv 0.3")
     ap.add_argument("--no-tile-1b", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(RESULTS / "pareto.json"))
     args = ap.parse_args(argv)
@@ -50,6 +58,8 @@ def main(argv=None):
 
     grid = study.parse_grid(args.grid)
     option_sets = [study.parse_options(o) for o in args.options]
+    on_grid = [study.parse_options(o) for o in args.grid_options]
+    base_merge = HTTMConfig(**study.parse_options(args.base))
     studies = []
     for model_name in args.models:
         cfg, params, width = load_model(model_name, argparse.Namespace(tiny_width=args.tiny_width, width=args.width))
@@ -65,18 +75,22 @@ def main(argv=None):
                 images = images[:, top:top + args.height]
             print(f"\n== {model_name} / {scene}: {n} frames {images.shape[1]}x{images.shape[2]}")
             if args.full_grid:
-                variants = study.grid_variants(cfg, grid, option_sets)
+                variants = study.grid_variants(cfg, grid, option_sets, base=base_merge)
             else:
                 base = [o for o in option_sets if not o]
-                others = [o for o in option_sets if o]
+                others = [o for o in option_sets if o and o not in on_grid]
                 if args.points:
                     pairs = [tuple(float(x) for x in p.split("/")) for p in args.points]
-                    paper = [v for q, kv in pairs for v in study.grid_variants(cfg, {"q": [q], "kv": [kv]}, [{}])]
+                    paper = [v for q, kv in pairs
+                             for v in study.grid_variants(cfg, {"q": [q], "kv": [kv]}, [{}] + on_grid, base=base_merge)]
                 else:
-                    paper = study.grid_variants(cfg, grid, base or [{}])
-                variants = (paper + study.grid_variants(cfg, {"q": [study.PAPER[0]], "kv": [study.PAPER[1]]}, others))
+                    paper = study.grid_variants(cfg, grid, (base or [{}]) + on_grid, base=base_merge)
+                variants = (paper + study.grid_variants(cfg, {"q": [study.PAPER[0]], "kv": [study.PAPER[1]]}, others,
+                                                        base=base_merge))
+            t0 = time.perf_counter()
             res = study.run_study(cfg, params, images[None], variants, repeats=args.repeats)
-            res.update(model=model_name, scene=scene,
+            res.update(model=model_name, scene=scene, width=int(images.shape[2]), wall_s=time.perf_counter() - t0,
+                       base_merge=dataclasses.asdict(base_merge),
                        title=f"{model_name} / {scene} ({n} frames, {images.shape[1]}x{images.shape[2]})")
             studies.append(res)
             study.write_json({"benchmark": "pareto", "machine": machine(), "args": vars(args),

@@ -92,3 +92,80 @@ def test_flops_count_kept_rows_and_matching():
     want = sum(int(((t.match.dst_id < 0).sum(1) * t.match.num_clusters).sum())
                for t in (plan.q_top_r[0], plan.k_top_r[0]))
     assert study.matching_flops(top_cfg, 2, 21, 1, 1) == 2 * want
+
+
+def _rot(axis, deg):
+    """3x3 rotation about a unit `axis` by `deg` degrees (Rodrigues)."""
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.deg2rad(deg)
+    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+def test_study_scores_against_ground_truth(fixtures_dir, tmp_path, monkeypatch):
+    """`run_study(gt=...)` (the --gt path): a synthetic GT made from the dense reference's own reconstruction,
+    moved by a known Sim(3) (scale 2.5) and with one camera turned by a known 12 degrees. Dense must score ~0
+    Chamfer with alignment scale 2.5 and rotation errors {0, 12, 12} deg; the merged config's GT scores must
+    equal an independent evaluation of its own outputs against the same GT."""
+    from safetensors.numpy import load_file
+
+    from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.utils.metrics import pose_metrics, reconstruction_metrics
+    from httm_jax.weights import from_torch_state_dict
+
+    cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False)
+    params = from_torch_state_dict({k: v for k, v in load_file(fixtures_dir / "tiny" / "weights.safetensors").items()
+                                    if not k.startswith("track_head")}, cfg)
+    cfg = dataclasses.replace(cfg, enable_point=False)       # points: depth unprojected with the cameras
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.2, 0.8, (1, 1, 42, 56, 3))
+    images = np.clip(base + 0.1 * rng.standard_normal((1, 3, 42, 56, 3)), 0, 1).astype(np.float32)
+    hw = images.shape[2:4]
+    names = [f"f{i}.png" for i in range(3)]
+    gt_path = tmp_path / "gt.npz"
+    scale, rot, shift = 2.5, _rot([1.0, 2.0, 3.0], 40.0), np.array([0.5, -1.0, 2.0])
+    outputs = []
+    forward = study._forward
+
+    def recording_forward(config, params, images):
+        """The study's own forward; the first call (the dense reference) also writes the GT from its output
+        (before the study scores dense against it), so the test compiles no model of its own."""
+        out = forward(config, params, images)
+        if not outputs:
+            pts = study._points(out, hw)                                 # [S, H, W, 3]
+            ext, _ = study._cameras(out, hw)                             # [S, 3, 4] camera-from-world
+            gt_pts = scale * pts @ rot.T + shift                         # X' = s R X + T
+            # the same cameras in the moved world: x_cam' = s x_cam = (R_c R^T) X' + (s t_c - R_c R^T T)
+            gt_rot = ext[:, :, :3] @ rot.T
+            gt_ext = np.concatenate([gt_rot, (scale * ext[:, :, 3] - gt_rot @ shift)[..., None]], -1)
+            gt_ext[2, :, :3] = _rot([0.0, 1.0, 0.0], 12.0) @ gt_ext[2, :, :3]   # camera 2 turned by 12 deg
+            np.savez(gt_path, extrinsics=gt_ext, world_points=gt_pts, frames=np.asarray(names))
+        outputs.append(out)
+        return out
+
+    monkeypatch.setattr(study, "_forward", recording_forward)
+    variants = study.grid_variants(cfg, {"q": [0.2], "kv": [0.3]}, [{}])
+    res = study.run_study(cfg, params, images, variants, gt=str(gt_path), frame_names=names, repeats=1,
+                          log=lambda *a: None)
+    assert len(outputs) == 2                                             # dense, then the merged config
+    with np.load(gt_path) as d:
+        gt_pts, gt_ext = d["world_points"], d["extrinsics"]
+
+    g = res["dense"]["gt"]
+    assert g["num_frames"] == 3 and g["num_points"] == 3 * 42 * 56
+    assert g["alignment_scale"] == pytest.approx(scale, rel=1e-4)
+    extent = np.linalg.norm(gt_pts.reshape(-1, 3).std(0))
+    assert g["chamfer"] < 1e-4 * extent and g["accuracy_median"] < 1e-4 * extent
+    assert g["rotation_error_mean_deg"] == pytest.approx(8.0, abs=1e-2)   # pairs (0,1), (0,2), (1,2): 0, 12, 12
+    assert g["RRA@5"] == pytest.approx(1 / 3) and g["RRA@15"] == 1.0
+
+    # the merged config: its GT scores are those of its own reconstruction against the GT
+    out = outputs[1]
+    v_ext, _ = study._cameras(out, hw)
+    want = reconstruction_metrics(study._points(out, hw), gt_pts)
+    want.update(pose_metrics(v_ext, gt_ext))
+    got = res["rows"][0]["gt"]
+    for key in ("chamfer", "accuracy", "completeness", "alignment_scale", "rotation_error_mean_deg", "RRA@5",
+                "AUC@30"):
+        assert got[key] == pytest.approx(want[key], rel=1e-3, abs=1e-6), key
+    assert got["chamfer"] > g["chamfer"] and res["rows"][0]["error"]["points"] > 0
