@@ -228,3 +228,23 @@ def test_schedule_in_the_aggregator(tiny_agg):
     k0 = np.asarray(st0["k_kept"])[:, 0, 0]
     k2 = np.asarray(st2["k_kept"])[:, 0, 0]
     assert (k2[:3] > k0[:3]).all() and (k2[3:] == k0[3:]).all()
+
+
+def test_schedule_in_the_model(fixtures_dir, tiny_agg):
+    """VGGT hands its global-attention strategy down to the aggregator: the per-layer schedule must survive
+    that (it was once dropped there, every layer then ran `merge`)."""
+    from safetensors.numpy import load_file
+
+    from httm_jax.models.vggt import VGGT
+    from httm_jax.weights import from_torch_state_dict
+
+    cfg, _, images = tiny_agg
+    sd = {k: v for k, v in load_file(str(fixtures_dir / "tiny" / "weights.safetensors")).items()
+          if k.startswith(("aggregator.", "camera_head."))}
+    params = from_torch_state_dict(sd, cfg)
+    base = HTTMConfig(spatial_block=8, temporal_block=2)
+    sch = ((0.5, 0.6),) * 3 + ((0.2, 0.3),) * (cfg.depth - 3)
+    c = dataclasses.replace(cfg, merge=base, merge_schedule=sch)
+    st = jax.jit(lambda p, x: VGGT(c).apply(p, x, return_stats=True))(params, images)["merge_stats"]
+    k = np.asarray(st["k_kept"])[:, 0, 0]
+    assert (k[:3] > k[3:].max()).all() and len(set(k[3:].tolist())) == 1

@@ -23,6 +23,7 @@ import flax.linen as nn
 from httm_jax.models.dino import DinoViT
 from httm_jax.models.layers import Block, slice_stack, stacked_param
 from httm_jax.models.rope import grid_positions
+from httm_jax.ops.config import HTTMConfig, with_keep_fractions
 
 Array = jax.Array
 IMAGE_MEAN = (0.485, 0.456, 0.406)
@@ -83,12 +84,18 @@ class Aggregator(nn.Module):
         c = self.config
         c = self.config
         attention = self.attention()
-        if self.global_attention is None:
-            return tuple(c.layer_merge(i) for i in range(c.depth))
         if attention.merge is None:
             return (None,) * c.depth
         chosen = set(range(c.depth) if c.merge_layers is None else c.merge_layers)
-        return tuple(attention.merge if i in chosen else None for i in range(c.depth))
+        schedule = getattr(c, "merge_schedule", None)
+        if schedule is None:
+            return tuple(attention.merge if i in chosen else None for i in range(c.depth))
+        if not isinstance(attention.merge, HTTMConfig):
+            raise ValueError("merge_schedule sets HTTM's per-layer (q, kv) kept fractions: the global attention's "
+                             f"merge must be an HTTMConfig, got {type(attention.merge).__name__}")
+        # the schedule applies to the handed-down strategy's merge too (VGGT always hands one down)
+        return tuple(with_keep_fractions(attention.merge, *schedule[i]) if i in chosen else None
+                     for i in range(c.depth))
 
     @nn.compact
     def __call__(self, images: Array):
