@@ -102,3 +102,19 @@ def test_folded_key_bias_equals_the_bias(monkeypatch):
     got_full = attention._cudnn(q.astype(jnp.bfloat16), k.astype(jnp.bfloat16), v.astype(jnp.bfloat16), full)
     np.testing.assert_allclose(np.asarray(got_full, np.float32), np.asarray(ref_bf16, np.float32), atol=2e-2)
     assert math.isfinite(err)
+
+
+def test_offloaded_kept_layers_go_to_pinned_host_for_h100(fixtures_dir):
+    # issue 16: VGGTConfig(offload_kept_layers=True) places the aggregator's kept-layer buffer in host memory
+    _skip_unless_lowerable()
+    images = jax.ShapeDtypeStruct((1, 2, 70, 98, 3), jnp.float32)
+    texts = {}
+    for offload in (False, True):
+        cfg = _tiny(fixtures_dir, offload_kept_layers=offload)
+        texts[offload] = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images).as_text()
+    host = [line for line in texts[True].splitlines()
+            if "annotate_device_placement" in line and '_xla_buffer_placement = "pinned_host"' in line]
+    assert host and "pinned_host" not in texts[False]
+    n_kept = len(set(_tiny(fixtures_dir).output_layers())) + 1  # the kept slots + the spare one
+    assert any(f"tensor<{n_kept}x1x2x" in line for line in host)  # the whole buffer starts on the host
+    assert '_xla_buffer_placement = "device"' in texts[True]     # and the heads read device copies

@@ -118,3 +118,20 @@ def test_kept_layers_bf16_option():
         assert err < 2e-2, (key, err)
     with pytest.raises(ValueError, match="kept_layers_dtype"):
         dataclasses.replace(cfg, kept_layers_dtype="float16")
+
+
+def test_offload_kept_layers_option_same_outputs_on_cpu():
+    """offload_kept_layers=True (the kept layers in host memory) gives the model's outputs exactly on CPU
+    (the CPU backend keeps one memory space: the placement is dropped), aggregator layers included."""
+    from httm_jax.models.vggt import VGGT
+
+    cfg, params = _tiny()
+    assert cfg.offload_kept_layers is False
+    images = jax.random.uniform(jax.random.PRNGKey(2), (1, 2, cfg.img_size, cfg.img_size, 3))
+    run = lambda c: jax.jit(lambda p, x: VGGT(c).apply(p, x, return_aggregator=True))(params, images)
+    ref, off = run(cfg), run(dataclasses.replace(cfg, offload_kept_layers=True))
+    assert set(ref) == set(off)
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(off)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="offload_kept_layers"):
+        dataclasses.replace(cfg, offload_kept_layers="yes")

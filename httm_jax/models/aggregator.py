@@ -8,6 +8,8 @@ Memory (as FastVGGT's VGGT*): only the layers the heads read are kept. The depth
 (one per run of layers with the same merge setting) that writes each requested layer into a carried
 buffer in place; no other layer is stacked, and layers after the last requested one are never computed.
 The buffer's dtype is `config.kept_layers_dtype` (bf16 halves it; the heads read the rounded tokens).
+With `config.offload_kept_layers` the buffer lives in host memory (`jax.memory.Space.Host`): every layer
+is put to the host before it is written into it, and the returned layers are host-resident.
 """
 
 from __future__ import annotations
@@ -136,6 +138,9 @@ class Aggregator(nn.Module):
         frame_block = self.block()
         kept = jnp.dtype(getattr(c, "kept_layers_dtype", "float32"))  # VGGTConfig.kept_layers_dtype
         buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), kept)
+        offload = bool(getattr(c, "offload_kept_layers", False))  # VGGTConfig.offload_kept_layers
+        to_buf = (lambda t: jax.device_put(t, jax.memory.Space.Host)) if offload else (lambda t: t)
+        buf = to_buf(buf)
         run_stats = []
         attention = self.attention()
         for start, stop in merge_runs(stop_at, merged):
@@ -156,7 +161,7 @@ class Aggregator(nn.Module):
                     g, state = g
                     stats = state["intermediates"]["attn"]["merge_stats"][0]
                 both = jnp.concatenate([f.reshape(b, s, n_tok, dim), g.reshape(b, s, n_tok, dim)], axis=-1)
-                out = jax.lax.dynamic_update_index_in_dim(out, both.astype(out.dtype), slot, axis=0)
+                out = jax.lax.dynamic_update_index_in_dim(out, to_buf(both.astype(out.dtype)), slot, axis=0)
                 return (g.reshape(b * s, n_tok, dim), out), stats
 
             xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop),

@@ -51,7 +51,9 @@ class VGGTConfig:
     bf16 recipe: matmuls and attention in bf16, LayerNorms / residual stream / heads in fp32).
     dpt_frames_chunk: frames per DPT chunk. kept_layers_dtype: storage of the aggregator layers the heads
     read ("float32", or "bfloat16": half the memory of the largest per-frame buffer, the heads still compute
-    in fp32 from the rounded tokens; see benchmarks/memory_plan.py). merge: None (dense), HTTMConfig or
+    in fp32 from the rounded tokens; see benchmarks/memory_plan.py). offload_kept_layers: keep that buffer in
+    host memory (`jax.memory.Space.Host`, pinned host on GPU) while the aggregator runs; each head copies the
+    layers it reads back to the device (the CPU backend ignores the placement: same program). merge: None (dense), HTTMConfig or
     FastVGGTConfig, applied to the global blocks listed in merge_layers (None: all of them); merge_schedule:
     per-layer (q, kv) kept fractions of an HTTM merge (`layer_merge`; None: `merge` everywhere). frame_axis:
     None, or the name of the context-mesh axis the frames are sharded over: global attention then runs
@@ -80,6 +82,7 @@ class VGGTConfig:
     dtype: str = "float32"
     dpt_frames_chunk: int = 8
     kept_layers_dtype: str = "float32"
+    offload_kept_layers: bool = False
     merge: MergeConfig = None
     merge_layers: Optional[tuple[int, ...]] = None
     frame_axis: Optional[str] = None
@@ -101,6 +104,8 @@ class VGGTConfig:
         if self.kept_layers_dtype not in _DTYPES:
             raise ValueError(f"kept_layers_dtype={self.kept_layers_dtype!r} is unknown: choose one of "
                              f"{', '.join(_DTYPES)}")
+        if not isinstance(self.offload_kept_layers, bool):
+            raise ValueError(f"offload_kept_layers must be True or False, got {self.offload_kept_layers!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"dtype={self.dtype!r} is unknown: choose one of {', '.join(_DTYPES)}")
         for name, cls in _NESTED.items():
@@ -329,6 +334,13 @@ def check_inputs(images: Any, query_points: Any, patch_size: int) -> tuple[Array
 
 
 # -------------------------------------------------------------------- model
+class _LayersOnDevice(dict):
+    """{layer: host-resident [B, S, P, 2C]} whose reads return device copies (`offload_kept_layers`)."""
+
+    def __getitem__(self, key):
+        return jax.device_put(dict.__getitem__(self, key), jax.memory.Space.Device)
+
+
 class VGGT(nn.Module):
     """images [B, S, H, W, 3] (or [S, H, W, 3]) in [0, 1], optional query_points [B, N, 2] (or [N, 2]) in
     pixels (x, y) -> dict of predictions:
@@ -352,6 +364,8 @@ class VGGT(nn.Module):
         agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, global_attention=cfg.global_attention(),
                          name="aggregator")(images)
         tokens, merge_stats = agg if return_stats else (agg, None)
+        if cfg.offload_kept_layers:  # the kept layers sit in host memory: each head reads device copies
+            tokens = _LayersOnDevice(tokens)
         preds: dict[str, Any] = {}
         if cfg.enable_camera:  # the trunk attends over the S frames: global view (XLA partitions it if sharded)
             poses = CameraHead(cfg.camera_head, name="camera_head")(tokens[cfg.depth - 1])
@@ -381,7 +395,7 @@ class VGGT(nn.Module):
         if return_stats:
             preds["merge_stats"] = merge_stats
         if return_aggregator:
-            preds["aggregator"] = tokens
+            preds["aggregator"] = {k: tokens[k] for k in tokens}  # a plain dict (device copies if offloaded)
         return preds
 
 
