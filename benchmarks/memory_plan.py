@@ -15,6 +15,14 @@ through the measured S gives the extrapolation, and the largest S that fits `--b
 H100 80 GB card less nothing; XLA GPU programs differ from CPU ones, so treat it as an estimate).
 
     python -m benchmarks.memory_plan --frames 2 4 8 --methods dense httm --dtypes bfloat16
+
+Issue 16 follow-ups (options):
+    --dpt-chunks 1,2,4,8,16   the plan per `dpt_frames_chunk` (one fit per chunk)
+    --buffer-dumps 16=D1 32=D2  XLA's own allocation report (memory-usage-report of a program dumped with
+                              XLA_FLAGS=--xla_dump_to=D) at two frame counts: what grows per frame, each
+                              allocation named by its largest value
+    --remat-check             whether `jax.checkpoint` around the aggregator's scanned block step changes
+                              the program at all (inference: no backward pass), from the lowered StableHLO
 """
 
 from __future__ import annotations
@@ -86,6 +94,139 @@ def attention_memory(frames: int, method: str, dtype: str, patch_hw: tuple[int, 
             "temp_over_qkv": m.temp_size_in_bytes / qkv, "compile_s": time.perf_counter() - t0}
 
 
+def _remat_shim():
+    """A stand-in for `jax` inside httm_jax.models.aggregator whose lax.scan wraps the step in
+    jax.checkpoint (the scanned frame + global block step); everything else is jax itself."""
+    import types
+
+    import jax
+
+    lax = types.SimpleNamespace(**{k: getattr(jax.lax, k) for k in dir(jax.lax) if not k.startswith("__")})
+    shim = types.SimpleNamespace(**{k: getattr(jax, k) for k in dir(jax) if not k.startswith("__")})
+    shim.lax, shim.wrapped_scans = lax, 0
+
+    def scan(f, init, xs, **kw):
+        shim.wrapped_scans += 1
+        return jax.lax.scan(jax.checkpoint(f), init, xs, **kw)
+
+    lax.scan = scan
+    return shim
+
+
+def remat_check(frames: int, method: str, dtype: str, height: int, width: int) -> dict:
+    """Lower the whole model with and without jax.checkpoint around the aggregator's scan step; equal
+    StableHLO (up to the remat call's name) means equal XLA programs, hence equal peaks."""
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    from httm_jax.models import aggregator
+    from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
+
+    cfg = VGGTConfig(merge=_method_config(method), dtype=dtype, enable_track=False)
+    params = abstract_params(cfg)
+    images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
+    texts, wrapped = {}, 0
+    for remat in (False, True):
+        saved = aggregator.jax
+        aggregator.jax = shim = _remat_shim() if remat else saved
+        try:
+            texts[remat] = jax.jit(lambda p, x: VGGT(cfg).apply(p, x)).lower(params, images).as_text()
+        finally:
+            aggregator.jax = saved
+        wrapped = shim.wrapped_scans if remat else wrapped
+    norm = {k: re.sub(r"(checkpoint|remat)\w*", "", t) for k, t in texts.items()}
+    return {"frames": frames, "method": method, "dtype": dtype, "stablehlo_equal": texts[False] == texts[True],
+            "equal_up_to_names": norm[False] == norm[True], "wrapped_scans": wrapped, "optimization_barrier": "optimization_barrier" in
+            texts[True], "chars": [len(texts[False]), len(texts[True])]}
+
+
+def _dims_label(shape: str, frames: int, p_tok: int) -> str:
+    """'f32[32,1041,2048]' -> 'f32[S,1041,2048]': S*P (P tokens a frame) is named anywhere; S and S*16
+    (frames x heads) only before a token or image-row dim (1041, 392, 3), so that 16 heads or 256 channels
+    at S = 16 stay numbers."""
+    dt, dims = shape.split("[", 1)
+    ds = [d for d in dims.rstrip("]").split(",") if d]
+    out = []
+    for i, d in enumerate(ds):
+        d, nxt = int(d), (ds[i + 1] if i + 1 < len(ds) else "")
+        if d == frames * p_tok:
+            out.append("S*P")
+        elif d == frames and nxt in (str(p_tok), "392", "518"):
+            out.append("S")
+        elif d == frames * 16 and nxt in (str(p_tok), "3"):
+            out.append("S*16")
+        else:
+            out.append(str(d))
+    return f"{dt}[{','.join(out)}]"
+
+
+def buffer_report(dump_dir: str, frames: int, p_tok: int) -> list[dict]:
+    """Allocations of the dumped whole-model program (XLA's memory-usage-report): size, and the values
+    sharing it, labelled with S / S*P for the frame-dependent dims."""
+    import glob
+    import re
+
+    files = sorted(glob.glob(f"{dump_dir}/*jit__lambda*memory-usage-report.txt"))
+    if not files:
+        raise FileNotFoundError(f"no memory-usage-report in {dump_dir}: the XLA dump did not run")
+    rows = []
+    for line in open(files[-1]):
+        if line.lstrip().startswith("The rest"):  # end of the first section (the temporaries); then one
+            break                                  # section per parameter / output allocation
+        m = re.match(r"\s*[\d.]+\w+\(\s*\d+%\);\s*([\d.]+)(\w+);\s*\d+;\s*\d+;\s*(.*)", line)
+        if not m:
+            continue
+        size = float(m.group(1)) * {"B": 1, "KiB": 2**10, "MiB": 2**20, "GiB": 2**30}[m.group(2)]
+        values = [v.strip() for v in m.group(3).split(", ")]
+        shapes = [v.split("×", 1)[-1] for v in values]
+        labels = sorted({_dims_label(sh, frames, p_tok) for sh in shapes if "S" in _dims_label(sh, frames, p_tok)})
+        rows.append({"bytes": size, "values": values, "per_frame_values": labels})
+    return rows
+
+
+def _value_bytes(shape: str) -> int:
+    import math
+
+    dt, dims = shape.split("[", 1)
+    n = math.prod(int(d) for d in dims.rstrip("]").split(",") if d)
+    return n * {"f32": 4, "bf16": 2, "u16": 2, "s32": 4, "u32": 4, "f16": 2, "pred": 1, "s8": 1, "u8": 1}.get(dt, 4)
+
+
+def buffer_growth(pairs: list[str], height: int, width: int, p_tok: int = None) -> dict:
+    """Per-frame growth between two dumped programs, grouped by each allocation's largest value (labelled
+    with S / S*P). Prints the groups that grow, largest first."""
+    from httm_jax.models.vggt import VGGTConfig
+
+    cfg = VGGTConfig()
+    p_tok = p_tok or 1 + cfg.num_register_tokens + (height // cfg.patch_size) * (width // cfg.patch_size)
+    runs = {}
+    for pair in pairs:
+        s, d = pair.split("=", 1)
+        groups = {}
+        rows = buffer_report(d, int(s), p_tok)
+        for r in rows:
+            shapes = [v.split("×", 1)[-1] for v in r["values"]]
+            big = max(shapes, key=_value_bytes)
+            key = _dims_label(big, int(s), p_tok)
+            groups[key] = groups.get(key, 0) + r["bytes"]
+        runs[int(s)] = {"total_listed": sum(r["bytes"] for r in rows), "groups": groups, "allocations": rows}
+    (s0, a), (s1, b) = sorted(runs.items())[:2]
+    keys = set(a["groups"]) | set(b["groups"])
+    growth = sorted(((k, (b["groups"].get(k, 0) - a["groups"].get(k, 0)) / (s1 - s0)) for k in keys),
+                    key=lambda kv: -kv[1])
+    print(f"allocations listed by XLA: {a['total_listed'] / 1e9:.2f} GB at S={s0}, {b['total_listed'] / 1e9:.2f} GB "
+          f"at S={s1}: {(b['total_listed'] - a['total_listed']) / (s1 - s0) / 1e6:.1f} MB/frame")
+    print("per-frame growth by the largest value of each allocation (S frames, P tokens a frame):")
+    for k, g in growth:
+        if abs(g) >= 0.5e6:
+            print(f"  {k:28s} {g / 1e6:8.1f} MB/frame  (S={s0}: {a['groups'].get(k, 0) / 1e6:8.1f} MB, "
+                  f"S={s1}: {b['groups'].get(k, 0) / 1e6:8.1f} MB)")
+    return {"frames": [s0, s1], "p_tok": p_tok, "growth_bytes_per_frame": dict(growth),
+            "runs": {str(k): {kk: vv for kk, vv in v.items()} for k, v in runs.items()}}
+
+
 def fit(rows: list[dict], key: str = "total") -> tuple[float, float]:
     """Least-squares (intercept, bytes per frame) of rows[key] against rows["frames"]."""
     import numpy as np
@@ -114,19 +255,47 @@ def main(argv=None) -> dict:
                     help="frame counts of the separate one-call attention measurement")
     ap.add_argument("--kept-layers-dtype", default=None, help="VGGTConfig.kept_layers_dtype override")
     ap.add_argument("--dpt-frames-chunk", type=int, default=None)
+    ap.add_argument("--dpt-chunks", default=None, help="comma list: the plan per dpt_frames_chunk")
+    ap.add_argument("--buffer-dumps", nargs="*", default=None, help="FRAMES=DUMP_DIR pairs (see above)")
+    ap.add_argument("--remat-check", action="store_true", help="does jax.checkpoint change the program?")
     ap.add_argument("--attention-only", action="store_true", help="only the one-call attention measurement")
     ap.add_argument("--out", default=str(C.RESULTS / "memory_plan_cpu.json"))
     args = ap.parse_args(argv)
     C.setup_jax(cache=False)
-    overrides = {}
+    if args.remat_check:
+        res = {"remat": [remat_check(s, m, d, args.height, args.width) for s in args.frames for m in args.methods
+                         for d in args.dtypes]}
+        for r in res["remat"]:
+            print(f"{r['method']:8s} {r['dtype']:8s} S={r['frames']}: jax.checkpoint around the scan step -> "
+                  f"StableHLO identical: {r['stablehlo_equal']} (up to names: {r['equal_up_to_names']}); "
+                  f"optimization_barrier: {r['optimization_barrier']}; scans wrapped: {r['wrapped_scans']}", flush=True)
+        _write(res, args.out)
+        return res
+    if args.buffer_dumps is not None:
+        res = buffer_growth(args.buffer_dumps, args.height, args.width)
+        _write(res, args.out)
+        return res
+    base = {}
     if args.kept_layers_dtype:
-        overrides["kept_layers_dtype"] = args.kept_layers_dtype
+        base["kept_layers_dtype"] = args.kept_layers_dtype
     if args.dpt_frames_chunk:
-        overrides["dpt_frames_chunk"] = args.dpt_frames_chunk
+        base["dpt_frames_chunk"] = args.dpt_frames_chunk
+    chunks = [int(c) for c in args.dpt_chunks.split(",")] if args.dpt_chunks else [None]
     gb = 1e9
     patch_hw = (args.height // 14, args.width // 14)
     result = {"machine": C.machine() if hasattr(C, "machine") else None, "height": args.height,
               "width": args.width, "budget_gb": args.budget_gb, "model": [], "attention": [], "plan": []}
+    for chunk in chunks:
+        overrides = dict(base, **({} if chunk is None else {"dpt_frames_chunk": chunk}))
+        _plan(args, overrides, result, patch_hw, gb, attention=chunk == chunks[0])
+        if len(chunks) > 1:
+            print(f"dpt_frames_chunk={chunk} done", flush=True)
+    print(f"wrote {args.out}")
+    return result
+
+
+def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: bool = True) -> None:
+    """The whole-model rows, fits and (once) the attention rows of one set of VGGTConfig overrides."""
     for method in args.methods:
         for dtype in args.dtypes:
             rows = []
@@ -145,15 +314,13 @@ def main(argv=None) -> dict:
                                        "overrides": {k: str(v) for k, v in overrides.items()}})
                 print(f"  -> {icpt / gb:.2f} GB + {slope / 1e6:.1f} MB/frame: max {n} frames in "
                       f"{args.budget_gb} GB", flush=True)
-            for s in args.attention_frames:
+            for s in (args.attention_frames if attention else []):
                 a = attention_memory(s, method, dtype, patch_hw)
                 result["attention"].append(a)
                 print(f"{method:8s} {dtype:8s} one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "
                       f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB; compile {a['compile_s']:.0f} s)",
                       flush=True)
             _write(result, args.out)  # after every (method, dtype): a long run keeps what it measured
-    print(f"wrote {args.out}")
-    return result
 
 
 def _write(result: dict, path: str) -> None:
