@@ -176,8 +176,9 @@ def run_stacked(block: nn.Module, params: Any, x: Array, *args, unroll: bool = F
 
     unroll=True unrolls the scan: each block then reads its weights through a static slice, which XLA
     shares between repeated runs of the same stack (the camera head runs its trunk once per refinement
-    iteration), where a rolled scan copies every block's weights out of the stack on every run. Worth it
-    only where the weights outweigh the tokens (a few tokens per frame)."""
+    iteration), where a rolled scan copies every block's weights out of the stack on every run (~5% of the
+    1B camera head on this CPU: the static slices are copies too). Only where the weights outweigh the
+    tokens (a few tokens per frame)."""
 
     def step(h, p):
         return block.apply({"params": p}, h, *args, **kwargs), None
