@@ -41,14 +41,15 @@ def _implementation(q):
     return None
 
 
-def _scaled_query(q):
-    """q * 1/sqrt(E), folded into the queries (a [..., Lq, E] pass instead of a [..., Lq, Lk] one). Exact
-    where the scale is a power of two (E = 4^n, e.g. VGGT's 64) or q is float32; otherwise None: the
-    logits are scaled instead, so half-precision queries are not rounded twice."""
+def _fold_scale(q):
+    """(q for the QK product, scale left for the logits): 1/sqrt(E) folded into the queries (a [..., Lq, E]
+    pass instead of a [..., Lq, Lk] one) where that is exact, i.e. q is float32 or the scale is a power of two
+    (E = 4^n, e.g. VGGT's 64); otherwise the logits are scaled, so half-precision queries are not rounded
+    twice."""
     scale = 1.0 / math.sqrt(q.shape[-1])
     if q.dtype == jnp.float32 or math.frexp(scale)[0] == 0.5:
-        return q * jnp.asarray(scale, q.dtype)
-    return None
+        return q * jnp.asarray(scale, q.dtype), 1.0
+    return q, scale
 
 
 def attend(q, k, v, bias=None):
@@ -58,10 +59,10 @@ def attend(q, k, v, bias=None):
     Passes over the [Lq, Lk] logits: the QK product, the row max, exp (+ the row sum), the PV product; the
     scale rides on q and a bias is added only when one is given (XLA CPU runs each as its own pass).
     """
-    qs = _scaled_query(q)
-    s = jnp.einsum("...qe,...ke->...qk", q if qs is None else qs, k, preferred_element_type=jnp.float32)
-    if qs is None:
-        s = s * (1.0 / math.sqrt(q.shape[-1]))
+    qf, logit_scale = _fold_scale(q)
+    s = jnp.einsum("...qe,...ke->...qk", qf, k, preferred_element_type=jnp.float32)
+    if logit_scale != 1.0:
+        s = s * logit_scale
     if bias is not None:
         s = s + bias.astype(jnp.float32)
     m = jnp.max(s, axis=-1, keepdims=True)
@@ -173,9 +174,7 @@ def _per_head(q, k, v, bias, chunk):
     if bias is not None:
         bias = jnp.broadcast_to(bias, (b, h, 1, lk)).reshape(b * h, 1, lk)
 
-    half = q.dtype in (jnp.bfloat16, jnp.float16) and q.dtype == k.dtype == v.dtype
-    dtype = q.dtype
-    bits, unbits = _half_bits(half, dtype)
+    bits, unbits = _half_bits(q, k, v)
 
     def per_head(args):
         q_bits, kh, vh, bh = args[0], unbits(args[1]), unbits(args[2]), args[3]
@@ -186,10 +185,12 @@ def _per_head(q, k, v, bias, chunk):
     return unbits(out).reshape(b, h, n * chunk, e)[:, :, :lq]
 
 
-def _half_bits(half: bool, dtype):
-    """(to_bits, from_bits): XLA CPU upcasts a half-precision dynamic slice to f32 and hoists that convert out
-    of the loop (an f32 copy of q, k, v: twice their size); the loops therefore slice their uint16 bits."""
-    if not half:
+def _half_bits(q, k, v):
+    """(to_bits, from_bits) for the per-head loops over q, k, v: identities unless all three share a half
+    dtype. XLA CPU upcasts a half-precision dynamic slice to f32 and hoists that convert out of the loop (an
+    f32 copy of q, k, v: twice their size); the loops therefore slice their uint16 bits."""
+    dtype = q.dtype
+    if not (dtype in (jnp.bfloat16, jnp.float16) and dtype == k.dtype == v.dtype):
         return (lambda x: x), (lambda x: x)
     return (lambda x: jax.lax.bitcast_convert_type(x, jnp.uint16),
             lambda x: jax.lax.bitcast_convert_type(x, dtype) if x.dtype == jnp.uint16 else x)
@@ -215,8 +216,7 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
     counts = jnp.minimum(counts.astype(jnp.int32), r)
     nch = (counts + chunk - 1) // chunk
 
-    half = q.dtype in (jnp.bfloat16, jnp.float16) and q.dtype == k.dtype == v.dtype
-    bits, unbits = _half_bits(half, q.dtype)
+    bits, unbits = _half_bits(q, k, v)
 
     def per_head(args):
         qh, kh, vh = (unbits(t) for t in args[:3])
