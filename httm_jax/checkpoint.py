@@ -32,6 +32,7 @@ import logging
 import math
 import os
 import pathlib
+import re
 import zlib
 from typing import Any, Callable, Mapping
 
@@ -117,7 +118,10 @@ def _save_handler():
     try:
         from orbax.checkpoint import type_handlers as th
 
-        registry = th.create_type_handler_registry((np.ndarray, th.NumpyHandler(deepcopy_host_arrays=False)))
+        import jax
+
+        registry = th.create_type_handler_registry((np.ndarray, th.NumpyHandler(deepcopy_host_arrays=False)),
+                                                   (jax.Array, th.ArrayHandler()))  # e.g. params from model.init
     except (TypeError, AttributeError, ImportError):
         pass
     options = {"type_handler_registry": registry, "use_ocdbt": False, "use_compression": False}
@@ -389,6 +393,43 @@ def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str
                      f"callable (path, ShapeDtypeStruct) -> Sharding; got {type(sharding).__name__}")
 
 
+_LIST_ITEM = re.compile(r"^(.*)/([A-Za-z][A-Za-z0-9]*(?:_[A-Za-z][A-Za-z0-9]*)*)_(\d+)/(.*)$")
+
+
+def stacked_sources(stored: Mapping[str, list], abstract: Mapping[str, Any]) -> dict[str, tuple[str, int]]:
+    """Leaves the model keeps as a module list (`a/name_i/leaf`) that an older checkpoint stores stacked
+    (`a/name/leaf`, block i at index i of the leading axis): {model path: (stored path, index)}.
+
+    The camera head's trunk was one stacked tree (`camera_head/trunk`) before it became `trunk_0` ..
+    `trunk_{depth-1}`; checkpoints converted before that still load (each block sliced out on the host).
+    """
+    out = {}
+    for p, leaf in flatten_tree(abstract).items():
+        key = "/".join(p)
+        m = None if key in stored else _LIST_ITEM.match(key)
+        if m is None:
+            continue
+        src = f"{m.group(1)}/{m.group(2)}/{m.group(4)}"
+        if src in stored and tuple(stored[src][0][1:]) == tuple(leaf.shape):
+            out[key] = (src, int(m.group(3)))
+    return out
+
+
+def _unstacked_view(stored: Mapping[str, list], sources: Mapping[str, tuple[str, int]]) -> dict[str, list]:
+    """The stored leaf list named as the model names it: each stacked source replaced by its items
+    (`a/name_i/leaf` for every index of the stored stack, wanted or not, so check_leaves reports extra and
+    missing blocks under the model's names)."""
+    view = dict(stored)
+    for key, (src, _) in sources.items():
+        if src not in view:
+            continue
+        shape, dt = view.pop(src)
+        m = _LIST_ITEM.match(key)
+        for i in range(shape[0]):
+            view[f"{m.group(1)}/{m.group(2)}_{i}/{m.group(4)}"] = [list(shape[1:]), dt]
+    return view
+
+
 def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any = None,
                     overrides: Mapping[str, Any] | None = None, verify: bool = True) -> tuple[Any, dict]:
     """Load a converted checkpoint folder -> (VGGT(config), {"params": ...}) ready for `jax.jit(model.apply)`.
@@ -427,24 +468,33 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     if not params_dir.is_dir():
         raise CheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
     abstract = _as_variables(abstract_target(config))
-    check_leaves(folder, manifest["leaves"], abstract, allow_unused=bool(overrides))
+    sources = stacked_sources(manifest["leaves"], abstract)         # older checkpoints: stacked module lists
+    stored = _unstacked_view(manifest["leaves"], sources)
+    check_leaves(folder, stored, abstract, allow_unused=bool(overrides))
     want_dtype = resolve_dtype(dtype)
     shardings = _shardings_for(abstract, sharding)
     flat = flatten_tree(abstract)
     sums = manifest.get("checksums") if verify else None
     sums = sums if isinstance(sums, dict) else None
     target, restore_args, casts = {}, {}, {}
+    host = jax.sharding.SingleDeviceSharding(jax.local_devices(backend="cpu")[0])
     for p, leaf in flat.items():
-        stored_dt = np.dtype(_stored_dtype(manifest["leaves"]["/".join(p)][1]))
+        key = "/".join(p)
+        stored_dt = np.dtype(_stored_dtype(stored[key][1]))
         if not jnp.issubdtype(stored_dt, jnp.floating):
-            raise CheckpointError(f"{folder}: leaf {'/'.join(p)} is stored as {stored_dt}, not floating point: "
+            raise CheckpointError(f"{folder}: leaf {key} is stored as {stored_dt}, not floating point: "
                                   "not a VGGT checkpoint of ours; re-convert it with httm-vggt-convert")
         dt = want_dtype if want_dtype is not None else stored_dt
-        target[p] = jax.ShapeDtypeStruct(tuple(leaf.shape), dt, sharding=shardings[p])
         rdt = stored_dt if sums is not None else dt           # verify the stored bytes, then cast
+        if key in sources:                                    # read the whole stack once, on the host
+            src = sources[key][0]
+            p, shape, sharding_p = tuple(src.split("/")), tuple(manifest["leaves"][src][0]), host
+        else:
+            shape, sharding_p = tuple(leaf.shape), shardings[p]
+        target[p] = jax.ShapeDtypeStruct(shape, dt, sharding=sharding_p)
         if rdt != dt:
             casts[p] = dt
-        restore_args[p] = ocp.ArrayRestoreArgs(sharding=shardings[p], global_shape=tuple(leaf.shape), dtype=rdt)
+        restore_args[p] = ocp.ArrayRestoreArgs(sharding=sharding_p, global_shape=shape, dtype=rdt)
 
     def check_group(group: dict) -> dict:
         if sums is None:
@@ -467,6 +517,13 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     except Exception as e:  # orbax / tensorstore raise many types; name the folder and keep the cause
         raise CheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: {_first_line(e)}); the "
                               "checkpoint is corrupt or incomplete: re-convert it with httm-vggt-convert") from e
+    for key, (src, i) in sources.items():                     # split the stacks onto the model's leaves
+        p, sp = tuple(key.split("/")), tuple(src.split("/"))
+        item = np.asarray(got[sp][i])
+        target[p] = jax.ShapeDtypeStruct(item.shape, item.dtype, sharding=shardings[p])
+        got[p] = jax.make_array_from_callback(item.shape, shardings[p], lambda idx, item=item: item[idx])
+    for src in {s_ for s_, _ in sources.values()}:
+        del target[tuple(src.split("/"))], got[tuple(src.split("/"))]
     for p, t in target.items():
         v = got.get(p)
         if v is None or tuple(v.shape) != t.shape or v.dtype != t.dtype:

@@ -380,8 +380,44 @@ def test_load_detects_config_that_does_not_fit(converted, tmp_path):
     cfg = json.loads((bad / "config.json").read_text())
     cfg["camera_head"]["trunk_depth"] += 1
     (bad / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(ckpt.CheckpointError, match=r"mis-shaped[\s\S]*camera_head/trunk"):
+    with pytest.raises(ckpt.CheckpointError, match=r"missing[\s\S]*camera_head/trunk_2/"):
         httm_jax.load_pretrained(bad)
+
+
+def _stacked_trunk(params: dict) -> dict:
+    """The params as checkpoints converted before the camera trunk was unstacked stored them."""
+    cam = dict(params["params"]["camera_head"])
+    blocks = [cam.pop(f"trunk_{i}") for i in range(sum(k[6:].isdigit() for k in list(cam)))]
+    cam["trunk"] = jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *blocks)
+    return {"params": dict(params["params"], camera_head=cam)}
+
+
+def test_loads_checkpoints_with_the_stacked_camera_trunk(loaded, tmp_path):
+    model, params = loaded
+    old = ckpt.save_pretrained(tmp_path / "old", _stacked_trunk(params), model.config)
+    stored = json.loads((old / ckpt.MANIFEST_FILE).read_text())["leaves"]
+    assert stored["params/camera_head/trunk/attn/qkv/kernel"][0][0] == 2 and "params/camera_head/trunk_0/attn/qkv/kernel" not in stored
+    ref = _flat(params)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("frames",))
+    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    for kwargs, cast in (({}, None), ({"dtype": "bfloat16", "sharding": rep}, ml_dtypes.bfloat16)):
+        _, got = httm_jax.load_pretrained(old, **kwargs)
+        got = _flat(got)
+        assert set(got) == set(ref)
+        for k, v in got.items():  # every block sliced out of the stack, checksummed, cast and placed
+            want = np.asarray(ref[k]) if cast is None else np.asarray(ref[k]).astype(cast)
+            np.testing.assert_array_equal(np.asarray(v), want, err_msg="/".join(k))
+            if "sharding" in kwargs:
+                assert v.sharding == rep, k
+    cfg = json.loads((old / "config.json").read_text())
+    cfg["camera_head"]["trunk_depth"] = 3                      # the stack holds 2 blocks
+    (old / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ckpt.CheckpointError, match=r"missing[\s\S]*camera_head/trunk_2/attn"):
+        httm_jax.load_pretrained(old)
+    cfg["camera_head"]["trunk_depth"] = 1
+    (old / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ckpt.CheckpointError, match=r"unexpected[\s\S]*camera_head/trunk_1/attn"):
+        httm_jax.load_pretrained(old)
 
 
 def test_load_detects_corrupt_data(converted, tmp_path):

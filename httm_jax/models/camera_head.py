@@ -1,8 +1,8 @@
 """VGGT's camera head (Flax Linen): iterative refinement of a 9-d pose encoding from the camera tokens.
 
 Params under `camera_head`: `token_norm`, `trunk_norm`, `empty_pose_tokens` [1, 1, 9], `embed_pose`,
-`poseLN_modulation_1` (torch Sequential(SiLU, Linear): the Linear is element 1), `trunk` (stacked blocks,
-leading axis = trunk_depth) and `pose_branch` (Mlp fc1/fc2).
+`poseLN_modulation_1` (torch Sequential(SiLU, Linear): the Linear is element 1), `trunk_0` .. `trunk_{depth-1}`
+(one Block each, torch `trunk.i`; not stacked: see CameraHead) and `pose_branch` (Mlp fc1/fc2).
 Encoding: [tx, ty, tz, qx, qy, qz, qw, fov_h, fov_w]; T and quaternion are linear, the FoVs go through ReLU.
 """
 
@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from httm_jax.models.layers import Block, Mlp, layer_norm, run_stacked, stacked_param
+from httm_jax.models.layers import Block, Mlp, layer_norm
 from httm_jax.ops.config import check_int
 
 Array = jax.Array
@@ -52,15 +52,15 @@ class CameraHead(nn.Module):
     Each iteration embeds the running raw encoding (the learned empty pose on the first), modulates the
     normalised camera tokens adaLN-style (shift, scale, gate), runs the trunk (attention over the S
     frames, no qk-norm, no RoPE) and adds the predicted delta; the activated encoding is emitted.
+
+    The trunk's blocks are separate params (`trunk_i`), not one stacked tree run by a scan like the
+    aggregator's: the trunk sees S tokens, so it is bound by reading its weights (200 MB a 1B block, read
+    num_iterations times), and XLA CPU copies any slice of a stacked weight before a dot (a [2, 2048] x
+    [2048, 8192] product: 5 ms alone, 27 ms through a slice of a stack, on the 2-core development machine).
     """
 
     config: CameraHeadConfig
     dtype: Any = jnp.float32
-
-    def block(self) -> Block:
-        c = self.config
-        return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=False, init_values=c.init_values,
-                     norm_eps=1e-5, dtype=self.dtype, parent=None)
 
     @nn.compact
     def __call__(self, tokens: Array) -> list[Array]:
@@ -74,8 +74,8 @@ class CameraHead(nn.Module):
         adaln = layer_norm("adaln_norm", 1e-6, use_affine=False)
         trunk_norm = layer_norm("trunk_norm", 1e-5)
         branch = Mlp(dim // 2, POSE_DIM, dtype=self.dtype, name="pose_branch")
-        block = self.block()
-        trunk = stacked_param(self, "trunk", block, c.trunk_depth, jnp.zeros((1, 1, dim), jnp.float32))
+        trunk = [Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=False, init_values=c.init_values, norm_eps=1e-5,
+                       dtype=self.dtype, name=f"trunk_{i}") for i in range(c.trunk_depth)]
 
         normed = adaln(cam)
         pred = None
@@ -84,7 +84,8 @@ class CameraHead(nn.Module):
             source = jnp.broadcast_to(empty, (b, s, POSE_DIM)) if pred is None else pred
             shift, scale, gate = jnp.split(modulation(jax.nn.silu(embed(source))).astype(jnp.float32), 3, -1)
             x = gate * (normed * (1.0 + scale) + shift) + cam
-            x = run_stacked(block, trunk, x, unroll=True)  # weight-bound: S tokens, 200 MB a block
+            for block in trunk:  # trunk_depth blocks (4), each read once per iteration
+                x = block(x)
             delta = branch(trunk_norm(x)).astype(jnp.float32)
             pred = delta if pred is None else pred + delta
             out.append(activate_pose(pred))

@@ -171,19 +171,17 @@ def stacked_param(module: nn.Module, name: str, block: nn.Module, depth: int, *e
     return module.param(name, init)
 
 
-def run_stacked(block: nn.Module, params: Any, x: Array, *args, unroll: bool = False, **kwargs) -> Array:
+def run_stacked(block: nn.Module, params: Any, x: Array, *args, **kwargs) -> Array:
     """Apply the stacked blocks `params` (leading axis = blocks) in order with `lax.scan`. x [B, L, C].
 
-    unroll=True unrolls the scan: each block then reads its weights through a static slice, which XLA
-    shares between repeated runs of the same stack (the camera head runs its trunk once per refinement
-    iteration), where a rolled scan copies every block's weights out of the stack on every run (~5% of the
-    1B camera head on this CPU: the static slices are copies too). Only where the weights outweigh the
-    tokens (a few tokens per frame)."""
+    Each step reads its block's weights through a dynamic slice, which XLA CPU copies before the dots: fine
+    where the tokens outweigh the weights (a frame's patches), not for a few tokens (the camera trunk keeps
+    separate blocks for that reason)."""
 
     def step(h, p):
         return block.apply({"params": p}, h, *args, **kwargs), None
 
-    return jax.lax.scan(step, x, params, unroll=bool(unroll))[0]
+    return jax.lax.scan(step, x, params)[0]
 
 
 def slice_stack(params: Any, start: int, stop: int) -> Any:
