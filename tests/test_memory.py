@@ -26,7 +26,7 @@ def _temp(fn, *shapes):
 def test_merged_attention_temporaries_within_qkv(dtype, monkeypatch):
     """60 frames of 1041 tokens, 4 heads: one httm call's scratch is at most its q/k/v (the issue's target;
     fastvggt's at most 1.25x, see below; httm was 4.9x in bf16 before the streamed matching/aggregation and 1.2x with
-    a hoisted uint16 copy of q and k, fastvggt 3.9x); the dense CPU path's at most 1.5x. The streamed steps
+    a hoisted uint16 copy of q and k, fastvggt 3.9x); the dense CPU path's at most 0.55x. The streamed steps
     are shrunk to 2 MiB so that their fixed scratch stays small next to these small q/k/v, as the defaults
     are next to q/k/v of hundreds of frames (measured there, H=16: benchmarks/results/
     memory_plan_cpu_attention.json)."""
@@ -50,7 +50,9 @@ def test_merged_attention_temporaries_within_qkv(dtype, monkeypatch):
     # frames, H=16)
     assert t <= 1.25 * qkv, ("fastvggt", t / qkv)
     t = _temp(lambda q, k, v: dense_attention(q, k, v), sd, sd, sd)
-    assert t <= 1.5 * qkv, ("dense", t / qkv)
+    # dense: 1.15x in bf16 while it sliced uint16 copies of q/k/v and padded q to 64-row chunks (62464 rows);
+    # now one head's q, k, v and output (0.5x with these 4 heads, 0.13x with 16: memory_plan --attention-only)
+    assert t <= 0.55 * qkv, ("dense", t / qkv)
 
 
 @pytest.mark.parametrize("chunk", [None, 1])

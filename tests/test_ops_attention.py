@@ -54,6 +54,9 @@ def test_balanced_chunk_splits_evenly_within_budget():
     assert balanced_chunk(2082, 2082, 2 * 2**20, 256) == 347
     assert balanced_chunk(2082, 2082, 1 * 2**20, 8) == -(-2082 // 17)  # 347 rows > 1.5x a 1 MiB budget: even split
     assert balanced_chunk(100, 33000, 2 * 2**20, 128) == 100  # min_rows wins over a tiny budget
+    # 60 frames' global attention: min_rows (64) sets the chunk, and a divisor near it (90) is taken, not 976
+    # padded chunks of 64 (a padded copy of q, and a stacked output that the final slice copies again)
+    assert balanced_chunk(62460, 62460, 2 * 2**20, 64) == 90
     assert balanced_chunk(1, 10, 1, 1) == 1
 
 

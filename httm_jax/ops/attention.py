@@ -18,7 +18,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from httm_jax.ops.backend import targets_gpu
+from httm_jax.ops.backend import step_read, targets_gpu
 
 # Kept for callers that pass an explicit chunk; `dense_attention` sizes chunks itself by default.
 DEFAULT_QUERY_CHUNK = 1024
@@ -108,15 +108,17 @@ def auto_chunk(rows_per_step_factor: int, lk: int, max_logits_bytes: int) -> int
 
 
 def balanced_chunk(lq: int, lk: int, max_logits_bytes: int, min_rows: int = 8) -> int:
-    """Query rows per step: the fewest steps whose chunks (>= min_rows rows) keep chunk * lk * 4 bytes under
-    the budget, with lq split evenly over them (padding < one row per step, not up to a whole chunk). Where
-    a chunk within 1.5x of that budget divides lq exactly (VGGT: 347 rows for its 1041 / 2082-token frame /
-    global attention), that one: no padded copy of q at all."""
+    """Query rows per step: `rows` = the budget's rows (chunk * lk * 4 bytes <= max_logits_bytes, at least
+    min_rows). Where a chunk within 1.5x of `rows` either way divides lq exactly (VGGT: 347 rows for its 1041 /
+    2082-token frame / global attention, 90 for 60 frames' global attention), the largest such one: no padded
+    copy of q at all; otherwise the fewest steps of <= rows rows with lq split evenly over them (padding < one
+    row per step, not up to a whole chunk)."""
     rows = max(min_rows, max_logits_bytes // max(1, 4 * lk))
     n = -(-lq // rows)
-    exact = [lq // m for m in range(1, n + 1) if lq % m == 0 and (lq // m) * lk * 4 <= 1.5 * max_logits_bytes]
-    if exact and n > 1:
-        return exact[0]
+    if n > 1:
+        for c in range(min(lq, int(1.5 * rows)), max(1, -(-rows * 2 // 3)) - 1, -1):
+            if lq % c == 0:
+                return c
     return -(-lq // n)
 
 
@@ -165,7 +167,8 @@ def _per_head(q, k, v, bias, chunk):
     """dense attention with steps of `chunk` query rows of a single (batch, head): q [B, H, Lq, E].
 
     `lax.map` over the B*H heads, each a `lax.map` over its query chunks (the outputs are stacked, so no
-    output buffer is zeroed and, where chunk divides Lq, no padded copy of q is made)."""
+    output buffer is zeroed and, where chunk divides Lq, no padded copy of q is made). Each head's q, k, v
+    are read in its step (`head_reader`: no half-precision copy of the whole q, k, v on CPU)."""
     b, h, lq, e = q.shape
     lk = k.shape[2]
     n = -(-lq // chunk)
@@ -173,27 +176,28 @@ def _per_head(q, k, v, bias, chunk):
         q = jnp.pad(q, ((0, 0), (0, 0), (0, n * chunk - lq), (0, 0)))
     if bias is not None:
         bias = jnp.broadcast_to(bias, (b, h, 1, lk)).reshape(b * h, 1, lk)
+    read = head_reader(b * h)
 
-    bits, unbits = _half_bits(q, k, v)
+    def per_head(i):
+        qh, kh, vh = read(q, i), read(k, i), read(v, i)
+        bh = None if bias is None else bias[i]
+        return jax.lax.map(lambda qi: attend(qi, kh, vh, bh), qh.reshape(n, chunk, e))
 
-    def per_head(args):
-        q_bits, kh, vh, bh = args[0], unbits(args[1]), unbits(args[2]), args[3]
-        return jax.lax.map(lambda qi: bits(attend(unbits(qi), kh, vh, bh)), q_bits.reshape(n, chunk, e))
-
-    flat = lambda x, rows: bits(x.reshape(b * h, rows, e))  # noqa: E731
-    out = jax.lax.map(per_head, (flat(q, n * chunk), flat(k, lk), flat(v, lk), bias))
-    return unbits(out).reshape(b, h, n * chunk, e)[:, :, :lq]
+    out = jax.lax.map(per_head, jnp.arange(b * h, dtype=jnp.int32))
+    return out.reshape(b, h, n * chunk, e)[:, :, :lq]
 
 
-def _half_bits(q, k, v):
-    """(to_bits, from_bits) for the per-head loops over q, k, v: identities unless all three share a half
-    dtype. XLA CPU upcasts a half-precision dynamic slice to f32 and hoists that convert out of the loop (an
-    f32 copy of q, k, v: twice their size); the loops therefore slice their uint16 bits."""
-    dtype = q.dtype
-    if not (dtype in (jnp.bfloat16, jnp.float16) and dtype == k.dtype == v.dtype):
-        return (lambda x: x), (lambda x: x)
-    return (lambda x: jax.lax.bitcast_convert_type(x, jnp.uint16),
-            lambda x: jax.lax.bitcast_convert_type(x, dtype) if x.dtype == jnp.uint16 else x)
+def head_reader(steps: int):
+    """read(x, i) -> head i of x [B, H, L, E] (i indexes the B*H heads, batch-major) as [L, E], read in step
+    i of a `steps`-step loop over the heads (`backend.step_read`: on CPU a half-precision slice of a loop-
+    invariant operand is otherwise preceded by a hoisted f32 copy of the whole of it)."""
+
+    def read(x, i):
+        flat = x.reshape(-1, *x.shape[2:])
+        return step_read(lambda: jax.lax.dynamic_index_in_dim(flat, i, keepdims=False), i, steps,
+                         flat.shape[1:], flat.dtype)
+
+    return read
 
 
 def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
@@ -214,13 +218,13 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
     if rp != r:
         q = jnp.pad(q, ((0, 0), (0, 0), (0, rp - r), (0, 0)))
     counts = jnp.minimum(counts.astype(jnp.int32), r)
-    nch = (counts + chunk - 1) // chunk
+    nch = ((counts + chunk - 1) // chunk).reshape(-1)
+    bias = None if bias is None else bias.reshape(b * h, lk)
+    read = head_reader(b * h)
 
-    bits, unbits = _half_bits(q, k, v)
-
-    def per_head(args):
-        qh, kh, vh = (unbits(t) for t in args[:3])
-        bh, n = args[3:]
+    def per_head(i):
+        qh, kh, vh = read(q, i), read(k, i), read(v, i)
+        bh, n = (None if bias is None else bias[i]), nch[i]
 
         def step(i, out):
             qi = jax.lax.dynamic_slice_in_dim(qh, i * chunk, chunk, axis=0)
@@ -229,9 +233,7 @@ def ragged_attention(q, counts, k, v, *, bias=None, chunk: int | None = None,
 
         return jax.lax.fori_loop(0, n, step, jnp.zeros((rp, e), q.dtype))
 
-    flat = lambda x: bits(x.reshape(b * h, *x.shape[2:]))  # noqa: E731
-    out = jax.lax.map(per_head, (flat(q), flat(k), flat(v), None if bias is None else bias.reshape(b * h, lk),
-                                 nch.reshape(-1)))
+    out = jax.lax.map(per_head, jnp.arange(b * h, dtype=jnp.int32))
     return out.reshape(b, h, rp, e)[:, :, :r]
 
 

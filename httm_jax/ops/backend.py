@@ -10,6 +10,7 @@ this function, so a CPU test that lowers for CUDA sees the same program a GPU wo
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 _GPU_PLATFORMS = ("cuda", "rocm", "gpu")
 
@@ -31,3 +32,18 @@ def targets_gpu() -> bool:
     if device is not None:
         return getattr(device, "platform", str(device)) in _GPU_PLATFORMS
     return jax.default_backend() == "gpu"
+
+
+def step_read(read, i, steps: int, shape, dtype):
+    """read() -> an array of `shape` / `dtype` that reads part of a large loop-invariant operand, called in
+    step i (traced) of a `steps`-step loop; half precision off GPU runs it under a `lax.cond` on `i < steps`
+    (always true).
+
+    XLA CPU has no half-precision dynamic slice or gather: it converts the whole operand (to f32; a
+    bitcast-convert to uint16 is materialised as well) and the loop-invariant code motion hoists that
+    full-size copy out of the loop. Inside a conditional branch the convert stays next to the read, fused
+    with it, and reads only the part. On GPU (native bf16 reads; a conditional would cost a predicate read
+    per step) read() runs as is."""
+    if jnp.dtype(dtype) not in (jnp.bfloat16, jnp.float16) or targets_gpu():
+        return read()
+    return jax.lax.cond(i < steps, read, lambda: jnp.zeros(shape, dtype))

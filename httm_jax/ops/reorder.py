@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from httm_jax.ops.config import check_int
-from httm_jax.ops.backend import targets_gpu
+from httm_jax.ops.backend import step_read, targets_gpu  # noqa: F401  (step_read: used here, re-exported)
 
 # f32 bytes of the block data of one streamed step (`chunk_box`): small enough that the temporaries of a
 # step are a rounding error next to q/k/v at thousands of frames, large enough that the steps stay few (on
@@ -372,26 +372,6 @@ def chunk_box(rows: int, groups: int, spatial: int, block_bytes: int, max_bytes:
 def _start(box: Box, i):
     ng, nj = box.groups // box.g, box.spatial // box.j
     return (i // (ng * nj)) * box.r, ((i // nj) % ng) * box.g, (i % nj) * box.j
-
-
-def _bits(dtype):
-    """The unsigned integer type of a half-precision float (None for other dtypes)."""
-    return jnp.uint16 if dtype in (jnp.bfloat16, jnp.float16) else None
-
-
-def step_read(read, i, steps: int, shape, dtype):
-    """read() -> an array of `shape` / `dtype` that reads part of a large loop-invariant operand, called in
-    step i (traced) of a `steps`-step loop; half precision off GPU runs it under a `lax.cond` on `i < steps`
-    (always true).
-
-    XLA CPU has no half-precision dynamic slice or gather: it converts the whole operand (to f32; a
-    bitcast-convert to uint16 is materialised as well) and the loop-invariant code motion hoists that
-    full-size copy out of the loop. Inside a conditional branch the convert stays next to the read, fused
-    with it, and reads only the part. On GPU (native bf16 reads; a conditional would cost a predicate read
-    per step) read() runs as is."""
-    if _bits(jnp.dtype(dtype)) is None or targets_gpu():
-        return read()
-    return jax.lax.cond(i < steps, read, lambda: jnp.zeros(shape, dtype))
 
 
 def _step_slice(x, starts, sizes, i, steps: int):
