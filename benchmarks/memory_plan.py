@@ -17,6 +17,9 @@ H100 80 GB card less nothing; XLA GPU programs differ from CPU ones, so treat it
     python -m benchmarks.memory_plan --frames 2 4 8 --methods dense httm --dtypes bfloat16
 
 Issue 16 follow-ups (options):
+    --attention-only --with-projection --methods none dense httm
+                              one attention call with the block's qkv projection in the program (where
+                              XLA CPU's bf16 GEMM keeps f32 copies of its input and output)
     --dpt-chunks 1,2,4,8,16   the plan per `dpt_frames_chunk` (one fit per chunk)
     --buffer-dumps 16=D1 32=D2  XLA's own allocation report (memory-usage-report of a program dumped with
                               XLA_FLAGS=--xla_dump_to=D) at two frame counts: what grows per frame, each
@@ -70,10 +73,15 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
 
 
 def attention_memory(frames: int, method: str, dtype: str, patch_hw: tuple[int, int], heads: int = 16,
-                     head_dim: int = 64, num_special: int = 5) -> dict:
+                     head_dim: int = 64, num_special: int = 5, projection: bool = False) -> dict:
     """Temporaries of one global-attention call [1, H, S * P, E] of `method` (P = num_special + rows * cols
     of patch_hw), next to its q/k/v bytes. q, k, v (and FastVGGT's similarity input x [1, S * P, H * E]
-    f32, the block's LayerNorm output as the model hands it) are parameters of the measured program."""
+    f32, the block's LayerNorm output as the model hands it) are parameters of the measured program.
+
+    projection=True: the program takes x [1, S * P, C] in `dtype` and the qkv kernel [C, 3C] instead and
+    projects q, k, v itself, as a block does (method "none": the projection alone, q/k/v its outputs)."""
+    if projection:
+        return _projected_attention_memory(frames, method, dtype, patch_hw, heads, head_dim, num_special)
     import jax
     import jax.numpy as jnp
 
@@ -92,6 +100,35 @@ def attention_memory(frames: int, method: str, dtype: str, patch_hw: tuple[int, 
     qkv = 3 * sd.size * sd.dtype.itemsize
     return {"frames": frames, "method": method, "dtype": dtype, "qkv": qkv, "temp": m.temp_size_in_bytes,
             "temp_over_qkv": m.temp_size_in_bytes / qkv, "compile_s": time.perf_counter() - t0}
+
+
+def _projected_attention_memory(frames, method, dtype, patch_hw, heads, head_dim, num_special) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from httm_jax.ops import dense_attention, fastvggt_attention, httm_attention
+
+    cfg = None if method == "none" else _method_config(method)
+    length, c = frames * (num_special + patch_hw[0] * patch_hw[1]), heads * head_dim
+    dt = jnp.dtype(dtype)
+
+    def fn(x, w):
+        q, k, v = (x @ w).reshape(1, length, 3, heads, head_dim).transpose(2, 0, 3, 1, 4)
+        if method == "none":
+            return q, k, v
+        call = {"dense": lambda: dense_attention(q, k, v),
+                "httm": lambda: httm_attention(q, k, v, num_frames=frames, config=cfg),
+                "fastvggt": lambda: fastvggt_attention(q, k, v, x.astype(jnp.float32), num_frames=frames,
+                                                       patch_hw=patch_hw, config=cfg)}[method]
+        return call().transpose(0, 2, 1, 3).reshape(1, length, c)
+
+    t0 = time.perf_counter()
+    m = jax.jit(fn).lower(jax.ShapeDtypeStruct((1, length, c), dt),
+                          jax.ShapeDtypeStruct((c, 3 * c), dt)).compile().memory_analysis()
+    qkv = 3 * length * c * dt.itemsize
+    return {"frames": frames, "method": method, "dtype": dtype, "qkv": qkv, "temp": m.temp_size_in_bytes,
+            "temp_over_qkv": m.temp_size_in_bytes / qkv, "projection": True,
+            "compile_s": time.perf_counter() - t0}
 
 
 def _remat_shim():
@@ -246,7 +283,8 @@ def max_frames(icpt: float, slope: float, budget: float) -> int:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs="+", default=[2, 4, 8])
-    ap.add_argument("--methods", nargs="+", default=["dense", "fastvggt", "httm"])
+    ap.add_argument("--methods", nargs="+", default=["dense", "fastvggt", "httm"],
+                    help="dense / fastvggt / httm (and none with --with-projection)")
     ap.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     ap.add_argument("--height", type=int, default=392)
     ap.add_argument("--width", type=int, default=518)
@@ -259,6 +297,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--buffer-dumps", nargs="*", default=None, help="FRAMES=DUMP_DIR pairs (see above)")
     ap.add_argument("--remat-check", action="store_true", help="does jax.checkpoint change the program?")
     ap.add_argument("--attention-only", action="store_true", help="only the one-call attention measurement")
+    ap.add_argument("--with-projection", action="store_true",
+                    help="the attention call measured with its qkv projection (as in a block; method 'none': "
+                         "the projection alone)")
     ap.add_argument("--out", default=str(C.RESULTS / "memory_plan_cpu.json"))
     args = ap.parse_args(argv)
     C.setup_jax(cache=False)
@@ -315,7 +356,7 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                 print(f"  -> {icpt / gb:.2f} GB + {slope / 1e6:.1f} MB/frame: max {n} frames in "
                       f"{args.budget_gb} GB", flush=True)
             for s in (args.attention_frames if attention else []):
-                a = attention_memory(s, method, dtype, patch_hw)
+                a = attention_memory(s, method, dtype, patch_hw, projection=args.with_projection)
                 result["attention"].append(a)
                 print(f"{method:8s} {dtype:8s} one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "
                       f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB; compile {a['compile_s']:.0f} s)",
