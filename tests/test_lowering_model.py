@@ -110,11 +110,17 @@ def test_offloaded_kept_layers_go_to_pinned_host_for_h100(fixtures_dir):
     images = jax.ShapeDtypeStruct((1, 2, 70, 98, 3), jnp.float32)
     texts = {}
     for offload in (False, True):
-        cfg = _tiny(fixtures_dir, offload_kept_layers=offload)
+        cfg = _tiny(fixtures_dir, offload_kept_layers=offload, dpt_frames_chunk=1)
         texts[offload] = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images).as_text()
-    host = [line for line in texts[True].splitlines()
-            if "annotate_device_placement" in line and '_xla_buffer_placement = "pinned_host"' in line]
+    placed = [line for line in texts[True].splitlines() if "annotate_device_placement" in line]
+    host = [line for line in placed if '_xla_buffer_placement = "pinned_host"' in line]
     assert host and "pinned_host" not in texts[False]
     n_kept = len(set(_tiny(fixtures_dir).output_layers())) + 1  # the kept slots + the spare one
     assert any(f"tensor<{n_kept}x1x2x" in line for line in host)  # the whole buffer starts on the host
-    assert '_xla_buffer_placement = "device"' in texts[True]     # and the heads read device copies
+    # the heads read device copies of what each needs, never a whole layer: the camera tokens [1, 2, 1, 2C]
+    # and, per DPT step, one frame of each of its 4 layers [1, P, 2C] (2 heads x 4 layers)
+    device = [line for line in placed if '_xla_buffer_placement = "device"' in line]
+    p_tok, c2 = 40, 2 * cfg.embed_dim
+    assert sum(f"tensor<1x2x1x{c2}x" in line for line in device) == 1
+    assert sum(f"tensor<1x{p_tok}x{c2}x" in line for line in device) == 8
+    assert len(device) == 9

@@ -131,6 +131,7 @@ def test_offload_kept_layers_option_same_outputs_on_cpu():
 
     cfg, params = _tiny()
     assert cfg.offload_kept_layers is False
+    cfg = dataclasses.replace(cfg, dpt_frames_chunk=1)  # the DPT heads read one frame of the layers a step
     images = jax.random.uniform(jax.random.PRNGKey(2), (1, 2, 70, 98, 3))  # small: two compiles
     run = lambda c: jax.jit(lambda p, x: VGGT(c).apply(p, x, return_aggregator=True))(params, images)
     ref, off = run(cfg), run(dataclasses.replace(cfg, offload_kept_layers=True))

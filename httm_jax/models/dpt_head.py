@@ -291,13 +291,15 @@ class Scratch(nn.Module):
 class DPTHead(nn.Module):
     """VGGT's DPT head.
 
-    __call__(tokens_by_layer, images, patch_start_idx, frames_chunk=8):
+    __call__(tokens_by_layer, images, patch_start_idx, frames_chunk=8, tokens_on_host=False):
       tokens_by_layer: {layer index: [B, S, P, dim_in]} aggregator outputs (only config.intermediate_layer_idx
         are read; a list of every layer also works), P = patch_start_idx + (H // patch_size) * (W // patch_size).
       images: [B, S, H, W, 3] (only H and W are used).
       patch_start_idx: static int, number of special tokens per frame.
       frames_chunk: frames (over B*S) processed per step (static int; None = all at once). Frames are
         independent, so the result does not depend on it; it bounds the full-resolution intermediates.
+      tokens_on_host: the layers live in host memory (`VGGTConfig.offload_kept_layers`): each step moves only
+        its chunk of frames to the device (`jax.device_put(..., Space.Device)` of the step's slice).
     Returns (preds [B, S, H', W', output_dim - 1], conf [B, S, H', W']), or features
     [B, S, H', W', features] when feature_only, with H' = (H // patch_size) * patch_size // down_ratio (W' alike).
     """
@@ -343,7 +345,7 @@ class DPTHead(nn.Module):
         return activate_head(self.scratch.predict(out), cfg.activation, cfg.conf_activation)
 
     def __call__(self, tokens_by_layer: Mapping[int, jnp.ndarray], images: jnp.ndarray, patch_start_idx: int,
-                 frames_chunk: int | None = 8):
+                 frames_chunk: int | None = 8, tokens_on_host: bool = False):
         cfg = self.config
         if images.ndim != 5:
             raise ValueError(f"images must be [B, S, H, W, 3] (channels-last), got shape {images.shape}")
@@ -381,15 +383,17 @@ class DPTHead(nn.Module):
         _check_pos_int_arg("frames_chunk", frames_chunk)
         chunk = min(int(frames_chunk), n_frames)
         n_steps = math.ceil(n_frames / chunk)
+        to_device = (lambda t: jax.device_put(t, jax.memory.Space.Device)) if tokens_on_host else (lambda t: t)
         if n_steps == 1:
-            outs = self._frames(tuple(t[:, patch_start_idx:] for t in tokens), height, width)
+            outs = self._frames(tuple(to_device(t)[:, patch_start_idx:] for t in tokens), height, width)
         else:
-            outs = self._chunked(tokens, patch_start_idx, height, width, chunk, n_steps)
+            outs = self._chunked(tokens, patch_start_idx, height, width, chunk, n_steps, to_device)
         outs = tuple(o.reshape(b, s, *o.shape[1:]) for o in outs)
         return outs[0] if cfg.feature_only else outs
 
-    def _chunked(self, tokens, patch_start_idx, height, width, chunk, n_steps):
+    def _chunked(self, tokens, patch_start_idx, height, width, chunk, n_steps, to_device=lambda t: t):
         """Run `_frames` on `chunk` frames at a time inside a scan (one compiled body, bounded memory).
+        to_device(step's slice of a layer) -> its device copy (identity unless the layers are on the host).
 
         Step i covers frames [start, start + chunk) with start = min(i * chunk, F - chunk): the ragged last
         chunk overlaps the previous one instead of being padded, and writes identical values on the overlap,
@@ -400,7 +404,7 @@ class DPTHead(nn.Module):
 
         def body(mdl, bufs, step, toks):
             start = jnp.minimum(step * chunk, n_frames - chunk)
-            part = tuple(jax.lax.dynamic_slice_in_dim(t, start, chunk, axis=0)[:, psi:] for t in toks)
+            part = tuple(to_device(jax.lax.dynamic_slice_in_dim(t, start, chunk, axis=0))[:, psi:] for t in toks)
             outs = mdl._frames(part, height, width)
             bufs = tuple(jax.lax.dynamic_update_slice_in_dim(buf, o.astype(buf.dtype), start, axis=0)
                          for buf, o in zip(bufs, outs))
