@@ -10,7 +10,8 @@ killed and what it measured stays in the JSON. Items run in the order of the val
 
   env, weights, correctness (kernels, httm_attention, golden), latency at 100 frames (dense / fastvggt / httm),
   torch at 100 (official VGGT, FastVGGT), the 1000-frame layer split, latency at 300, torch at 300,
-  latency at 1000 (httm, with the bf16 finite check; dense estimated; fastvggt), the tile sweep.
+  latency at 1000 (httm, with the bf16 finite check; dense estimated; fastvggt), the tile sweep, and the
+  kept layers offloaded to host memory against on the device (httm, 100 frames).
 
 All full-model rows use ONE safetensors file with the real VGGT-1B key layout (random values, written by the
 `weights` item into --work-dir, not OUT_DIR), read by httm_jax.weights on our side and by `load_state_dict`
@@ -57,7 +58,7 @@ PLAN = [
              "latency:dense:mid", "latency:httm:mid", "latency:fastvggt:mid"]),
     ("torch-vggt", ["torch:vggt:mid"]),
     ("torch-fastvggt", ["torch:fastvggt:mid"]),
-    ("jax", ["latency:fastvggt:large", "sweep:large"]),
+    ("jax", ["latency:fastvggt:large", "sweep:large", "offload:small"]),
 ]
 ESTIMATE_S = {
     "env": 2, "weights": 20, "kernels": 10, "httm_attention": 15, "golden": 25,
@@ -66,14 +67,14 @@ ESTIMATE_S = {
     "latency:httm:large": 120, "dense_estimate:large": 40,
     "latency:dense:mid": 80, "latency:httm:mid": 50, "latency:fastvggt:mid": 55,
     "torch:vggt:mid": 75, "torch:fastvggt:mid": 45,
-    "latency:fastvggt:large": 150, "sweep:large": 20,
+    "latency:fastvggt:large": 150, "sweep:large": 20, "offload:small": 90,
 }
 PHASE_START_S = {"jax": 12, "torch-vggt": 10, "torch-fastvggt": 10}  # imports, params, CUDA start
 # The smoke run: the same items in fewer processes, without those that only repeat code at another size.
 SMOKE_PLAN = [
     ("jax", ["env", "weights", "kernels", "httm_attention", "golden", "latency:dense:small",
              "latency:fastvggt:small", "latency:httm:small", "split:large", "latency:httm:large",
-             "dense_estimate:large"]),
+             "dense_estimate:large", "offload:small"]),
     ("torch-vggt", ["torch:vggt:small"]),
     ("torch-fastvggt", ["torch:fastvggt:small"]),
 ]
@@ -458,7 +459,8 @@ class JaxPhase(Phase):
     def run(self, items):
         handlers = {"env": self.env, "weights": self.weights, "kernels": self.kernels,
                     "httm_attention": self.httm_attention, "golden": self.golden, "latency": self.latency,
-                    "dense_estimate": self.dense_estimate, "split": self.split, "sweep": self.sweep}
+                    "dense_estimate": self.dense_estimate, "split": self.split, "sweep": self.sweep,
+                    "offload": self.offload}
         return super().run(items, handlers)
 
     # ---------------------------------------------------------------- helpers
@@ -703,6 +705,39 @@ class JaxPhase(Phase):
             self.rep.put("correctness", f"bf16_finite_{method}_{frames}f",
                          {"ok": finite, "note": "outputs of the timed latency row"})
         log(f"latency {method}@{frames}: {rec['run_s']:.3f} s (compile {rec['compile_s']:.1f} s), finite={finite}")
+
+    def offload(self, item):
+        """VGGTConfig(offload_kept_layers=True) against the same httm model without it, bf16: XLA's memory
+        figures of both programs (device and host temporaries), one run each, outputs compared."""
+        jax = self.jax
+        import jax.numpy as jnp
+        import numpy as np
+
+        from httm_jax.models.vggt import VGGT
+
+        frames = self.scale.frames[item.split(":")[1]]
+        params = self.params()
+        images = jax.random.uniform(jax.random.PRNGKey(frames), (1, frames, self.scale.height, self.scale.width, 3))
+        outs, recs = {}, {}
+        for off in (False, True):
+            cfg = dataclasses.replace(self._base, merge=self.merge_config("httm"), offload_kept_layers=off)
+            out, rec = self.timed(VGGT(cfg).apply, params, images)
+            outs[off] = {k: np.asarray(v, np.float32) for k, v in out.items() if k in ("depth", "world_points",
+                                                                                       "pose_enc")}
+            del out
+            compiled = jax.jit(VGGT(cfg).apply).lower(params, images).compile()
+            m = compiled.memory_analysis()
+            rec["host_temp_size_in_bytes"] = int(getattr(m, "host_temp_size_in_bytes", -1) or 0)
+            rec["device_memory_after"] = self.device_memory()
+            recs["offloaded" if off else "on_device"] = rec
+        diff = {k: float(np.abs(outs[True][k] - outs[False][k]).max() / max(np.abs(outs[False][k]).max(), 1e-6))
+                for k in outs[False]}
+        finite = all(bool(np.isfinite(v).all()) for o in outs.values() for v in o.values())
+        self.rep.put("offload", f"httm@{frames}", {"frames": frames, "dtype": self._base.dtype, **recs,
+                                                   "rel_diff": diff, "outputs_finite": finite})
+        t = {k: r["compiled_memory"].get("temp_size_in_bytes", 0) / 1e9 for k, r in recs.items()}
+        log(f"offload httm@{frames}: device temporaries {t['on_device']:.2f} -> {t['offloaded']:.2f} GB, "
+            f"run {recs['on_device']['run_s']:.2f} -> {recs['offloaded']['run_s']:.2f} s, rel diff {diff}")
 
     def global_layer(self, method: str, frames: int):
         """A jitted single global-attention call (merge_attention) at the model's length, and its inputs."""

@@ -31,7 +31,7 @@ def test_plan_items_have_handlers_and_estimates():
     args = gpu_check.parse_args(["/tmp/x", "--budget-s", "480"])
     assert args.budget_s == 480 and not args.smoke
     kinds = {"env", "weights", "kernels", "httm_attention", "golden", "latency", "dense_estimate", "split",
-             "sweep", "torch"}
+             "sweep", "torch", "offload"}
     for item in _plan_items():
         assert item.split(":")[0] in kinds, item
         assert item in gpu_check.ESTIMATE_S, item
@@ -77,6 +77,9 @@ def test_smoke_run(tmp_path):
     split = data["split"]
     assert set(split["times_s"]) == {"matching", "aggregation_xla", "aggregation_pallas", "attention"}
     assert split["ratio_matching_aggregation_to_attention"] > 0
+    off = data["offload"]["httm@2"]
+    assert off["outputs_finite"] and max(off["rel_diff"].values()) == 0.0  # CPU: one memory space
+    assert off["offloaded"]["run_s"] > 0 and off["on_device"]["compiled_memory"]["temp_size_in_bytes"] >= 0
     # every plan item either ran or says why not
     done = set(data["done"])
     skipped = {s["item"]: s["reason"] for s in data["skipped"]}
