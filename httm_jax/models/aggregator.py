@@ -23,6 +23,7 @@ import numpy as np
 import flax.linen as nn
 
 from httm_jax.models.dino import DinoViT
+from httm_jax.models.kept import KeptLayers
 from httm_jax.models.layers import Block, slice_stack, stacked_param
 from httm_jax.models.rope import grid_positions
 from httm_jax.ops.config import HTTMConfig, with_keep_fractions
@@ -65,6 +66,7 @@ class Aggregator(nn.Module):
     output_layers: tuple[int, ...]
     collect_stats: bool = False  # also return the merging global blocks' per-call stats (see __call__)
     global_attention: Any = None
+    kept_buffer: bool = False  # return the kept layers as one `KeptLayers` buffer instead of a dict of copies
 
     @property
     def compute_dtype(self):
@@ -101,7 +103,8 @@ class Aggregator(nn.Module):
 
     @nn.compact
     def __call__(self, images: Array):
-        """-> {layer: [B, S, P, 2C]}; with collect_stats, (that dict, stats): stats maps each stat name of
+        """-> {layer: [B, S, P, 2C]} (kept_buffer: a `KeptLayers` over the carried buffer, read per layer or
+        per chunk of frames without copying whole layers); with collect_stats, (that, stats): stats maps each stat name of
         the merge op to an array stacked over the merging global layers [n_merged, ...], plus "layer" [n_merged]
         (their indices); empty when nothing merges."""
         c = self.config
@@ -176,7 +179,8 @@ class Aggregator(nn.Module):
             (tokens, buf), ys = jax.lax.scan(layer, (tokens, buf), xs)
             if sow:
                 run_stats.append({"layer": jnp.arange(start, stop, dtype=jnp.int32), **ys})
-        layers = {layer_idx: buf[i] for i, layer_idx in enumerate(wanted)}
+        kept_layers = KeptLayers(buf, {layer_idx: i for i, layer_idx in enumerate(wanted)})
+        layers = kept_layers if self.kept_buffer else kept_layers.as_dict()
         if not self.collect_stats:
             return layers
         stats = {}

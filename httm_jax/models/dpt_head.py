@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from httm_jax.models._validate import int_tuple
+from httm_jax.models.kept import KeptLayers
 from httm_jax.ops.config import check_int
 from httm_jax.models.resize import resize_bilinear_align_corners
 
@@ -294,6 +295,7 @@ class DPTHead(nn.Module):
     __call__(tokens_by_layer, images, patch_start_idx, frames_chunk=8, tokens_on_host=False):
       tokens_by_layer: {layer index: [B, S, P, dim_in]} aggregator outputs (only config.intermediate_layer_idx
         are read; a list of every layer also works), P = patch_start_idx + (H // patch_size) * (W // patch_size).
+        A `KeptLayers` (the aggregator's buffer) is read chunk by chunk straight from the buffer.
       images: [B, S, H, W, 3] (only H and W are used).
       patch_start_idx: static int, number of special tokens per frame.
       frames_chunk: frames (over B*S) processed per step (static int; None = all at once). Frames are
@@ -364,18 +366,21 @@ class DPTHead(nn.Module):
         _check_pos_int_arg("patch_start_idx", patch_start_idx, lo=0)
         if isinstance(tokens_by_layer, (list, tuple)):  # the reference's list of all layers
             tokens_by_layer = dict(enumerate(tokens_by_layer))
+        kept = tokens_by_layer if isinstance(tokens_by_layer, KeptLayers) else None
         tokens = []
         for idx in cfg.intermediate_layer_idx:
             if idx not in tokens_by_layer:
                 raise ValueError(f"tokens_by_layer lacks layer {idx}: the DPT head reads layers "
                                  f"{cfg.intermediate_layer_idx}, got {sorted(tokens_by_layer)}")
-            t = tokens_by_layer[idx]
+            shape = kept.layer_shape(idx) if kept is not None else tuple(tokens_by_layer[idx].shape)
             want = (b, s, patch_start_idx + ph * pw, cfg.dim_in)
-            if tuple(t.shape) != want:
-                raise ValueError(f"tokens of layer {idx} have shape {tuple(t.shape)}, expected {list(want)} "
+            if shape != want:
+                raise ValueError(f"tokens of layer {idx} have shape {shape}, expected {list(want)} "
                                  f"([B, S, patch_start_idx + {ph}*{pw} patches, dim_in]) for images "
                                  f"{height}x{width}")
-            tokens.append(t.reshape(b * s, *t.shape[2:]))
+            if kept is None:
+                t = tokens_by_layer[idx]
+                tokens.append(t.reshape(b * s, *t.shape[2:]))
         tokens = tuple(tokens)
         n_frames = b * s
         if frames_chunk is None:
@@ -384,34 +389,38 @@ class DPTHead(nn.Module):
         chunk = min(int(frames_chunk), n_frames)
         n_steps = math.ceil(n_frames / chunk)
         to_device = (lambda t: jax.device_put(t, jax.memory.Space.Device)) if tokens_on_host else (lambda t: t)
-        if n_steps == 1:
-            outs = self._frames(tuple(to_device(t)[:, patch_start_idx:] for t in tokens), height, width)
+        if kept is not None:  # the chunks are read from the buffer (the whole sequence: one chunk)
+            read = lambda start, n: tuple(kept.frames(i, start, n) for i in cfg.intermediate_layer_idx)  # noqa: E731
         else:
-            outs = self._chunked(tokens, patch_start_idx, height, width, chunk, n_steps, to_device)
+            read = lambda start, n: tuple(jax.lax.dynamic_slice_in_dim(t, start, n, axis=0) for t in tokens)  # noqa: E731
+        if n_steps == 1:
+            outs = self._frames(tuple(to_device(t)[:, patch_start_idx:] for t in read(0, n_frames)), height, width)
+        else:
+            outs = self._chunked(read, n_frames, patch_start_idx, height, width, chunk, n_steps, to_device)
         outs = tuple(o.reshape(b, s, *o.shape[1:]) for o in outs)
         return outs[0] if cfg.feature_only else outs
 
-    def _chunked(self, tokens, patch_start_idx, height, width, chunk, n_steps, to_device=lambda t: t):
+    def _chunked(self, read, n_frames, patch_start_idx, height, width, chunk, n_steps, to_device=lambda t: t):
         """Run `_frames` on `chunk` frames at a time inside a scan (one compiled body, bounded memory).
+        read(start, n) -> the 4 layers' frames start .. start + n - 1, each [n, P, dim_in];
         to_device(step's slice of a layer) -> its device copy (identity unless the layers are on the host).
 
         Step i covers frames [start, start + chunk) with start = min(i * chunk, F - chunk): the ragged last
         chunk overlaps the previous one instead of being padded, and writes identical values on the overlap,
         so neither the inputs are padded nor the outputs sliced (no copies of the full-resolution result).
         """
-        n_frames = tokens[0].shape[0]
         psi = patch_start_idx
 
-        def body(mdl, bufs, step, toks):
+        def body(mdl, bufs, step):
             start = jnp.minimum(step * chunk, n_frames - chunk)
-            part = tuple(to_device(jax.lax.dynamic_slice_in_dim(t, start, chunk, axis=0))[:, psi:] for t in toks)
+            part = tuple(to_device(t)[:, psi:] for t in read(start, chunk))
             outs = mdl._frames(part, height, width)
             bufs = tuple(jax.lax.dynamic_update_slice_in_dim(buf, o.astype(buf.dtype), start, axis=0)
                          for buf, o in zip(bufs, outs))
             return bufs, None
 
         # Output buffers [F, h, w, ...] filled chunk by chunk (the params are fp32, so the outputs are too).
-        dtype = jnp.result_type(tokens[0].dtype, jnp.float32)
+        dtype = jnp.result_type(jax.eval_shape(lambda: read(0, 1))[0].dtype, jnp.float32)
         size = self.output_size(height, width)
         cfg = self.config
         if cfg.feature_only:
@@ -419,9 +428,9 @@ class DPTHead(nn.Module):
         else:
             shapes = [(n_frames, *size, cfg.pred_channels), (n_frames, *size)]
         bufs = tuple(jnp.zeros(sh, dtype) for sh in shapes)
-        scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
-                       in_axes=(0, nn.broadcast), length=n_steps)
-        bufs, _ = scan(self, bufs, jnp.arange(n_steps), tokens)
+        scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False}, in_axes=0,
+                       length=n_steps)
+        bufs, _ = scan(self, bufs, jnp.arange(n_steps))
         return bufs
 
 

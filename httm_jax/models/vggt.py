@@ -360,11 +360,11 @@ class VGGT(nn.Module):
         cfg = self.config
         images, query_points = check_inputs(images, query_points, cfg.patch_size)
         agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, global_attention=cfg.global_attention(),
-                         name="aggregator")(images)
+                         kept_buffer=True, name="aggregator")(images)
         tokens, merge_stats = agg if return_stats else (agg, None)
-        # offload_kept_layers: the kept layers sit in host memory; the camera head reads a device copy of the
-        # camera tokens, the DPT heads one of each chunk of frames (whole layers under frame sharding), the
-        # track head and return_aggregator whole layers
+        # tokens: the aggregator's KeptLayers buffer. offload_kept_layers: it sits in host memory; the camera
+        # head reads a device copy of the camera tokens, the DPT heads one of each chunk of frames (whole
+        # layers under frame sharding), the track head and return_aggregator whole layers
         on_host = cfg.offload_kept_layers
         read = _to_device if on_host else (lambda t: t)
         preds: dict[str, Any] = {}
@@ -377,11 +377,14 @@ class VGGT(nn.Module):
                 (cfg.enable_depth, "depth_head", cfg.depth_head_config(), ("depth", "depth_conf")),
                 (cfg.enable_point, "point_head", cfg.point_head_config(), ("world_points", "world_points_conf"))):
             if on:
-                chunked = on_host and (cfg.frame_sharding() is None or self.is_initializing())
-                layers = {i: tokens[i] if chunked else read(tokens[i]) for i in head_cfg.intermediate_layer_idx}
+                # unsharded: the head reads its chunks straight from the kept buffer (on the host too);
+                # under frame sharding it gets its layers (device copies), split over the shards
+                direct = cfg.frame_sharding() is None or self.is_initializing()
+                layers = tokens if direct else {i: read(tokens[i]) for i in head_cfg.intermediate_layer_idx}
                 preds[keys[0]], preds[keys[1]] = self.per_frame(
                     DPTHead(head_cfg, name=name), layers, images,
-                    lambda m, t, i: m(t, i, psi, frames_chunk=cfg.dpt_frames_chunk, tokens_on_host=chunked))
+                    lambda m, t, i: m(t, i, psi, frames_chunk=cfg.dpt_frames_chunk,
+                                      tokens_on_host=direct and on_host))
         if cfg.enable_track and (query_points is not None or self.is_initializing()):
             # init without query points still creates the track head's params (from one dummy point)
             queries = jnp.zeros((images.shape[0], 1, 2), jnp.float32) if query_points is None else query_points

@@ -1,0 +1,63 @@
+"""The aggregator's kept layers as the heads read them: one buffer, read per layer or per chunk of frames.
+
+The aggregator writes every layer a head reads into one carried buffer [slots, B, S, P, 2C]. Indexing a layer
+out of it (`kept[layer]` -> [B, S, P, 2C]) is a copy in XLA wherever the consumer cannot fuse the slice (a DPT
+head's chunk scan: 4 layers x 34 MB a frame in fp32 at 518x392). `frames(layer, start, count)` reads `count`
+frames (over B*S) of one layer straight from the buffer with one dynamic slice, so a chunked head holds only its
+chunk. A registered pytree (the buffer is its one leaf; the slot table is static), and a read-only Mapping
+{layer: [B, S, P, 2C]} for code that wants whole layers.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, Mapping
+
+import jax
+
+Array = jax.Array
+
+
+@jax.tree_util.register_pytree_node_class
+class KeptLayers(Mapping):
+    """buffer [slots, B, S, P, 2C] and slot_of {layer: slot index} (static)."""
+
+    def __init__(self, buffer: Array, slot_of: Mapping[int, int]):
+        self.buffer = buffer
+        self.slot_of = dict(slot_of)
+
+    # -- pytree
+    def tree_flatten(self):
+        return (self.buffer,), tuple(sorted(self.slot_of.items()))
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(children[0], dict(aux))
+
+    # -- Mapping {layer: [B, S, P, 2C]}
+    def __getitem__(self, layer: int) -> Array:
+        return self.buffer[self.slot_of[layer]]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(sorted(self.slot_of))
+
+    def __len__(self) -> int:
+        return len(self.slot_of)
+
+    def layer_shape(self, layer: int) -> tuple[int, ...]:
+        """Shape of one layer, [B, S, P, 2C], without reading it."""
+        if layer not in self.slot_of:
+            raise KeyError(layer)
+        return tuple(self.buffer.shape[1:])
+
+    def frames(self, layer: int, start, count: int) -> Array:
+        """Frames start .. start + count - 1 (over B*S; start may be traced) of one layer -> [count, P, 2C]."""
+        slots, b, s = self.buffer.shape[:3]
+        flat = self.buffer.reshape(slots, b * s, *self.buffer.shape[3:])
+        zero = jax.numpy.zeros((), jax.numpy.int32)
+        part = jax.lax.dynamic_slice(flat, (jax.numpy.int32(self.slot_of[layer]), start, zero, zero),
+                                     (1, count) + flat.shape[2:])
+        return part[0]
+
+    def as_dict(self) -> dict[int, Array]:
+        """{layer: [B, S, P, 2C]} (each a slice of the buffer)."""
+        return {layer: self[layer] for layer in self}
