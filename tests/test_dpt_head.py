@@ -95,6 +95,32 @@ def test_frames_chunk_does_not_change_results(tiny, depth, chunk):
     np.testing.assert_allclose(np.asarray(c), np.asarray(c8), rtol=1e-6, atol=0)
 
 
+@pytest.mark.parametrize("chunk", [1, 3, None])
+def test_kept_layers_buffer_input(tiny, depth, chunk):
+    """The aggregator's buffer (`KeptLayers`: layers in slots of [slots, B, S, P, 2C], here in shuffled slots
+    beside an unused one) gives the dict input's result exactly, read chunk by chunk from the buffer."""
+    from httm_jax.models.kept import KeptLayers
+
+    model, params, _ = depth
+    layers = sorted(tiny["tokens"])
+    slot_of = {layer: i for layer, i in zip(layers, (2, 0, 4, 1))}
+    buf = jnp.zeros((5,) + tiny["tokens"][layers[0]].shape, jnp.float32)
+    for layer, i in slot_of.items():
+        buf = buf.at[i].set(tiny["tokens"][layer])
+    kept = KeptLayers(buf, slot_of)
+    assert set(kept) == set(layers) and len(kept) == 4 and kept.layer_shape(layers[0]) == buf.shape[1:]
+    np.testing.assert_array_equal(np.asarray(kept.frames(layers[1], 2, 2)),
+                                  np.asarray(tiny["tokens"][layers[1]].reshape(-1, *buf.shape[3:])[2:4]))
+    np.testing.assert_array_equal(np.asarray(kept.tokens(layers[2], 0, 1)),
+                                  np.asarray(tiny["tokens"][layers[2]][:, :, :1]))
+    ref = _run(model, params, tiny, chunk)
+    got = jax.jit(model.apply, static_argnums=(3, 4))(params, kept, tiny["images"], PATCH_START, chunk)
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="lacks layer"):
+        model.apply(params, KeptLayers(buf, {layers[0]: 0}), tiny["images"], PATCH_START, chunk)
+
+
 def test_list_input_and_chunked_init(tiny, depth):
     # The reference's list of every layer is accepted; init under the chunked scan gives the same tree.
     model, params, (d8, _) = depth

@@ -124,6 +124,23 @@ def test_kept_layers_bf16_option():
         dataclasses.replace(cfg, kept_layers_dtype="float16")
 
 
+def test_heads_never_read_a_whole_kept_layer():
+    """The camera head reads the camera tokens and the chunked DPT heads their chunks straight from the
+    aggregator's kept-layer buffer: outside the scans no value of the program has a whole layer's shape
+    [B, S, P, 2C] (such a slice was a copy: 4 layers x 34 MB a frame at 518x392 in fp32, the largest avoidable
+    per-frame buffer of the whole model)."""
+    from httm_jax.models.vggt import VGGT
+
+    cfg, params = _tiny()
+    cfg = dataclasses.replace(cfg, dpt_frames_chunk=1, enable_track=False)
+    images = jax.ShapeDtypeStruct((1, 3, 70, 98, 3), jnp.float32)
+    jaxpr = jax.make_jaxpr(lambda p, x: VGGT(cfg).apply(p, x))(params, images).jaxpr
+    layer = (1, 3, 1 + cfg.num_register_tokens + 5 * 7, 2 * cfg.embed_dim)
+    shapes = [tuple(v.aval.shape) for e in jaxpr.eqns for v in e.outvars]
+    assert (len(set(cfg.output_layers())) + 1,) + layer in shapes  # the buffer itself (the scan's output)
+    assert layer not in shapes, "a whole kept layer is sliced out of the buffer"
+
+
 def test_offload_kept_layers_option_same_outputs_on_cpu():
     """offload_kept_layers=True (the kept layers in host memory) gives the model's outputs exactly on CPU
     (the CPU backend keeps one memory space: the placement is dropped), aggregator layers included."""

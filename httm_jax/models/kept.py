@@ -37,6 +37,9 @@ class KeptLayers(Mapping):
     def __getitem__(self, layer: int) -> Array:
         return self.buffer[self.slot_of[layer]]
 
+    def __contains__(self, layer) -> bool:  # Mapping's default would read the layer
+        return layer in self.slot_of
+
     def __iter__(self) -> Iterator[int]:
         return iter(sorted(self.slot_of))
 
@@ -57,6 +60,11 @@ class KeptLayers(Mapping):
         part = jax.lax.dynamic_slice(flat, (jax.numpy.int32(self.slot_of[layer]), start, zero, zero),
                                      (1, count) + flat.shape[2:])
         return part[0]
+
+    def tokens(self, layer: int, start: int, stop: int) -> Array:
+        """Tokens start .. stop - 1 of every frame of one layer (static bounds) -> [B, S, stop - start, 2C],
+        with one slice of the buffer (the camera head reads token 0 this way)."""
+        return self.buffer[self.slot_of[layer], :, :, start:stop]
 
     def as_dict(self) -> dict[int, Array]:
         """{layer: [B, S, P, 2C]} (each a slice of the buffer)."""

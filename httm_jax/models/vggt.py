@@ -369,7 +369,7 @@ class VGGT(nn.Module):
         read = _to_device if on_host else (lambda t: t)
         preds: dict[str, Any] = {}
         if cfg.enable_camera:  # the trunk attends over the S frames: global view (XLA partitions it if sharded)
-            poses = CameraHead(cfg.camera_head, name="camera_head")(read(tokens[cfg.depth - 1][:, :, :1]))
+            poses = CameraHead(cfg.camera_head, name="camera_head")(read(tokens.tokens(cfg.depth - 1, 0, 1)))
             preds["pose_enc"] = poses[-1]
             preds["pose_enc_list"] = poses
         psi = 1 + cfg.num_register_tokens
