@@ -293,6 +293,7 @@ def main(argv=None) -> dict:
                     help="frame counts of the separate one-call attention measurement")
     ap.add_argument("--kept-layers-dtype", default=None, help="VGGTConfig.kept_layers_dtype override")
     ap.add_argument("--dpt-frames-chunk", type=int, default=None)
+    ap.add_argument("--mlp-chunk-tokens", type=int, default=None, help="VGGTConfig.mlp_chunk_tokens override")
     ap.add_argument("--dpt-chunks", default=None, help="comma list: the plan per dpt_frames_chunk")
     ap.add_argument("--buffer-dumps", nargs="*", default=None, help="FRAMES=DUMP_DIR pairs (see above)")
     ap.add_argument("--remat-check", action="store_true", help="does jax.checkpoint change the program?")
@@ -321,6 +322,8 @@ def main(argv=None) -> dict:
         base["kept_layers_dtype"] = args.kept_layers_dtype
     if args.dpt_frames_chunk:
         base["dpt_frames_chunk"] = args.dpt_frames_chunk
+    if args.mlp_chunk_tokens:
+        base["mlp_chunk_tokens"] = args.mlp_chunk_tokens
     chunks = [int(c) for c in args.dpt_chunks.split(",")] if args.dpt_chunks else [None]
     gb = 1e9
     patch_hw = (args.height // 14, args.width // 14)

@@ -124,6 +124,30 @@ def test_kept_layers_bf16_option():
         dataclasses.replace(cfg, kept_layers_dtype="float16")
 
 
+def test_mlp_chunk_tokens_option_same_outputs():
+    """VGGTConfig(mlp_chunk_tokens=N): the aggregator blocks' MLPs on N tokens at a time (37: ragged, the last
+    chunk overlapping) give the model's outputs exactly (per-token MLP, same products), with one scan per
+    block MLP in the program; bad values are refused."""
+    from httm_jax.models.vggt import VGGT
+
+    cfg, params = _tiny()
+    assert cfg.mlp_chunk_tokens is None
+    images = jax.random.uniform(jax.random.PRNGKey(3), (1, 3, 70, 98, 3))
+    chunked = dataclasses.replace(cfg, mlp_chunk_tokens=37, enable_track=False)
+    run = lambda c: jax.jit(lambda p, x: VGGT(c).apply(p, x))(params, images)  # noqa: E731
+    ref, got = run(dataclasses.replace(cfg, enable_track=False)), run(chunked)
+    for key in ("depth", "world_points", "pose_enc"):
+        np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(ref[key]), err_msg=key)
+    lowered = lambda c: jax.jit(lambda p, x: VGGT(c).apply(p, x)).lower(params, images).as_text()  # noqa: E731
+    hidden = int(cfg.embed_dim * cfg.mlp_ratio)
+    whole = f"tensor<1x120x{hidden}x"  # a global block's hidden over its 3 x 40 tokens (DINOv2's [3, 40] stay)
+    text, ref_text = lowered(chunked), lowered(cfg)
+    assert f"tensor<37x{hidden}x" in text and whole not in text and whole in ref_text
+    for bad in (0, 2.5, "64"):
+        with pytest.raises(ValueError, match="mlp_chunk_tokens"):
+            dataclasses.replace(cfg, mlp_chunk_tokens=bad)
+
+
 def test_heads_never_read_a_whole_kept_layer():
     """The camera head reads the camera tokens and the chunked DPT heads their chunks straight from the
     aggregator's kept-layer buffer: outside the scans no value of the program has a whole layer's shape

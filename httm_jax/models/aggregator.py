@@ -80,7 +80,8 @@ class Aggregator(nn.Module):
         c = self.config
         return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=c.qk_norm, init_values=c.init_values,
                      norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=self.compute_dtype,
-                     attention_fn=attention_fn, collect_stats=self.collect_stats and merges, parent=None)
+                     attention_fn=attention_fn, collect_stats=self.collect_stats and merges,
+                     mlp_chunk_tokens=getattr(c, "mlp_chunk_tokens", None), parent=None)
 
     def merged_layers(self) -> tuple:
         """Per global layer its merge config (None: dense); equal entries share one scan (issue 17: with

@@ -9,6 +9,7 @@ LayerScale and the residual stream always run in float32, parameters are stored 
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Optional, Sequence
 
 import jax
@@ -135,6 +136,7 @@ class Block(nn.Module):
     dtype: Any = jnp.float32
     attention_fn: Optional[Callable[..., Any]] = None  # see Attention
     collect_stats: bool = False
+    mlp_chunk_tokens: Optional[int] = None  # run the MLP on this many tokens at a time (see token_chunked)
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
@@ -147,13 +149,40 @@ class Block(nn.Module):
                       name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw)
         x = x + self._scale("ls1", y)
         y = layer_norm("norm2", self.norm_eps)(x)
-        y = Mlp(int(c * self.mlp_ratio), dtype=self.dtype, name="mlp")(y)
+        y = token_chunked(Mlp(int(c * self.mlp_ratio), dtype=self.dtype, name="mlp"), y, self.mlp_chunk_tokens,
+                          self.dtype)
         return x + self._scale("ls2", y)
 
     def _scale(self, name: str, y: Array) -> Array:
         if self.init_values:
             return LayerScale(self.init_values, name=name)(y)
         return y.astype(jnp.float32)
+
+
+def token_chunked(module: nn.Module, x: Array, chunk: Optional[int], dtype: Any) -> Array:
+    """module(x) for a per-token module (an Mlp), `chunk` tokens at a time. x [..., T, C] -> [..., T, C_out].
+
+    The tokens of all leading dims are flattened; step i covers [start, start + chunk) with start =
+    min(i * chunk, N - chunk), so the ragged last step overlaps the previous one (identical values: the module
+    is per token) and nothing is padded or sliced. Only one chunk's hidden activations are live ([chunk, 4C]
+    for the MLP instead of [N, 4C]: 17 MB a frame in fp32 at 518x392). chunk None or >= N: one call."""
+    lead, c = x.shape[:-1], x.shape[-1]
+    n = math.prod(lead)
+    if chunk is None or chunk >= n:
+        return module(x)
+    flat = x.reshape(n, c)
+    steps = -(-n // chunk)
+    out_c = jax.eval_shape(module.clone(parent=None).init_with_output, jax.random.PRNGKey(0),
+                           flat[:1])[0].shape[-1]
+
+    def body(mdl, out, i):
+        start = jnp.minimum(i * chunk, n - chunk)
+        part = mdl(jax.lax.dynamic_slice_in_dim(flat, start, chunk, axis=0))
+        return jax.lax.dynamic_update_slice_in_dim(out, part.astype(out.dtype), start, axis=0), None
+
+    scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, length=steps)
+    out, _ = scan(module, jnp.zeros((n, out_c), dtype), jnp.arange(steps))
+    return out.reshape(*lead, out_c)
 
 
 def stacked_param(module: nn.Module, name: str, block: nn.Module, depth: int, *example_args) -> Any:
@@ -190,5 +219,6 @@ def slice_stack(params: Any, start: int, stop: int) -> Any:
 
 
 __all__: Sequence[str] = (
-    "LayerScale", "Mlp", "Attention", "Block", "layer_norm", "stacked_param", "run_stacked", "slice_stack",
+    "LayerScale", "Mlp", "Attention", "Block", "layer_norm", "token_chunked", "stacked_param", "run_stacked",
+    "slice_stack",
 )

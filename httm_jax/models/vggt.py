@@ -52,8 +52,10 @@ class VGGTConfig:
     dpt_frames_chunk: frames per DPT chunk. kept_layers_dtype: storage of the aggregator layers the heads
     read ("float32", or "bfloat16": half the memory of the largest per-frame buffer, the heads still compute
     in fp32 from the rounded tokens; see benchmarks/memory_plan.py). offload_kept_layers: keep that buffer in
-    host memory (`jax.memory.Space.Host`, pinned host on GPU) while the aggregator runs; each head copies the
-    layers it reads back to the device (the CPU backend ignores the placement: same program). merge: None (dense), HTTMConfig or
+    host memory (`jax.memory.Space.Host`, pinned host on GPU); the heads copy what they read to the device
+    (the camera tokens, the DPT heads one chunk of frames a step; the CPU backend ignores the placement: same
+    program). mlp_chunk_tokens: the aggregator blocks' MLPs run on that many tokens at a time (None: all at
+    once; the [tokens, 4C] hidden is a large per-frame temporary of long sequences). merge: None (dense), HTTMConfig or
     FastVGGTConfig, applied to the global blocks listed in merge_layers (None: all of them); merge_schedule:
     per-layer (q, kv) kept fractions of an HTTM merge (`layer_merge`; None: `merge` everywhere). frame_axis:
     None, or the name of the context-mesh axis the frames are sharded over: global attention then runs
@@ -83,6 +85,7 @@ class VGGTConfig:
     dpt_frames_chunk: int = 8
     kept_layers_dtype: str = "float32"
     offload_kept_layers: bool = False
+    mlp_chunk_tokens: Optional[int] = None
     merge: MergeConfig = None
     merge_layers: Optional[tuple[int, ...]] = None
     frame_axis: Optional[str] = None
@@ -104,6 +107,8 @@ class VGGTConfig:
         if self.kept_layers_dtype not in _DTYPES:
             raise ValueError(f"kept_layers_dtype={self.kept_layers_dtype!r} is unknown: choose one of "
                              f"{', '.join(_DTYPES)}")
+        if self.mlp_chunk_tokens is not None:
+            check_int("mlp_chunk_tokens", self.mlp_chunk_tokens, 1)
         if not isinstance(self.offload_kept_layers, bool):
             raise ValueError(f"offload_kept_layers must be True or False, got {self.offload_kept_layers!r}")
         if self.dtype not in _DTYPES:
