@@ -505,7 +505,7 @@ class JaxPhase(Phase):
         except Exception:  # not every backend reports it
             return {}
         keys = ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes",
-                "generated_code_size_in_bytes")
+                "generated_code_size_in_bytes", "host_temp_size_in_bytes")
         return {k: int(getattr(m, k)) for k in keys if m is not None and hasattr(m, k)}
 
     def timed(self, fn, *args):
@@ -725,9 +725,6 @@ class JaxPhase(Phase):
             outs[off] = {k: np.asarray(v, np.float32) for k, v in out.items() if k in ("depth", "world_points",
                                                                                        "pose_enc")}
             del out
-            compiled = jax.jit(VGGT(cfg).apply).lower(params, images).compile()
-            m = compiled.memory_analysis()
-            rec["host_temp_size_in_bytes"] = int(getattr(m, "host_temp_size_in_bytes", -1) or 0)
             rec["device_memory_after"] = self.device_memory()
             recs["offloaded" if off else "on_device"] = rec
         diff = {k: float(np.abs(outs[True][k] - outs[False][k]).max() / max(np.abs(outs[False][k]).max(), 1e-6))

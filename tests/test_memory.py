@@ -133,16 +133,18 @@ def test_mlp_chunk_tokens_option_same_outputs():
     cfg, params = _tiny()
     assert cfg.mlp_chunk_tokens is None
     images = jax.random.uniform(jax.random.PRNGKey(3), (1, 3, 70, 98, 3))
-    chunked = dataclasses.replace(cfg, mlp_chunk_tokens=37, enable_track=False)
-    run = lambda c: jax.jit(lambda p, x: VGGT(c).apply(p, x))(params, images)  # noqa: E731
-    ref, got = run(dataclasses.replace(cfg, enable_track=False)), run(chunked)
-    for key in ("depth", "world_points", "pose_enc"):
-        np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(ref[key]), err_msg=key)
-    lowered = lambda c: jax.jit(lambda p, x: VGGT(c).apply(p, x)).lower(params, images).as_text()  # noqa: E731
     hidden = int(cfg.embed_dim * cfg.mlp_ratio)
     whole = f"tensor<1x120x{hidden}x"  # a global block's hidden over its 3 x 40 tokens (DINOv2's [3, 40] stay)
-    text, ref_text = lowered(chunked), lowered(cfg)
-    assert f"tensor<37x{hidden}x" in text and whole not in text and whole in ref_text
+    outs = {}
+    for chunk in (None, 37):
+        lowered = jax.jit(lambda p, x, c=chunk: VGGT(dataclasses.replace(cfg, mlp_chunk_tokens=c, enable_track=False))
+                          .apply(p, x)).lower(params, images)
+        text = lowered.as_text()
+        assert (whole in text) == (chunk is None), chunk
+        assert (f"tensor<37x{hidden}x" in text) == (chunk == 37)   # one chunk's hidden only
+        outs[chunk] = lowered.compile()(params, images)
+    for key in ("depth", "world_points", "pose_enc"):
+        np.testing.assert_array_equal(np.asarray(outs[37][key]), np.asarray(outs[None][key]), err_msg=key)
     for bad in (0, 2.5, "64"):
         with pytest.raises(ValueError, match="mlp_chunk_tokens"):
             dataclasses.replace(cfg, mlp_chunk_tokens=bad)
