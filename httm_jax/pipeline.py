@@ -187,19 +187,21 @@ class StagedForward:
         self.chunk = min(int(c.dpt_frames_chunk), self.num_frames)
         self.psi = 1 + c.num_register_tokens
         p = params["params"] if "params" in params else params
-        aggregator = Aggregator(c, c.output_layers())
+        # the aggregator returns its kept-layer buffer (no copies of the layers); the heads read slices of it
+        aggregator = Aggregator(c, c.output_layers(), kept_buffer=True)
 
         def agg(pp, x):
             return aggregator.apply({"params": pp}, x)
 
         self._agg = jax.jit(agg).lower(p["aggregator"], batch).compile()
-        tokens = jax.eval_shape(agg, p["aggregator"], batch)
+        kept = jax.eval_shape(agg, p["aggregator"], batch)
+        layer_shape, dtype = kept.buffer.shape[1:], kept.buffer.dtype
         self._heads = {}
         if c.enable_camera:
             cam = CameraHead(c.camera_head)
             self._cam = jax.jit(lambda pp, t: cam.apply({"params": pp}, t)[-1]).lower(
-                p["camera_head"], tokens[c.depth - 1]).compile()
-        chunk_tokens = {k: jax.ShapeDtypeStruct((1, self.chunk, *v.shape[2:]), v.dtype) for k, v in tokens.items()}
+                p["camera_head"], jax.ShapeDtypeStruct((*layer_shape[:2], 1, layer_shape[3]), dtype)).compile()
+        chunk_tokens = {k: jax.ShapeDtypeStruct((1, self.chunk, *layer_shape[2:]), dtype) for k in kept}
         chunk_images = jax.ShapeDtypeStruct((1, self.chunk, *batch.shape[2:]), batch.dtype)
         for name, on, hcfg, keys in (("depth_head", c.enable_depth, c.depth_head_config, ("depth", "depth_conf")),
                                      ("point_head", c.enable_point, c.point_head_config,
@@ -235,14 +237,15 @@ class StagedForward:
         step("aggregator")
         out: dict[str, Any] = {}
         if self.config.enable_camera:
-            out["pose_enc"] = jax.block_until_ready(self._cam(p["camera_head"], tokens[self.config.depth - 1]))
+            out["pose_enc"] = jax.block_until_ready(self._cam(p["camera_head"],
+                                                              tokens.tokens(self.config.depth - 1, 0, 1)))
             step("camera head")
         s, chunk = self.num_frames, self.chunk
         starts = [min(i * chunk, s - chunk) for i in range(-(-s // chunk))]
         for name, (fn, keys, layers) in self._heads.items():
             parts = []
             for k, a in enumerate(starts):
-                tok = {i: tokens[i][:, a:a + chunk] for i in layers}
+                tok = {i: tokens.frames(i, a, chunk)[None] for i in layers}  # batch 1: frames a .. a + chunk
                 res = jax.block_until_ready(fn(p[name], tok, batch[:, a:a + chunk]))
                 lo = 0 if k == 0 else (starts[k - 1] + chunk) - a          # skip the overlap
                 parts.append([r[:, lo:] for r in res])
