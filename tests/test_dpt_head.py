@@ -95,10 +95,11 @@ def test_frames_chunk_does_not_change_results(tiny, depth, chunk):
     np.testing.assert_allclose(np.asarray(c), np.asarray(c8), rtol=1e-6, atol=0)
 
 
-@pytest.mark.parametrize("chunk", [1, 3, None])
-def test_kept_layers_buffer_input(tiny, depth, chunk):
+def test_kept_layers_buffer_input(tiny, depth):
     """The aggregator's buffer (`KeptLayers`: layers in slots of [slots, B, S, P, 2C], here in shuffled slots
-    beside an unused one) gives the dict input's result exactly, read chunk by chunk from the buffer."""
+    beside an unused one) gives the dict input's result exactly, read chunk by chunk from the buffer (chunks of
+    3 of the 4 frames: the ragged last chunk overlaps; the one-chunk path runs in every model test)."""
+    chunk = 3
     from httm_jax.models.kept import KeptLayers
 
     model, params, _ = depth
