@@ -9,7 +9,8 @@ Memory (as FastVGGT's VGGT*): only the layers the heads read are kept. The depth
 buffer in place; no other layer is stacked, and layers after the last requested one are never computed.
 The buffer's dtype is `config.kept_layers_dtype` (bf16 halves it; the heads read the rounded tokens).
 With `config.offload_kept_layers` the buffer lives in host memory (`jax.memory.Space.Host`): every layer
-is put to the host before it is written into it, and the returned layers are host-resident.
+is put to the host before it is written into it, and the returned layers are host-resident (with
+`kept_buffer`, a `KeptLayers` whose reads return device copies of what they read).
 """
 
 from __future__ import annotations
@@ -180,8 +181,10 @@ class Aggregator(nn.Module):
             (tokens, buf), ys = jax.lax.scan(layer, (tokens, buf), xs)
             if sow:
                 run_stats.append({"layer": jnp.arange(start, stop, dtype=jnp.int32), **ys})
-        kept_layers = KeptLayers(buf, {layer_idx: i for i, layer_idx in enumerate(wanted)})
-        layers = kept_layers if self.kept_buffer else kept_layers.as_dict()
+        if self.kept_buffer:
+            layers = KeptLayers(buf, {layer_idx: i for i, layer_idx in enumerate(wanted)}, on_host=offload)
+        else:  # host-resident slices when offloaded
+            layers = {layer_idx: buf[i] for i, layer_idx in enumerate(wanted)}
         if not self.collect_stats:
             return layers
         stats = {}

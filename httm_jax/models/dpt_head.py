@@ -292,16 +292,15 @@ class Scratch(nn.Module):
 class DPTHead(nn.Module):
     """VGGT's DPT head.
 
-    __call__(tokens_by_layer, images, patch_start_idx, frames_chunk=8, tokens_on_host=False):
+    __call__(tokens_by_layer, images, patch_start_idx, frames_chunk=8):
       tokens_by_layer: {layer index: [B, S, P, dim_in]} aggregator outputs (only config.intermediate_layer_idx
         are read; a list of every layer also works), P = patch_start_idx + (H // patch_size) * (W // patch_size).
-        A `KeptLayers` (the aggregator's buffer) is read chunk by chunk straight from the buffer.
+        A `KeptLayers` (the aggregator's buffer) is read chunk by chunk straight from the buffer (device copies
+        of each chunk when the buffer is in host memory, `VGGTConfig.offload_kept_layers`).
       images: [B, S, H, W, 3] (only H and W are used).
       patch_start_idx: static int, number of special tokens per frame.
       frames_chunk: frames (over B*S) processed per step (static int; None = all at once). Frames are
         independent, so the result does not depend on it; it bounds the full-resolution intermediates.
-      tokens_on_host: the layers live in host memory (`VGGTConfig.offload_kept_layers`): each step moves only
-        its chunk of frames to the device (`jax.device_put(..., Space.Device)` of the step's slice).
     Returns (preds [B, S, H', W', output_dim - 1], conf [B, S, H', W']), or features
     [B, S, H', W', features] when feature_only, with H' = (H // patch_size) * patch_size // down_ratio (W' alike).
     """
@@ -347,7 +346,7 @@ class DPTHead(nn.Module):
         return activate_head(self.scratch.predict(out), cfg.activation, cfg.conf_activation)
 
     def __call__(self, tokens_by_layer: Mapping[int, jnp.ndarray], images: jnp.ndarray, patch_start_idx: int,
-                 frames_chunk: int | None = 8, tokens_on_host: bool = False):
+                 frames_chunk: int | None = 8):
         cfg = self.config
         if images.ndim != 5:
             raise ValueError(f"images must be [B, S, H, W, 3] (channels-last), got shape {images.shape}")
@@ -388,22 +387,22 @@ class DPTHead(nn.Module):
         _check_pos_int_arg("frames_chunk", frames_chunk)
         chunk = min(int(frames_chunk), n_frames)
         n_steps = math.ceil(n_frames / chunk)
-        to_device = (lambda t: jax.device_put(t, jax.memory.Space.Device)) if tokens_on_host else (lambda t: t)
         if kept is not None:  # the chunks are read from the buffer (the whole sequence: one chunk)
             read = lambda start, n: tuple(kept.frames(i, start, n) for i in cfg.intermediate_layer_idx)  # noqa: E731
+            in_dtype = kept.buffer.dtype
         else:
             read = lambda start, n: tuple(jax.lax.dynamic_slice_in_dim(t, start, n, axis=0) for t in tokens)  # noqa: E731
+            in_dtype = tokens[0].dtype
         if n_steps == 1:
-            outs = self._frames(tuple(to_device(t)[:, patch_start_idx:] for t in read(0, n_frames)), height, width)
+            outs = self._frames(tuple(t[:, patch_start_idx:] for t in read(0, n_frames)), height, width)
         else:
-            outs = self._chunked(read, n_frames, patch_start_idx, height, width, chunk, n_steps, to_device)
+            outs = self._chunked(read, in_dtype, n_frames, patch_start_idx, height, width, chunk, n_steps)
         outs = tuple(o.reshape(b, s, *o.shape[1:]) for o in outs)
         return outs[0] if cfg.feature_only else outs
 
-    def _chunked(self, read, n_frames, patch_start_idx, height, width, chunk, n_steps, to_device=lambda t: t):
+    def _chunked(self, read, in_dtype, n_frames, patch_start_idx, height, width, chunk, n_steps):
         """Run `_frames` on `chunk` frames at a time inside a scan (one compiled body, bounded memory).
-        read(start, n) -> the 4 layers' frames start .. start + n - 1, each [n, P, dim_in];
-        to_device(step's slice of a layer) -> its device copy (identity unless the layers are on the host).
+        read(start, n) -> the 4 layers' frames start .. start + n - 1, each [n, P, dim_in] of `in_dtype`.
 
         Step i covers frames [start, start + chunk) with start = min(i * chunk, F - chunk): the ragged last
         chunk overlaps the previous one instead of being padded, and writes identical values on the overlap,
@@ -413,14 +412,14 @@ class DPTHead(nn.Module):
 
         def body(mdl, bufs, step):
             start = jnp.minimum(step * chunk, n_frames - chunk)
-            part = tuple(to_device(t)[:, psi:] for t in read(start, chunk))
+            part = tuple(t[:, psi:] for t in read(start, chunk))
             outs = mdl._frames(part, height, width)
             bufs = tuple(jax.lax.dynamic_update_slice_in_dim(buf, o.astype(buf.dtype), start, axis=0)
                          for buf, o in zip(bufs, outs))
             return bufs, None
 
         # Output buffers [F, h, w, ...] filled chunk by chunk (the params are fp32, so the outputs are too).
-        dtype = jnp.result_type(jax.eval_shape(lambda: read(0, 1))[0].dtype, jnp.float32)
+        dtype = jnp.result_type(in_dtype, jnp.float32)
         size = self.output_size(height, width)
         cfg = self.config
         if cfg.feature_only:

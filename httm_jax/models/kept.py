@@ -6,6 +6,9 @@ head's chunk scan: 4 layers x 34 MB a frame in fp32 at 518x392). `frames(layer, 
 frames (over B*S) of one layer straight from the buffer with one dynamic slice, so a chunked head holds only its
 chunk. A registered pytree (the buffer is its one leaf; the slot table is static), and a read-only Mapping
 {layer: [B, S, P, 2C]} for code that wants whole layers.
+
+on_host: the buffer lives in host memory (`VGGTConfig.offload_kept_layers`); every read then returns a device
+copy of what it read (only that part moves), so the heads need not know where the buffer is.
 """
 
 from __future__ import annotations
@@ -19,23 +22,28 @@ Array = jax.Array
 
 @jax.tree_util.register_pytree_node_class
 class KeptLayers(Mapping):
-    """buffer [slots, B, S, P, 2C] and slot_of {layer: slot index} (static)."""
+    """buffer [slots, B, S, P, 2C], slot_of {layer: slot index} and on_host (both static)."""
 
-    def __init__(self, buffer: Array, slot_of: Mapping[int, int]):
+    def __init__(self, buffer: Array, slot_of: Mapping[int, int], on_host: bool = False):
         self.buffer = buffer
         self.slot_of = dict(slot_of)
+        self.on_host = bool(on_host)
 
     # -- pytree
     def tree_flatten(self):
-        return (self.buffer,), tuple(sorted(self.slot_of.items()))
+        return (self.buffer,), (tuple(sorted(self.slot_of.items())), self.on_host)
 
     @classmethod
     def tree_unflatten(cls, aux, children):
-        return cls(children[0], dict(aux))
+        return cls(children[0], dict(aux[0]), aux[1])
+
+    def _read(self, part: Array) -> Array:
+        """What a read returns: `part` itself, or its device copy when the buffer is on the host."""
+        return jax.device_put(part, jax.memory.Space.Device) if self.on_host else part
 
     # -- Mapping {layer: [B, S, P, 2C]}
     def __getitem__(self, layer: int) -> Array:
-        return self.buffer[self.slot_of[layer]]
+        return self._read(self.buffer[self.slot_of[layer]])
 
     def __contains__(self, layer) -> bool:  # Mapping's default would read the layer
         return layer in self.slot_of
@@ -59,12 +67,12 @@ class KeptLayers(Mapping):
         zero = jax.numpy.zeros((), jax.numpy.int32)
         part = jax.lax.dynamic_slice(flat, (jax.numpy.int32(self.slot_of[layer]), start, zero, zero),
                                      (1, count) + flat.shape[2:])
-        return part[0]
+        return self._read(part[0])
 
     def tokens(self, layer: int, start: int, stop: int) -> Array:
         """Tokens start .. stop - 1 of every frame of one layer (static bounds) -> [B, S, stop - start, 2C],
         with one slice of the buffer (the camera head reads token 0 this way)."""
-        return self.buffer[self.slot_of[layer], :, :, start:stop]
+        return self._read(self.buffer[self.slot_of[layer], :, :, start:stop])
 
     def as_dict(self) -> dict[int, Array]:
         """{layer: [B, S, P, 2C]} (each a slice of the buffer)."""

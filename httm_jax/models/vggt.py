@@ -339,11 +339,6 @@ def check_inputs(images: Any, query_points: Any, patch_size: int) -> tuple[Array
 
 
 # -------------------------------------------------------------------- model
-def _to_device(x: Array) -> Array:
-    """A device copy of a host-resident array (`offload_kept_layers`)."""
-    return jax.device_put(x, jax.memory.Space.Device)
-
-
 class VGGT(nn.Module):
     """images [B, S, H, W, 3] (or [S, H, W, 3]) in [0, 1], optional query_points [B, N, 2] (or [N, 2]) in
     pixels (x, y) -> dict of predictions:
@@ -367,14 +362,12 @@ class VGGT(nn.Module):
         agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, global_attention=cfg.global_attention(),
                          kept_buffer=True, name="aggregator")(images)
         tokens, merge_stats = agg if return_stats else (agg, None)
-        # tokens: the aggregator's KeptLayers buffer. offload_kept_layers: it sits in host memory; the camera
-        # head reads a device copy of the camera tokens, the DPT heads one of each chunk of frames (whole
-        # layers under frame sharding), the track head and return_aggregator whole layers
-        on_host = cfg.offload_kept_layers
-        read = _to_device if on_host else (lambda t: t)
+        # tokens: the aggregator's KeptLayers buffer (in host memory with offload_kept_layers: each read is a
+        # device copy of what it read). The camera head reads the camera tokens, the DPT heads each chunk of
+        # frames (whole layers under frame sharding), the track head and return_aggregator whole layers.
         preds: dict[str, Any] = {}
         if cfg.enable_camera:  # the trunk attends over the S frames: global view (XLA partitions it if sharded)
-            poses = CameraHead(cfg.camera_head, name="camera_head")(read(tokens.tokens(cfg.depth - 1, 0, 1)))
+            poses = CameraHead(cfg.camera_head, name="camera_head")(tokens.tokens(cfg.depth - 1, 0, 1))
             preds["pose_enc"] = poses[-1]
             preds["pose_enc_list"] = poses
         psi = 1 + cfg.num_register_tokens
@@ -382,19 +375,18 @@ class VGGT(nn.Module):
                 (cfg.enable_depth, "depth_head", cfg.depth_head_config(), ("depth", "depth_conf")),
                 (cfg.enable_point, "point_head", cfg.point_head_config(), ("world_points", "world_points_conf"))):
             if on:
-                # unsharded: the head reads its chunks straight from the kept buffer (on the host too);
-                # under frame sharding it gets its layers (device copies), split over the shards
+                # unsharded: the head reads its chunks straight from the kept buffer; under frame sharding it
+                # gets its layers, split over the shards
                 direct = cfg.frame_sharding() is None or self.is_initializing()
-                layers = tokens if direct else {i: read(tokens[i]) for i in head_cfg.intermediate_layer_idx}
+                layers = tokens if direct else {i: tokens[i] for i in head_cfg.intermediate_layer_idx}
                 preds[keys[0]], preds[keys[1]] = self.per_frame(
                     DPTHead(head_cfg, name=name), layers, images,
-                    lambda m, t, i: m(t, i, psi, frames_chunk=cfg.dpt_frames_chunk,
-                                      tokens_on_host=direct and on_host))
+                    lambda m, t, i: m(t, i, psi, frames_chunk=cfg.dpt_frames_chunk))
         if cfg.enable_track and (query_points is not None or self.is_initializing()):
             # init without query points still creates the track head's params (from one dummy point)
             queries = jnp.zeros((images.shape[0], 1, 2), jnp.float32) if query_points is None else query_points
             track = TrackHead(cfg.track_head, name="track_head")
-            layers = {i: read(tokens[i]) for i in cfg.track_head.intermediate_layer_idx}
+            layers = {i: tokens[i] for i in cfg.track_head.intermediate_layer_idx}
             track.check_inputs(images, queries)
             fmaps = self.per_frame(track, layers, images, lambda m, t, i: m.feature_extractor(t, i, psi))
             # the tracker attends over time and samples frame 0's features: global view
@@ -405,7 +397,7 @@ class VGGT(nn.Module):
         if return_stats:
             preds["merge_stats"] = merge_stats
         if return_aggregator:
-            preds["aggregator"] = {k: read(tokens[k]) for k in tokens}  # device copies if offloaded
+            preds["aggregator"] = tokens.as_dict()  # device copies if offloaded
         return preds
 
 
