@@ -488,13 +488,13 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
         rdt = stored_dt if sums is not None else dt           # verify the stored bytes, then cast
         if key in sources:                                    # read the whole stack once, on the host
             src = sources[key][0]
-            p, shape, sharding_p = tuple(src.split("/")), tuple(manifest["leaves"][src][0]), host
+            tp, shape, sharding_p = tuple(src.split("/")), tuple(manifest["leaves"][src][0]), host
         else:
-            shape, sharding_p = tuple(leaf.shape), shardings[p]
-        target[p] = jax.ShapeDtypeStruct(shape, dt, sharding=sharding_p)
+            tp, shape, sharding_p = p, tuple(leaf.shape), shardings[p]
+        target[tp] = jax.ShapeDtypeStruct(shape, dt, sharding=sharding_p)
         if rdt != dt:
-            casts[p] = dt
-        restore_args[p] = ocp.ArrayRestoreArgs(sharding=sharding_p, global_shape=shape, dtype=rdt)
+            casts[tp] = dt
+        restore_args[tp] = ocp.ArrayRestoreArgs(sharding=sharding_p, global_shape=shape, dtype=rdt)
 
     def check_group(group: dict) -> dict:
         if sums is None:

@@ -150,7 +150,7 @@ class Block(nn.Module):
         x = x + self._scale("ls1", y)
         y = layer_norm("norm2", self.norm_eps)(x)
         y = token_chunked(Mlp(int(c * self.mlp_ratio), dtype=self.dtype, name="mlp"), y, self.mlp_chunk_tokens,
-                          self.dtype)
+                          c, self.dtype)
         return x + self._scale("ls2", y)
 
     def _scale(self, name: str, y: Array) -> Array:
@@ -159,8 +159,9 @@ class Block(nn.Module):
         return y.astype(jnp.float32)
 
 
-def token_chunked(module: nn.Module, x: Array, chunk: Optional[int], dtype: Any) -> Array:
-    """module(x) for a per-token module (an Mlp), `chunk` tokens at a time. x [..., T, C] -> [..., T, C_out].
+def token_chunked(module: nn.Module, x: Array, chunk: Optional[int], out_features: int, dtype: Any) -> Array:
+    """module(x) for a per-token module (an Mlp), `chunk` tokens at a time. x [..., T, C] -> [..., T,
+    out_features] in `dtype` (the module's output channels and dtype).
 
     The tokens of all leading dims are flattened; step i covers [start, start + chunk) with start =
     min(i * chunk, N - chunk), so the ragged last step overlaps the previous one (identical values: the module
@@ -172,17 +173,14 @@ def token_chunked(module: nn.Module, x: Array, chunk: Optional[int], dtype: Any)
         return module(x)
     flat = x.reshape(n, c)
     steps = -(-n // chunk)
-    out_c = jax.eval_shape(module.clone(parent=None).init_with_output, jax.random.PRNGKey(0),
-                           flat[:1])[0].shape[-1]
-
     def body(mdl, out, i):
         start = jnp.minimum(i * chunk, n - chunk)
         part = mdl(jax.lax.dynamic_slice_in_dim(flat, start, chunk, axis=0))
         return jax.lax.dynamic_update_slice_in_dim(out, part.astype(out.dtype), start, axis=0), None
 
     scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, length=steps)
-    out, _ = scan(module, jnp.zeros((n, out_c), dtype), jnp.arange(steps))
-    return out.reshape(*lead, out_c)
+    out, _ = scan(module, jnp.zeros((n, out_features), dtype), jnp.arange(steps))
+    return out.reshape(*lead, out_features)
 
 
 def stacked_param(module: nn.Module, name: str, block: nn.Module, depth: int, *example_args) -> Any:
