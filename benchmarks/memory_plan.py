@@ -85,16 +85,13 @@ def attention_memory(frames: int, method: str, dtype: str, patch_hw: tuple[int, 
     import jax
     import jax.numpy as jnp
 
-    from httm_jax.ops import dense_attention, fastvggt_attention, httm_attention
+    from httm_jax.ops.merge import merge_attention
 
     cfg = _method_config(method)
     length = frames * (num_special + patch_hw[0] * patch_hw[1])
     sd = jax.ShapeDtypeStruct((1, heads, length, head_dim), jnp.dtype(dtype))
     xs = jax.ShapeDtypeStruct((1, length, heads * head_dim), jnp.float32)
-    fn = {"dense": lambda q, k, v, x: dense_attention(q, k, v),
-          "httm": lambda q, k, v, x: httm_attention(q, k, v, num_frames=frames, config=cfg),
-          "fastvggt": lambda q, k, v, x: fastvggt_attention(q, k, v, x, num_frames=frames, patch_hw=patch_hw,
-                                                            config=cfg)}[method]
+    fn = lambda q, k, v, x: merge_attention(q, k, v, x, merge=cfg, num_frames=frames, patch_hw=patch_hw)  # noqa: E731
     t0 = time.perf_counter()
     m = jax.jit(fn).lower(sd, sd, sd, xs).compile().memory_analysis()
     qkv = 3 * sd.size * sd.dtype.itemsize
@@ -106,7 +103,7 @@ def _projected_attention_memory(frames, method, dtype, patch_hw, heads, head_dim
     import jax
     import jax.numpy as jnp
 
-    from httm_jax.ops import dense_attention, fastvggt_attention, httm_attention
+    from httm_jax.ops.merge import merge_attention
 
     cfg = None if method == "none" else _method_config(method)
     length, c = frames * (num_special + patch_hw[0] * patch_hw[1]), heads * head_dim
@@ -116,11 +113,8 @@ def _projected_attention_memory(frames, method, dtype, patch_hw, heads, head_dim
         q, k, v = (x @ w).reshape(1, length, 3, heads, head_dim).transpose(2, 0, 3, 1, 4)
         if method == "none":
             return q, k, v
-        call = {"dense": lambda: dense_attention(q, k, v),
-                "httm": lambda: httm_attention(q, k, v, num_frames=frames, config=cfg),
-                "fastvggt": lambda: fastvggt_attention(q, k, v, x.astype(jnp.float32), num_frames=frames,
-                                                       patch_hw=patch_hw, config=cfg)}[method]
-        return call().transpose(0, 2, 1, 3).reshape(1, length, c)
+        out = merge_attention(q, k, v, x.astype(jnp.float32), merge=cfg, num_frames=frames, patch_hw=patch_hw)
+        return out.transpose(0, 2, 1, 3).reshape(1, length, c)
 
     t0 = time.perf_counter()
     m = jax.jit(fn).lower(jax.ShapeDtypeStruct((1, length, c), dt),
