@@ -26,13 +26,10 @@ def setup_jax(precision: str = "highest", cache: bool = True) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
-def write_json(obj: dict, path: str | os.PathLike | None, default_name: str) -> pathlib.Path:
-    p = pathlib.Path(path) if path else RESULTS / default_name
-    if p.suffix != ".json":
-        p = p / default_name
-    p.parent.mkdir(parents=True, exist_ok=True)
-    from httm_jax.safety import dumps_strict   # strict JSON: non-finite numbers become null
+def write_result(obj: dict, path: str | os.PathLike | None, default_name: str) -> pathlib.Path:
+    """Strict JSON at `path` (default: benchmarks/results/default_name; see httm_jax.io.jsonfile), announced."""
+    from httm_jax.io.jsonfile import write_json
 
-    p.write_text(dumps_strict(obj, indent=1))
+    p = write_json(obj, path or RESULTS / default_name, default_name)
     print(f"\nwrote {p}")
     return p

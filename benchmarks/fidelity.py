@@ -19,9 +19,9 @@ import dataclasses
 import numpy as np
 
 try:
-    from benchmarks._common import FRAMES, ROOT, machine, print_table, setup_jax, write_json
+    from benchmarks._common import FRAMES, ROOT, machine, print_table, setup_jax, write_result
 except ImportError:  # run as a script: benchmarks/ is sys.path[0]
-    from _common import FRAMES, ROOT, machine, print_table, setup_jax, write_json
+    from _common import FRAMES, ROOT, machine, print_table, setup_jax, write_result
 
 SCENES = {"kitchen": 25, "llff_fern": 20, "room": 8}
 TINY = ROOT / "tests" / "fixtures" / "tiny"
@@ -32,8 +32,8 @@ def methods():
 
     return {
         "dense": None,
-        "httm": HTTMConfig(q_merge_ratio=0.9, q_outlier_ratio=0.1, kv_merge_ratio=0.7),
-        "httm_no_outliers": HTTMConfig(q_merge_ratio=0.8, q_outlier_ratio=0.0, kv_merge_ratio=0.7),
+        "httm": HTTMConfig.from_keep(0.2, 0.3),
+        "httm_no_outliers": HTTMConfig.from_keep(0.2, 0.3, q_outlier_ratio=0.0),
         "fastvggt": FastVGGTConfig(),
     }
 
@@ -59,7 +59,9 @@ def load_frames(scene: str, frames: int, width: int) -> np.ndarray:
     """[S, H, W, 3] in [0, 1]: the bundled 518-wide JPEGs, resized to `width` (multiple of 14) if smaller."""
     from PIL import Image
 
-    files = sorted((FRAMES / scene).iterdir())[:frames]
+    from httm_jax.utils.preprocess import list_images
+
+    files = list_images(FRAMES / scene)[:frames]
     out = []
     for f in files:
         im = Image.open(f).convert("RGB")
@@ -133,7 +135,7 @@ def main(argv=None):
     cols = ["model", "scene", "frames", "hw", "method", "tokens_last", "tokens_mean", "depth", "world_points",
             "pose_enc", "quality_q", "quality_k"]
     print_table(rows, cols, title="relative error vs dense (lower is better); merge quality = p10 cosine")
-    write_json({"benchmark": "fidelity", "machine": machine(), "args": vars(args), "rows": rows,
+    write_result({"benchmark": "fidelity", "machine": machine(), "args": vars(args), "rows": rows,
                 "per_layer": per_layer}, args.out, "fidelity.json")
 
 

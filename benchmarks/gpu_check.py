@@ -40,6 +40,8 @@ import traceback
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+from httm_jax.ops.config import merge_config  # noqa: E402
+
 FIXTURES = ROOT / "tests" / "fixtures"
 JSON_NAME, LOG_NAME = "gpu_check.json", "gpu_check.log"
 SCHEMA = 1
@@ -489,11 +491,6 @@ class JaxPhase(Phase):
             log(f"params from {path.name}: {len(names)} tensors in {time.time() - t:.1f} s")
         return self._params
 
-    def merge_config(self, method: str):
-        from httm_jax import FastVGGTConfig, HTTMConfig
-
-        return {"dense": None, "fastvggt": FastVGGTConfig(), "httm": HTTMConfig()}[method]
-
     def device_memory(self) -> dict:
         stats = self.jax.devices()[0].memory_stats() or {}
         return {k: stats[k] for k in ("peak_bytes_in_use", "bytes_in_use", "bytes_limit") if k in stats}
@@ -689,7 +686,7 @@ class JaxPhase(Phase):
         _, method, slot = item.split(":")
         frames = self.scale.frames[slot]
         params = self.params()
-        cfg = dataclasses.replace(self._base, merge=self.merge_config(method))
+        cfg = dataclasses.replace(self._base, merge=merge_config(method))
         images = jax.random.uniform(jax.random.PRNGKey(frames), (1, frames, self.scale.height, self.scale.width, 3))
         out, rec = self.timed(VGGT(cfg).apply, params, images)
         finite = all(bool(jnp.all(jnp.isfinite(v))) for k, v in out.items()
@@ -720,7 +717,7 @@ class JaxPhase(Phase):
         images = jax.random.uniform(jax.random.PRNGKey(frames), (1, frames, self.scale.height, self.scale.width, 3))
         outs, recs = {}, {}
         for off in (False, True):
-            cfg = dataclasses.replace(self._base, merge=self.merge_config("httm"), offload_kept_layers=off)
+            cfg = dataclasses.replace(self._base, merge=merge_config("httm"), offload_kept_layers=off)
             out, rec = self.timed(VGGT(cfg).apply, params, images)
             outs[off] = {k: np.asarray(v, np.float32) for k, v in out.items() if k in ("depth", "world_points",
                                                                                        "pose_enc")}
@@ -751,7 +748,7 @@ class JaxPhase(Phase):
         shape = (1, heads, frames * p, e)
         q, k, v = (jax.random.normal(kk, shape, jnp.bfloat16) for kk in keys[:3])
         x = jax.random.normal(keys[3], (1, frames * p, cfg.embed_dim), jnp.bfloat16)
-        m = self.merge_config(method)
+        m = merge_config(method)
         fn = lambda q, k, v, x: merge_attention(q, k, v, x, merge=m, num_frames=frames, patch_hw=(hp, wp))  # noqa: E731
         return fn, (q, k, v, x)
 

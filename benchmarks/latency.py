@@ -17,7 +17,7 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout without install
     sys.path.insert(0, str(ROOT))
 
 from httm_jax.bench import (METHODS, aggregator_flops, global_attention_call, keep_fractions,  # noqa: E402,F401
-                            merge_config, run)
+                            merge_of, run)
 from httm_jax import bench as _bench  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"

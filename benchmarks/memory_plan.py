@@ -36,12 +36,7 @@ import json
 import time
 
 from benchmarks import _common as C
-
-
-def _method_config(method: str):
-    from httm_jax.ops import FastVGGTConfig, HTTMConfig
-
-    return {"dense": None, "httm": HTTMConfig(), "fastvggt": FastVGGTConfig()}[method]
+from httm_jax.ops.config import merge_config
 
 
 def model_memory(frames: int, method: str, dtype: str, height: int, width: int, **overrides) -> dict:
@@ -51,7 +46,7 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
 
     from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
 
-    cfg = VGGTConfig(merge=_method_config(method), dtype=dtype, enable_track=False, **overrides)
+    cfg = VGGTConfig(merge=merge_config(method), dtype=dtype, enable_track=False, **overrides)
     params = abstract_params(cfg)
     images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
     model = VGGT(cfg)
@@ -87,7 +82,7 @@ def attention_memory(frames: int, method: str, dtype: str, patch_hw: tuple[int, 
 
     from httm_jax.ops.merge import merge_attention
 
-    cfg = _method_config(method)
+    cfg = merge_config(method)
     length = frames * (num_special + patch_hw[0] * patch_hw[1])
     sd = jax.ShapeDtypeStruct((1, heads, length, head_dim), jnp.dtype(dtype))
     xs = jax.ShapeDtypeStruct((1, length, heads * head_dim), jnp.float32)
@@ -105,7 +100,7 @@ def _projected_attention_memory(frames, method, dtype, patch_hw, heads, head_dim
 
     from httm_jax.ops.merge import merge_attention
 
-    cfg = None if method == "none" else _method_config(method)
+    cfg = None if method == "none" else merge_config(method)
     length, c = frames * (num_special + patch_hw[0] * patch_hw[1]), heads * head_dim
     dt = jnp.dtype(dtype)
 
@@ -155,7 +150,7 @@ def remat_check(frames: int, method: str, dtype: str, height: int, width: int) -
     from httm_jax.models import aggregator
     from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
 
-    cfg = VGGTConfig(merge=_method_config(method), dtype=dtype, enable_track=False)
+    cfg = VGGTConfig(merge=merge_config(method), dtype=dtype, enable_track=False)
     params = abstract_params(cfg)
     images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
     texts, wrapped = {}, 0

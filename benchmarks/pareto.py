@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import time
 
+from httm_jax.io.jsonfile import write_json
 from httm_jax.ops.config import HTTMConfig
 
 try:
@@ -93,10 +94,10 @@ def main(argv=None):
                        base_merge=dataclasses.asdict(base_merge),
                        title=f"{model_name} / {scene} ({n} frames, {images.shape[1]}x{images.shape[2]})")
             studies.append(res)
-            study.write_json({"benchmark": "pareto", "machine": machine(), "args": vars(args),
-                              "studies": studies}, args.out)
-    path = study.write_json({"benchmark": "pareto", "machine": machine(), "args": vars(args), "studies": studies},
-                            args.out)
+            write_json({"benchmark": "pareto", "machine": machine(), "args": vars(args),
+                        "studies": studies}, args.out)
+    path = write_json({"benchmark": "pareto", "machine": machine(), "args": vars(args), "studies": studies},
+                      args.out)
     print(f"wrote {path}")
     print(f"wrote {study.plot_pareto(studies, path.with_suffix('.png'), error=args.error)}")
 

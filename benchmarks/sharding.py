@@ -47,7 +47,7 @@ if ARGS is not None and "--xla_force_host_platform_device_count" not in os.envir
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                f" --xla_force_host_platform_device_count={ARGS.cpu_devices}")
 
-from _common import machine, print_table, setup_jax, time_fn, write_json  # noqa: E402
+from _common import machine, print_table, setup_jax, time_fn, write_result  # noqa: E402
 
 def gpu_note() -> str:
     """What a multi-GPU user runs, with the interconnect time the volume table implies (arithmetic)."""
@@ -279,7 +279,7 @@ def main(args) -> None:
                            if jax.default_backend() == "cpu" else ""))
         out["wall"] = wall
     print("\n" + note)
-    write_json(out, args.out, "sharding.json")
+    write_result(out, args.out, "sharding.json")
 
 
 if __name__ == "__main__":

@@ -35,9 +35,9 @@ import time
 import types
 
 try:
-    from benchmarks._common import FRAMES, RESULTS, machine, print_table, setup_jax, write_json
+    from benchmarks._common import FRAMES, RESULTS, machine, print_table, setup_jax, write_result
 except ImportError:  # run as a script: benchmarks/ is on sys.path
-    from _common import FRAMES, RESULTS, machine, print_table, setup_jax, write_json
+    from _common import FRAMES, RESULTS, machine, print_table, setup_jax, write_result
 
 STAGES = ("patch_embed", "blocks", "camera_head", "depth_head", "point_head", "forward")
 
@@ -143,55 +143,36 @@ class JaxStages:
     def __init__(self, cfg, params, images, inputs=None):
         import jax
         import jax.numpy as jnp
-        import numpy as np
 
-        from httm_jax.models.aggregator import IMAGE_MEAN, IMAGE_STD, Aggregator, special_tokens
+        from httm_jax.models.aggregator import Aggregator, frame_tokens, normalize
         from httm_jax.models.camera_head import CameraHead
         from httm_jax.models.dino import DinoViT
         from httm_jax.models.dpt_head import DPTHead
-        from httm_jax.models.rope import grid_positions
         from httm_jax.models.vggt import VGGT
 
         self.jax = jax
         p = params["params"]
         pa = p["aggregator"]
         b, s, height, width, _ = images.shape
-        psz, reg = cfg.patch_size, cfg.num_register_tokens
-        psi = 1 + reg
+        psz = cfg.patch_size
+        psi = 1 + cfg.num_register_tokens
         self.images = images
         model = VGGT(cfg)
-        dino = DinoViT(cfg.dino, img_size=cfg.img_size, patch_size=psz)
+        dino = DinoViT(cfg.dino, img_size=cfg.img_size, patch_size=psz, dtype=cfg.compute_dtype)
         agg = Aggregator(cfg, cfg.output_layers())
-        block = agg.block()
-        pos_np = grid_positions(height // psz, width // psz, psi)
-        pos, pos_g = jnp.asarray(pos_np), jnp.asarray(np.tile(pos_np, (s, 1)))
-        wanted = cfg.output_layers()
 
         def blocks(pf, pg, tokens):
             """[B*S, P, C] -> {layer: [B, S, P, 2C]} for the layers the heads read (the aggregator's scan)."""
-            n_tok, dim = tokens.shape[1:]
+            return agg.blocks(pf, pg, tokens, (b, s), (height // psz, width // psz))
 
-            def layer(x, ps):
-                f = block.apply({"params": ps[0]}, x, pos)
-                g = block.apply({"params": ps[1]}, f.reshape(b, s * n_tok, dim), pos_g, num_frames=s,
-                                patch_hw=(height // psz, width // psz))
-                both = jnp.concatenate([f.reshape(b, s, n_tok, dim), g.reshape(b, s, n_tok, dim)], axis=-1)
-                return g.reshape(b * s, n_tok, dim), both
-
-            _, ys = jax.lax.scan(layer, tokens, (pf, pg))
-            return {i: ys[i] for i in wanted}
-
-        norm = (images - jnp.array(IMAGE_MEAN)) / jnp.array(IMAGE_STD)
-        self.norm_images = norm.reshape(b * s, height, width, 3)
+        self.norm_images = normalize(images)
         self.fns = {
             "patch_embed": (jax.jit(lambda pp, x: dino.apply({"params": pp}, x)), (pa["patch_embed"], self.norm_images)),
             "forward": (jax.jit(model.apply), (params, images)),
         }
         self.first_s = {}
         patches = self._call("patch_embed", first=True) if inputs is None else jnp.asarray(inputs["patches"])
-        special = jnp.concatenate([special_tokens(pa["camera_token"], b, s), special_tokens(pa["register_token"], b, s)],
-                                  axis=2).reshape(b * s, psi, -1)
-        tokens = jnp.concatenate([special, patches], axis=1)
+        tokens = frame_tokens(pa["camera_token"], pa["register_token"], patches, b, s)
         self.fns["blocks"] = (jax.jit(blocks), (pa["frame_blocks"], pa["global_blocks"], tokens))
         layers = (self._call("blocks", first=True) if inputs is None
                   else {i: jnp.asarray(x) for i, x in inputs["layers"].items()})
@@ -236,7 +217,9 @@ def cpu_name() -> str:
 
 
 def frame_paths(scene: str, n: int) -> list[str]:
-    files = sorted(p for p in (FRAMES / scene).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    from httm_jax.utils.preprocess import list_images
+
+    files = list_images(FRAMES / scene)
     if len(files) < n:
         raise SystemExit(f"benchmarks/frames/{scene} has {len(files)} frames, fewer than --frames {n}")
     return [str(p) for p in files[:n]]
@@ -431,7 +414,7 @@ def main(argv=None):
     cols = ["stage", "torch_s", "jax_s", "ratio", "jax_compile_s"] if official else ["stage", "jax_s", "jax_compile_s"]
     print_table(rows, cols, title=f"{result['what']}; {info['cpu']}, {info['cpu_count']} cores; min of "
                 f"{args.repeats} interleaved runs; load average {load_before[0]:.1f} -> {load_after[0]:.1f}")
-    write_json(result, args.out, "vs_torch.json")
+    write_result(result, args.out, "vs_torch.json")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,8 @@ import statistics
 import time
 from typing import Any, Callable, Sequence
 
+from httm_jax.io.jsonfile import write_json
+
 METHODS = ("dense", "fastvggt", "httm")
 
 
@@ -80,30 +82,14 @@ def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def write_json(obj: dict, path: str | os.PathLike | None, default_name: str) -> pathlib.Path | None:
-    """Strict JSON at `path` (a .json file, or a folder: default_name inside); None: nothing written."""
-    from httm_jax.safety import dumps_strict
+def merge_of(method: str, args):
+    """The merge config a method runs with the command line's settings (kept fractions --q / --kv for HTTM)."""
+    from httm_jax.ops.config import HTTMConfig, merge_config
 
-    if not path:
-        return None
-    p = pathlib.Path(path)
-    if p.suffix != ".json":
-        p = p / default_name
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(dumps_strict(obj, indent=1))
-    print(f"\nwrote {p}")
-    return p
-
-
-def merge_config(method: str, args):
-    from httm_jax import FastVGGTConfig, HTTMConfig
-
-    if method == "dense":
-        return None
-    if method == "fastvggt":
-        return FastVGGTConfig(merge_ratio=args.fastvggt_ratio)
-    return HTTMConfig(q_merge_ratio=args.q_merge, q_outlier_ratio=args.q_outlier, kv_merge_ratio=args.kv_merge,
-                      spatial_block=args.spatial_block, temporal_block=args.temporal_block)
+    if method == "httm":
+        return HTTMConfig.from_keep(args.q, args.kv, spatial_block=args.spatial_block,
+                                    temporal_block=args.temporal_block)
+    return merge_config(method, **({"merge_ratio": args.fastvggt_ratio} if method == "fastvggt" else {}))
 
 
 def aggregator_flops(cfg, frames: int, h: int, w: int, q_keep: float = 1.0, kv_keep: float = 1.0) -> dict:
@@ -130,7 +116,7 @@ def aggregator_flops(cfg, frames: int, h: int, w: int, q_keep: float = 1.0, kv_k
 
 def keep_fractions(method: str, args) -> tuple[float, float]:
     if method == "httm":
-        return (1 - args.q_merge) + args.q_outlier, 1 - args.kv_merge
+        return args.q, args.kv
     if method == "fastvggt":
         keep = 1 - args.fastvggt_ratio * (1 - 0.1)  # rough: protected and dst tokens stay
         return max(keep, 0.34), max(keep, 0.34)
@@ -166,7 +152,7 @@ def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
     shape = (1, heads, frames * p, e)
     q, k, v = (jax.random.normal(kk, shape, dt) for kk in keys[:3])
     x = jax.random.normal(keys[3], (1, frames * p, cfg.embed_dim), dt)
-    m = merge_config(method, args)
+    m = merge_of(method, args)
     fn = jax.jit(lambda q, k, v, x: merge_attention(q, k, v, x, merge=m, num_frames=frames, patch_hw=(h, w)))
     return lambda: fn(q, k, v, x)
 
@@ -194,9 +180,8 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--frames-chunk", type=int, default=8)
-    ap.add_argument("--q-merge", type=float, default=0.9)
-    ap.add_argument("--q-outlier", type=float, default=0.1)
-    ap.add_argument("--kv-merge", type=float, default=0.7)
+    ap.add_argument("--q", type=float, default=0.2, help="HTTM: kept fraction of the query rows (the paper: 0.2)")
+    ap.add_argument("--kv", type=float, default=0.3, help="HTTM: kept fraction of the keys (the paper: 0.3)")
     ap.add_argument("--spatial-block", type=int, default=128)
     ap.add_argument("--temporal-block", type=int, default=30)
     ap.add_argument("--fastvggt-ratio", type=float, default=0.9)
@@ -228,7 +213,7 @@ def main(argv=None):
         row = {"frames": s, "tokens": s * (1 + base.num_register_tokens + h * w)}
         per_method = {}
         for method in args.methods:
-            merge = merge_config(method, args)
+            merge = merge_of(method, args)
             cfg = dataclasses.replace(base, merge=merge)
             skip_dense = method == "dense" and args.estimate_dense_above and s > args.estimate_dense_above
             if skip_dense:
@@ -262,14 +247,16 @@ def main(argv=None):
         rows.append(row)
         print_table([row], [c for c in row if not c.endswith("note")], title=f"{s} frames")
         # written after every row: a run cut short (a GPU lease, a timeout) keeps what it measured
-        write_json({"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows},
-                   args.out, "latency.json")
+        if args.out:
+            write_json({"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows},
+                       args.out, "latency.json")
     cols = ["frames", "tokens"] + [f"{m}_s" for m in args.methods] + [
         c for c in ("fastvggt_speedup", "httm_speedup", "httm_flop_bound", "dense_attention_flop_share")
         if any(c in r for r in rows)]
     print_table(rows, cols, title=f"{args.config or 'VGGT-1B'} latency at {args.height}x{args.width}, {args.dtype}")
     result = {"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows}
-    write_json(result, args.out, "latency.json")
+    if args.out:
+        print(f"\nwrote {write_json(result, args.out, 'latency.json')}")
     return result
 
 

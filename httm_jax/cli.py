@@ -65,6 +65,15 @@ class _Stages:
         self._progress.advance(self._task)
         return out
 
+    def begin(self, name: str) -> None:
+        """Start stage `name` (ended by `end`): for stages that another function's callbacks delimit."""
+        self._progress.update(self._task, description=name)
+        self._started = time.perf_counter()
+
+    def end(self, name: str) -> None:
+        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - self._started
+        self._progress.advance(self._task)
+
     def log(self, msg: str) -> None:
         self._progress.console.print(msg)
 
@@ -74,13 +83,19 @@ class _Stages:
 
 
 class _StepProgress:
-    """on_step of pipeline.StagedForward: the step in the bar, and after the first DPT chunk an ETA (its time
-    times the chunks left), logged once."""
+    """on_step / on_compiled of pipeline.reconstruct: ends the compile stage and starts the inference one, shows
+    each step in the bar, logs once an ETA after the first DPT chunk (its time times the chunks left), and
+    records each run's wall time (a run ends at its last step) in `runs`."""
 
-    def __init__(self, st: _Stages, label: str):
-        self.st, self.label = st, label
-        self.t0 = self.last = time.perf_counter()
+    def __init__(self, st: _Stages, compile_name: str, label: str, runs: list):
+        self.st, self.compile_name, self.label, self.runs = st, compile_name, label, runs
         self.chunk_s: Optional[float] = None
+        st.begin(compile_name)
+
+    def compiled(self) -> None:
+        self.st.end(self.compile_name)
+        self.st.begin(self.label)
+        self.t0 = self.last = self.run_start = time.perf_counter()
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         now = time.perf_counter()
@@ -92,22 +107,15 @@ class _StepProgress:
                         f"chunk(s) left ({now - self.t0:.1f} s so far)")
         eta = f", ETA {self.chunk_s * left:.0f} s" if self.chunk_s is not None and left else ""
         self.st.detail(f"{self.label} {done}/{total}: {stage} done{eta}")
+        if done == total:
+            self.runs.append(now - self.run_start)
+            self.run_start = now
+
+    def finish(self) -> None:
+        self.st.end(self.label)
 
 
 # ---------------------------------------------------------------- reconstruct
-
-def sample_frames_dir() -> pathlib.Path:
-    """Folder of the sample frames bundled with the package (kitchen, Mip-NeRF 360; see assets/README.md)."""
-    from httm_jax.pipeline import sample_frames_dir as _dir
-
-    return _dir()
-
-
-def _merge_config(name: str):
-    from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
-
-    return {"httm": HTTMConfig, "fastvggt": FastVGGTConfig}.get(name, lambda: None)()
-
 
 def _load_model(args, log):
     """-> (config, params, random_weights: bool), from --checkpoint or random (hidden --config: architecture)."""
@@ -159,6 +167,7 @@ def _drop_track(params):
 def cmd_reconstruct(args) -> int:
     out_console, err_console = _consoles(args.quiet)
     from httm_jax import pipeline
+    from httm_jax.ops.config import merge_config
     from httm_jax.utils.export import check_output_dir
 
     if not 0.0 <= args.conf_threshold < 100.0:
@@ -190,45 +199,34 @@ def cmd_reconstruct(args) -> int:
                         max_frames=args.max_frames, warn=lambda m: st.log(f"[yellow]warning:[/] {m}"))
         n = len(frames.names)
         if frames.bundled:
-            st.log(f"No images given: using the {n} bundled sample frames in {sample_frames_dir()} "
+            st.log(f"No images given: using the {n} bundled sample frames in {pipeline.sample_frames_dir()} "
                    "(kitchen scene, Mip-NeRF 360).")
         if frames.source:
             st.log(f"{frames.source}: {n} frame(s) sampled at {args.fps or 2.0:g} fps "
                    f"(t = {frames.times_s[0]:.2f} .. {frames.times_s[-1]:.2f} s)")
         config, params, random_weights = st.run("load model", _load_model, args, st.log)
-        merged_cfg = dataclasses.replace(config, merge=_merge_config(args.merge))
+        merged_cfg = dataclasses.replace(config, merge=merge_config(args.merge))
         if args.merge == "httm" and n < merged_cfg.merge.temporal_block:
             st.log(f"note: {n} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
                    "the block is clipped to the sequence.")
-        batch = frames.images[None]
-        # More than one DPT chunk: run the forward pass in steps (aggregator, camera head, DPT chunks) so that
-        # the bar says where inference is and the first chunk gives an ETA; the outputs are the same.
-        staged = n > merged_cfg.dpt_frames_chunk
-
-        def _compile(cfg):
-            return pipeline.StagedForward(cfg, params, batch) if staged else pipeline.compile_forward(cfg, params,
-                                                                                                      batch)
-
-        compiled = st.run("compile", _compile, merged_cfg)
         comparing = args.compare and args.merge != "none"
         runs: dict[str, list[float]] = {"merged": [], "dense": []}
 
-        def _timed(fn, key):
-            t0 = time.perf_counter()
-            label = "inference" if key == "merged" else "inference (dense)"
-            res = fn(params, batch, on_step=_StepProgress(st, label)) if staged else pipeline.run_forward(
-                fn, params, batch)
-            runs[key].append(time.perf_counter() - t0)
-            return res
+        def _reconstruct(cfg, key, n_runs):
+            """pipeline.reconstruct with the bar: a sequence longer than one DPT chunk runs in steps, so that the
+            bar says where inference is and the first chunk gives an ETA (pipeline.runs_in_steps)."""
+            suffix = "" if key == "merged" else " (dense)"
+            progress = _StepProgress(st, "compile" + suffix, "inference" + suffix, runs[key])
+            rec = pipeline.reconstruct(frames, cfg, params, mode=args.mode, runs=n_runs, on_step=progress,
+                                       on_compiled=progress.compiled)
+            progress.finish()
+            return rec
 
         # With --compare each variant runs twice and the faster run counts (the first run of an executable
         # can carry one-time costs); the first merged run's outputs are the ones written.
-        out = st.run("inference", lambda: [_timed(compiled, "merged") for _ in range(1 + comparing)][0])
+        recon = _reconstruct(merged_cfg, "merged", 1 + comparing)
         if comparing:
-            dense = st.run("compile (dense)", _compile, dataclasses.replace(config, merge=None))
-            st.run("inference (dense)", lambda: [_timed(dense, "dense") for _ in range(2)] and None)
-            del dense
-        recon = pipeline.decode(out, frames, args.mode)
+            _reconstruct(dataclasses.replace(config, merge=None), "dense", 2)
         meta = {
             "merge": args.merge, "merge_config": config_dict(merged_cfg.merge), "dtype": args.dtype,
             "mode": args.mode, "checkpoint": args.checkpoint, "random_weights": random_weights,
@@ -388,7 +386,9 @@ def cmd_study(args) -> int:
                           eval_kwargs={"depth_scale": args.depth_scale, "pose_convention": args.pose_convention})
     res.update(title=f"{pathlib.Path(args.images[0]).name if args.images else 'samples'} ({len(paths)} frames)",
                random_weights=random_weights, checkpoint=args.checkpoint)
-    study.write_json(res, out)
+    from httm_jax.io.jsonfile import write_json
+
+    write_json(res, out)
     png = study.plot_pareto([res], out.with_suffix(".png"), error=args.error) if not args.no_plot else None
     from rich.table import Table
 

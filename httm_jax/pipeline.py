@@ -8,7 +8,7 @@
     rec.save("out/", colmap=True, glb=True)
 
 Stages (each usable alone): `load_frames` (image files, a folder, or a video sampled at `fps`) ->
-`compile_forward` / `run_forward` (one jitted VGGT forward pass) -> `decode` (pose encoding -> extrinsics and
+`compile_forward` / `run_forward` (one compiled VGGT forward pass, in steps for long sequences) -> `decode` (pose encoding -> extrinsics and
 intrinsics, depth unprojected to world points) -> `Reconstruction.save` (predictions.npz, points.ply,
 cameras.json, preview.png, and optionally a COLMAP model and scene.glb, written atomically by
 utils.export.write_reconstruction). The CLI (`httm-vggt reconstruct`) is a thin layer over these.
@@ -24,7 +24,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from httm_jax.io.video import is_video, read_video_frames
-from httm_jax.utils.export import write_reconstruction
+from httm_jax.utils.export import read_predictions, write_reconstruction
 from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, list_images, load_and_preprocess_images,
                                        preprocess_image)
 
@@ -141,30 +141,51 @@ def frames_from_array(images: np.ndarray, names: Optional[Sequence[str]] = None)
 
 # ---------------------------------------------------------------- model
 
+def runs_in_steps(config, num_frames: int) -> bool:
+    """The rule for running the forward pass in steps (StagedForward): the sequence needs more than one DPT chunk,
+    so that a long run reports where it is and the first chunk gives an ETA (the outputs are the same)."""
+    return num_frames > config.dpt_frames_chunk
+
+
 def compile_forward(config, params, batch):
-    """Jit-compile VGGT(config).apply for this batch [1, S, H, W, 3] -> a compiled executable."""
+    """Compile VGGT(config)'s forward pass for batch [1, S, H, W, 3] -> forward(params, batch, on_step=None) ->
+    outputs: a StagedForward when `runs_in_steps`, else one executable (on_step then sees one step,
+    ("forward", 1, 1))."""
     import jax
 
     from httm_jax.models.vggt import VGGT
 
-    return jax.jit(VGGT(config).apply).lower(params, batch).compile()
+    if runs_in_steps(config, batch.shape[1]):
+        return StagedForward(config, params, batch)
+    return _OneStep(jax.jit(VGGT(config).apply).lower(params, batch).compile())
 
 
-def run_forward(compiled, params, batch) -> dict:
-    """One forward pass, waited for (so that timings are real)."""
-    import jax
+class _OneStep:
+    """A compiled whole forward pass with the on_step interface of StagedForward."""
 
-    return jax.block_until_ready(compiled(params, batch))
+    def __init__(self, compiled):
+        self.compiled = compiled
+
+    def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
+        import jax
+
+        out = jax.block_until_ready(self.compiled(params, batch))
+        if on_step is not None:
+            on_step("forward", 1, 1)
+        return out
+
+
+def run_forward(forward, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
+    """One forward pass of a `compile_forward` result, waited for (so that timings are real)."""
+    return forward(params, batch, on_step=on_step)
 
 
 class StagedForward:
-    """VGGT(config)'s forward pass as separately compiled steps, so that a long sequence reports where it is:
-    the aggregator, the camera head, then the depth and point heads `config.dpt_frames_chunk` frames at a
-    time. Same outputs as VGGT(config).apply (the DPT heads see every frame on its own; the ragged last chunk
-    overlaps the previous one instead of being padded, as DPTHead._chunked does).
-
-    TODO(issue 14): this repeats VGGT.__call__'s head wiring; once the model has one head-wiring forward
-    pass, build the steps from it.
+    """VGGT(config)'s forward pass run as its own steps (`VGGT.aggregate`, `VGGT.camera`, `VGGT.depth` /
+    `VGGT.points`), each compiled separately, so that a long sequence reports where it is: the aggregator, the
+    camera head, then the depth and point heads `config.dpt_frames_chunk` frames at a time. Same outputs as
+    VGGT(config).apply (the DPT heads see every frame on its own; the ragged last chunk overlaps the previous
+    one instead of being padded, as DPTHead._chunked does).
 
         staged = StagedForward(config, params, batch)      # compiles every step
         out = staged(params, batch, on_step=lambda stage, done, total: ...)
@@ -173,47 +194,40 @@ class StagedForward:
     def __init__(self, config, params, batch):
         import jax
 
-        from httm_jax.models.aggregator import Aggregator
-        from httm_jax.models.camera_head import CameraHead
-        from httm_jax.models.dpt_head import DPTHead
+        from httm_jax.models.vggt import VGGT
 
         if config.enable_track:
             raise ValueError("StagedForward runs the camera, depth and point heads only (enable_track=False)")
-        self.config = config
-        c = config
         b, self.num_frames = batch.shape[:2]
         if b != 1:
             raise ValueError(f"StagedForward takes one sequence (batch 1), got batch {b}")
-        self.chunk = min(int(c.dpt_frames_chunk), self.num_frames)
-        self.psi = 1 + c.num_register_tokens
+        self.chunk = min(int(config.dpt_frames_chunk), self.num_frames)
+        self.config = config = dataclasses.replace(config, dpt_frames_chunk=self.chunk)
+        self.model = model = VGGT(config)
         p = params["params"] if "params" in params else params
-        # the aggregator returns its kept-layer buffer (no copies of the layers); the heads read slices of it
-        aggregator = Aggregator(c, c.output_layers(), kept_buffer=True)
 
-        def agg(pp, x):
-            return aggregator.apply({"params": pp}, x)
+        def step(name, method):
+            """A jitted model step that reads only its submodule's params."""
+            return jax.jit(lambda pp, *a: model.apply({"params": {name: pp}}, *a, method=method))
 
-        self._agg = jax.jit(agg).lower(p["aggregator"], batch).compile()
-        kept = jax.eval_shape(agg, p["aggregator"], batch)
+        self._agg = step("aggregator", VGGT.aggregate).lower(p["aggregator"], batch).compile()
+        kept = jax.eval_shape(lambda pp, x: model.apply({"params": {"aggregator": pp}}, x, method=VGGT.aggregate),
+                              p["aggregator"], batch)
         layer_shape, dtype = kept.buffer.shape[1:], kept.buffer.dtype
-        self._heads = {}
-        if c.enable_camera:
-            cam = CameraHead(c.camera_head)
-            self._cam = jax.jit(lambda pp, t: cam.apply({"params": pp}, t)[-1]).lower(
+        if config.enable_camera:
+            self._cam = step("camera_head", VGGT.camera).lower(
                 p["camera_head"], jax.ShapeDtypeStruct((*layer_shape[:2], 1, layer_shape[3]), dtype)).compile()
         chunk_tokens = {k: jax.ShapeDtypeStruct((1, self.chunk, *layer_shape[2:]), dtype) for k in kept}
         chunk_images = jax.ShapeDtypeStruct((1, self.chunk, *batch.shape[2:]), batch.dtype)
-        for name, on, hcfg, keys in (("depth_head", c.enable_depth, c.depth_head_config, ("depth", "depth_conf")),
-                                     ("point_head", c.enable_point, c.point_head_config,
-                                      ("world_points", "world_points_conf"))):
-            if not on:
-                continue
-            head = DPTHead(hcfg())
-            fn = jax.jit(lambda pp, t, x, head=head: head.apply({"params": pp}, t, x, self.psi,
-                                                               frames_chunk=self.chunk))
-            needed = {k: chunk_tokens[k] for k in hcfg().intermediate_layer_idx}
-            self._heads[name] = (fn.lower(p[name], needed, chunk_images).compile(), keys,
-                                 hcfg().intermediate_layer_idx)
+        self._heads = {}
+        for name, on, method, hcfg, keys in (
+                ("depth_head", config.enable_depth, VGGT.depth, config.depth_head_config(), ("depth", "depth_conf")),
+                ("point_head", config.enable_point, VGGT.points, config.point_head_config(),
+                 ("world_points", "world_points_conf"))):
+            if on:
+                layers = hcfg.intermediate_layer_idx
+                needed = {k: chunk_tokens[k] for k in layers}
+                self._heads[name] = (step(name, method).lower(p[name], needed, chunk_images).compile(), keys, layers)
 
     def steps(self) -> int:
         """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head."""
@@ -237,8 +251,8 @@ class StagedForward:
         step("aggregator")
         out: dict[str, Any] = {}
         if self.config.enable_camera:
-            out["pose_enc"] = jax.block_until_ready(self._cam(p["camera_head"],
-                                                              tokens.tokens(self.config.depth - 1, 0, 1)))
+            poses = self._cam(p["camera_head"], self.model.camera_tokens(tokens))
+            out["pose_enc"] = jax.block_until_ready(poses[-1])
             step("camera head")
         s, chunk = self.num_frames, self.chunk
         starts = [min(i * chunk, s - chunk) for i in range(-(-s // chunk))]
@@ -325,20 +339,11 @@ class Reconstruction:
 
     @classmethod
     def load(cls, folder: PathLike) -> "Reconstruction":
-        """Read back a folder written by save (or its predictions.npz)."""
-        p = pathlib.Path(folder)
-        npz = p / "predictions.npz" if p.is_dir() else p
-        if not npz.is_file():
-            raise ValueError(f"{npz} not found: expected a folder written by `httm-vggt reconstruct`")
-        with np.load(npz) as z:
-            missing = [k for k in cls.ARRAYS + ("frames",) if k not in z]
-            if missing:
-                raise ValueError(f"{npz} is missing {missing}: not written by `httm-vggt reconstruct`?")
-            kw = {k: z[k] for k in cls.ARRAYS}
-            return cls(**kw, frame_names=[str(x) for x in z["frames"]],
-                       original_size_wh=z["original_size_wh"] if "original_size_wh" in z else None,
-                       mode=str(z["mode"]) if "mode" in z else "crop",
-                       frame_times=z["frame_times"] if "frame_times" in z else None)
+        """Read back a folder written by save (or its predictions.npz; utils.export.read_predictions)."""
+        z = read_predictions(folder, required=cls.ARRAYS + ("frames",))
+        return cls(**{k: z[k] for k in cls.ARRAYS}, frame_names=[str(x) for x in z["frames"]],
+                   original_size_wh=z.get("original_size_wh"), mode=str(z.get("mode", "crop")),
+                   frame_times=z.get("frame_times"))
 
 
 def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Reconstruction:
@@ -365,8 +370,9 @@ def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Re
 
 def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames], model, params, *,
                 mode: str = "crop", fps: Optional[float] = None, max_frames: Optional[int] = None,
-                frames_chunk: Optional[int] = None,
-                on_step: Optional[Callable[[str, int, int], None]] = None) -> Reconstruction:
+                frames_chunk: Optional[int] = None, runs: int = 1,
+                on_step: Optional[Callable[[str, int, int], None]] = None,
+                on_compiled: Optional[Callable[[], None]] = None) -> Reconstruction:
     """Frames -> Reconstruction with one forward pass of `model`.
 
     Args:
@@ -375,8 +381,11 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
       model: a VGGT module (its config, merge included, is used) or a VGGTConfig.
       params: its parameters ({"params": ...}).
       fps, max_frames: video sampling. frames_chunk: frames per DPT-head chunk (memory).
-      on_step: progress callback (stage, done, total); given, the forward pass runs in steps (StagedForward:
-        the same outputs) and it is called after each.
+      runs: forward passes to run (the first one's outputs are decoded; more are for timing them).
+      on_step: progress callback (stage, done, total) after each step of each run. A sequence longer than one
+        DPT chunk runs in steps (`runs_in_steps`: aggregator, camera head, each DPT chunk); a shorter one in one
+        step ("forward").
+      on_compiled: called once the forward pass is compiled, before the first run.
     """
     from httm_jax.models.vggt import VGGTConfig
 
@@ -386,13 +395,17 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
         frames = frames_from_array(images)
     else:
         frames = load_frames(images, mode=mode, fps=fps, max_frames=max_frames)
+    if runs < 1:
+        raise ValueError(f"runs={runs} must be >= 1")
     config = model if isinstance(model, VGGTConfig) else model.config
     config = dataclasses.replace(config, enable_track=False)
     if frames_chunk is not None:
         config = dataclasses.replace(config, dpt_frames_chunk=frames_chunk)
     batch = frames.images[None]
-    if on_step is not None:
-        out = StagedForward(config, params, batch)(params, batch, on_step=on_step)
-    else:
-        out = run_forward(compile_forward(config, params, batch), params, batch)
+    forward = compile_forward(config, params, batch)
+    if on_compiled is not None:
+        on_compiled()
+    out = run_forward(forward, params, batch, on_step)
+    for _ in range(runs - 1):
+        run_forward(forward, params, batch, on_step)
     return decode(out, frames, mode)

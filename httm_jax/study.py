@@ -166,13 +166,11 @@ def relative_error(y, ref) -> float:
 
 
 def global_qkv(config, params, images, layer: int):
-    """q, k, v [B, H, S*P, E] of dense global block `layer` (from its input, the frame block's output)."""
+    """q, k, v [B, H, S*P, E] of dense global block `layer` (from its input, the frame block's output), as
+    the model's own global block computes them (norm1, qkv, q/k norms, RoPE)."""
     import jax
-    import jax.numpy as jnp
-    import flax.linen as nn
 
-    from httm_jax.models.layers import Attention, layer_norm
-    from httm_jax.models.rope import grid_positions
+    from httm_jax.models.aggregator import Aggregator
     from httm_jax.models.vggt import VGGT
 
     dense = dataclasses.replace(config, merge=None, merge_schedule=None)
@@ -181,16 +179,9 @@ def global_qkv(config, params, images, layer: int):
     b, s, p, c = x.shape
     hw = (images.shape[2] // config.patch_size, images.shape[3] // config.patch_size)
     blk = jax.tree_util.tree_map(lambda a: a[layer], params["params"]["aggregator"]["global_blocks"])
-
-    class Norm(nn.Module):
-        @nn.compact
-        def __call__(self, x):
-            return layer_norm("norm1", 1e-5)(x)
-
-    y = Norm().apply({"params": {"norm1": blk["norm1"]}}, x.reshape(b, s * p, c))
-    pos = jnp.asarray(np.tile(grid_positions(*hw, 1 + config.num_register_tokens), (s, 1)))
-    attn = Attention(config.num_heads, qk_norm=config.qk_norm, rope_freq=float(config.rope_freq))
-    return attn.apply({"params": blk["attn"]}, y, pos, qkv_only=True)
+    agg = Aggregator(dense, ())
+    _, pos = agg.positions(hw, s)
+    return agg.block().apply({"params": blk}, x.reshape(b, s * p, c), pos, qkv_only=True)
 
 
 def matching_flops(merge: HTTMConfig, frames: int, tokens_per_frame: int, heads: int, head_dim: int) -> float:
@@ -465,19 +456,3 @@ def plot_pareto(studies: Sequence[Mapping], path, error: str = "points") -> path
     return path
 
 
-def write_json(obj: Mapping, path) -> pathlib.Path:
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    from httm_jax.safety import dumps_strict
-
-    # strict JSON: NaN (e.g. merge quality when nothing merges) is written as null
-    path.write_text(dumps_strict(json.loads(json.dumps(obj, default=_jsonable)), indent=1))
-    return path
-
-
-def _jsonable(v):
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    return str(v)

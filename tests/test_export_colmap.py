@@ -102,21 +102,6 @@ def test_colmap_model_read_back_with_pycolmap(tmp_path):
     assert checked > 50
 
 
-def test_quaternions_agree_with_utils_rotation():
-    from httm_jax.io.colmap import rotation_to_quaternion_wxyz
-    from httm_jax.utils.rotation import mat_to_quat, quat_to_mat
-
-    rng = np.random.default_rng(3)
-    q = rng.normal(size=(64, 4))
-    q[:4] = [[0, 0, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]       # each branch, incl. 180 degrees
-    rot = np.asarray(quat_to_mat(q / np.linalg.norm(q, axis=-1, keepdims=True)), np.float64)
-    ours = rotation_to_quaternion_wxyz(rot)
-    ref = np.asarray(mat_to_quat(rot), np.float64)[:, [3, 0, 1, 2]]
-    ref *= np.where(ref[:, :1] < 0, -1.0, 1.0)
-    same = np.minimum(np.abs(ours - ref).max(-1), np.abs(ours + ref).max(-1))   # q and -q: one rotation
-    assert same.max() < 1e-6
-
-
 def test_colmap_subsamples_to_max_points_and_names_repeated_stems(tmp_path):
     pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap")
     rec = synthetic_recon()

@@ -288,7 +288,7 @@ def test_quantile_mask_matches_reference(ratio, skew):
 
 
 def test_histogram_quantile_matches_exact():
-    """One histogram algorithm (httm_jax.kernels.quantile): with distinct deviations, the same selection
+    """One histogram algorithm (httm_jax.ops.quantile): with distinct deviations, the same selection
     as top_k."""
     rng = np.random.default_rng(2)
     B, H, M = 2, 4, 3000

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from httm_jax.utils.preprocess import (ImageLoadError, expand_inputs, list_images,
-                                       load_and_preprocess_images, target_size_hw)
+from httm_jax.pipeline import collect_image_paths
+from httm_jax.utils.preprocess import ImageLoadError, list_images, load_and_preprocess_images, target_size_hw
 
 INPUTS = pathlib.Path(__file__).parent / "fixtures" / "preprocess_inputs"
 FILES = [INPUTS / "kitchen_00.png", INPUTS / "room_no_overlap_1.png"]
@@ -21,10 +21,6 @@ FILES = [INPUTS / "kitchen_00.png", INPUTS / "room_no_overlap_1.png"]
 @pytest.fixture(scope="module")
 def golden(fixtures_dir):
     return np.load(fixtures_dir / "preprocess.npz")
-
-
-def test_golden_files_are_the_copies(golden):
-    assert [str(f) for f in golden["files"]] == ["kitchen/00.png", "room/no_overlap_1.png"]
 
 
 @pytest.mark.parametrize("mode", ["crop", "pad"])
@@ -113,4 +109,5 @@ def test_listing(tmp_path):
         (tmp_path / name).write_bytes(b"x")
     (tmp_path / "sub").mkdir()
     assert [p.name for p in list_images(tmp_path)] == ["a.JPG", "b.png"]
-    assert [p.name for p in expand_inputs([tmp_path, tmp_path / "readme.txt"])] == ["a.JPG", "b.png", "readme.txt"]
+    paths, bundled = collect_image_paths([tmp_path, tmp_path / "readme.txt"])
+    assert [p.name for p in paths] == ["a.JPG", "b.png", "readme.txt"] and not bundled

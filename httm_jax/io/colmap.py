@@ -29,31 +29,14 @@ PINHOLE = 1        # COLMAP camera model id: fx, fy, cx, cy
 
 
 def rotation_to_quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
-    """[S, 3, 3] rotation matrices -> [S, 4] unit quaternions (w, x, y, z), w >= 0.
+    """[S, 3, 3] rotation matrices -> [S, 4] unit quaternions in COLMAP's order (w, x, y, z), w >= 0
+    (utils.rotation.mat_to_quat, reordered)."""
+    import jax
 
-    numpy (Shepperd's method, the largest of w, x, y, z first) rather than utils.rotation.mat_to_quat: a few
-    matrices do not justify jax's op-by-op dispatch (seconds on a cold process); the tests check both agree.
-    """
-    r = np.asarray(rot, np.float64).reshape(-1, 3, 3)
-    tr = np.trace(r, axis1=1, axis2=2)
-    diag = np.stack([tr, r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], -1)       # the largest picks the stable formula
-    q = np.empty((r.shape[0], 4))
-    for i, k in enumerate(np.argmax(diag, -1)):
-        m = r[i]
-        if k == 0:
-            t = np.sqrt(1.0 + tr[i]) * 2
-            q[i] = [0.25 * t, (m[2, 1] - m[1, 2]) / t, (m[0, 2] - m[2, 0]) / t, (m[1, 0] - m[0, 1]) / t]
-        elif k == 1:
-            t = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-            q[i] = [(m[2, 1] - m[1, 2]) / t, 0.25 * t, (m[0, 1] + m[1, 0]) / t, (m[0, 2] + m[2, 0]) / t]
-        elif k == 2:
-            t = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-            q[i] = [(m[0, 2] - m[2, 0]) / t, (m[0, 1] + m[1, 0]) / t, 0.25 * t, (m[1, 2] + m[2, 1]) / t]
-        else:
-            t = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-            q[i] = [(m[1, 0] - m[0, 1]) / t, (m[0, 2] + m[2, 0]) / t, (m[1, 2] + m[2, 1]) / t, 0.25 * t]
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return (q / np.linalg.norm(q, axis=-1, keepdims=True)).reshape(*np.shape(rot)[:-2], 4)
+    from httm_jax.utils.rotation import mat_to_quat
+
+    xyzw = np.asarray(jax.jit(mat_to_quat)(np.asarray(rot, np.float32)), np.float64)
+    return xyzw[..., [3, 0, 1, 2]]
 
 
 def image_names(frame_names: Sequence[str]) -> list[str]:

@@ -4,7 +4,7 @@ docs/HTTM.md steps 3-4, per merging block g (G = batch * heads * blocks, N token
 
     pass 1: cluster means and counts of the valid members, then every token's deviation
             ||x - mean[assign]||_2 (0 for invalid slots and for tokens alone in their cluster);
-    (XLA:   the global threshold over all heads; see httm_jax.kernels.quantile and httm_jax.ops)
+    (XLA:   the global threshold over all heads; see httm_jax.ops.quantile and httm_jax.ops)
     pass 2: cluster means and counts without the outliers (valid & ~outlier members).
 
 The XLA path in httm_jax.ops.aggregate is the reference; `cluster_means`, `deviations` and
@@ -38,8 +38,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
-from httm_jax.ops.backend import targets_gpu
-from httm_jax.ops.config import check_int
+from httm_jax.ops.backend import check_int, targets_gpu
 
 __all__ = [
     "cluster_means",

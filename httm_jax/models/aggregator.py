@@ -27,7 +27,6 @@ from httm_jax.models.dino import DinoViT
 from httm_jax.models.kept import KeptLayers
 from httm_jax.models.layers import Block, slice_stack, stacked_param
 from httm_jax.models.rope import grid_positions
-from httm_jax.ops.config import HTTMConfig, with_keep_fractions
 
 Array = jax.Array
 IMAGE_MEAN = (0.485, 0.456, 0.406)
@@ -40,6 +39,22 @@ def special_tokens(token: Array, batch: int, frames: int) -> Array:
     rest = jnp.broadcast_to(token[:, 1:2], (1, frames - 1, x, c))
     both = jnp.concatenate([token[:, 0:1], rest], axis=1)
     return jnp.broadcast_to(both, (batch, frames, x, c))
+
+
+def normalize(images: Array) -> Array:
+    """[B, S, H, W, 3] in [0, 1] -> [B*S, H, W, 3] normalised with the ImageNet mean / std (DINOv2's input)."""
+    b, s, height, width, _ = images.shape
+    x = (images.astype(jnp.float32) - jnp.array(IMAGE_MEAN, jnp.float32)) / jnp.array(IMAGE_STD, jnp.float32)
+    return x.reshape(b * s, height, width, 3)
+
+
+def frame_tokens(camera_token: Array, register_token: Array, patches: Array, batch: int, frames: int) -> Array:
+    """Each frame's tokens [B*S, P, C]: camera token, R register tokens, then its patch tokens [B*S, hw, C]."""
+    dim = camera_token.shape[-1]
+    special = jnp.concatenate([special_tokens(camera_token, batch, frames),
+                               special_tokens(register_token, batch, frames)], axis=2)
+    special = special.reshape(batch * frames, -1, dim)
+    return jnp.concatenate([special, patches.astype(jnp.float32)], axis=1)
 
 
 def merge_runs(num_layers: int, merged: tuple) -> list[tuple[int, int]]:
@@ -65,79 +80,74 @@ class Aggregator(nn.Module):
 
     config: Any
     output_layers: tuple[int, ...]
-    collect_stats: bool = False  # also return the merging global blocks' per-call stats (see __call__)
+    collect_stats: bool = False  # default of __call__'s collect_stats
     global_attention: Any = None
     kept_buffer: bool = False  # return the kept layers as one `KeptLayers` buffer instead of a dict of copies
-
-    @property
-    def compute_dtype(self):
-        return jnp.bfloat16 if self.config.dtype == "bfloat16" else jnp.float32
 
     def attention(self) -> Any:
         """The global blocks' attention strategy (a GlobalAttention)."""
         return self.config.global_attention() if self.global_attention is None else self.global_attention
 
-    def block(self, attention_fn: Any = None, merges: bool = False) -> Block:
+    def block(self, attention_fn: Any = None, collect_stats: bool = False) -> Block:
+        """One (unbound) aggregator block: dense attention, or `attention_fn` (a global block's strategy);
+        collect_stats: it sows its merge stats."""
         c = self.config
         return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=c.qk_norm, init_values=c.init_values,
-                     norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=self.compute_dtype,
-                     attention_fn=attention_fn, collect_stats=self.collect_stats and merges,
-                     mlp_chunk_tokens=getattr(c, "mlp_chunk_tokens", None), parent=None)
+                     norm_eps=1e-5, rope_freq=float(c.rope_freq), dtype=c.compute_dtype,
+                     attention_fn=attention_fn, collect_stats=collect_stats,
+                     mlp_chunk_tokens=c.mlp_chunk_tokens, parent=None)
 
     def merged_layers(self) -> tuple:
-        """Per global layer its merge config (None: dense); equal entries share one scan (issue 17: with
-        VGGTConfig.merge_schedule layers differ in their ratios)."""
+        """Per global layer its merge config (None: dense; `VGGTConfig.layer_merge` of the handed-down strategy's
+        merge); equal entries share one scan."""
+        merge = self.attention().merge
+        return tuple(self.config.layer_merge(i, merge) if merge is not None else None
+                     for i in range(self.config.depth))
+
+    def positions(self, patch_hw: tuple[int, int], frames: int) -> tuple[Any, Any]:
+        """RoPE positions: (frame blocks [P, 2], global blocks [S*P, 2]), or (None, None) without RoPE."""
         c = self.config
-        c = self.config
-        attention = self.attention()
-        if attention.merge is None:
-            return (None,) * c.depth
-        chosen = set(range(c.depth) if c.merge_layers is None else c.merge_layers)
-        schedule = getattr(c, "merge_schedule", None)
-        if schedule is None:
-            return tuple(attention.merge if i in chosen else None for i in range(c.depth))
-        if not isinstance(attention.merge, HTTMConfig):
-            raise ValueError("merge_schedule sets HTTM's per-layer (q, kv) kept fractions: the global attention's "
-                             f"merge must be an HTTMConfig, got {type(attention.merge).__name__}")
-        # the schedule applies to the handed-down strategy's merge too (VGGT always hands one down)
-        return tuple(with_keep_fractions(attention.merge, *schedule[i]) if i in chosen else None
-                     for i in range(c.depth))
+        if c.rope_freq <= 0:
+            return None, None
+        pos_np = grid_positions(*patch_hw, 1 + c.num_register_tokens)  # [P, 2]
+        return jnp.asarray(pos_np), jnp.asarray(np.tile(pos_np, (frames, 1)))
 
     @nn.compact
-    def __call__(self, images: Array):
+    def __call__(self, images: Array, collect_stats: bool | None = None):
         """-> {layer: [B, S, P, 2C]} (kept_buffer: a `KeptLayers` over the carried buffer, read per layer or
-        per chunk of frames without copying whole layers); with collect_stats, (that, stats): stats maps each stat name of
-        the merge op to an array stacked over the merging global layers [n_merged, ...], plus "layer" [n_merged]
-        (their indices); empty when nothing merges."""
+        per chunk of frames without copying whole layers); with collect_stats (default: the field), (that,
+        stats): stats maps each stat name of the merge op to an array stacked over the merging global layers
+        [n_merged, ...], plus "layer" [n_merged] (their indices); empty when nothing merges."""
         c = self.config
+        collect = self.collect_stats if collect_stats is None else collect_stats
         b, s, height, width, _ = images.shape
         dim, reg, p = c.embed_dim, c.num_register_tokens, c.patch_size
-        h, w = height // p, width // p
         for i in self.output_layers:
             if not 0 <= i < c.depth:
                 raise ValueError(f"aggregator output layer {i} is out of range: the model has {c.depth} layers")
 
-        x = (images.astype(jnp.float32) - jnp.array(IMAGE_MEAN, jnp.float32)) / jnp.array(IMAGE_STD, jnp.float32)
-        patches = DinoViT(c.dino, img_size=c.img_size, patch_size=p, dtype=self.compute_dtype,
-                          name="patch_embed")(x.reshape(b * s, height, width, 3))  # [B*S, h*w, C]
+        patches = DinoViT(c.dino, img_size=c.img_size, patch_size=p, dtype=c.compute_dtype,
+                          name="patch_embed")(normalize(images))  # [B*S, h*w, C]
         init = nn.initializers.normal(1e-6)
         camera_token = self.param("camera_token", init, (1, 2, 1, dim), jnp.float32)
         register_token = self.param("register_token", init, (1, 2, reg, dim), jnp.float32)
-        special = jnp.concatenate([special_tokens(camera_token, b, s), special_tokens(register_token, b, s)],
-                                  axis=2).reshape(b * s, 1 + reg, dim)
-        tokens = jnp.concatenate([special, patches.astype(jnp.float32)], axis=1)  # [B*S, P, C]
-        n_tok = tokens.shape[1]
-
-        pos = pos_global = None
-        if c.rope_freq > 0:
-            pos_np = grid_positions(h, w, 1 + reg)  # [P, 2]
-            pos, pos_global = jnp.asarray(pos_np), jnp.asarray(np.tile(pos_np, (s, 1)))
+        tokens = frame_tokens(camera_token, register_token, patches, b, s)  # [B*S, P, C]
 
         example = jnp.zeros((1, 1, dim), jnp.float32)
         frame_params = stacked_param(self, "frame_blocks", self.block(), c.depth, example)
         global_params = stacked_param(self, "global_blocks", self.block(), c.depth, example)
+        return self.blocks(frame_params, global_params, tokens, (b, s), (height // p, width // p), collect)
+
+    def blocks(self, frame_params: Any, global_params: Any, tokens: Array, batch_frames: tuple[int, int],
+               patch_hw: tuple[int, int], collect_stats: bool = False):
+        """The alternating attention: stacked block params + tokens [B*S, P, C] -> the kept layers (as
+        __call__). Reads no module variables (the params are arguments), so it also runs outside `apply`."""
+        c = self.config
+        b, s = batch_frames
+        n_tok, dim = tokens.shape[1:]
         if not self.output_layers:
-            return ({}, {}) if self.collect_stats else {}
+            return ({}, {}) if collect_stats else {}
+        pos, pos_global = self.positions(patch_hw, s)
 
         # One scan body per run of equal merge setting (usually one run). The layers the heads read are
         # written into a carried buffer [n_out + 1, B, S, P, 2C] in place; every other layer writes the
@@ -148,16 +158,15 @@ class Aggregator(nn.Module):
         slot_of[wanted] = np.arange(len(wanted), dtype=np.int32)
         merged = self.merged_layers()
         frame_block = self.block()
-        kept = jnp.dtype(getattr(c, "kept_layers_dtype", "float32"))  # VGGTConfig.kept_layers_dtype
-        buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), kept)
-        offload = bool(getattr(c, "offload_kept_layers", False))  # VGGTConfig.offload_kept_layers
+        buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), jnp.dtype(c.kept_layers_dtype))
+        offload = c.offload_kept_layers
         to_buf = (lambda t: jax.device_put(t, jax.memory.Space.Host)) if offload else (lambda t: t)
         buf = to_buf(buf)
         run_stats = []
         attention = self.attention()
         for start, stop in merge_runs(stop_at, merged):
             if merged[start] is not None:
-                global_block = self.block(dataclasses.replace(attention, merge=merged[start]), merges=True)
+                global_block = self.block(dataclasses.replace(attention, merge=merged[start]), collect_stats)
             else:
                 global_block = self.block(attention.without_merge())
             sow = global_block.collect_stats
@@ -167,7 +176,7 @@ class Aggregator(nn.Module):
                 pf, pg, slot = xs
                 f = frame_block.apply({"params": pf}, x_in, pos)  # [B*S, P, C]
                 g = global_block.apply({"params": pg}, f.reshape(b, s * n_tok, dim), pos_global,
-                                       num_frames=s, patch_hw=(h, w), mutable=["intermediates"] if sow else False)
+                                       num_frames=s, patch_hw=patch_hw, mutable=["intermediates"] if sow else False)
                 stats = None
                 if sow:  # (output, {"intermediates": {"attn": {"merge_stats": (stats,)}}})
                     g, state = g
@@ -185,10 +194,9 @@ class Aggregator(nn.Module):
             layers = KeptLayers(buf, {layer_idx: i for i, layer_idx in enumerate(wanted)}, on_host=offload)
         else:  # host-resident slices when offloaded
             layers = {layer_idx: buf[i] for i, layer_idx in enumerate(wanted)}
-        if not self.collect_stats:
+        if not collect_stats:
             return layers
         stats = {}
         if run_stats:
             stats = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *run_stats)
         return layers, stats
-

@@ -140,13 +140,16 @@ class Block(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, pos: Optional[Array] = None, *, num_frames: int = 1,
-                 patch_hw: Optional[tuple[int, int]] = None) -> Array:
+                 patch_hw: Optional[tuple[int, int]] = None, qkv_only: bool = False) -> Array:
+        """qkv_only: return the attention's (q, k, v) [B, H, L, E] (see Attention) instead of the output."""
         c = x.shape[-1]
         x = x.astype(jnp.float32)
         y = layer_norm("norm1", self.norm_eps)(x)
         y = Attention(self.num_heads, qk_norm=self.qk_norm, rope_freq=self.rope_freq, dtype=self.dtype,
                       attention_fn=self.attention_fn, collect_stats=self.collect_stats,
-                      name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw)
+                      name="attn")(y, pos, num_frames=num_frames, patch_hw=patch_hw, qkv_only=qkv_only)
+        if qkv_only:
+            return y
         x = x + self._scale("ls1", y)
         y = layer_norm("norm2", self.norm_eps)(x)
         y = token_chunked(Mlp(int(c * self.mlp_ratio), dtype=self.dtype, name="mlp"), y, self.mlp_chunk_tokens,

@@ -89,7 +89,6 @@ class VGGTConfig:
     merge: MergeConfig = None
     merge_layers: Optional[tuple[int, ...]] = None
     frame_axis: Optional[str] = None
-    # issue 17: per-layer (q, kv) kept fractions of the merged global layers (see `layer_merge`)
     merge_schedule: Optional[tuple[tuple[float, float], ...]] = None
 
     def __post_init__(self):
@@ -146,7 +145,7 @@ class VGGTConfig:
             bad = [i for i in self.merge_layers if not (isinstance(i, int) and 0 <= i < self.depth)]
             if bad:
                 raise ValueError(f"merge_layers has layers {bad} outside 0..{self.depth - 1}")
-        if self.merge_schedule is not None:  # issue 17: per-layer ratios
+        if self.merge_schedule is not None:
             sch = self.merge_schedule
             if not isinstance(self.merge, HTTMConfig):
                 raise ValueError("merge_schedule sets HTTM's per-layer (q, kv) kept fractions: it needs "
@@ -159,17 +158,23 @@ class VGGTConfig:
                 with_keep_fractions(self.merge, *p)  # validates the fractions
 
     # ---------------------------------------------------------------- derived
-    def layer_merge(self, i: int):
-        """The merge config of global layer i: None (dense: no merge, or i not in merge_layers), `merge`, or
-        with merge_schedule `merge` set to that layer's (q, kv) kept fractions."""
-        if self.merge is None or (self.merge_layers is not None and i not in self.merge_layers):
+    def layer_merge(self, i: int, merge: MergeConfig = None):
+        """The merge config of global layer i: None (dense: no merge, or i not in merge_layers), the merge, or
+        with merge_schedule the merge set to that layer's (q, kv) kept fractions. `merge`: the merge to place
+        (default `self.merge`; the aggregator passes the one of the attention strategy it was handed)."""
+        merge = self.merge if merge is None else merge
+        if merge is None or (self.merge_layers is not None and i not in self.merge_layers):
             return None
         if self.merge_schedule is None:
-            return self.merge
-        return with_keep_fractions(self.merge, *self.merge_schedule[i])
+            return merge
+        if not isinstance(merge, HTTMConfig):
+            raise ValueError("merge_schedule sets HTTM's per-layer (q, kv) kept fractions: the merge must be an "
+                             f"HTTMConfig, got {type(merge).__name__}")
+        return with_keep_fractions(merge, *self.merge_schedule[i])
 
     @property
     def compute_dtype(self):
+        """The dtype of the matmuls and attention: jnp.bfloat16 with dtype "bfloat16", else jnp.float32."""
         return jnp.bfloat16 if self.dtype == "bfloat16" else jnp.float32
 
     def depth_head_config(self) -> DPTHeadConfig:
@@ -348,49 +353,49 @@ class VGGT(nn.Module):
       world_points [B, S, H, W, 3], world_points_conf [B, S, H, W]          (enable_point)
       track [B, S, N, 2], vis [B, S, N], conf [B, S, N]                     (enable_track and query points)
       images [B, S, H, W, 3] (the batched input)
+
+    The forward pass is its steps, each callable alone with `model.apply(params, ..., method=...)` (only the
+    params of the step's submodule are read; httm_jax.pipeline.StagedForward compiles them one by one):
+    `aggregate` (images -> the kept layers), `camera` (camera tokens -> pose encodings), `depth` / `points`
+    (layers + images -> map and confidence) and `track`.
     """
 
     config: VGGTConfig = dataclasses.field(default_factory=VGGTConfig)
 
-    @nn.compact
+    def setup(self):
+        cfg = self.config
+        self.aggregator = Aggregator(cfg, cfg.output_layers(), global_attention=cfg.global_attention(),
+                                     kept_buffer=True)
+        if cfg.enable_camera:
+            self.camera_head = CameraHead(cfg.camera_head)
+        if cfg.enable_depth:
+            self.depth_head = DPTHead(cfg.depth_head_config())
+        if cfg.enable_point:
+            self.point_head = DPTHead(cfg.point_head_config())
+        if cfg.enable_track:
+            self.track_head = TrackHead(cfg.track_head)
+
     def __call__(self, images: Array, query_points: Optional[Array] = None, *, return_stats: bool = False,
                  return_aggregator: bool = False) -> dict[str, Any]:
         """return_stats: add `merge_stats` (per merging global layer, stacked: see Aggregator);
         return_aggregator: add `aggregator` = {layer: [B, S, P, 2C]} (the layers the heads read)."""
         cfg = self.config
         images, query_points = check_inputs(images, query_points, cfg.patch_size)
-        agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, global_attention=cfg.global_attention(),
-                         kept_buffer=True, name="aggregator")(images)
-        tokens, merge_stats = agg if return_stats else (agg, None)
-        # tokens: the aggregator's KeptLayers buffer (in host memory with offload_kept_layers: each read is a
-        # device copy of what it read). The camera head reads the camera tokens, the DPT heads each chunk of
-        # frames (whole layers under frame sharding), the track head and return_aggregator whole layers.
+        tokens, merge_stats = self.aggregate(images, return_stats=True) if return_stats else (
+            self.aggregate(images), None)
         preds: dict[str, Any] = {}
-        if cfg.enable_camera:  # the trunk attends over the S frames: global view (XLA partitions it if sharded)
-            poses = CameraHead(cfg.camera_head, name="camera_head")(tokens.tokens(cfg.depth - 1, 0, 1))
+        if cfg.enable_camera:
+            poses = self.camera(self.camera_tokens(tokens))
             preds["pose_enc"] = poses[-1]
             preds["pose_enc_list"] = poses
-        psi = 1 + cfg.num_register_tokens
-        for on, name, head_cfg, keys in (
-                (cfg.enable_depth, "depth_head", cfg.depth_head_config(), ("depth", "depth_conf")),
-                (cfg.enable_point, "point_head", cfg.point_head_config(), ("world_points", "world_points_conf"))):
-            if on:
-                # unsharded: the head reads its chunks straight from the kept buffer; under frame sharding it
-                # gets its layers, split over the shards
-                direct = cfg.frame_sharding() is None or self.is_initializing()
-                layers = tokens if direct else {i: tokens[i] for i in head_cfg.intermediate_layer_idx}
-                preds[keys[0]], preds[keys[1]] = self.per_frame(
-                    DPTHead(head_cfg, name=name), layers, images,
-                    lambda m, t, i: m(t, i, psi, frames_chunk=cfg.dpt_frames_chunk))
+        if cfg.enable_depth:
+            preds["depth"], preds["depth_conf"] = self.depth(tokens, images)
+        if cfg.enable_point:
+            preds["world_points"], preds["world_points_conf"] = self.points(tokens, images)
         if cfg.enable_track and (query_points is not None or self.is_initializing()):
             # init without query points still creates the track head's params (from one dummy point)
             queries = jnp.zeros((images.shape[0], 1, 2), jnp.float32) if query_points is None else query_points
-            track = TrackHead(cfg.track_head, name="track_head")
-            layers = {i: tokens[i] for i in cfg.track_head.intermediate_layer_idx}
-            track.check_inputs(images, queries)
-            fmaps = self.per_frame(track, layers, images, lambda m, t, i: m.feature_extractor(t, i, psi))
-            # the tracker attends over time and samples frame 0's features: global view
-            tracks, vis, conf = track.track(queries, fmaps)
+            tracks, vis, conf = self.track(tokens, images, queries)
             if query_points is not None:
                 preds["track"], preds["vis"], preds["conf"] = tracks[-1], vis, conf
         preds["images"] = images
@@ -400,6 +405,50 @@ class VGGT(nn.Module):
             preds["aggregator"] = tokens.as_dict()  # device copies if offloaded
         return preds
 
+    # ---------------------------------------------------------------- steps
+    def aggregate(self, images: Array, return_stats: bool = False) -> Any:
+        """images [B, S, H, W, 3] float in [0, 1] (batched, checked: see check_inputs) -> the kept layers, a
+        `KeptLayers` {layer: [B, S, P, 2C]} over the aggregator's buffer (in host memory with
+        offload_kept_layers: each read is a device copy of what it read); return_stats: (that, merge stats)."""
+        return self.aggregator(images, collect_stats=return_stats)
+
+    def camera_tokens(self, tokens: Any) -> Array:
+        """The camera head's input from the kept layers: token 0 of the last layer, [B, S, 1, 2C] (one slice of
+        the buffer; reads no params, so it also runs outside `apply`)."""
+        return tokens.tokens(self.config.depth - 1, 0, 1)
+
+    def camera(self, camera_tokens: Array) -> list[Array]:
+        """[B, S, 1, 2C] -> pose encodings [B, S, 9], one per trunk iteration (the last is `pose_enc`). The trunk
+        attends over the S frames: global view (XLA partitions it if sharded)."""
+        return self.camera_head(camera_tokens)
+
+    def depth(self, tokens: Any, images: Array) -> tuple[Array, Array]:
+        """Kept layers {layer: [B, S, P, 2C]} + images [B, S, H, W, 3] -> depth [B, S, H, W, 1], depth_conf
+        [B, S, H, W], `config.dpt_frames_chunk` frames at a time."""
+        return self._dpt(self.depth_head, tokens, images)
+
+    def points(self, tokens: Any, images: Array) -> tuple[Array, Array]:
+        """As `depth`: world_points [B, S, H, W, 3], world_points_conf [B, S, H, W]."""
+        return self._dpt(self.point_head, tokens, images)
+
+    def track(self, tokens: Any, images: Array, query_points: Array):
+        """Kept layers + images + query_points [B, N, 2] -> (tracks: list of [B, S, N, 2], vis, conf [B, S, N])."""
+        cfg = self.config
+        layers = {i: tokens[i] for i in cfg.track_head.intermediate_layer_idx}
+        self.track_head.check_inputs(images, query_points)
+        psi = 1 + cfg.num_register_tokens
+        fmaps = self.per_frame(self.track_head, layers, images, lambda m, t, i: m.feature_extractor(t, i, psi))
+        # the tracker attends over time and samples frame 0's features: global view
+        return self.track_head.track(query_points, fmaps)
+
+    def _dpt(self, head: nn.Module, tokens: Any, images: Array) -> tuple[Array, Array]:
+        cfg = self.config
+        # unsharded: the head reads its chunks straight from the kept buffer; under frame sharding it gets its
+        # layers, split over the shards
+        direct = cfg.frame_sharding() is None or self.is_initializing()
+        layers = tokens if direct else {i: tokens[i] for i in head.config.intermediate_layer_idx}
+        psi = 1 + cfg.num_register_tokens
+        return self.per_frame(head, layers, images, lambda m, t, i: m(t, i, psi, frames_chunk=cfg.dpt_frames_chunk))
 
     def per_frame(self, head: nn.Module, tokens: Any, images: Array, call: Any) -> Any:
         """call(head, tokens, images) for a per-frame head (tokens {layer: [B, S, P, 2C]}, images

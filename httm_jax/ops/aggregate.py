@@ -8,7 +8,7 @@ The Pallas kernels in `httm_jax.kernels.aggregation` implement the same signatur
 picks one of the two from `HTTMConfig.aggregation`.
 
 `select_outliers` is the global quantile (BlockAggregateQuantile) over all heads and patch tokens of one
-batch element, with no per-head cap: exact (top_k) or the radix histogram of httm_jax.kernels.quantile,
+batch element, with no per-head cap: exact (top_k) or the radix histogram of httm_jax.ops.quantile,
 on one device or with the slot axis split over the devices of a mesh axis.
 """
 
@@ -136,13 +136,13 @@ def select_outliers(dev, budget: int, quantile: str = "exact", *, axis: str | No
     dev [B, H, M] f32: deviations of every (head, slot) of a batch element; slots with dev <= 0 (singletons)
     are never outliers. The `budget` largest deviations over all heads are the outliers, however they fall
     over the heads. "exact": top_k (ties broken by position); "histogram": the radix-histogram threshold of
-    httm_jax.kernels.quantile (exact for distinct values, at most the budget on ties).
+    httm_jax.ops.quantile (exact for distinct values, at most the budget on ties).
     axis: None when dev holds every slot of the layer; inside shard_map, the mesh axis over which the slot
     axis M is split (each device passes its own slots; exact: every device offers its top min(budget, H*M)
     deviations, one all-gather; histogram: the histograms are summed with lax.psum). The selection equals
     the single-device one (up to ties at the threshold).
     """
-    from httm_jax.kernels import quantile as qt  # noqa: PLC0415 (plain XLA, no Pallas)
+    from httm_jax.ops import quantile as qt  # noqa: PLC0415
 
     b, h, m = dev.shape
     cap = min(budget, h * m)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 _GPU_PLATFORMS = ("cuda", "rocm", "gpu")
 
@@ -47,3 +48,10 @@ def step_read(read, i, steps: int, shape, dtype):
     if jnp.dtype(dtype) not in (jnp.bfloat16, jnp.float16) or targets_gpu():
         return read()
     return jax.lax.cond(i < steps, read, lambda: jnp.zeros(shape, dtype))
+
+
+def check_int(name: str, value: int, lo: int = 1) -> None:
+    """The project's one integer check (shared by ops/ and kernels/): a ValueError naming `name` unless value
+    is a Python or numpy integer (never a bool) >= lo."""
+    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < lo:
+        raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= {lo}")

@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 
+from httm_jax.ops.backend import check_int  # noqa: F401 (re-exported: the configs' integer check)
+
 _AGGREGATIONS = ("auto", "xla", "pallas")
 _QUANTILES = ("exact", "histogram")
 _DST = ("strided", "random")
@@ -16,13 +18,6 @@ def _check_ratio(name: str, value: float, *, hi_open: bool = True) -> None:
     if not ok:
         rng = "[0, 1)" if hi_open else "[0, 1]"
         raise ValueError(f"{name}={value!r} is out of range: it must lie in {rng}")
-
-
-def check_int(name: str, value: int, lo: int = 1) -> None:
-    """The project's one integer check: a ValueError naming `name` unless value is a Python or numpy integer
-    (never a bool) >= lo."""
-    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < lo:
-        raise ValueError(f"{name}={value!r} is invalid: it must be an integer >= {lo}")
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -38,16 +33,19 @@ class HTTMConfig:
     temporal_block (n_t): frames per temporal group (clipped to the sequence length).
     q_merge_ratio / kv_merge_ratio: fraction of a block's tokens merged away for queries / keys+values.
     q_outlier_ratio: global fraction of (head, patch token) queries that leave their cluster.
+    Users speak of the kept fractions instead: q = 1 - q_merge_ratio + q_outlier_ratio (query rows kept:
+    centroids + outliers), kv = 1 - kv_merge_ratio (keys kept); the paper's setting, the default, is q 0.2 /
+    kv 0.3. `HTTMConfig.from_keep(q, kv)` builds a config from them, `keep_fractions(config)` reads them back.
     first_frame_anchor: every frame-0 token of a block is a dst (kept as its own cluster).
     proportional_attention: add log(cluster size) of each merged key to the logits.
     num_special_tokens: per-frame tokens (camera + registers) that never merge.
     dst_mode: "strided" (deterministic) or "random" (seeded by `seed`).
     aggregation: "auto" (Pallas on GPU, XLA elsewhere), "xla" or "pallas".
     quantile: "exact" (top_k) or "histogram" (radix histogram; exact for distinct deviations).
-    There is no per-head outlier cap (the former `outlier_capacity` is gone): the budget largest
-    deviations over all heads are the outliers, however they fall over the heads.
+    There is no per-head outlier cap: the budget largest deviations over all heads are the outliers, however
+    they fall over the heads.
 
-    Candidates beyond the paper (issue 17; off by default):
+    Candidates beyond the paper (off by default):
     dst_ratio: ToMe-style top-r matching. Of the k = round((1 - ratio) n) clusters a block keeps, only
         round(dst_ratio * k) are strided (or random) dst tokens (plus the frame-0 anchors); the r = n - k src
         most similar to their dst merge, the remaining least similar src stay unmerged as their own
@@ -69,7 +67,7 @@ class HTTMConfig:
     seed: int = 0
     aggregation: str = "auto"
     quantile: str = "exact"
-    # --- issue 17 candidates (appended; off by default) ---
+    # candidates beyond the paper (off by default)
     dst_ratio: float = 1.0
     spatial_tile: tuple[int, int] | None = None
 
@@ -83,7 +81,6 @@ class HTTMConfig:
         _check_choice("dst_mode", self.dst_mode, _DST)
         _check_choice("aggregation", self.aggregation, _AGGREGATIONS)
         _check_choice("quantile", self.quantile, _QUANTILES)
-        # --- issue 17 candidates ---
         if not (isinstance(self.dst_ratio, (int, float)) and not isinstance(self.dst_ratio, bool)
                 and 0.0 < self.dst_ratio <= 1.0):
             raise ValueError(f"dst_ratio={self.dst_ratio!r} is out of range: it must lie in (0, 1] (the fraction "
@@ -94,6 +91,12 @@ class HTTMConfig:
                     isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in t)):
                 raise ValueError(f"spatial_tile={t!r} is invalid: it must be None or a tuple (rows, cols) of two "
                                  "integers >= 1 (a rectangle of the patch grid)")
+
+    @classmethod
+    def from_keep(cls, q: float = 0.2, kv: float = 0.3, **fields) -> "HTTMConfig":
+        """The config keeping fractions q of the query rows and kv of the keys (see `with_keep_fractions`; the
+        other fields from `fields`). from_keep() is HTTMConfig() (the paper's q 0.2 / kv 0.3)."""
+        return with_keep_fractions(cls(**fields), q, kv)
 
     @property
     def effective_spatial_block(self) -> int:
@@ -137,7 +140,7 @@ class FastVGGTConfig:
         check_int("num_special_tokens", self.num_special_tokens, 0)
 
 
-# ---------------------------------------------------------------- kept fractions (issue 17: study grid, schedule)
+# ---------------------------------------------------------------- kept fractions (study grid, schedules)
 
 
 def keep_fractions(config: HTTMConfig) -> tuple[float, float]:
@@ -157,3 +160,19 @@ def with_keep_fractions(config: HTTMConfig, q: float, kv: float) -> HTTMConfig:
     out = round(q * share, 12)  # rounded: the paper's (0.2, 0.3) gives exactly HTTMConfig()'s ratios
     return dataclasses.replace(config, q_merge_ratio=min(round(1.0 - (q - out), 12), 1.0 - 1e-9),
                                q_outlier_ratio=out, kv_merge_ratio=min(round(1.0 - kv, 12), 1.0 - 1e-9))
+
+
+MERGE_NAMES = ("dense", "httm", "fastvggt")
+
+
+def merge_config(name: str, **fields):
+    """A merge by name -> its config: "dense" (or "none") -> None, "httm" -> HTTMConfig(**fields), "fastvggt"
+    -> FastVGGTConfig(**fields)."""
+    if name in ("dense", "none"):
+        if fields:
+            raise ValueError(f"dense attention takes no merge settings, got {sorted(fields)}")
+        return None
+    kinds = {"httm": HTTMConfig, "fastvggt": FastVGGTConfig}
+    if name not in kinds:
+        raise ValueError(f"merge {name!r} is unknown: choose one of {', '.join(MERGE_NAMES)} (or none)")
+    return kinds[name](**fields)

@@ -78,34 +78,28 @@ class GroundTruth:
 # ---------------------------------------------------------------- loading
 
 def load_prediction(path: str | os.PathLike) -> Prediction:
-    """Read a reconstruct output folder or its predictions.npz."""
-    p = pathlib.Path(path)
-    if p.is_dir():
-        p = p / "predictions.npz"
-    if not p.is_file():
-        raise ValueError(f"no predictions found at {path}: pass a folder written by `httm-vggt reconstruct` "
-                         "or its predictions.npz")
-    with np.load(p, allow_pickle=False) as d:
-        need = [k for k in ("extrinsics", "world_points") if k not in d]
-        if need:
-            raise ValueError(f"{p} lacks {need}: it was not written by `httm-vggt reconstruct`")
-        ext = d["extrinsics"]
-        s = ext.shape[0]
-        if "world_points_from_depth" in d:
-            pdepth = d["world_points_from_depth"]
-        elif all(k in d for k in ("depth", "intrinsics")):
-            pdepth = _unproject(d["depth"][..., 0] if d["depth"].ndim == 4 else d["depth"], d["intrinsics"], ext)
-        else:
-            pdepth = d["world_points"]
-        wp = d["world_points"]
-        frames = [str(f) for f in d["frames"]] if "frames" in d else [f"{i:06d}" for i in range(s)]
-        return Prediction(
-            frames=frames, extrinsics=ext, points_depth=pdepth, points_map=wp,
-            depth_conf=d["depth_conf"] if "depth_conf" in d else np.ones(wp.shape[:3], np.float32),
-            points_conf=d["world_points_conf"] if "world_points_conf" in d else np.ones(wp.shape[:3], np.float32),
-            original_size_wh=d["original_size_wh"] if "original_size_wh" in d else None,
-            mode=str(d["mode"]) if "mode" in d else None,
-        )
+    """Read a reconstruct output folder or its predictions.npz (utils.export.read_predictions; only extrinsics
+    and world_points are required)."""
+    from httm_jax.utils.export import read_predictions
+
+    d = read_predictions(path, required=("extrinsics", "world_points"))
+    ext = d["extrinsics"]
+    s = ext.shape[0]
+    if "world_points_from_depth" in d:
+        pdepth = d["world_points_from_depth"]
+    elif all(k in d for k in ("depth", "intrinsics")):
+        pdepth = _unproject(d["depth"][..., 0] if d["depth"].ndim == 4 else d["depth"], d["intrinsics"], ext)
+    else:
+        pdepth = d["world_points"]
+    wp = d["world_points"]
+    frames = [str(f) for f in d["frames"]] if "frames" in d else [f"{i:06d}" for i in range(s)]
+    return Prediction(
+        frames=frames, extrinsics=ext, points_depth=pdepth, points_map=wp,
+        depth_conf=d["depth_conf"] if "depth_conf" in d else np.ones(wp.shape[:3], np.float32),
+        points_conf=d["world_points_conf"] if "world_points_conf" in d else np.ones(wp.shape[:3], np.float32),
+        original_size_wh=d["original_size_wh"] if "original_size_wh" in d else None,
+        mode=str(d["mode"]) if "mode" in d else None,
+    )
 
 
 def _read_matrix(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarray:

@@ -280,6 +280,22 @@ def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.nda
 
 # ---------------------------------------------------------------- everything
 
+def read_predictions(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """The one reader of a saved reconstruction: a folder written by `httm-vggt reconstruct` (or its
+    predictions.npz) -> {name: array} of predictions.npz (see the module docstring). `required`: names that
+    must be present (a ValueError names the missing ones)."""
+    p = pathlib.Path(path)
+    npz = p / "predictions.npz" if p.is_dir() else p
+    if not npz.is_file():
+        raise ValueError(f"no predictions found at {path}: pass a folder written by `httm-vggt reconstruct` "
+                         "or its predictions.npz")
+    with np.load(npz, allow_pickle=False) as z:
+        missing = [k for k in required if k not in z]
+        if missing:
+            raise ValueError(f"{npz} is missing {missing}: not written by `httm-vggt reconstruct`?")
+        return {k: z[k] for k in z.files}
+
+
 def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndarray], frame_names: Sequence[str],
                          conf_threshold: float = 50.0, max_points: int | None = 2_000_000, force: bool = False,
                          preview: bool = True, meta: Mapping[str, Any] | None = None,

@@ -28,7 +28,7 @@ from __future__ import annotations
 import os
 import pathlib
 import warnings
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -243,18 +243,6 @@ def list_images(folder: str | os.PathLike) -> list[pathlib.Path]:
         p for p in folder.iterdir()
         if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS
     )
-
-
-def expand_inputs(inputs: Iterable[str | os.PathLike]) -> list[pathlib.Path]:
-    """Command-line inputs (one folder, or files) -> ordered list of image paths."""
-    out: list[pathlib.Path] = []
-    for item in inputs:
-        p = pathlib.Path(item)
-        if p.is_dir():
-            out.extend(list_images(p))
-        else:
-            out.append(p)
-    return out
 
 
 def source_pixel_coords(original_size_wh: Sequence[int], mode: str, out_hw: Sequence[int]

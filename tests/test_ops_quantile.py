@@ -11,7 +11,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from httm_jax.kernels import quantile as qt
+from httm_jax.ops import quantile as qt
 
 
 def _data(kind, b=3, m=40000, seed=0):
