@@ -16,8 +16,7 @@ stored leaf list and restores every leaf onto the requested sharding and dtype.
 
 Integrity: the manifest records a CRC-32 of every leaf's stored bytes ("checksums"), computed while
 converting (streaming over each leaf: no extra memory) and verified by `load_pretrained` (verify=True, the
-default; it costs one pass over the bytes: about 1.5 s per GB on the 2-core development machine, i.e.
-~7 s for VGGT-1B in fp32). A zero-filled or corrupted chunk is then a CheckpointError naming the leaf.
+default; it costs one pass over the bytes). A zero-filled or corrupted chunk is then a CheckpointError naming the leaf.
 
 Memory: saving writes numpy leaves in place (no deepcopy), without OCDBT and without compression (both
 buffer data in memory), so a save needs little more than the params themselves (see `_save_handler`).
@@ -108,8 +107,8 @@ def _save_handler():
 
     deepcopy_host_arrays=False: orbax would otherwise copy every leaf before writing (2x memory);
     use_ocdbt=False: OCDBT buffers the whole checkpoint in memory until it commits;
-    use_compression=False: compressing large leaves concurrently holds big buffers (measured +0.2..0.5x of the
-    params) for ~8% less disk on fp32 weights, and is ~5x slower.
+    use_compression=False: compressing large leaves concurrently holds big buffers for little less disk on fp32
+    weights, and is slower.
     Options an orbax version lacks are dropped one by one (same format, more memory).
     """
     import orbax.checkpoint as ocp

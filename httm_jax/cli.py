@@ -334,7 +334,7 @@ def cmd_eval(args) -> int:
     return EXIT_OK
 
 
-# ---------------------------------------------------------------- study (issue 17)
+# ---------------------------------------------------------------- study
 
 def cmd_study(args) -> int:
     out_console, err_console = _consoles(args.quiet)

@@ -75,7 +75,7 @@ def _copy_into(dst: np.ndarray, x: np.ndarray, transform: str) -> None:
 
     Both transforms move torch's leading (output) axis to the end, so a plain strided assignment walks
     memory with a large stride on one side; copying _BLOCK_ROWS source rows at a time keeps both sides in
-    cache (measured ~8x faster for a 4096x1024 kernel).
+    cache.
     """
     if transform == "id" or x.ndim == 0 or x.shape[0] <= _BLOCK_ROWS:
         dst[...] = _to_flax_layout(x, transform)

@@ -1,5 +1,5 @@
 """`httm-vggt` end to end with the tiny model (tests/fixtures/tiny) on the bundled sample frames, every bad
-input of issue 7, eval on a reconstruction's own geometry, and the bench argument checks (issue 13: tests/test_faults.py).
+input, eval on a reconstruction's own geometry, and the bench argument checks (failure behaviour: tests/test_faults.py).
 
 Cost control: the model runs use a checkpoint converted (httm-vggt-convert) from the tiny golden weights, so
 nothing compiles an init; one small run uses random weights (hidden --config) to check the warning. Frames of
@@ -233,7 +233,7 @@ def test_bench_argument_errors(capsys):
 
 
 def test_study_cli(tmp_path, TINY, capsys):
-    """`httm-vggt study` (issue 17): dense + two configs on two small frames: JSON, plot, summary."""
+    """`httm-vggt study`: dense + two configs on two small frames: JSON, plot, summary."""
     frames = tmp_path / "frames"
     frames.mkdir()
     for i in range(2):

@@ -124,8 +124,8 @@ def test_ops_and_kernels_never_import_models():
 
 
 def test_every_module_imports_in_a_fresh_interpreter_bottom_up():
-    """Import every module, lowest layer first (each in its own fresh interpreter would cost ~10 s apiece on
-    2 cores; one interpreter importing bottom-up fails the same way on a cycle that bites at import time)."""
+    """Import every module, lowest layer first (each in its own fresh interpreter would cost seconds apiece;
+    one interpreter importing bottom-up fails the same way on a cycle that bites at import time)."""
     modules, graph = _graph()
     order = sorted(modules, key=lambda m: (_layer(m), m.count("."), m))
     script = "import importlib\nfor m in %r:\n    importlib.import_module(m)\n" % (order,)

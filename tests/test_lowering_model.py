@@ -44,7 +44,7 @@ def test_abstract_gpu_mesh_selects_the_gpu_branches():
 
 
 # dense: frame attention, global attention and the camera trunk are cuDNN; HTTM: the global attention is the
-# Pallas packed flash-attention kernel (issue 11: work in proportion to the rows each head uses), so cuDNN runs
+# Pallas packed flash-attention kernel (work in proportion to the rows each head uses), so cuDNN runs
 # the frame attention and the camera trunk, and Triton the 8 aggregation kernels + the attention kernel.
 @pytest.mark.parametrize("merge, cudnn_calls, triton_calls", [(None, 3, 0), (HTTMConfig(), 2, 9)])
 def test_tiny_model_lowers_for_h100(fixtures_dir, merge, cudnn_calls, triton_calls):
@@ -105,7 +105,7 @@ def test_folded_key_bias_equals_the_bias(monkeypatch):
 
 
 def test_offloaded_kept_layers_go_to_pinned_host_for_h100(fixtures_dir):
-    # issue 16: VGGTConfig(offload_kept_layers=True) places the aggregator's kept-layer buffer in host memory
+    # VGGTConfig(offload_kept_layers=True) places the aggregator's kept-layer buffer in host memory
     _skip_unless_lowerable()
     images = jax.ShapeDtypeStruct((1, 2, 70, 98, 3), jnp.float32)
     texts = {}

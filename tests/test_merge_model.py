@@ -1,4 +1,4 @@
-"""HTTM / FastVGGT inside the VGGT port (issue 5): one config switch, same keys and shapes, exactness checks.
+"""HTTM / FastVGGT inside the VGGT port: one config switch, same keys and shapes, exactness checks.
 
 Tolerances: the ratio-0 HTTM path reorders keys and queries before the same softmax, so it equals dense up
 to float32 summation order (observed ~1e-6 relative on tokens); the bound 1e-5 is the golden's token bound.

@@ -1,4 +1,4 @@
-"""httm_jax.study (issue 17): grid and option parsing, the ratio schedule, variants, the summary, FLOPs.
+"""httm_jax.study: grid and option parsing, the ratio schedule, variants, the summary, FLOPs.
 
 The end-to-end run (dense + a config on the tiny model, JSON + plot) is `test_cli.py::test_study_cli`.
 """

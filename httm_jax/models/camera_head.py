@@ -55,8 +55,8 @@ class CameraHead(nn.Module):
 
     The trunk's blocks are separate params (`trunk_i`), not one stacked tree run by a scan like the
     aggregator's: the trunk sees S tokens, so it is bound by reading its weights (200 MB a 1B block, read
-    num_iterations times), and XLA CPU copies any slice of a stacked weight before a dot (a [2, 2048] x
-    [2048, 8192] product: 5 ms alone, 27 ms through a slice of a stack, on the 2-core development machine).
+    num_iterations times), and XLA CPU copies any slice of a stacked weight before a dot (several times the
+    cost of the dot itself for a [2, 2048] x [2048, 8192] product).
     """
 
     config: CameraHeadConfig

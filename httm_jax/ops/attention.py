@@ -28,9 +28,8 @@ RAGGED_LOGITS_BYTES = 16 * 2**20
 SMALL_LOGITS_BYTES = 4 * 2**20
 # Off GPU, dense_attention's per-head steps keep their logits tile near this size, with at least
 # CPU_MIN_QUERY_ROWS rows (or the 16 MiB chunk, if that has fewer): a tile that stays in a core's L2 cache
-# runs the logits -> softmax -> PV passes 2-3x faster than a 16 MiB one on XLA CPU (VGGT's 1041-token frame
-# and 2082-token global attention); at 8k keys 256-row chunks beat 128 and 1024 (measured), and longer
-# sequences keep the 16 MiB chunk rows, split evenly.
+# runs the logits -> softmax -> PV passes faster than a 16 MiB one on XLA CPU (VGGT's 1041-token frame and
+# 2082-token global attention); longer sequences keep the 16 MiB chunk rows, split evenly.
 CPU_LOGITS_BYTES = 2 * 2**20
 CPU_MIN_QUERY_ROWS = 256
 

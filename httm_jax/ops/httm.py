@@ -45,7 +45,7 @@ from httm_jax.ops.backend import targets_gpu
 from httm_jax.ops.attention import auto_chunk, packed_attention, RAGGED_LOGITS_BYTES
 from httm_jax.ops.config import HTTMConfig
 from httm_jax.ops.matching import DstPlan, match_class, select_dst
-from httm_jax.ops.matching import top_r_assign, top_r_dst_plan  # issue 17: top-r
+from httm_jax.ops.matching import top_r_assign, top_r_dst_plan  # top-r matching (dst_ratio < 1)
 
 
 class HTTMPlan(NamedTuple):

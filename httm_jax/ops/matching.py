@@ -22,7 +22,7 @@ import numpy as np
 from httm_jax.ops import reorder as ro
 
 # Bytes of one similarity tile [rows, d] f32 of `match_blocks` (large enough to keep both cores of a small
-# CPU busy in one matmul; measured 12 MiB best of 1.5..48 MiB on the 2-core dev machine).
+# CPU busy in one matmul).
 DEFAULT_TILE_BYTES = 12 * 2**20
 
 
@@ -238,7 +238,7 @@ def match_class(x, ri, cls, plan: DstPlan, *, tile_bytes: int = DEFAULT_TILE_BYT
     return assign.reshape(*lead, cls.num_blocks, n), score.reshape(*lead, cls.num_blocks, n)
 
 
-# ------------------------------------------------------------------ ToMe-style top-r (issue 17 candidate)
+# ------------------------------------------------------------------ ToMe-style top-r (a candidate beyond the paper)
 
 
 class TopRPlan(NamedTuple):

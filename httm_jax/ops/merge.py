@@ -32,7 +32,7 @@ def merge_attention(q, k, v, x=None, *, merge=None, num_frames: int, patch_hw=No
         return (out, {}) if return_stats else out
     if isinstance(merge, HTTMConfig):
         return httm_attention(q, k, v, num_frames=num_frames, config=merge, return_stats=return_stats,
-                              patch_hw=patch_hw)  # issue 17 hook: patch_hw for spatial_tile
+                              patch_hw=patch_hw)  # patch_hw: for spatial_tile
     if isinstance(merge, FastVGGTConfig):
         return fastvggt_attention(q, k, v, x, num_frames=num_frames, patch_hw=patch_hw, config=merge,
                                   return_stats=return_stats)

@@ -262,7 +262,7 @@ def class_positions(ri: TemporalReorder, cls: BlockClass) -> np.ndarray:
     return ri.blocks[cls.block_ids, :cls.size]
 
 
-# ------------------------------------------------------------- 2D spatial tiles (issue 17 candidate)
+# ------------------------------------------------------------- 2D spatial tiles (a candidate beyond the paper)
 
 
 @functools.lru_cache(maxsize=64)

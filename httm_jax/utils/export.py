@@ -32,7 +32,7 @@ CONVENTION = (
 
 from httm_jax import safety
 
-OutputExistsError = safety.UnsafeOutputError      # old name (a ValueError): existing, not-ours or unsafe --out
+OutputExistsError = safety.UnsafeOutputError      # a ValueError: existing, not-ours or unsafe --out
 
 
 def check_output_dir(out_dir: str | os.PathLike, force: bool = False,
