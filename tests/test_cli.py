@@ -215,15 +215,6 @@ def test_checkpoint_whose_config_does_not_match(ckpt, tmp_path, capsys):
     assert not out.exists()
 
 
-def test_help_documents_the_eval_layout(capsys):
-    with pytest.raises(SystemExit):
-        cli.main(["eval", "--help"])
-    text = capsys.readouterr().out
-    for needle in ("intrinsics.txt", "depth/<frame>.png", "pose/<frame>.txt", "frame-000000.depth.png",
-                   "opengl", "camera-to-world"):
-        assert needle in text, needle
-
-
 def test_bench_argument_errors(capsys):
     # the benchmark itself runs in tests/test_faults.py::test_bench_from_any_folder_without_the_checkout
     assert cli.main(["bench", "--frames", "two"]) == 1

@@ -23,6 +23,8 @@ import socket
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "tiny"
 NUM_PROCESSES, DEVICES_PER_PROCESS, FRAMES = 2, 2, 4
@@ -90,6 +92,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_equal_single_device(tmp_path):
     import jax
     import numpy as np

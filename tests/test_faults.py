@@ -136,6 +136,7 @@ def _mount_tmpfs(path: pathlib.Path, size: str) -> bool:
     return r.returncode == 0
 
 
+@pytest.mark.slow
 def test_disk_full_during_the_orbax_write(tiny_src, tmp_path, capsys, monkeypatch):
     """The real converter entry point (`python -m convert.cli`) onto a 2 MB tmpfs (the tiny checkpoint needs
     ~9 MB); without mount rights, the error tensorstore raises on ENOSPC is injected in-process."""
@@ -227,6 +228,7 @@ def _wait_ready(p, timeout=240):
     raise AssertionError("child never got ready")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig,when", [(signal.SIGINT, "after"), (signal.SIGTERM, "after"),
                                       (signal.SIGINT, "before")])
 def test_signal_during_the_checkpoint_write(tiny_src, tmp_path, sig, when):
@@ -245,6 +247,7 @@ def test_signal_during_the_checkpoint_write(tiny_src, tmp_path, sig, when):
     assert _ls(tmp_path) == [], _ls(tmp_path)
 
 
+@pytest.mark.slow
 def test_sigint_during_compile_no_crash_and_nothing_left(tmp_path, tiny_ckpt):
     _frame(tmp_path / "a.png")
     p = _child(["recon", "-", "reconstruct", str(tmp_path / "a.png"), "--out", str(tmp_path / "rec"),
@@ -258,6 +261,7 @@ def test_sigint_during_compile_no_crash_and_nothing_left(tmp_path, tiny_ckpt):
     assert _ls(tmp_path) == ["a.png"]
 
 
+@pytest.mark.slow
 def test_stale_temporaries_of_a_killed_run_are_removed(tiny_src, tmp_path):
     src, cfg = tiny_src
     p = _child(["convert", "after", str(src), str(tmp_path / "ck"), "--config", str(cfg), "-q"], tmp_path)
@@ -276,6 +280,7 @@ def test_stale_temporaries_of_a_killed_run_are_removed(tiny_src, tmp_path):
     assert (tmp_path / ".ck.partial-abc123").is_dir()
 
 
+@pytest.mark.slow
 def test_truncated_chunk_one_message_no_asyncio_noise(tiny_ckpt, tmp_path):
     """The real entry point (`python -m httm_jax.cli`): one message, no orbax / asyncio report on stderr."""
     import shutil
@@ -464,6 +469,7 @@ def test_usage_checks_before_inference(tmp_path, capsys, tiny_ckpt):
     assert time.perf_counter() - t0 < 20                        # no model was built
 
 
+@pytest.mark.slow
 def test_bench_from_any_folder_without_the_checkout(tmp_path):
     """`httm-vggt bench` as an installed package runs it: from another folder, `benchmarks` unimportable."""
     code = ("import sys; sys.modules['benchmarks'] = None; from httm_jax import cli; "

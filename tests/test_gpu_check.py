@@ -53,6 +53,7 @@ def test_budget_guard_skips_everything_when_no_time_is_left(tmp_path):
     assert rc == 0 and not data["errors"]
 
 
+@pytest.mark.slow
 def test_smoke_run(tmp_path):
     out = tmp_path / "out"
     argv = [str(out), "--smoke", "--work-dir", str(tmp_path / "work")]
@@ -94,6 +95,7 @@ def test_smoke_run(tmp_path):
     assert isinstance(data["summary"], dict)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("item", ["latency:httm:small"])
 def test_only_runs_the_named_items(tmp_path, item):
     # `--only` selects items by name (used to rerun one figure on a GPU); unknown names run nothing

@@ -16,6 +16,8 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("httm_jax", "convert")
 LAYER_OF_PREFIX = (
@@ -123,6 +125,7 @@ def test_ops_and_kernels_never_import_models():
     assert not bad, bad
 
 
+@pytest.mark.slow
 def test_every_module_imports_in_a_fresh_interpreter_bottom_up():
     """Import every module, lowest layer first (each in its own fresh interpreter would cost seconds apiece;
     one interpreter importing bottom-up fails the same way on a cycle that bites at import time)."""

@@ -68,6 +68,7 @@ def test_proportional_attention_lowers_for_h100(fixtures_dir):
     assert lowering.cudnn_call_count(text) >= 2 and lowering.triton_call_count(text) > 0
 
 
+@pytest.mark.slow
 def test_vggt_1b_httm_lowers_for_h100_at_8_frames():
     # the check: VGGT-1B, bf16, HTTM (paper defaults), 8 frames at 518x392
     _skip_unless_lowerable()

@@ -22,6 +22,7 @@ def _temp(fn, *shapes):
     return jax.jit(fn).lower(*shapes).compile().memory_analysis().temp_size_in_bytes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float32])
 def test_merged_attention_temporaries_within_qkv(dtype, monkeypatch):
     """60 frames of 1041 tokens, 4 heads: one httm call's scratch is at most its q/k/v (the issue's target;
@@ -150,6 +151,7 @@ def test_mlp_chunk_tokens_option_same_outputs():
             dataclasses.replace(cfg, mlp_chunk_tokens=bad)
 
 
+@pytest.mark.slow
 def test_heads_never_read_a_whole_kept_layer():
     """The camera head reads the camera tokens and the chunked DPT heads their chunks straight from the
     aggregator's kept-layer buffer: outside the scans no value of the program has a whole layer's shape

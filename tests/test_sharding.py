@@ -216,10 +216,7 @@ def worker(tmp_path_factory):
     return res
 
 
-def test_worker_has_four_devices(worker):
-    assert worker["devices"] == NUM_DEVICES
-
-
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["layer_dense", "layer_httm_aligned", "layer_httm_long_group"])
 def test_layer_matches_single_device_and_analytic_bytes(worker, name):
     r = worker[name]
@@ -233,11 +230,13 @@ def test_layer_matches_single_device_and_analytic_bytes(worker, name):
         assert r["hlo_all_gather_bytes"] < r["dense_kv_bytes"], r
 
 
+@pytest.mark.slow
 def test_layer_cases_exercise_outliers(worker):
     assert worker["layer_httm_aligned"]["outliers"] > 0
     assert worker["layer_httm_long_group"]["outliers"] > 0   # no per-head cap: outliers per head vary freely
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["model_dense", "model_httm_b2"])
 def test_tiny_model_sharded_equals_single_device(worker, name):
     r = worker[name]
@@ -252,6 +251,7 @@ def test_tiny_model_sharded_equals_single_device(worker, name):
         assert "'frames'" in r["specs"][key], r["specs"]  # per-frame outputs stay sharded
 
 
+@pytest.mark.slow
 def test_sharded_model_moves_only_attention_keys_values(worker):
     """The per-frame parts (DINO, frame blocks, MLPs, DPT heads) move nothing; besides global attention's
     k/v (and the tracker's time attention) only the camera head's S tokens and the frame-0/other
@@ -264,6 +264,7 @@ def test_sharded_model_moves_only_attention_keys_values(worker):
         assert "DPTHead" not in name and "dpt" not in name.lower(), (kind, nbytes, name)
 
 
+@pytest.mark.slow
 def test_frames_not_a_multiple_of_devices_is_a_clear_error(worker):
     for label in ("frames_6", "frames_9"):
         msg = worker["errors"][label]

@@ -13,6 +13,8 @@ from PIL import Image
 from httm_jax import cli
 from tests.test_export_colmap import synthetic_recon
 
+pytestmark = pytest.mark.slow  # a headless chromium in a subprocess
+
 BROWSERS = ("chromium", "chromium-browser", "google-chrome")
 BACKGROUND = (0x15, 0x17, 0x1C)
 W, H = 900, 600
