@@ -83,8 +83,6 @@ import traceback
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
-from httm_jax.ops.config import merge_config  # noqa: E402
-
 FIXTURES = ROOT / "tests" / "fixtures"
 JSON_NAME, LOG_NAME = "gpu_check.json", "gpu_check.log"
 SCHEMA = 1
@@ -729,6 +727,8 @@ class JaxPhase(Phase):
         _, method, slot = item.split(":")
         frames = self.scale.frames[slot]
         params = self.params()
+        from httm_jax.ops.config import merge_config
+
         cfg = dataclasses.replace(self._base, merge=merge_config(method))
         images = jax.random.uniform(jax.random.PRNGKey(frames), (1, frames, self.scale.height, self.scale.width, 3))
         out, rec = self.timed(VGGT(cfg).apply, params, images)
@@ -754,13 +754,14 @@ class JaxPhase(Phase):
         import numpy as np
 
         from httm_jax.models.vggt import VGGT
+        from httm_jax.ops.config import HTTMConfig
 
         frames = self.scale.frames[item.split(":")[1]]
         params = self.params()
         images = jax.random.uniform(jax.random.PRNGKey(frames), (1, frames, self.scale.height, self.scale.width, 3))
         outs, recs = {}, {}
         for off in (False, True):
-            cfg = dataclasses.replace(self._base, merge=merge_config("httm"), offload_kept_layers=off)
+            cfg = dataclasses.replace(self._base, merge=HTTMConfig(), offload_kept_layers=off)
             out, rec = self.timed(VGGT(cfg).apply, params, images)
             outs[off] = {k: np.asarray(v, np.float32) for k, v in out.items() if k in ("depth", "world_points",
                                                                                        "pose_enc")}
@@ -791,6 +792,8 @@ class JaxPhase(Phase):
         shape = (1, heads, frames * p, e)
         q, k, v = (jax.random.normal(kk, shape, jnp.bfloat16) for kk in keys[:3])
         x = jax.random.normal(keys[3], (1, frames * p, cfg.embed_dim), jnp.bfloat16)
+        from httm_jax.ops.config import merge_config
+
         m = merge_config(method)
         fn = lambda q, k, v, x: merge_attention(q, k, v, x, merge=m, num_frames=frames, patch_hw=(hp, wp))  # noqa: E731
         return fn, (q, k, v, x)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import pathlib
 import platform
 import statistics
 import time
@@ -141,13 +140,12 @@ def build(args):
 def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
     """A jitted single global-attention call at the model's length, and its inputs."""
     import jax
-    import jax.numpy as jnp
 
     from httm_jax.ops.merge import merge_attention
 
     p = 1 + cfg.num_register_tokens + h * w
     heads, e = cfg.num_heads, cfg.embed_dim // cfg.num_heads
-    dt = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
+    dt = cfg.compute_dtype
     keys = jax.random.split(jax.random.PRNGKey(1), 4)
     shape = (1, heads, frames * p, e)
     q, k, v = (jax.random.normal(kk, shape, dt) for kk in keys[:3])

@@ -23,7 +23,6 @@ match the paper setting's; `plot_pareto` draws error against attention FLOPs. `h
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 import tempfile
 import time

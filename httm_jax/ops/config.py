@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
-from httm_jax.ops.backend import check_int  # noqa: F401 (re-exported: the configs' integer check)
+from httm_jax.ops.backend import check_int
 
 _AGGREGATIONS = ("auto", "xla", "pallas")
 _QUANTILES = ("exact", "histogram")
