@@ -223,6 +223,22 @@ def test_config_validation(kw, match):
         HTTMConfig(**kw)
 
 
+def test_kept_fractions_and_merge_names():
+    from httm_jax.ops.config import FastVGGTConfig, keep_fractions, merge_config
+
+    assert HTTMConfig.from_keep() == HTTMConfig() and keep_fractions(HTTMConfig()) == pytest.approx((0.2, 0.3))
+    c = HTTMConfig.from_keep(0.15, 0.25, spatial_block=64)
+    assert c.spatial_block == 64 and keep_fractions(c) == pytest.approx((0.15, 0.25))
+    assert c.q_outlier_ratio == pytest.approx(0.075)      # the default's half-and-half split of q
+    with pytest.raises(ValueError, match="kept fraction kv"):
+        HTTMConfig.from_keep(0.2, 0.0)
+    assert merge_config("dense") is None and merge_config("none") is None
+    assert merge_config("httm", temporal_block=4) == HTTMConfig(temporal_block=4)
+    assert merge_config("fastvggt") == FastVGGTConfig()
+    with pytest.raises(ValueError, match="tome.*dense, httm, fastvggt"):
+        merge_config("tome")
+
+
 def test_reorder_validation():
     with pytest.raises(ValueError, match="no patch token"):
         ro.temporal_reorder_index(2, 5, cfg())
