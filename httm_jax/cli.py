@@ -228,7 +228,7 @@ def cmd_reconstruct(args) -> int:
         if comparing:
             _reconstruct(dataclasses.replace(config, merge=None), "dense", 2)
         meta = {
-            "merge": args.merge, "merge_config": config_dict(merged_cfg.merge), "dtype": args.dtype,
+            "merge": args.merge, "merge_config": merged_cfg.to_dict()["merge"], "dtype": args.dtype,
             "mode": args.mode, "checkpoint": args.checkpoint, "random_weights": random_weights,
             "num_frames": n, "image_size_hw": list(frames.images.shape[1:3]),
             "conf_threshold_percentile": args.conf_threshold,
@@ -269,13 +269,6 @@ def cmd_view(args) -> int:
     else:
         out_console.print(f"open it in a browser: {out.resolve().as_uri()}")
     return EXIT_OK
-
-
-def config_dict(merge) -> Optional[dict]:
-    if merge is None:
-        return None
-    return {"type": type(merge).__name__, **{k: (list(v) if isinstance(v, tuple) else v)
-                                               for k, v in dataclasses.asdict(merge).items()}}
 
 
 def _print_summary(console, args, times, runs, info, n_frames, hw, random_weights) -> None:
