@@ -115,6 +115,7 @@ def test_eval_of_a_reconstruction_against_its_own_geometry(recon, tmp_path, caps
     assert "accuracy" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys, monkeypatch, TINY):
     frames = tmp_path / "frames"
     frames.mkdir()
@@ -146,6 +147,7 @@ def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys, 
     assert json.loads((out / "cameras.json").read_text())["run"]["dtype"] == "bfloat16"
 
 
+@pytest.mark.slow
 def test_single_frame_random_weights(tmp_path, capsys):
     img = _frame(tmp_path / "one.png", 1036, 56)
     out = tmp_path / "out"
@@ -223,6 +225,7 @@ def test_bench_argument_errors(capsys):
     assert cli.main(["bench", "--repeats", "0"]) == 1
 
 
+@pytest.mark.slow
 def test_study_cli(tmp_path, TINY, capsys):
     """`httm-vggt study`: dense + two configs on two small frames: JSON, plot, summary."""
     frames = tmp_path / "frames"

@@ -82,6 +82,7 @@ def test_top_r_assign_unmerges_the_least_similar():
             assert len(np.unique(a[g, b])) == c + u   # kept count: the paper's
 
 
+@pytest.mark.slow
 def test_top_r_attention_same_kept_count_and_exact_unmerged_rows():
     s_, p_ = 2, 5 + 24
     q, k, v = qkv(s_, p_)
@@ -137,6 +138,7 @@ def test_spatial_tile_validation_and_errors():
         httm_match(q, k, num_frames=2, config=cfg)
 
 
+@pytest.mark.slow
 def test_spatial_tile_is_row_major_blocks_on_the_tile_order():
     # jitted (op-by-op dispatch of the eager calls took a minute); equal up to float rounding: the two programs
     # see permuted inputs, so XLA may order their reductions differently
@@ -209,6 +211,7 @@ def tiny_agg(fixtures_dir):
     return cfg, params, images
 
 
+@pytest.mark.slow
 def test_schedule_in_the_aggregator(tiny_agg):
     from httm_jax.models.aggregator import Aggregator
 
@@ -230,6 +233,7 @@ def test_schedule_in_the_aggregator(tiny_agg):
     assert (k2[:3] > k0[:3]).all() and (k2[3:] == k0[3:]).all()
 
 
+@pytest.mark.slow
 def test_schedule_in_the_model(fixtures_dir, tiny_agg):
     """VGGT hands its global-attention strategy down to the aggregator: the per-layer schedule must survive
     that (it was once dropped there, every layer then ran `merge`)."""

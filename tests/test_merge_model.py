@@ -59,6 +59,7 @@ def test_zero_ratios_equal_dense(tiny):
     assert rel(out["depth"], dense["depth"]) < 1e-4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("merge", [SMALL_HTTM, HTTMConfig(), FastVGGTConfig()],
                          ids=["httm_small_blocks", "httm_paper_defaults", "fastvggt"])
 def test_merge_configs_compile_finite_same_keys(tiny, merge):
@@ -80,6 +81,7 @@ def test_merge_configs_compile_finite_same_keys(tiny, merge):
         assert 0 < rel(out["pose_enc"], dense["pose_enc"]) < 0.5
 
 
+@pytest.mark.slow
 def test_one_trace_per_shape_and_config(tiny):
     cfg, params, images, _ = tiny
     c = dataclasses.replace(cfg, merge=SMALL_HTTM)
@@ -94,6 +96,7 @@ def test_one_trace_per_shape_and_config(tiny):
     np.testing.assert_array_equal(a, b)  # deterministic, bit for bit
 
 
+@pytest.mark.slow
 def test_bfloat16_mode_with_merging(tiny):
     cfg, params, images, dense = tiny
     c = dataclasses.replace(cfg, merge=SMALL_HTTM, dtype="bfloat16")

@@ -48,6 +48,7 @@ def cli_recon(tmp_path_factory, ckpt, frames_dir):
     return out
 
 
+@pytest.mark.slow
 def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon):
     out = cli_recon
     names = sorted(p.name for p in out.iterdir())
@@ -76,6 +77,7 @@ def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon):
     assert all("time_s" not in f for f in cams["frames"]) and "video" not in cams["run"]
 
 
+@pytest.mark.slow
 def test_python_api_matches_the_cli(cli_recon, ckpt, frames_dir, tmp_path):
     from httm_jax import load_pretrained
     from httm_jax.ops.config import HTTMConfig
@@ -95,6 +97,7 @@ def test_python_api_matches_the_cli(cli_recon, ckpt, frames_dir, tmp_path):
     assert back.frame_names == rec.frame_names and back.mode == "crop"
 
 
+@pytest.mark.slow
 def test_long_runs_report_steps_and_an_eta_with_the_same_outputs(cli_recon, ckpt, frames_dir, tmp_path, capsys):
     # 3 frames in DPT chunks of 2: aggregator, camera head, 2 chunks per head (the last overlapping).
     out = tmp_path / "rec"

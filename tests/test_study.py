@@ -102,6 +102,7 @@ def _rot(axis, deg):
     return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
 
 
+@pytest.mark.slow
 def test_study_scores_against_ground_truth(fixtures_dir, tmp_path, monkeypatch):
     """`run_study(gt=...)` (the --gt path): a synthetic GT made from the dense reference's own reconstruction,
     moved by a known Sim(3) (scale 2.5) and with one camera turned by a known 12 degrees. Dense must score ~0
