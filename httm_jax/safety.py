@@ -6,7 +6,7 @@ Rules (both CLIs, `save_pretrained` and `write_reconstruction`):
 - `check_output_target(dst, kind=..., force=..., inputs=...)` is called before any work. It refuses a
   destination that is the working folder or lies above it, that is, holds or lies above an input / source
   path, that is a file or a symlink, or that is a non-empty folder not written by us (no marker: a
-  reconstruction holds `MARKER`, a checkpoint its `httm_checkpoint.json`). `--force` replaces only a folder
+  reconstruction or an evaluation folder holds `MARKER`, a checkpoint its `httm_checkpoint.json`). `--force` replaces only a folder
   of ours of the same kind. It also probes that the parent folder can be written.
 - `atomic_dir(dst, ...)` yields a temporary sibling `.NAME.httm-tmp-PID-XXXXXXXX`; on success it replaces
   dst (the swap holds the cleanup lock, so a signal can never leave dst missing), on any exception it is
@@ -46,7 +46,7 @@ from typing import Any, Callable, Iterable, Iterator, Optional
 MARKER = ".httm-jax-output.json"          # in every reconstruction folder we write
 CHECKPOINT_MANIFEST = "httm_checkpoint.json"  # = httm_jax.checkpoint.MANIFEST_FILE (kept here: no jax import)
 CHECKPOINT_FORMAT_PREFIX = "httm-jax-vggt-checkpoint/"
-KINDS = ("reconstruction", "checkpoint")
+KINDS = ("reconstruction", "checkpoint", "evaluation")  # evaluation: an `httm-vggt eval-dataset` folder
 TMP_TAG, OLD_TAG = "httm-tmp", "httm-old"
 
 
