@@ -3,7 +3,8 @@
     httm-vggt reconstruct [IMAGES_DIR | FILES ...] --out DIR [--checkpoint CKPT] [--merge httm|fastvggt|none]
     httm-vggt reconstruct clip.mp4 --out DIR --fps 2 [--max-frames N] [--colmap] [--glb]
     httm-vggt view DIR
-    httm-vggt eval PRED GT
+    httm-vggt eval PRED GT [--protocol sim3|fastvggt]
+    httm-vggt eval-dataset {7scenes,nrgbd} --root DIR --checkpoint CKPT --out DIR [--method dense fastvggt httm]
     httm-vggt bench [--frames 8,16,32]
     httm-vggt study FRAMES_DIR [--checkpoint CKPT] --grid q=0.1,0.15,0.2 kv=0.2,0.25,0.3 [--options ...]
 
@@ -314,17 +315,25 @@ def cmd_eval(args) -> int:
         raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: all points)")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = evaluate(args.pred, args.gt, align=args.align, points=args.points,
-                       conf_threshold=args.conf_threshold, max_points=args.max_points or None,
-                       depth_scale=args.depth_scale, pose_convention=args.pose_convention)
+        try:
+            res = evaluate(args.pred, args.gt, align=args.align, points=args.points,
+                           conf_threshold=args.conf_threshold, max_points=args.max_points or None,
+                           depth_scale=args.depth_scale, pose_convention=args.pose_convention,
+                           protocol=args.protocol)
+        except ImportError as e:
+            from httm_jax.io import MissingExtraError
+
+            raise MissingExtraError(str(e)) from None
     for w in caught:
         err_console.print(f"[yellow]warning:[/] {w.message}")
+    how = (f"align={args.align} (Sim(3) protocol)" if args.protocol == "sim3" else
+           "FastVGGT protocol: median-z shift + scale, central 224x224, ICP 0.1")
     table = Table(title="httm-vggt eval",
-                  caption=f"{res['num_frames']} frames, {int(res['num_points']):,} points, align={args.align}")
+                  caption=f"{res['num_frames']} frames, {int(res['num_points']):,} points, {how}")
     table.add_column("metric")
     table.add_column("value", justify="right")
     for k, v in res.items():
-        if k in ("num_frames", "num_points", "num_pairs"):
+        if k in ("num_frames", "num_points", "num_pairs", "protocol"):
             continue
         table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
     out_console.print(table)
@@ -333,6 +342,28 @@ def cmd_eval(args) -> int:
 
         pathlib.Path(args.json).write_text(dumps_strict(res, indent=1))
         out_console.print(f"wrote {args.json}")
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------- eval-dataset
+
+def cmd_eval_dataset(args) -> int:
+    out_console, err_console = _consoles(args.quiet)
+    from httm_jax import eval_dataset
+    from httm_jax.io import MissingExtraError
+
+    if args.max_points < 0:
+        raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: no cap)")
+
+    try:
+        res = eval_dataset.run(args.dataset, args.root, args.checkpoint, out=args.out, kf=args.kf,
+                               methods=args.method, q=args.q, kv=args.kv, scenes=args.scenes, dtype=args.dtype,
+                               seed=args.seed, force=args.force, max_points=args.max_points or None,
+                               log=err_console.print)
+    except ImportError as e:
+        raise MissingExtraError(str(e)) from None
+    out_console.print(eval_dataset.table_markdown(res["runs"]), markup=False, soft_wrap=True)
+    out_console.print(f"wrote {res['out']}/results.json and table.md")
     return EXIT_OK
 
 
@@ -475,13 +506,20 @@ def _eval_epilog() -> str:
     return doc[doc.index("GT is one of"):] if "GT is one of" in doc else doc
 
 
+def _dataset_layouts() -> str:
+    from httm_jax import datasets
+
+    doc = datasets.__doc__ or ""
+    return doc[doc.index("Layouts"):] if "Layouts" in doc else doc
+
+
 def build_parser() -> argparse.ArgumentParser:
     from httm_jax import __version__
 
     parser = argparse.ArgumentParser(prog="httm-vggt", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"httm-vggt {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="{reconstruct,view,eval,bench,study}")
+    sub = parser.add_subparsers(dest="command", metavar="{reconstruct,view,eval,eval-dataset,bench,study}")
 
     r = sub.add_parser(
         "reconstruct", help="reconstruct frames: depth, cameras, points (writes predictions.npz, points.ply, "
@@ -543,9 +581,41 @@ def build_parser() -> argparse.ArgumentParser:
                    help="16-bit depth PNG value per metre (default 1000: millimetres)")
     e.add_argument("--pose-convention", choices=("opencv", "opengl"), default="opencv",
                    help="camera axes of the GT camera-to-world poses (NRGBD: opengl)")
+    e.add_argument("--protocol", choices=("sim3", "fastvggt"), default="sim3",
+                   help="sim3: Chamfer after a Sim(3) fit (default); fastvggt: the HTTM paper's table metric "
+                        "(Acc / Comp / NC, mean and median; needs httm-jax[eval])")
     e.add_argument("--json", metavar="FILE", help="also write the metrics as JSON")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=cmd_eval)
+
+    ed = sub.add_parser(
+        "eval-dataset", help="the paper's 7-Scenes / NRGBD table (FastVGGT's protocol): Acc, Comp, NC",
+        description="Run the model on every test scene of ROOT and score it with FastVGGT's protocol (the "
+                    "HTTM paper's table); resumable, several methods in one table. Needs httm-jax[eval].\n\n"
+                    + _dataset_layouts(),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    ed.add_argument("dataset", choices=("7scenes", "nrgbd"))
+    ed.add_argument("--root", required=True, metavar="DIR", help="the dataset folder (layout above)")
+    ed.add_argument("--checkpoint", required=True, metavar="NAME_OR_PATH",
+                    help="converted checkpoint (the paper: facebook/VGGT_tracker_fixed)")
+    ed.add_argument("--kf", type=int, default=10, help="keyframe stride (default 10; the appendix: 3)")
+    ed.add_argument("--method", nargs="+", choices=("dense", "fastvggt", "httm"), default=["httm"],
+                    help="one or more methods, each a row of the table (default httm)")
+    ed.add_argument("--q", type=float, default=0.2, help="HTTM kept query fraction (default 0.2)")
+    ed.add_argument("--kv", type=float, default=0.3, help="HTTM kept key fraction (default 0.3)")
+    ed.add_argument("--scenes", nargs="+", metavar="NAME",
+                    help="only these scenes (7-Scenes: chess or chess/seq-03; NRGBD: folder names)")
+    ed.add_argument("--out", required=True, metavar="DIR",
+                    help="results folder (new, empty, or an earlier eval-dataset folder: resumed)")
+    ed.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
+                    help="auto: bfloat16 on a GPU (as the protocol), float32 on CPU")
+    ed.add_argument("--seed", type=int, default=0, help="seed of the protocol's point subsampling")
+    ed.add_argument("--max-points", type=int, default=999_999, metavar="N",
+                    help="cap of each cloud, drawn with --seed (the protocol's: 999999; lower only for a quick "
+                         "look: the numbers are then not the protocol's; 0: no cap)")
+    ed.add_argument("--force", action="store_true", help="recompute scenes already in --out")
+    ed.add_argument("--quiet", action="store_true")
+    ed.set_defaults(func=cmd_eval_dataset)
 
     v = sub.add_parser(
         "view", help="write a self-contained interactive 3D viewer (HTML + WebGL) of a reconstruction",

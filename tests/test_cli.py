@@ -219,9 +219,10 @@ def test_help_documents_the_eval_layout(capsys):
     with pytest.raises(SystemExit):
         cli.main(["eval", "--help"])
     text = capsys.readouterr().out
-    for needle in ("intrinsics.txt", "depth/<frame>.png", "pose/<frame>.txt", "frame-000000.depth.png",
-                   "opengl", "camera-to-world"):
+    for needle in ("intrinsics.txt", "depth/<frame>.png", "pose/<frame>.txt", "frame-000000.depth.proj.png",
+                   "525 0 320 / 0 525 240", "eval-dataset", "--protocol", "opengl", "camera-to-world"):
         assert needle in text, needle
+    assert "585" not in text          # the raw depth-sensor focal: not what the registered depth uses
 
 
 def test_bench_argument_errors(capsys):

@@ -12,10 +12,14 @@ PRED is a folder written by `httm-vggt reconstruct` (or its predictions.npz). GT
        pose/<frame>.txt                    4x4 camera-to-world matrix (or one poses.txt holding the 4x4
                                            matrices of all frames stacked, in frame order)
 
-     GT/                                   a 7-Scenes sequence folder as downloaded, plus intrinsics.txt
-       frame-000000.depth.png              (7-Scenes: write intrinsics.txt = 585 0 320 / 0 585 240 / 0 0 1)
+     GT/                                   a 7-Scenes sequence folder, plus intrinsics.txt
+       frame-000000.depth.proj.png         depth registered to the colour camera (SimpleRecon's preprocessing
+                                           writes it; read before .depth.png, the raw depth-sensor map)
        frame-000000.pose.txt
-       intrinsics.txt
+       intrinsics.txt                      for depth.proj.png: 525 0 320 / 0 525 240 / 0 0 1 (the colour camera)
+
+     For the paper's 7-Scenes / NRGBD tables use `httm-vggt eval-dataset`, which reads the datasets as
+     downloaded and runs the model itself.
 
    Poses use OpenCV camera axes (x right, y down, z forward) unless --pose-convention opengl is given
    (NRGBD's poses.txt is OpenGL: x right, y up, z backward).
@@ -28,8 +32,17 @@ Frames are matched by name: the input file name of each predicted frame and the 
 the first dot (frame-000020.color.png <-> frame-000020.depth.png), else by the last number in the name
 (img12.png <-> depth12.png), else, when the counts are equal, in sorted order. The GT depth is sampled at
 each predicted pixel (nearest neighbour, following the crop/pad preprocessing recorded in predictions.npz),
-giving per-pixel correspondences; a Sim(3) Umeyama fit on them aligns the prediction, then Chamfer accuracy
-and completeness are measured (see httm_jax.utils.metrics). Pose errors (RRA, RTA, AUC@30) need no alignment.
+giving per-pixel correspondences. Two protocols, each labelled in the result ("protocol"):
+
+- sim3 (default): a Sim(3) Umeyama fit on the correspondences aligns the prediction, then Chamfer accuracy and
+  completeness are measured (see httm_jax.utils.metrics).
+- fastvggt: the HTTM paper's table metric (httm_jax.utils.protocol): the GT moved into its first frame's
+  camera, median-z shift and median scale, the central 224 x 224 pixels of each frame, ICP (threshold 0.1)
+  and nearest-neighbour accuracy, completeness and normal consistency, means and medians. It needs the
+  `eval` extra (open3d, scipy); --align and --max-points do not apply (the protocol caps each cloud at
+  999,999 points, drawn with `seed`).
+
+Pose errors (RRA, RTA, AUC@30) need no alignment.
 """
 
 from __future__ import annotations
@@ -48,6 +61,7 @@ from httm_jax.utils.preprocess import source_pixel_coords
 
 _DEPTH_EXT = (".png", ".npy")
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+PROTOCOLS = ("sim3", "fastvggt")
 
 
 @dataclasses.dataclass
@@ -165,11 +179,14 @@ def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
         depth_files = {f.stem.split(".")[0]: f for f in (p / "depth").iterdir() if f.suffix in _DEPTH_EXT}
         layout = "generic"
     else:
-        depth_files = {f.name.split(".")[0]: f for f in p.iterdir() if f.name.endswith(tuple(
-            ".depth" + e for e in _DEPTH_EXT))}
+        depth_files = {}
+        for suffix in (".depth.proj.png", *(".depth" + e for e in _DEPTH_EXT)):   # registered depth first
+            for f in sorted(p.iterdir()):
+                if f.name.endswith(suffix):
+                    depth_files.setdefault(f.name.split(".")[0], f)
         layout = "7scenes"
     if not depth_files:
-        raise ValueError(f"no depth maps in {p}: expected depth/<frame>.png|.npy or <frame>.depth.png "
+        raise ValueError(f"no depth maps in {p}: expected depth/<frame>.png|.npy or <frame>.depth.proj.png "
                          "(see `httm-vggt eval --help` for the layout)")
     names = _natural(list(depth_files))
 
@@ -208,7 +225,7 @@ def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
         intr = np.stack([np.array([[f, 0, d.shape[1] / 2], [0, f, d.shape[0] / 2], [0, 0, 1.0]]) for d in depth])
     else:
         raise ValueError(f"no intrinsics in {p}: write intrinsics.txt (3x3 K of the depth maps in pixels; "
-                         "for 7-Scenes: 585 0 320 / 0 585 240 / 0 0 1)")
+                         "for 7-Scenes' depth.proj.png: 525 0 320 / 0 525 240 / 0 0 1)")
     return GroundTruth(frames=names, extrinsics=ext, depth=depth, intrinsics=intr)
 
 
@@ -300,13 +317,19 @@ def gt_on_prediction_grid(gt: GroundTruth, pred: Prediction, index: Sequence[int
 
 def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align: str = "sim3",
              points: str = "depth", conf_threshold: float = 0.0, max_points: Optional[int] = 200_000,
-             depth_scale: float = 1000.0, pose_convention: str = "opencv", seed: int = 0) -> dict[str, Any]:
-    """Chamfer metrics after alignment and pose metrics of a reconstruction. See the module docstring.
+             depth_scale: float = 1000.0, pose_convention: str = "opencv", seed: int = 0,
+             protocol: str = "sim3") -> dict[str, Any]:
+    """Reconstruction metrics under `protocol` and pose metrics of a reconstruction. See the module docstring.
 
+    protocol: "sim3" (Chamfer after alignment) or "fastvggt" (the paper's table metric; align and max_points
+      are not used).
     points: "depth" (depth unprojected with the predicted cameras) or "pointmap" (the point head).
     conf_threshold: percentile of the prediction's confidence below which pixels are ignored (0: none).
     """
     from httm_jax.utils.export import confidence_mask
+
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol={protocol!r} is unknown: choose one of {', '.join(PROTOCOLS)}")
 
     pred = load_prediction(pred_path)
     gt = load_ground_truth(gt_path, depth_scale=depth_scale, pose_convention=pose_convention)
@@ -316,8 +339,16 @@ def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align:
     p_pts, p_conf = (pred.points_depth, pred.depth_conf) if points == "depth" else (pred.points_map, pred.points_conf)
     g_pts, g_valid = gt_on_prediction_grid(gt, pred, index)
     mask = g_valid & confidence_mask(p_conf, conf_threshold)
-    rec = reconstruction_metrics(p_pts, g_pts, mask, align=align, max_points=max_points, seed=seed)
-    out: dict[str, Any] = {"num_frames": len(index), **rec}
+    if protocol == "fastvggt":
+        from httm_jax.utils.protocol import protocol_metrics
+
+        first = gt.extrinsics[index[0]]                       # GT camera-from-world of the reference frame
+        g_cam = np.asarray(g_pts, np.float64) @ first[:3, :3].T + first[:3, 3]
+        rec = protocol_metrics(np.asarray(p_pts, np.float64), g_cam, mask, seed=seed)
+        rec["num_points"] = float(rec["num_points_pred"])
+    else:
+        rec = reconstruction_metrics(p_pts, g_pts, mask, align=align, max_points=max_points, seed=seed)
+    out: dict[str, Any] = {"protocol": protocol, "num_frames": len(index), **rec}
     if len(index) >= 2:
         out.update(pose_metrics(pred.extrinsics, gt.extrinsics[list(index)]))
     return out
