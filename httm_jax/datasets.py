@@ -224,7 +224,9 @@ def _select(refs: list[SceneRef], names: Optional[Sequence[str]], dataset: str) 
     out, unknown = [], []
     for n in names:
         hit = [r for r in refs if r.name == n or r.name.split("/")[0] == n]
-        (out.extend(h for h in hit if h not in out) if hit else unknown.append(n))
+        if not hit:
+            unknown.append(n)
+        out.extend(h for h in hit if h not in out)
     if unknown:
         raise DatasetLayoutError(f"--scenes {unknown} not found in the {dataset} test scenes: "
                                  f"{', '.join(r.name for r in refs)}")
@@ -241,6 +243,10 @@ def list_scenes(dataset: str, root, kf: int = 10, scenes: Optional[Sequence[str]
     root = pathlib.Path(root)
     if not root.is_dir():
         raise DatasetLayoutError(f"--root {root} is not a folder")
+    one = root / ("TestSplit.txt" if dataset == "7scenes" else "poses.txt")
+    if one.is_file():
+        raise DatasetLayoutError(f"{root} is one {dataset} scene ({one.name} is in it): pass the folder that holds "
+                                 f"the scenes, {root.parent}, and choose scenes with --scenes {root.name}")
     folders = _folders(root)
     refs = _seven_scenes(root, folders, kf) if dataset == "7scenes" else _nrgbd(root, folders, kf)
     return _select(refs, scenes, dataset)

@@ -264,7 +264,7 @@ def evaluate_scene(scene: Scene, config, params, m: Method, *, seed: int = 0,
     seconds = time.perf_counter() - t0
     rec = pipeline.decode(outputs, frames)
     del outputs
-    gt, valid = protocol.points_in_first_camera(scene.depth, scene.intrinsics, scene.cam_to_world)
+    valid = scene.depth > 0
     row: dict[str, Any] = {
         "scene": scene.ref.name, "frames": scene.num_frames, "frames_in_sequence": scene.ref.num_files,
         "stride": scene.ref.stride, "skipped_frames": list(scene.skipped),
@@ -277,7 +277,8 @@ def evaluate_scene(scene: Scene, config, params, m: Method, *, seed: int = 0,
         if not np.all(np.isfinite(pts[valid])):
             raise ValueError(f"{scene.ref.name}: the {m.label} prediction ({kind}) holds non-finite points at "
                              "valid pixels; not reported")
-        row[kind] = protocol.protocol_metrics(pts, gt, valid, seed=seed, max_points=max_points)
+        row[kind] = protocol.view_metrics(pts, scene.depth, scene.intrinsics, scene.cam_to_world, seed=seed,
+                                          max_points=max_points)
     return row
 
 
@@ -318,6 +319,10 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
     refs: list[SceneRef] = list_scenes(dataset, root, kf, scenes)
     if not refs:
         raise ValueError(f"no {dataset} test scenes found in {root}")
+    out_real, root_real = pathlib.Path(out).resolve(), pathlib.Path(root).resolve()
+    if out_real == root_real or root_real in out_real.parents:
+        raise safety.UnsafeOutputError(f"--out {out} lies inside --root {root}, where every folder is read as a "
+                                       "scene: choose a folder outside the dataset")
     out = prepare_out(out, inputs=[root, *([checkpoint] if pathlib.Path(checkpoint).exists() else [])])
     dtype = resolve_dtype(dtype)
     cfgs = [(m, run_config(dataset, kf, m, checkpoint, dtype, seed, max_points)) for m in ms]

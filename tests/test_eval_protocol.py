@@ -186,6 +186,8 @@ def test_layout_errors_name_the_expected_file(tmp_path, seven):
         datasets.list_scenes("nrgbd", nr)
     with pytest.raises(datasets.DatasetLayoutError, match="not found in the 7scenes test scenes"):
         datasets.list_scenes("7scenes", seven, scenes=["office"])
+    with pytest.raises(datasets.DatasetLayoutError, match="is one 7scenes scene .* --scenes chess"):
+        datasets.list_scenes("7scenes", seven / "chess")
 
 
 def test_too_few_valid_frames_is_an_error(tmp_path):
@@ -260,8 +262,8 @@ def test_a_swapped_frame_raises_the_error(gt_scene):
     poses = scene.cam_to_world.copy()
     poses[1] = scene.cam_to_world[2]
     swapped, _ = protocol.points_in_first_camera(scene.depth, scene.intrinsics, poses)
-    clean = protocol.protocol_metrics(gt, gt, valid)
-    bad = protocol.protocol_metrics(swapped, gt, valid)
+    clean = protocol.view_metrics(gt, scene.depth, scene.intrinsics, scene.cam_to_world)
+    bad = protocol.view_metrics(swapped, scene.depth, scene.intrinsics, scene.cam_to_world)
     assert bad["acc"] > 0.01 > 100 * clean["acc"] and bad["comp"] > 0.005
 
 
@@ -320,6 +322,8 @@ def test_eval_dataset_refuses_a_foreign_folder_and_a_bad_root(nrgbd, tiny_checkp
     assert main(base + ["--root", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 1
     assert "is not a folder" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+    assert main(base + ["--root", str(nrgbd), "--out", str(nrgbd / "results")]) == 1
+    assert "inside --root" in capsys.readouterr().err and not (nrgbd / "results").exists()
 
 
 def test_eval_protocol_fastvggt_on_a_prediction_made_from_the_gt(seven, tmp_path, capsys):

@@ -198,6 +198,15 @@ def protocol_metrics(pred_points: np.ndarray, gt_points: np.ndarray, valid: np.n
     return row
 
 
+def view_metrics(pred_points: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray,
+                 **kwargs: Any) -> dict[str, Any]:
+    """The row from a prediction and the GT views themselves: pred_points [S, H, W, 3] (the model's world),
+    depth [S, H, W] metres (<= 0 invalid), intrinsics [S, 3, 3], cam_to_world [S, 4, 4] (OpenCV axes), all
+    on the same pixel grid; kwargs: those of protocol_metrics."""
+    gt, valid = points_in_first_camera(depth, intrinsics, cam_to_world)
+    return protocol_metrics(pred_points, gt, valid, **kwargs)
+
+
 def mean_row(rows: list[dict]) -> dict[str, float]:
     """Per-key mean over scenes of the numeric entries the rows share (the protocol's table row)."""
     if not rows:
