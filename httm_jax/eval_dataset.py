@@ -119,19 +119,32 @@ def _slug(scene: str) -> str:
 
 # ---------------------------------------------------------------- the output folder
 
-def prepare_out(out, *, inputs: Sequence = (), force: bool = False) -> pathlib.Path:
-    """An evaluation folder: created (with our marker) when new or empty; ours (marker kind "evaluation")
-    is resumed; anything else is refused (httm_jax.safety.check_output_target names why)."""
-    out = pathlib.Path(out)
+def check_out(out, *, inputs: Sequence = ()) -> bool:
+    """Before any work: True when `out` is an evaluation folder of ours (resumed), False when it is new or
+    empty (created by `create_out` once there is something to write); anything else is refused
+    (httm_jax.safety.check_output_target names why)."""
     ours = safety.owner_kind(out) == KIND
     safety.check_output_target(out, kind=KIND, force=ours, inputs=inputs)
-    if not ours:
+    return ours
+
+
+def create_out(out: pathlib.Path) -> None:
+    """A new evaluation folder with our marker."""
+    try:
         out.mkdir(parents=True, exist_ok=True)
-        try:
-            safety.write_marker(out, KIND, protocol=PROTOCOL_VERSION)
-        except OSError as e:
-            raise safety.write_error(e, out) from None
-    return out
+        safety.write_marker(out, KIND, protocol=PROTOCOL_VERSION)
+    except OSError as e:
+        raise safety.write_error(e, out) from None
+
+
+def remove_if_empty(out: pathlib.Path) -> None:
+    """Take back a folder this run created when nothing but our marker is in it (the run failed early)."""
+    try:
+        if {p.name for p in out.iterdir()} <= {safety.MARKER}:
+            (out / safety.MARKER).unlink(missing_ok=True)
+            out.rmdir()
+    except OSError:
+        pass
 
 
 def write_text(path: pathlib.Path, text: str) -> None:
@@ -323,29 +336,37 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
     if out_real == root_real or root_real in out_real.parents:
         raise safety.UnsafeOutputError(f"--out {out} lies inside --root {root}, where every folder is read as a "
                                        "scene: choose a folder outside the dataset")
-    out = prepare_out(out, inputs=[root, *([checkpoint] if pathlib.Path(checkpoint).exists() else [])])
+    out = pathlib.Path(out)
+    resumed = check_out(out, inputs=[root, *([checkpoint] if pathlib.Path(checkpoint).exists() else [])])
     dtype = resolve_dtype(dtype)
     cfgs = [(m, run_config(dataset, kf, m, checkpoint, dtype, seed, max_points)) for m in ms]
     todo = {(m.name, r.name) for m, c in cfgs for r in refs
-            if force or read_row(out, run_key(c), r.name, c) is None}
+            if force or not resumed or read_row(out, run_key(c), r.name, c) is None}
     log(f"{dataset}: {len(refs)} scene(s) x {len(ms)} method(s), {len(todo)} to run "
         f"({len(refs) * len(ms) - len(todo)} already in {out}), dtype {dtype}")
     if todo and model is None:
         model = load_model(checkpoint, dtype)
-    for ref in refs:
-        pending = [(m, c) for m, c in cfgs if (m.name, ref.name) in todo]
-        if not pending:
-            continue
-        scene = load_scene(ref, warn=lambda msg: log(f"warning: {msg}"))
-        for m, c in pending:
-            row = evaluate_scene(scene, model[0], model[1], m, seed=seed, max_points=max_points)
-            row["config"] = c
-            write_row(out, run_key(c), row)
-            p = row["points"]
-            log(f"{ref.name} [{m.label}]: {row['frames']} frames, {row['seconds']:.2f} s; point head Acc "
-                f"{p['acc']:.4f} Comp {p['comp']:.4f} NC {p['nc']:.3f}")
-        del scene
-        write_summary(out)
+    if not resumed:
+        create_out(out)
+    try:
+        for ref in refs:
+            pending = [(m, c) for m, c in cfgs if (m.name, ref.name) in todo]
+            if not pending:
+                continue
+            scene = load_scene(ref, warn=lambda msg: log(f"warning: {msg}"))
+            for m, c in pending:
+                row = evaluate_scene(scene, model[0], model[1], m, seed=seed, max_points=max_points)
+                row["config"] = c
+                write_row(out, run_key(c), row)
+                p = row["points"]
+                log(f"{ref.name} [{m.label}]: {row['frames']} frames, {row['seconds']:.2f} s; point head Acc "
+                    f"{p['acc']:.4f} Comp {p['comp']:.4f} NC {p['nc']:.3f}")
+            del scene
+            write_summary(out)
+    except BaseException:
+        if not resumed:
+            remove_if_empty(out)
+        raise
     res = write_summary(out)
     res["out"] = str(out)
     return res

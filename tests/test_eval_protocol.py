@@ -324,6 +324,10 @@ def test_eval_dataset_refuses_a_foreign_folder_and_a_bad_root(nrgbd, tiny_checkp
     assert not (tmp_path / "o").exists()
     assert main(base + ["--root", str(nrgbd), "--out", str(nrgbd / "results")]) == 1
     assert "inside --root" in capsys.readouterr().err and not (nrgbd / "results").exists()
+    # a scene that fails (too few valid frames) leaves no folder behind
+    few = make_nrgbd(tmp_path / "few", frames=4, nan_frames=(0, 2, 3))
+    assert main(base + ["--root", str(few), "--kf", "1", "--out", str(tmp_path / "o2")]) == 1
+    assert "at least 2" in capsys.readouterr().err and not (tmp_path / "o2").exists()
 
 
 def test_eval_protocol_fastvggt_on_a_prediction_made_from_the_gt(seven, tmp_path, capsys):
