@@ -20,8 +20,9 @@ OUT holds:
     OUT/table.md                              the paper's layout: methods x (7 Scenes, NRGBD) x
                                               (Acc, Acc med, Comp, Comp med, NC, NC med)
 A scene whose row.json exists with the same configuration (dataset, kf, method and merge settings,
-checkpoint, dtype, seed, point cap, protocol) is not recomputed; --force recomputes it. The key in the run folder's
-name is a hash of that configuration.
+checkpoint, dtype, seed, point cap, protocol) is not recomputed; --force recomputes it. The key in the run
+folder's name is a hash of that configuration. The device's peak memory is the process's peak so far (JAX
+keeps no per-call peak): the table shows its largest value over a run's scenes.
 """
 
 from __future__ import annotations
@@ -177,7 +178,8 @@ def write_row(out: pathlib.Path, key: str, row: dict) -> None:
 
 
 def collect(out: pathlib.Path) -> list[dict]:
-    """Every run stored in OUT: [{"key", "config", "scenes": {points: [rows], depth: [rows]}, "mean": ...}]."""
+    """Every run stored in OUT: [{"key", "config", "num_scenes", "scenes": [rows], "mean": {points: row,
+    depth: row, seconds, frames}, "peak_memory_bytes": the largest over the scenes or None}]."""
     runs = []
     base = out / "runs"
     for d in sorted(base.iterdir()) if base.is_dir() else []:
@@ -197,16 +199,18 @@ def collect(out: pathlib.Path) -> list[dict]:
         for kind in POINTS:
             metric_rows = [dict(r[kind], frames=r["frames"], seconds=r["seconds"]) for r in rows if kind in r]
             entry["mean"][kind] = protocol.mean_row(metric_rows)
-        for k in ("seconds", "frames", "peak_memory_bytes"):
-            vals = [r[k] for r in rows if isinstance(r.get(k), (int, float))]
-            entry["mean"][k] = float(np.mean(vals)) if vals else None
+        for k in ("seconds", "frames"):
+            entry["mean"][k] = float(np.mean([r[k] for r in rows]))
+        peaks = [r["peak_memory_bytes"] for r in rows if isinstance(r.get("peak_memory_bytes"), int)]
+        entry["peak_memory_bytes"] = max(peaks) if peaks else None
         runs.append(entry)
     return runs
 
 
-def table_markdown(runs: list[dict], published: Optional[dict] = None) -> str:
+def table_markdown(runs: list[dict]) -> str:
     """The paper's layout: one row per (method, points), the datasets side by side, each with Acc / Acc med /
-    Comp / Comp med / NC / NC med (means over the scenes done; the scene count in brackets)."""
+    Comp / Comp med / NC / NC med (means over the scenes done), then per dataset the scenes done, the mean
+    seconds of a forward pass and the peak device memory."""
     datasets = [d for d in DATASETS if any(r["config"]["dataset"] == d for r in runs)]
     groups: dict[str, dict] = {}
     for r in runs:
@@ -216,7 +220,7 @@ def table_markdown(runs: list[dict], published: Optional[dict] = None) -> str:
                 continue
             label = f"{c['label']} · {'point head' if kind == 'points' else 'depth + cameras'}"
             label += f" · kf {c['kf']} · {c['dtype']}"
-            groups.setdefault(label, {})[c["dataset"]] = (r["mean"][kind], r["num_scenes"], r["mean"])
+            groups.setdefault(label, {})[c["dataset"]] = (r["mean"][kind], r["num_scenes"], r)
     head = "| Method | " + " | ".join(f"{DATASET_TITLES[d]} {protocol.ROW_LABELS[k]}" for d in datasets
                                      for k in protocol.ROW_KEYS) + " | scenes | s / scene | peak GB |"
     lines = [head, "|" + "---|" * (2 + len(datasets) * len(protocol.ROW_KEYS) + 2)]
@@ -226,8 +230,7 @@ def table_markdown(runs: list[dict], published: Optional[dict] = None) -> str:
             vals = per.get(d, ({}, 0, {}))[0]
             cells += [f"{vals[k]:.3f}" if isinstance(vals.get(k), float) else "-" for k in protocol.ROW_KEYS]
         scenes = " / ".join(str(per[d][1]) if d in per else "-" for d in datasets)
-        secs = " / ".join(f"{per[d][2]['seconds']:.2f}" if d in per and per[d][2].get("seconds") is not None
-                          else "-" for d in datasets)
+        secs = " / ".join(f"{per[d][2]['mean']['seconds']:.2f}" if d in per else "-" for d in datasets)
         mem = " / ".join(f"{per[d][2]['peak_memory_bytes'] / 1e9:.1f}"
                          if d in per and per[d][2].get("peak_memory_bytes") else "-" for d in datasets)
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {scenes} | {secs} | {mem} |")

@@ -340,9 +340,9 @@ def test_eval_protocol_fastvggt_on_a_prediction_made_from_the_gt(seven, tmp_path
     try:
         gt = evaluation.load_ground_truth(seq)
         names = [f"frame-{i:06d}.color.png" for i in (0, 3, 6, 9)]
-        pred = evaluation.Prediction(frames=names, extrinsics=np.zeros((4, 3, 4)), points_depth=np.zeros((4, 392, 518, 3)),
-                                     points_map=np.zeros((4, 392, 518, 3)), depth_conf=np.ones((4, 392, 518)),
-                                     points_conf=np.ones((4, 392, 518)),
+        grid = np.zeros((4, 392, 518, 3))
+        pred = evaluation.Prediction(frames=names, extrinsics=np.zeros((4, 3, 4)), points_depth=grid, points_map=grid,
+                                     depth_conf=grid[..., 0] + 1, points_conf=grid[..., 0] + 1,
                                      original_size_wh=np.array([[640, 480]] * 4), mode="crop")
         index = evaluation.match_frames(names, gt.frames)
         world, valid = evaluation.gt_on_prediction_grid(gt, pred, index)
