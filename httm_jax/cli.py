@@ -313,6 +313,9 @@ def cmd_eval(args) -> int:
 
     if args.max_points < 0:
         raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: all points)")
+    if args.protocol == "fastvggt" and (args.align != "sim3" or args.max_points != 200_000):
+        raise CLIError("--align and --max-points belong to the sim3 protocol: --protocol fastvggt shifts z, "
+                       "scales, runs ICP and caps each cloud at 999,999 points itself")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:

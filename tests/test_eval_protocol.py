@@ -357,5 +357,7 @@ def test_eval_protocol_fastvggt_on_a_prediction_made_from_the_gt(seven, tmp_path
         assert main(["eval", str(tmp_path), str(seq), "--protocol", "fastvggt", "--quiet"]) == 0
         out = capsys.readouterr().out
         assert "FastVGGT" in out and "acc_med" in out
+        assert main(["eval", str(tmp_path), str(seq), "--protocol", "fastvggt", "--align", "se3"]) == 1
+        assert "belong to the sim3 protocol" in capsys.readouterr().err
     finally:
         (seq / "intrinsics.txt").unlink()
