@@ -21,12 +21,14 @@ EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_MISMATCH = 0, 1, 2, 3
 
 _EPILOG = """\
 examples:
+  httm-vggt-convert facebook/VGGT-1B vggt_1b                  # from the hub (downloaded into its cache)
   httm-vggt-convert model.safetensors vggt_1b                 # VGGT-1B, float32
   httm-vggt-convert model.safetensors vggt_1b_bf16 --dtype bfloat16
   httm-vggt-convert model.safetensors --check                 # coverage from the header only
   httm-vggt-convert tiny.safetensors tiny --config config.json
 
 then: model, params = httm_jax.load_pretrained("vggt_1b")
+(httm_jax.load_pretrained("facebook/VGGT-1B") does the same in one step, cached)
 
 exit codes: 0 ok, 1 error, 2 usage, 3 checkpoint does not fit the config.
 .pt files need PyTorch: pip install "httm-jax[torch]".
@@ -39,7 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Convert a PyTorch VGGT checkpoint (model.safetensors or model.pt) into an orbax checkpoint "
                     "folder (params + config) for httm_jax.load_pretrained.",
         epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("src", metavar="SRC", help="torch checkpoint: .safetensors (no torch needed) or .pt/.pth")
+    p.add_argument("src", metavar="SRC",
+                   help="torch checkpoint: .safetensors (no torch needed) or .pt/.pth, or a hub repo id "
+                        "(facebook/VGGT-1B, ORG/NAME@REVISION: model.safetensors, else model.pt, and its config.json)")
     p.add_argument("dst", metavar="DST", nargs="?", help="output folder (created; must not exist unless --force)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                    help="dtype of the stored params (default: float32)")
@@ -101,40 +105,38 @@ def _mismatch_text(args, config, err) -> str:
 
 
 def _run_convert(args, config, out) -> int:
-    from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeElapsedColumn
-
     from convert.core import convert_checkpoint
+    from httm_jax.hub import conversion_progress
 
-    progress = Progress(TextColumn("{task.description}"), BarColumn(),
-                        TextColumn("{task.fields[done]:,}/{task.fields[count]:,} tensors"), DownloadColumn(),
-                        TimeElapsedColumn(), console=_console(stderr=True), disable=args.quiet)
-    task = None
-
-    def on_start(n, nbytes):
-        nonlocal task
-        task = progress.add_task("converting", total=max(nbytes, 1), done=0, count=n)
-        progress.start()
-
-    def on_tensor(key, arr):
-        t = progress.tasks[0]
-        progress.update(task, advance=arr.nbytes, done=t.fields["done"] + 1)
-
-    def on_save():
-        progress.update(task, description="converted")
-        progress.stop()
-        if not args.quiet:
-            _console(stderr=True).print(f"writing the orbax checkpoint to {args.dst} ...")
-
+    callbacks, stop = conversion_progress(not args.quiet, dst=args.dst)
     try:
-        s = convert_checkpoint(args.src, args.dst, config=config, dtype=args.dtype, force=args.force,
-                               on_start=on_start, on_tensor=on_tensor, on_save=on_save)
+        s = convert_checkpoint(args.src, args.dst, config=config, dtype=args.dtype, force=args.force, **callbacks)
     finally:
-        progress.stop()
+        stop()
     out.print(f"wrote {s.destination}: {s.tensors:,} tensors, {s.parameters:,} parameters, "
               f"{_human_bytes(s.bytes_written)} ({s.dtype}) from {_human_bytes(s.bytes_read)} read, "
               f"in {s.seconds:.1f} s (peak RSS {_human_bytes(s.peak_rss_bytes)})")
     out.print(f"load it with: model, params = httm_jax.load_pretrained({os.fspath(s.destination)!r})")
     return EXIT_OK
+
+
+def _from_hub(args, config):
+    """SRC a hub repo id (httm_jax.hub.parse_name): download its weights (and config.json unless --config) into
+    the hub cache with huggingface_hub's bar; args.src becomes the cached weights file. -> the config to use."""
+    from httm_jax import hub
+
+    name = hub.parse_name(args.src)
+    if name.kind != "hub":
+        return config
+    files = hub.resolve_hub(name.repo_id, revision=name.revision, progress=not args.quiet,
+                            need_config=args.config is None)
+    args.src = str(files.weights)
+    if args.config is None:
+        config = hub.read_repo_config(files.config, f"{files.repo_id}@{files.commit[:12]}")
+    if not args.quiet:
+        print(f"httm-vggt-convert: {files.repo_id}@{files.commit} ({files.filename}"
+              f"{', ' + hub.CONFIG_FILE if files.config else ', no config.json: VGGT-1B'})", file=sys.stderr)
+    return config
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -151,6 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("httm-vggt-convert: note: --check writes nothing; DST is ignored", file=sys.stderr)
 
     from convert.core import ConfigError, SourceError
+    from httm_jax.hub import HubError
     from httm_jax.safety import OutputWriteError, UnsafeOutputError
     from httm_jax.weights import CheckpointMismatchError
 
@@ -161,6 +164,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from convert.core import load_config
 
         config = load_config(args.config)
+        config = _from_hub(args, config)
         if args.check:
             return _run_check(args, config, out)
         return _run_convert(args, config, out)
@@ -171,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"httm-vggt-convert: error: {e.strerror} (after {time.perf_counter() - t0:.1f} s; nothing was "
               "left behind)", file=sys.stderr)
         return EXIT_ERROR
-    except (SourceError, ConfigError, UnsafeOutputError, FileExistsError, FileNotFoundError) as e:
+    except (HubError, SourceError, ConfigError, UnsafeOutputError, FileExistsError, FileNotFoundError) as e:
         print(f"httm-vggt-convert: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     except OSError as e:

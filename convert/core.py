@@ -24,17 +24,22 @@ from convert.sources import Source, SourceError, open_source
 from httm_jax import checkpoint as ckpt
 from httm_jax import weights
 
-_OWN_KEYS = ("enable_camera", "enable_depth", "enable_point", "enable_track", "dtype", "dpt_frames_chunk",
-             "merge", "merge_layers")
+# keys VGGTConfig.to_dict() always writes and constructor-argument configs never hold (the reference's
+# enable_* switches are shared by both forms, so they do not tell them apart)
+_OWN_KEYS = ("dtype", "dpt_frames_chunk", "merge", "merge_layers", "kept_layers_dtype")
+
+# The version of what a conversion writes (key mapping, layout, manifest): part of the key of every cached
+# conversion (httm_jax.hub), so a change here converts hub checkpoints again. Bump it when the output of
+# convert_checkpoint for the same input changes.
+CONVERTER_VERSION = 1
 
 
 class ConfigError(ValueError):
-    """A --config file that cannot be read as a VGGT config; names the file."""
+    """A config file that cannot be read as a VGGT config; names the file."""
 
 
 def load_config(path: str | os.PathLike | None = None):
-    """VGGTConfig from a JSON file: our `VGGTConfig.to_dict()` format, or the reference constructor-arguments
-    format (golden tiny/config.json), detected by its keys. None: the VGGT-1B default."""
+    """VGGTConfig from a JSON file (`config_from_dict`). None: the VGGT-1B default."""
     from httm_jax.models.vggt import VGGTConfig
 
     if path is None:
@@ -46,14 +51,23 @@ def load_config(path: str | os.PathLike | None = None):
         raise ConfigError(f"{p}: no such config file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ConfigError(f"{p}: not a JSON file ({e})") from None
+    return config_from_dict(d, p)
+
+
+def config_from_dict(d: Any, where: Any):
+    """VGGTConfig from a parsed config.json, in either form, detected by its keys: our `VGGTConfig.to_dict()`,
+    or constructor arguments (the golden tiny/config.json, the official hub mixin's config.json:
+    `VGGTConfig.from_reference_dict`). `where` names the file in the ConfigError raised for anything else."""
+    from httm_jax.models.vggt import VGGTConfig
+
     if not isinstance(d, dict):
-        raise ConfigError(f"{p}: a JSON object of VGGTConfig fields was expected, got {type(d).__name__}")
+        raise ConfigError(f"{where}: a JSON object of VGGTConfig fields was expected, got {type(d).__name__}")
     try:
         if any(k in d for k in _OWN_KEYS):  # written by VGGTConfig.to_dict()
             return VGGTConfig.from_dict(d)
-        return VGGTConfig.from_reference_json(p)
+        return VGGTConfig.from_reference_dict(d)
     except (TypeError, ValueError) as e:
-        raise ConfigError(f"{p}: not a valid VGGT config: {e}") from None
+        raise ConfigError(f"{where}: not a valid VGGT config: {e}") from None
 
 
 @dataclasses.dataclass
@@ -133,13 +147,15 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
                        dtype: str = "float32", force: bool = False,
                        on_start: Callable[[int, int], None] | None = None,
                        on_tensor: Callable[[str, np.ndarray], None] | None = None,
-                       on_save: Callable[[], None] | None = None) -> Summary:
+                       on_save: Callable[[], None] | None = None,
+                       extra: Mapping[str, Any] | None = None) -> Summary:
     """Convert a torch checkpoint file into a checkpoint folder at dst (see httm_jax.checkpoint).
 
     config: VGGTConfig (default VGGT-1B); dtype: "float32" | "bfloat16" for the stored params.
     Callbacks: on_start(n_tensors, n_bytes), on_tensor(key, array) after each tensor, on_save() before the
-    orbax write. Raises SourceError (unreadable / truncated / corrupt source), CheckpointMismatchError (keys
-    or shapes that do not fit the config, all listed), httm_jax.safety.UnsafeOutputError (a dst we may not
+    orbax write. extra: more manifest entries (httm_jax.hub records a cached conversion's key there).
+    Raises SourceError (unreadable / truncated / corrupt source), CheckpointMismatchError (keys or shapes
+    that do not fit the config, all listed), httm_jax.safety.UnsafeOutputError (a dst we may not
     replace: not a checkpoint of ours, ours without force, holding src, the working folder). On any
     error nothing is left at dst (an existing dst is only replaced once the new checkpoint is complete).
     """
@@ -173,10 +189,10 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
         n_bytes = sum(v.nbytes for v in _leaves(tree))
         if on_save is not None:
             on_save()
-        extra = {"source": {"file": os.path.basename(str(src)), "format": source.format,
-                            "tensors": len(source.tensors), "bytes": source.nbytes},
-                 "converter": "httm-vggt-convert"}
-        ckpt.write_checkpoint_folder(tmp, variables, config, extra=extra)
+        meta = {"source": {"file": os.path.basename(str(src)), "format": source.format,
+                           "tensors": len(source.tensors), "bytes": source.nbytes},
+                "converter": "httm-vggt-convert", "converter_version": CONVERTER_VERSION, **dict(extra or {})}
+        ckpt.write_checkpoint_folder(tmp, variables, config, extra=meta)
         del variables, tree
     return Summary(str(src), str(dst), len(source.tensors), n_params, source.nbytes, n_bytes, out_dtype.name,
                    time.perf_counter() - t0, _peak_rss())
@@ -210,5 +226,5 @@ def _leaves(tree: Mapping[str, Any]):
             yield v
 
 
-__all__ = ["ConfigError", "CheckReport", "Summary", "SourceError", "load_config", "check_checkpoint",
-           "convert_checkpoint"]
+__all__ = ["CONVERTER_VERSION", "ConfigError", "CheckReport", "Summary", "SourceError", "load_config",
+           "config_from_dict", "check_checkpoint", "convert_checkpoint"]

@@ -53,6 +53,11 @@ class CheckpointError(ValueError):
     its config); the message names the folder and the fix."""
 
 
+class CorruptCheckpointError(CheckpointError):
+    """A checkpoint whose stored data is damaged (checksums fail, chunks unreadable, manifest unparsable):
+    re-converting the source fixes it (httm_jax.hub does so for its cache)."""
+
+
 def _as_variables(tree: Mapping[str, Any]) -> dict:
     """Accept {"params": tree} or the bare params tree; return {"params": tree}."""
     if set(tree) == {"params"}:
@@ -324,7 +329,7 @@ def read_manifest(path: str | os.PathLike) -> dict:
     try:
         m = json.loads(f.read_text())
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{f}: corrupt ({e})") from None
+        raise CorruptCheckpointError(f"{f}: corrupt ({e})") from None
     if not isinstance(m, dict) or m.get("format") != FORMAT or not isinstance(m.get("leaves"), dict):
         raise CheckpointError(f"{f}: unknown checkpoint format {m.get('format') if isinstance(m, dict) else m!r}; "
                               f"this version reads {FORMAT!r}")
@@ -466,7 +471,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     manifest = read_manifest(folder)
     params_dir = (folder / PARAMS_DIR).absolute()
     if not params_dir.is_dir():
-        raise CheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
+        raise CorruptCheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
     abstract = _as_variables(abstract_target(config))
     sources = stacked_sources(manifest["leaves"], abstract)         # older checkpoints: stacked module lists
     stored = _unstacked_view(manifest["leaves"], sources)
@@ -505,9 +510,9 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
             if key in sums and getattr(v, "is_fully_addressable", True) and leaf_checksum(v) != sums[key]:
                 bad.append(key)
         if bad:
-            raise CheckpointError(f"{folder}: {len(bad)} leaves do not match the checksums recorded at conversion, "
-                                  f"e.g. {bad[:3]}: the checkpoint data is corrupt (a damaged or zero-filled "
-                                  "chunk); re-convert it with httm-vggt-convert")
+            raise CorruptCheckpointError(f"{folder}: {len(bad)} leaves do not match the checksums recorded at "
+                                         f"conversion, e.g. {bad[:3]}: the checkpoint data is corrupt (a "
+                                         "damaged or zero-filled chunk); re-convert it with httm-vggt-convert")
         return {p: (v.astype(casts[p]) if p in casts else v) for p, v in group.items()}
 
     try:
@@ -515,8 +520,9 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     except CheckpointError:
         raise
     except Exception as e:  # orbax / tensorstore raise many types; name the folder and keep the cause
-        raise CheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: {_first_line(e)}); the "
-                              "checkpoint is corrupt or incomplete: re-convert it with httm-vggt-convert") from e
+        raise CorruptCheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: "
+                                     f"{_first_line(e)}); the checkpoint is corrupt or incomplete: re-convert it "
+                                     "with httm-vggt-convert") from e
     for key, (src, i) in sources.items():                     # split the stacks onto the model's leaves
         p, sp = tuple(key.split("/")), tuple(src.split("/"))
         item = np.asarray(got[sp][i])

@@ -117,13 +117,12 @@ def _load_model(args, log):
     if args.frames_chunk is not None:
         overrides["dpt_frames_chunk"] = args.frames_chunk
     if args.checkpoint:
-        ckpt = pathlib.Path(args.checkpoint)
-        if not ckpt.exists():
-            raise CLIError(f"checkpoint not found: {ckpt}")
-        from httm_jax import load_pretrained
+        ckpt = args.checkpoint
+        resolved = getattr(args, "checkpoint_resolved", None) or _resolve_checkpoint(args)
+        from httm_jax import hub
 
         try:
-            model, params = load_pretrained(str(ckpt), dtype=None)
+            model, params = hub.load_resolved(resolved, dtype=None, progress=False, on_note=log)
         except FileNotFoundError as e:
             raise CLIError(f"cannot load checkpoint {ckpt}: {e}") from None
         except (ValueError, KeyError, TypeError) as e:
@@ -146,6 +145,26 @@ def _load_model(args, log):
         "are meaningless; the timings are real. Convert the released weights with httm-vggt-convert and pass "
         "--checkpoint for real reconstructions.")
     return config, random_params(config, seed=args.seed), True
+
+
+def _checkpoint_is_local(name: str) -> bool:
+    from httm_jax import hub
+
+    return hub.parse_name(name).kind == "local"
+
+
+def _resolve_checkpoint(args):
+    """--checkpoint (a hub repo id, a converted folder, a torch file) -> httm_jax.hub.Resolved: downloaded and
+    converted once into the cache, with huggingface_hub's bar and a conversion bar unless --quiet."""
+    from convert.core import ConfigError
+    from httm_jax import hub
+
+    try:
+        return hub.resolve(args.checkpoint, progress=not getattr(args, "quiet", False))
+    except FileNotFoundError as e:
+        raise CLIError(f"checkpoint not found: {e}") from None
+    except (hub.HubError, ConfigError) as e:
+        raise CLIError(f"--checkpoint {args.checkpoint}: {e}") from None
 
 
 def _drop_track(params):
@@ -178,8 +197,11 @@ def cmd_reconstruct(args) -> int:
         paths = [pathlib.Path(p) for p in args.images]
     else:
         paths, _ = pipeline.collect_image_paths(args.images)  # bad inputs fail before the progress bar
-    inputs = [*args.images, *paths, *([args.checkpoint] if args.checkpoint else [])]
+    local_ckpt = args.checkpoint and _checkpoint_is_local(args.checkpoint)
+    inputs = [*args.images, *paths, *([args.checkpoint] if local_ckpt else [])]
     check_output_dir(args.out, force=args.force, inputs=inputs)     # before any work: see httm_jax.safety
+    if args.checkpoint:                                 # download / convert before the stage bar starts
+        args.checkpoint_resolved = _resolve_checkpoint(args)
 
     stages = ["preprocess", "load model", "compile", "inference"]
     if args.compare and args.merge != "none":
@@ -494,7 +516,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a folder of frames (read in name order), image files, or one video (.mp4, .mov, ...); "
                         "none: bundled samples")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder (must be empty or new)")
-    r.add_argument("--checkpoint", metavar="DIR", help="converted checkpoint (httm-vggt-convert)")
+    r.add_argument("--checkpoint", metavar="NAME",
+                   help="a hub repo id (facebook/VGGT-1B, ORG/NAME@REVISION to pin; downloaded and converted once, "
+                        "then cached), a converted checkpoint folder (httm-vggt-convert) or a .safetensors / .pt "
+                        "file")
     r.add_argument("--merge", choices=MERGES, default="httm",
                    help="token merging in global attention: HTTM, FastVGGT, or none (dense)")
     r.add_argument("--dtype", choices=DTYPES, default="float32",
@@ -583,7 +608,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     st.add_argument("images", nargs="*", metavar="FRAMES_DIR | FILES",
                     help="a folder of frames (name order) or image files; none: bundled samples")
-    st.add_argument("--checkpoint", metavar="DIR", help="converted checkpoint (without: RANDOM VGGT-1B weights)")
+    st.add_argument("--checkpoint", metavar="NAME",
+                    help="hub repo id, converted folder or torch file (without: RANDOM VGGT-1B weights)")
     st.add_argument("--grid", nargs="+", default=["q=0.1,0.15,0.2", "kv=0.2,0.25,0.3"], metavar="KEY=V,V",
                     help="kept fractions: q=... kv=...")
     st.add_argument("--options", nargs="+", default=["paper"], metavar="SET",

@@ -247,14 +247,22 @@ class VGGTConfig:
 
     @classmethod
     def from_reference_json(cls, path: Union[str, os.PathLike], **overrides) -> "VGGTConfig":
-        """Config from a reference constructor-arguments JSON (golden tiny/config.json format).
+        """Config from a reference constructor-arguments JSON file (see `from_reference_dict`)."""
+        with open(path) as fh:
+            d = json.load(fh)
+        return cls.from_reference_dict(d, **overrides)
+
+    @classmethod
+    def from_reference_dict(cls, d: Mapping[str, Any], **overrides) -> "VGGTConfig":
+        """Config from reference constructor arguments: the golden tiny/config.json, or the config.json that
+        the official model's hub mixin writes (VGGT's init arguments: img_size, patch_size, embed_dim,
+        enable_camera / enable_point / enable_depth / enable_track).
 
         Missing nested sections keep their defaults, except that the heads' dim_in (2 * embed_dim) and
         patch_size follow the top level when a section omits them (the reference derives them so);
-        `overrides` set any other field (e.g. enable_track=False).
+        `overrides` set any other field (e.g. enable_track=False). Unknown keys raise a ValueError naming them.
         """
-        with open(path) as fh:
-            d = json.load(fh)
+        d = dict(d)
         embed = d.get("embed_dim", cls.embed_dim)
         for name in ("camera_head", "dpt", "track_head"):
             sec = dict(d.get(name, {}))
