@@ -123,7 +123,7 @@ def _run_convert(args, config, out) -> int:
 def _from_hub(args, config):
     """SRC a hub repo id (httm_jax.hub.parse_name): download its weights (and config.json unless --config) into
     the hub cache with huggingface_hub's bar; args.src becomes the cached weights file. -> the config to use."""
-    from httm_jax import hub
+    import httm_jax.hub as hub
 
     name = hub.parse_name(args.src)
     if name.kind != "hub":

@@ -21,8 +21,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from convert.sources import Source, SourceError, open_source
-from httm_jax import checkpoint as ckpt
-from httm_jax import weights
+import httm_jax.checkpoint as ckpt
+import httm_jax.weights as weights
 
 # keys VGGTConfig.to_dict() always writes and constructor-argument configs never hold (the reference's
 # enable_* switches are shared by both forms, so they do not tell them apart)

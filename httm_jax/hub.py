@@ -517,18 +517,16 @@ def _entry_for(key: Mapping[str, Any]) -> pathlib.Path:
 
 
 def _local_source(path: pathlib.Path) -> tuple[pathlib.Path | None, pathlib.Path | None]:
-    """(weights, config.json or None) of a local file or snapshot folder; (None, None): a converted folder."""
+    """(weights, config.json or None) of a local torch file or a folder holding model.safetensors / model.pt
+    (a snapshot, e.g. `hf download --local-dir`); (None, None): any other folder, read as a converted one
+    (httm_jax.checkpoint names what it lacks)."""
     if path.is_dir():
-        if (path / ckpt.MANIFEST_FILE).is_file():
-            return None, None
-        for name in WEIGHTS_FILES:
-            if (path / name).is_file():
-                cfg = path / CONFIG_FILE
-                return path / name, (cfg if cfg.is_file() else None)
-        have = sorted(p.name for p in path.iterdir())[:20]
-        raise ckpt.CheckpointError(f"{path} is a folder holding neither a converted checkpoint "
-                                   f"({ckpt.MANIFEST_FILE}) nor {' / '.join(WEIGHTS_FILES)}; it has: "
-                                   f"{', '.join(have) or '(nothing)'}")
+        if not (path / ckpt.MANIFEST_FILE).is_file():
+            for name in WEIGHTS_FILES:
+                if (path / name).is_file():
+                    cfg = path / CONFIG_FILE
+                    return path / name, (cfg if cfg.is_file() else None)
+        return None, None
     if path.suffix.lower() not in _TORCH_SUFFIXES:
         raise ckpt.CheckpointError(f"{path} is a file but not a torch checkpoint ({', '.join(_TORCH_SUFFIXES)}); "
                                    "pass a converted folder, a .safetensors / .pt file or a hub repo id")
@@ -566,7 +564,8 @@ def resolve(name_or_path: str | os.PathLike, *, revision: str | None = None, tok
         if not (path.exists() or path.is_symlink()):
             hint = (f"; for the hub write ORG/NAME, e.g. {KNOWN_REPOS[0]}" if "/" not in str(path) else
                     "; it is not a hub repo id either (ORG/NAME)")
-            raise FileNotFoundError(f"no checkpoint at {path}: no such file or folder{hint}")
+            raise FileNotFoundError(f"no checkpoint at {path}: no such file or folder{hint}; or convert a torch "
+                                    f"checkpoint there with `httm-vggt-convert SRC {path}`")
         source, cfg_file = _local_source(path)
         if source is None:
             if want is not None:

@@ -12,6 +12,21 @@ import pytest  # noqa: E402
 FIXTURES = pathlib.Path(__file__).resolve().parent / "fixtures"
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _converted_checkpoint_cache(tmp_path_factory):
+    """httm_jax.hub's cache of converted checkpoints in a temporary folder: no test writes ~/.cache/httm_jax
+    (tests/test_hub.py points each test at its own)."""
+    import os
+
+    old = os.environ.get("HTTM_JAX_CACHE")
+    os.environ["HTTM_JAX_CACHE"] = str(tmp_path_factory.mktemp("httm_jax_cache"))
+    yield
+    if old is None:
+        os.environ.pop("HTTM_JAX_CACHE", None)
+    else:
+        os.environ["HTTM_JAX_CACHE"] = old
+
+
 @pytest.fixture(scope="session")
 def fixtures_dir() -> pathlib.Path:
     return FIXTURES

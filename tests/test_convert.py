@@ -364,8 +364,10 @@ def test_load_errors_are_clear(converted, tmp_path):
         httm_jax.load_pretrained(tmp_path / "empty")
     f = tmp_path / "model.safetensors"
     f.write_bytes(b"x")
-    with pytest.raises(ckpt.CheckpointError, match="convert it first"):
+    with pytest.raises(core.SourceError, match="model.safetensors"):   # a torch file is converted (httm_jax.hub)
         httm_jax.load_pretrained(f)
+    with pytest.raises(ckpt.CheckpointError, match="convert it first"):   # the folder loader refuses files
+        ckpt.load_pretrained(f)
 
 
 def _copy(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:

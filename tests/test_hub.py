@@ -280,6 +280,17 @@ def test_a_local_torch_file_is_converted_once(env, tiny_source, conversions, ref
     assert len(conversions) == 1
 
 
+def test_a_snapshot_folder_uses_its_config_json(env, tiny_source, tmp_path, conversions, reference):
+    """A folder holding model.safetensors + config.json (e.g. `hf download REPO --local-dir DIR`)."""
+    d = tmp_path / "local_dir"
+    d.mkdir()
+    (d / "model.safetensors").write_bytes(pathlib.Path(tiny_source[0]).read_bytes())
+    (d / "config.json").write_text(json.dumps(_reference_config()))
+    _assert_same(hub.load_pretrained(d, progress=False), reference)
+    _assert_same(hub.load_pretrained(str(d), progress=False), reference)
+    assert len(conversions) == 1
+
+
 def test_a_converted_folder_loads_as_it_is(tiny_checkpoint, env, conversions, reference):
     _assert_same(hub.load_pretrained(tiny_checkpoint), reference)
     assert conversions == []
