@@ -1,4 +1,5 @@
-"""`httm-vggt-convert SRC DST`: a torch VGGT checkpoint (.safetensors or .pt) -> httm_jax checkpoint folder.
+"""`httm-vggt-convert SRC DST`: a torch VGGT checkpoint (.safetensors or .pt, or a hub repo id such as
+facebook/VGGT-1B, downloaded through httm_jax.hub with its config.json) -> httm_jax checkpoint folder.
 
 Exit codes: 0 success; 1 error (unreadable / truncated / corrupt source, non-float or NaN/Inf tensors, bad
 config, a DST we may not replace, write failure such as a full disk); 2 usage; 3 the checkpoint does not fit

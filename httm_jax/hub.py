@@ -168,15 +168,16 @@ def _offline_miss(repo_id: str, revision: str | None, what: str, *, offline: boo
                   files: tuple[str, ...] = (WEIGHTS_FILES[0], CONFIG_FILE)) -> HubError:
     why = ("offline (HF_HUB_OFFLINE=1 or local_files_only=True)" if offline
            else f"the hub cannot be reached ({cause or 'no connection'})")
-    return HubError(f"{repo_id}@{revision or 'main'}: {why} and {what} is not in the hub cache "
+    return HubError(f"{repo_id}@{revision or 'main'}: {why} and {what} not in the hub cache "
                     f"{hf_cache_dir()}. Download it where there is a network (then copy that cache folder here, or "
                     f"run it here once online):\n  {download_command(repo_id, revision, files)}\n"
                     f"it fills {_repo_cache(repo_id)}")
 
 
 def _bar_class(progress: bool):
+    """None (huggingface_hub's own bar) or a bar that never shows."""
     if progress:
-        return None                               # huggingface_hub's own bar
+        return None
     from huggingface_hub.utils import tqdm as hf_tqdm
 
     class _Silent(hf_tqdm):
@@ -194,10 +195,17 @@ def _download(repo_id: str, filename: str, *, revision: str, token: Any, offline
     import huggingface_hub
     from huggingface_hub import errors as he
 
+    kw = dict(revision=revision, cache_dir=str(hf_cache_dir()), token=token, local_files_only=offline)
+    if not progress:
+        kw["tqdm_class"] = _bar_class(progress)
     try:
-        return pathlib.Path(huggingface_hub.hf_hub_download(
-            repo_id, filename, revision=revision, cache_dir=str(hf_cache_dir()), token=token,
-            local_files_only=offline, tqdm_class=_bar_class(progress)))
+        try:
+            return pathlib.Path(huggingface_hub.hf_hub_download(repo_id, filename, **kw))
+        except TypeError as e:        # a huggingface_hub without tqdm_class: its default bar
+            if "tqdm_class" not in str(e) or "tqdm_class" not in kw:
+                raise
+            del kw["tqdm_class"]
+            return pathlib.Path(huggingface_hub.hf_hub_download(repo_id, filename, **kw))
     except (he.EntryNotFoundError, he.LocalEntryNotFoundError):
         raise
     except he.GatedRepoError:
@@ -283,7 +291,7 @@ def resolve_hub(repo_id: str, *, revision: str | None = None, token: Any = None,
         break
     if weights is None:
         if missing_here:
-            raise _offline_miss(repo_id, revision, f"no weights file ({' or '.join(WEIGHTS_FILES)})",
+            raise _offline_miss(repo_id, revision, f"neither {' nor '.join(WEIGHTS_FILES)} is",
                                 offline=offline, cause=cause)
         have = _repo_listing(repo_id, None, rev, token, offline)
         raise HubError(f"{repo_id}@{rev} holds no weights file we know ({' or '.join(WEIGHTS_FILES)}); it has: "
@@ -316,7 +324,7 @@ def _find_config(repo_id, revision, commit, *, token, offline, progress) -> path
     except he.LocalEntryNotFoundError as e:
         if _cached_absent(repo_id, CONFIG_FILE, commit):
             return None
-        raise _offline_miss(repo_id, revision, f"its {CONFIG_FILE} (commit {commit})", offline=offline,
+        raise _offline_miss(repo_id, revision, f"its {CONFIG_FILE} (commit {commit}) is", offline=offline,
                             cause=(str(e.__cause__ or e).splitlines() or [""])[0][:160],
                             files=(CONFIG_FILE,)) from None
     except he.EntryNotFoundError:

@@ -252,6 +252,38 @@ def test_concurrent_loads_convert_once_and_leave_no_partial_folder(repo, env, co
     _assert_same(hub.load_pretrained(REPO, progress=False), reference)
 
 
+_CHILD = """
+import sys
+from convert import core
+from httm_jax import hub
+calls = []
+real = core.convert_checkpoint
+core.convert_checkpoint = lambda *a, **k: (calls.append(1), real(*a, **k))[1]
+r = hub.resolve(sys.argv[1], progress=False)
+print("RESULT", r.folder, len(calls))
+"""
+
+
+def test_two_processes_converting_at_once(repo, env, reference):
+    """Two interpreters resolve the same repo at the same moment: one converts, the other waits on the key's
+    lock and then reads that conversion; one complete cache entry, no temporary folder left."""
+    import subprocess
+    import sys
+
+    _, cache = env
+    child_env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-c", _CHILD, REPO], env=child_env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    results = [line.split()[1:] for out, _ in outs for line in out.splitlines() if line.startswith("RESULT")]
+    assert len({folder for folder, _ in results}) == 1
+    assert sorted(int(n) for _, n in results) == [0, 1]          # exactly one of them converted
+    [entry] = _entries(cache)
+    assert [p.name for p in entry.parent.iterdir()] == [entry.name]
+    _assert_same(ckpt.load_pretrained(entry), reference)
+
+
 def test_disk_full_while_converting_leaves_nothing(repo, env, monkeypatch):
     import orbax.checkpoint as ocp
 
