@@ -229,17 +229,19 @@ def _download(repo_id: str, filename: str, *, revision: str, token: Any, offline
         raise HubError(f"{repo_id}: the hub answered {status}: {str(e).splitlines()[0] if str(e) else e}") from None
 
 
-def _repo_listing(repo_id: str, commit: str | None, revision: str, token: Any, offline: bool) -> list[str]:
-    """The files of a repo revision: from the hub, or offline the snapshot folder in the cache."""
+def _repo_listing(repo_id: str, revision: str, token: Any, offline: bool) -> list[str]:
+    """The files of a repo revision: from the hub, or offline its snapshot folder in the hub cache."""
     if not offline:
         with contextlib.suppress(Exception):  # the listing only enriches the message
             import huggingface_hub
 
-            return sorted(huggingface_hub.list_repo_files(repo_id, revision=commit or revision, token=token))
-    snap = _repo_cache(repo_id) / "snapshots" / (commit or _cached_ref(repo_id, revision) or "")
-    if commit or _cached_ref(repo_id, revision):
-        with contextlib.suppress(OSError):
-            return sorted(str(p.relative_to(snap)) for p in snap.rglob("*") if not p.is_dir())
+            return sorted(huggingface_hub.list_repo_files(repo_id, revision=revision, token=token))
+    commit = _cached_ref(repo_id, revision)
+    if commit is None:
+        return []
+    snap = _repo_cache(repo_id) / "snapshots" / commit
+    with contextlib.suppress(OSError):
+        return sorted(str(p.relative_to(snap)) for p in snap.rglob("*") if not p.is_dir())
     return []
 
 
@@ -293,7 +295,7 @@ def resolve_hub(repo_id: str, *, revision: str | None = None, token: Any = None,
         if missing_here:
             raise _offline_miss(repo_id, revision, f"neither {' nor '.join(WEIGHTS_FILES)} is",
                                 offline=offline, cause=cause)
-        have = _repo_listing(repo_id, None, rev, token, offline)
+        have = _repo_listing(repo_id, rev, token, offline)
         raise HubError(f"{repo_id}@{rev} holds no weights file we know ({' or '.join(WEIGHTS_FILES)}); it has: "
                        f"{', '.join(have) if have else '(nothing listed)'}. Use a repo laid out like "
                        f"{KNOWN_REPOS[0]}, or download its weights and pass the file path")
