@@ -561,8 +561,14 @@ def resolve(name_or_path: str | os.PathLike, *, revision: str | None = None, tok
         if revision is not None and name.revision is not None and revision != name.revision:
             raise ValueError(f"{label} names revision {name.revision!r} but revision={revision!r} was passed; "
                              "give one")
-        files = resolve_hub(name.repo_id, revision=revision or name.revision, token=token,
-                            local_files_only=local_files_only, progress=progress, need_config=want is None)
+        try:
+            files = resolve_hub(name.repo_id, revision=revision or name.revision, token=token,
+                                local_files_only=local_files_only, progress=progress, need_config=want is None)
+        except HubError as e:
+            if isinstance(name_or_path, str) and name_or_path.startswith(HUB_PREFIX):
+                raise
+            raise HubError(f"{e}\n(read as a hub repo id: there is no local file or folder {label!r} here)"
+                           ) from None
         cfg = want if want is not None else read_repo_config(files.config, f"{files.repo_id}@{files.commit[:12]}")
         key = _hub_key(files, cfg, stored)
         source = files.weights

@@ -368,6 +368,7 @@ def test_offline_with_nothing_cached_names_the_download_line(env):
     assert (f"hf download facebook/VGGT-1B model.safetensors config.json --revision {C1} --cache-dir {hub_cache}"
             in msg)
     assert f"it fills {hub_cache / 'models--facebook--VGGT-1B'}" in msg
+    assert "no local file or folder 'facebook/VGGT-1B' here" in msg     # in case a local path was meant
     assert not cache.exists() or _entries(cache) == []
 
 
