@@ -11,7 +11,8 @@ the same name: write hf://ORG/NAME for the repo); otherwise a valid repo id ("OR
 torch suffix) is the hub. "ORG/NAME@REV" pins a revision (a branch, tag or commit), like `revision=`.
 
 A repo is read the way `VGGT.from_pretrained` (the official model's PyTorchModelHubMixin) reads it:
-`model.safetensors`, else `model.pt` (loaded with weights_only), and `config.json` when the repo has one
+`model.safetensors`, else `model.pt` (loaded with weights_only; facebook/VGGT_tracker_fixed's
+`model_tracker_fixed_e20.pt` last), and `config.json` when the repo has one
 (VGGT's init arguments, img_size / patch_size / embed_dim / enable_*, or httm_jax's own VGGTConfig form).
 Downloads go through huggingface_hub's `hf_hub_download`, into its cache (HF_HUB_CACHE, else HF_HOME/hub,
 else ~/.cache/huggingface/hub; read from the environment on every call), with its progress bar;
@@ -43,7 +44,9 @@ from typing import Any, Callable, Iterator, Mapping
 from httm_jax import checkpoint as ckpt
 from httm_jax import safety
 
-WEIGHTS_FILES = ("model.safetensors", "model.pt")   # the order VGGT.from_pretrained prefers them in
+# model.safetensors, then model.pt: the order VGGT.from_pretrained prefers them in; then the file that
+# facebook/VGGT_tracker_fixed (the checkpoint of FastVGGT's and the HTTM paper's evaluations) holds
+WEIGHTS_FILES = ("model.safetensors", "model.pt", "model_tracker_fixed_e20.pt")
 CONFIG_FILE = "config.json"
 HUB_PREFIX = "hf://"
 KNOWN_REPOS = ("facebook/VGGT-1B", "facebook/VGGT-1B-Commercial", "facebook/VGGT_tracker_fixed")

@@ -331,9 +331,10 @@ def test_a_converted_folder_loads_as_it_is(tiny_checkpoint, env, conversions, re
 
 
 # ------------------------------------------------------------------------------------------ .pt fallback
-def test_model_pt_is_the_fallback(env, tiny_source, reference):
-    """A repo with model.pt only: it is chosen (weights_only). Without torch the message names the extra;
-    with torch the conversion equals the fixture's."""
+@pytest.mark.parametrize("filename", ["model.pt", "model_tracker_fixed_e20.pt"])
+def test_model_pt_is_the_fallback(env, tiny_source, reference, filename):
+    """A repo with model.pt only (or facebook/VGGT_tracker_fixed's file name): it is chosen (weights_only).
+    Without torch the message names the extra; with torch the conversion equals the fixture's."""
     hub_cache, _ = env
     try:
         import torch
@@ -349,11 +350,11 @@ def test_model_pt_is_the_fallback(env, tiny_source, reference):
         buf = io.BytesIO()
         torch.save({k: torch.from_numpy(v) for k, v in load_file(tiny_source[0]).items()}, buf)
         data = buf.getvalue()
-    add_snapshot(hub_cache, REPO, C1, {"model.pt": data, "config.json": json.dumps(_reference_config()).encode()})
+    add_snapshot(hub_cache, REPO, C1, {filename: data, "config.json": json.dumps(_reference_config()).encode()})
     if torch is None:
         with pytest.raises(convert_core.SourceError, match="PyTorch") as e:
             hub.load_pretrained(REPO, progress=False)
-        assert "model.pt" in str(e.value)
+        assert filename in str(e.value)
     else:
         _assert_same(hub.load_pretrained(REPO, progress=False), reference)
 
