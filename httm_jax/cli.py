@@ -159,7 +159,7 @@ def _drop_track(params):
 def cmd_reconstruct(args) -> int:
     out_console, err_console = _consoles(args.quiet)
     from httm_jax import pipeline
-    from httm_jax.utils.export import check_output_dir
+    from httm_jax.io.export import check_output_dir
 
     if not 0.0 <= args.conf_threshold < 100.0:
         raise CLIError(f"--conf-threshold {args.conf_threshold} must be a percentile in [0, 100)")

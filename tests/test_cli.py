@@ -14,7 +14,7 @@ from PIL import Image
 
 from httm_jax import cli
 from httm_jax.safety import MARKER, write_marker
-from httm_jax.utils.export import read_ply
+from httm_jax.io.export import read_ply
 from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
 
@@ -124,7 +124,7 @@ def test_mixed_sizes_and_fewer_frames_than_the_temporal_block(tmp_path, capsys, 
     argv = ["reconstruct", str(frames), "--out", str(out), "--merge", MERGE, "--dtype", "bfloat16",
             "--frames-chunk", "1", *TINY]
     # A failure while writing (here: a full disk) leaves nothing behind.
-    import httm_jax.utils.export as export
+    import httm_jax.io.export as export
 
     def disk_full(*a, **k):
         raise OSError(28, "No space left on device")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from httm_jax.io.glb import GLB_FROM_WORLD
-from httm_jax.utils.export import read_ply
+from httm_jax.io.export import read_ply
 from tests.test_export_colmap import synthetic_recon
 
 

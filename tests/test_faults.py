@@ -376,7 +376,7 @@ def test_nan_weights_are_an_error_not_zero_points(tiny_ckpt, tmp_path, capsys):
 def test_strict_json_everywhere():
     s = safety.dumps_strict({"a": float("nan"), "b": [np.float32(np.inf), np.arange(2)], "c": np.float64(1.5)})
     assert json.loads(s, parse_constant=lambda c: pytest.fail(c)) == {"a": None, "b": [None, [0, 1]], "c": 1.5}
-    from httm_jax.utils import export
+    from httm_jax.io import export
 
     r = {"depth": np.ones((1, 14, 28, 1), np.float32), "depth_conf": np.ones((1, 14, 28), np.float32),
          "world_points": np.ones((1, 14, 28, 3), np.float32), "world_points_conf": np.ones((1, 14, 28), np.float32),

@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from httm_jax.safety import MARKER, write_marker
-from httm_jax.utils.export import (OutputExistsError, atomic_output_dir, cameras_dict, colored_points,
+from httm_jax.io.export import (OutputExistsError, atomic_output_dir, cameras_dict, colored_points,
                                    confidence_mask, read_ply, write_ply, write_reconstruction)
 
 

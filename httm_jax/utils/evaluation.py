@@ -306,7 +306,7 @@ def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align:
     points: "depth" (depth unprojected with the predicted cameras) or "pointmap" (the point head).
     conf_threshold: percentile of the prediction's confidence below which pixels are ignored (0: none).
     """
-    from httm_jax.utils.export import confidence_mask
+    from httm_jax.utils.metrics import confidence_mask
 
     pred = load_prediction(pred_path)
     gt = load_ground_truth(gt_path, depth_scale=depth_scale, pose_convention=pose_convention)

@@ -229,3 +229,12 @@ def reconstruction_metrics(pred_points: np.ndarray, gt_points: np.ndarray, mask:
     out["alignment_scale"] = float(s)
     out["num_points"] = float(p.shape[0])
     return out
+
+
+def confidence_mask(conf: np.ndarray, percentile: float, min_conf: float = 1e-5) -> np.ndarray:
+    """Keep pixels whose confidence is at least the given percentile of all confidences (0 keeps all)."""
+    conf = np.asarray(conf)
+    if not 0.0 <= percentile < 100.0:
+        raise ValueError(f"conf threshold {percentile!r} must be a percentile in [0, 100)")
+    thr = np.percentile(conf, percentile) if percentile > 0 else -np.inf
+    return (conf >= thr) & (conf > min_conf) & np.isfinite(conf)

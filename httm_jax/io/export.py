@@ -31,6 +31,7 @@ CONVENTION = (
 
 
 from httm_jax import safety
+from httm_jax.utils.metrics import confidence_mask
 
 OutputExistsError = safety.UnsafeOutputError      # old name (a ValueError): existing, not-ours or unsafe --out
 
@@ -91,15 +92,6 @@ def check_finite_outputs(recon: Mapping[str, np.ndarray], *, allow_partial: bool
 
 
 # ---------------------------------------------------------------- point cloud
-
-def confidence_mask(conf: np.ndarray, percentile: float, min_conf: float = 1e-5) -> np.ndarray:
-    """Keep pixels whose confidence is at least the given percentile of all confidences (0 keeps all)."""
-    conf = np.asarray(conf)
-    if not 0.0 <= percentile < 100.0:
-        raise ValueError(f"conf threshold {percentile!r} must be a percentile in [0, 100)")
-    thr = np.percentile(conf, percentile) if percentile > 0 else -np.inf
-    return (conf >= thr) & (conf > min_conf) & np.isfinite(conf)
-
 
 def colored_points(points: np.ndarray, images: np.ndarray, mask: np.ndarray, max_points: int | None = None,
                    seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
