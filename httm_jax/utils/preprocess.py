@@ -257,17 +257,19 @@ def expand_inputs(inputs: Iterable[str | os.PathLike]) -> list[pathlib.Path]:
     return out
 
 
-def source_pixel_coords(original_size_wh: Sequence[int], mode: str, out_hw: Sequence[int]
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where each pixel of a preprocessed frame comes from in its original image.
+# ---------------------------------------------------------------- the preprocessing as a map of pixels
 
-    Args:
-      original_size_wh: (width, height) of the input image.
-      mode: the preprocessing mode used ("crop" or "pad").
-      out_hw: (H, W) of the preprocessed batch (after any padding of mixed sizes).
-    Returns:
-      (x [H, W], y [H, W], valid [H, W]): continuous coordinates in the original image (pixel centres at
-      integers) and False on padding.
+TRANSFORM_FIELDS = ("original_w", "original_h", "resized_w", "resized_h", "offset_x", "offset_y")
+
+
+def preprocess_transform(original_size_wh: Sequence[int], mode: str, out_hw: Sequence[int]) -> np.ndarray:
+    """The parameters of every preprocessing step of one frame -> [6] int64 (TRANSFORM_FIELDS).
+
+    The steps (see the module docstring) are a resize of the (original_w, original_h) image to
+    (resized_w, resized_h), then a centre crop ("crop" mode, taller than 518) or a white pad ("pad" mode), then
+    the white pad of a mixed-size batch to out_hw. Crop and pads together place the resized image's top-left
+    pixel at (offset_x, offset_y) of the processed frame (negative: cropped away). `preprocess_steps` spells
+    them out; `to_original` / `to_processed` map pixels through them.
     """
     if mode not in MODES:
         raise ValueError(f"mode={mode!r} is unknown: choose 'crop' or 'pad'")
@@ -280,12 +282,93 @@ def source_pixel_coords(original_size_wh: Sequence[int], mode: str, out_hw: Sequ
     else:
         frame_h = frame_w = TARGET_SIZE
         off_y, off_x = (TARGET_SIZE - new_h) // 2, (TARGET_SIZE - new_w) // 2
-    # Batch padding of mixed sizes.
-    off_y += max(out_h - frame_h, 0) // 2
+    off_y += max(out_h - frame_h, 0) // 2          # the white pad of a mixed-size batch (top/left: diff // 2)
     off_x += max(out_w - frame_w, 0) // 2
+    return np.asarray([w0, h0, new_w, new_h, off_x, off_y], np.int64)
+
+
+def identity_transform(size_wh: Sequence[int]) -> np.ndarray:
+    """[6] transform of a frame given as it is (no resize, crop or pad)."""
+    w, h = int(size_wh[0]), int(size_wh[1])
+    return np.asarray([w, h, w, h, 0, 0], np.int64)
+
+
+def preprocess_steps(transform: Sequence[int], out_hw: Sequence[int]) -> list[dict]:
+    """A [6] transform -> its steps in order, JSON-ready: resize, then crop and/or pad (each with its box)."""
+    w0, h0, rw, rh, ox, oy = (int(v) for v in transform)
+    out_h, out_w = int(out_hw[0]), int(out_hw[1])
+    steps: list[dict] = []
+    if (rw, rh) != (w0, h0):
+        steps.append({"op": "resize", "from_wh": [w0, h0], "to_wh": [rw, rh], "filter": "bicubic"})
+    # crop: the part of the resized image inside the frame; pad: where that part lands in the frame
+    x0, y0 = max(-ox, 0), max(-oy, 0)
+    x1, y1 = min(rw, out_w - ox), min(rh, out_h - oy)
+    if (x0, y0, x1, y1) != (0, 0, rw, rh):
+        steps.append({"op": "crop", "box_xyxy": [x0, y0, x1, y1]})
+    left, top = max(ox, 0), max(oy, 0)
+    if (left, top, out_w - left - (x1 - x0), out_h - top - (y1 - y0)) != (0, 0, 0, 0):
+        steps.append({"op": "pad", "left_top": [left, top], "to_wh": [out_w, out_h], "value": "white"})
+    return steps
+
+
+def _as_transforms(transform: Any) -> np.ndarray:
+    t = np.asarray(transform, np.float64)
+    if t.shape[-1] != 6:
+        raise ValueError(f"a preprocessing transform has {len(TRANSFORM_FIELDS)} fields {TRANSFORM_FIELDS}, "
+                         f"got shape {t.shape}")
+    return t
+
+
+def to_original(xy: Any, transform: Any) -> np.ndarray:
+    """Pixel coordinates [..., 2] (x, y) of a processed frame -> the same points in its original image.
+
+    Pixel centres at integers in both. transform: [6] or broadcastable [..., 6] (preprocess_transform).
+    """
+    t = _as_transforms(transform)
+    xy = np.asarray(xy, np.float64)
+    scale = t[..., 0:2] / t[..., 2:4]
+    return (xy - t[..., 4:6] + 0.5) * scale - 0.5
+
+
+def to_processed(xy: Any, transform: Any) -> np.ndarray:
+    """The inverse of to_original: original-image pixel coordinates [..., 2] -> processed-frame ones."""
+    t = _as_transforms(transform)
+    xy = np.asarray(xy, np.float64)
+    scale = t[..., 2:4] / t[..., 0:2]
+    return (xy + 0.5) * scale - 0.5 + t[..., 4:6]
+
+
+def intrinsics_to_original(intrinsics: Any, transform: Any) -> np.ndarray:
+    """[S, 3, 3] intrinsics of the processed frames (pixel centres at integers) -> those of the original
+    images, such that projecting with them gives to_original of projecting with the processed ones.
+    transform: [S, 6]."""
+    k = np.array(intrinsics, np.float64)
+    t = _as_transforms(transform)
+    sx, sy = t[..., 0] / t[..., 2], t[..., 1] / t[..., 3]
+    out = k.copy()
+    out[..., 0, :] *= sx[..., None]
+    out[..., 1, :] *= sy[..., None]
+    out[..., 0, 2] = (k[..., 0, 2] - t[..., 4] + 0.5) * sx - 0.5
+    out[..., 1, 2] = (k[..., 1, 2] - t[..., 5] + 0.5) * sy - 0.5
+    return out
+
+
+def source_pixel_coords(original_size_wh: Sequence[int], mode: str, out_hw: Sequence[int]
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each pixel of a preprocessed frame comes from in its original image.
+
+    Args:
+      original_size_wh: (width, height) of the input image.
+      mode: the preprocessing mode used ("crop" or "pad").
+      out_hw: (H, W) of the preprocessed batch (after any padding of mixed sizes).
+    Returns:
+      (x [H, W], y [H, W], valid [H, W]): continuous coordinates in the original image (pixel centres at
+      integers) and False on padding.
+    """
+    t = preprocess_transform(original_size_wh, mode, out_hw)
+    out_h, out_w = int(out_hw[0]), int(out_hw[1])
     v, u = np.meshgrid(np.arange(out_h), np.arange(out_w), indexing="ij")
-    ur, vr = u - off_x, v - off_y
-    valid = (ur >= 0) & (ur < new_w) & (vr >= 0) & (vr < new_h)
-    x = (ur + 0.5) * (w0 / new_w) - 0.5
-    y = (vr + 0.5) * (h0 / new_h) - 0.5
-    return x, y, valid
+    ur, vr = u - t[4], v - t[5]
+    valid = (ur >= 0) & (ur < t[2]) & (vr >= 0) & (vr < t[3])
+    xy = to_original(np.stack([u, v], -1), t)
+    return xy[..., 0], xy[..., 1], valid
