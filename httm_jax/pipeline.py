@@ -11,7 +11,7 @@ Stages (each usable alone): `load_frames` (image files, a folder, or a video sam
 `compile_forward` / `run_forward` (one jitted VGGT forward pass) -> `decode` (pose encoding -> extrinsics and
 intrinsics, depth unprojected to world points) -> `Reconstruction.save` (predictions.npz, points.ply,
 cameras.json, preview.png, and optionally a COLMAP model and scene.glb, written atomically by
-utils.export.write_reconstruction). The CLI (`httm-vggt reconstruct`) is a thin layer over these.
+io.export.write_reconstruction). The CLI (`httm-vggt reconstruct`) is a thin layer over these.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from httm_jax.io.video import is_video, read_video_frames
-from httm_jax.utils.export import write_reconstruction
+from httm_jax.io.export import write_reconstruction
 from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, list_images, load_and_preprocess_images,
                                        preprocess_image)
 
@@ -293,7 +293,7 @@ class Reconstruction:
         return int(self.depth.shape[1]), int(self.depth.shape[2])
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays of predictions.npz (see utils.export)."""
+        """The arrays of predictions.npz (see io.export)."""
         out = {k: getattr(self, k) for k in self.ARRAYS}
         if self.original_size_wh is not None:
             out["original_size_wh"] = np.asarray(self.original_size_wh, np.int64)
@@ -304,7 +304,7 @@ class Reconstruction:
              force: bool = False, preview: bool = True, colmap: bool = False, glb: bool = False,
              meta: Optional[Mapping[str, Any]] = None, inputs: Sequence[PathLike] = ()) -> dict[str, Any]:
         """Write predictions.npz, points.ply, cameras.json, preview.png (+ sparse/0 and images/ with colmap,
-        scene.glb with glb) into `folder`, atomically (utils.export.write_reconstruction: a temporary folder
+        scene.glb with glb) into `folder`, atomically (io.export.write_reconstruction: a temporary folder
         beside `folder`, renamed into place when complete; `inputs`: paths `folder` may not be or hold, see
         httm_jax.safety). Returns {"num_points", "files", "warnings"}."""
         writers = []
