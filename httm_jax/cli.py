@@ -2,6 +2,7 @@
 
     httm-vggt reconstruct [IMAGES_DIR | FILES ...] --out DIR [--checkpoint CKPT] [--merge httm|fastvggt|none]
     httm-vggt reconstruct clip.mp4 --out DIR --fps 2 [--max-frames N] [--colmap] [--glb]
+    httm-vggt reconstruct IMAGES_DIR --out DIR --checkpoint CKPT --colmap --nerfstudio --ba [--shared-camera]
     httm-vggt view DIR
     httm-vggt eval PRED GT
     httm-vggt bench [--frames 8,16,32]
@@ -134,7 +135,8 @@ def _load_model(args, log):
             want = VGGTConfig.from_reference_json(args.config, **overrides)
             if dataclasses.replace(want, merge=None) != dataclasses.replace(config, merge=None):
                 raise CLIError(f"--config {args.config} does not match the config stored in checkpoint {ckpt}")
-        params = _drop_track(params)
+        if not getattr(args, "ba", False):
+            params = _drop_track(params)
         return config, params, False
 
     config = (VGGTConfig.from_reference_json(args.config, **overrides) if args.config
@@ -145,7 +147,9 @@ def _load_model(args, log):
     log(f"[bold yellow]No --checkpoint: running {arch} with RANDOM weights.[/] Depth, cameras and points "
         "are meaningless; the timings are real. Convert the released weights with httm-vggt-convert and pass "
         "--checkpoint for real reconstructions.")
-    return config, random_params(config, seed=args.seed), True
+    # --ba: the track head too (the forward pass still runs without it)
+    init_cfg = dataclasses.replace(config, enable_track=True) if getattr(args, "ba", False) else config
+    return config, random_params(init_cfg, seed=args.seed), True
 
 
 def _drop_track(params):
@@ -171,6 +175,7 @@ def cmd_reconstruct(args) -> int:
         from httm_jax.io import require
 
         require("trimesh", "glb", "--glb")                 # a missing extra fails before any work
+    ba_config = _ba_config(args, pipeline)
     if args.images and any(pathlib.Path(p).suffix.lower() in _video_extensions() for p in args.images):
         from httm_jax.io import require
 
@@ -184,7 +189,7 @@ def cmd_reconstruct(args) -> int:
     stages = ["preprocess", "load model", "compile", "inference"]
     if args.compare and args.merge != "none":
         stages += ["compile (dense)", "inference (dense)"]
-    stages.append("export")
+    stages += ["bundle adjustment"] * (ba_config is not None) + ["export"]
     with _Stages(stages, err_console) as st:
         frames = st.run("preprocess", pipeline.load_frames, args.images, mode=args.mode, fps=args.fps,
                         max_frames=args.max_frames, warn=lambda m: st.log(f"[yellow]warning:[/] {m}"))
@@ -238,14 +243,46 @@ def cmd_reconstruct(args) -> int:
         }
         if frames.source:
             meta["video"] = {"path": frames.source, "fps": args.fps or 2.0, "max_frames": args.max_frames}
+        sparse = None
+        if ba_config is not None:
+            sparse, meta["bundle_adjustment"] = st.run("bundle adjustment", pipeline.bundle_adjust, recon,
+                                                       merged_cfg, params, ba_config,
+                                                       on_step=_StepProgress(st, "bundle adjustment"))
+            st.log(pipeline.describe_bundle_adjustment(meta["bundle_adjustment"]))
         info = st.run("export", recon.save, args.out, conf_threshold=args.conf_threshold,
                       max_points=args.max_points, force=args.force, preview=not args.no_preview,
-                      colmap=args.colmap, glb=args.glb, meta=meta, inputs=inputs)
+                      colmap=args.colmap, glb=args.glb, nerfstudio=args.nerfstudio, camera_model=args.camera_model,
+                      shared_camera=args.shared_camera, sparse=sparse, meta=meta, inputs=inputs,
+                      on_step=_StepProgress(st, "export"))
         for note in info.get("warnings", []):
             st.log(f"[bold red]WARNING:[/] {note}")
 
     _print_summary(out_console, args, st.times, runs, info, n, frames.images.shape[1:3], random_weights)
     return EXIT_OK
+
+
+def _ba_config(args, pipeline):
+    """--ba and its settings -> pipeline.BundleAdjustConfig (None without --ba); checked before any work."""
+    if (args.shared_camera or args.camera_model != "PINHOLE") and not (args.colmap or args.nerfstudio):
+        raise CLIError("--camera-model / --shared-camera shape the --colmap / --nerfstudio cameras: add one of them")
+    if not args.ba:
+        if args.ba_refine_focal:
+            raise CLIError("--ba-refine-focal needs --ba")
+        return None
+    if not (args.colmap or args.nerfstudio):
+        raise CLIError("--ba refines the cameras of the COLMAP / nerfstudio export: add --colmap and/or "
+                       "--nerfstudio")
+    from httm_jax.io import require
+
+    require("pycolmap", "colmap", "--ba")
+    try:
+        return pipeline.BundleAdjustConfig(
+            query_frames=args.ba_query_frames, query_points=args.ba_query_points,
+            query_method=args.ba_query_method, vis_thresh=args.ba_vis_thresh, conf_thresh=args.ba_conf_thresh,
+            max_reproj_error=args.ba_max_error, refine_focal_length=args.ba_refine_focal,
+            camera_model=args.camera_model, shared_camera=args.shared_camera)
+    except ValueError as e:
+        raise CLIError(f"--ba: {e}") from None
 
 
 def _video_extensions():
@@ -512,9 +549,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="subsample points.ply to at most N points")
     r.add_argument("--no-preview", action="store_true", help="skip preview.png")
     r.add_argument("--colmap", action="store_true",
-                   help="also write a COLMAP sparse model: sparse/0/{cameras,images,points3D}.bin + images/")
+                   help="also write a COLMAP sparse model at the original image resolution: "
+                        "sparse/0/{cameras,images,points3D}.bin + images/")
     r.add_argument("--glb", action="store_true",
                    help="also write scene.glb: coloured points + camera frustums (needs httm-jax[glb])")
+    r.add_argument("--nerfstudio", action="store_true",
+                   help="also write transforms.json + sparse_pc.ply + images/ (nerfstudio / splatfacto)")
+    r.add_argument("--camera-model", choices=("PINHOLE", "SIMPLE_PINHOLE"), default="PINHOLE",
+                   help="camera model of --colmap / --nerfstudio (SIMPLE_PINHOLE: one focal length)")
+    r.add_argument("--shared-camera", action="store_true",
+                   help="--colmap / --nerfstudio: one camera for all frames (the mean; frames of one size)")
+    r.add_argument("--ba", action="store_true",
+                   help="bundle-adjust the --colmap / --nerfstudio cameras with the model's own tracks "
+                        "(needs the checkpoint's track head and httm-jax[colmap])")
+    r.add_argument("--ba-query-frames", type=int, default=3, metavar="N",
+                   help="--ba: frames whose pixels are tracked (one aggregator + track-head pass each)")
+    r.add_argument("--ba-query-points", type=int, default=1024, metavar="N", help="--ba: pixels per query frame")
+    r.add_argument("--ba-query-method", choices=("grid", "keypoints"), default="grid",
+                   help="--ba: query pixels on a grid or at image corners")
+    r.add_argument("--ba-vis-thresh", type=float, default=0.2, metavar="V",
+                   help="--ba: the track head's visibility an observation needs")
+    r.add_argument("--ba-conf-thresh", type=float, default=0.2, metavar="C",
+                   help="--ba: the track head's confidence an observation needs")
+    r.add_argument("--ba-max-error", type=float, default=8.0, metavar="PX",
+                   help="--ba: drop observations reprojecting farther than PX original pixels")
+    r.add_argument("--ba-refine-focal", action="store_true",
+                   help="--ba: refine the focal lengths too (weakly constrained on short baselines)")
     r.add_argument("--fps", type=float, default=None,
                    help="video input: frames sampled per second (default 2; needs httm-jax[video])")
     r.add_argument("--max-frames", type=int, default=None, metavar="N",

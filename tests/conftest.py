@@ -19,8 +19,9 @@ def fixtures_dir() -> pathlib.Path:
 
 @pytest.fixture(scope="session")
 def tiny_source(tmp_path_factory):
-    """(tiny.safetensors, config.json): the tiny golden weights without the track head (the CLI never uses it)
-    and their config in our format, the converter's inputs for the CLI / pipeline / fault tests."""
+    """(tiny.safetensors, config.json): the tiny golden weights without the track head (only --ba uses it:
+    tiny_track_checkpoint) and their config in our format, the converter's inputs for the CLI / pipeline /
+    fault tests."""
     import json
 
     from safetensors.numpy import load_file, save_file
@@ -38,12 +39,29 @@ def tiny_source(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_source, tmp_path_factory):
-    """The tiny golden model converted with the real converter (httm-vggt-convert; track head left out: the CLI
-    never uses it): DIR/tiny in a folder of its own. One conversion for test_cli, test_pipeline and test_faults;
+    """The tiny golden model converted with the real converter (httm-vggt-convert; track head left out: only
+    --ba uses it): DIR/tiny in a folder of its own. One conversion for test_cli, test_pipeline and test_faults;
     a test that alters a checkpoint alters a copy."""
     from convert.cli import main as convert_main
 
     src, config = tiny_source
     d = tmp_path_factory.mktemp("ckpt")
     assert convert_main([str(src), str(d / "tiny"), "--config", str(config), "-q"]) == 0
+    return d / "tiny"
+
+
+@pytest.fixture(scope="session")
+def tiny_track_checkpoint(tmp_path_factory):
+    """The whole tiny golden model, its track head included, converted with the real converter (for --ba)."""
+    import json
+
+    from convert.cli import main as convert_main
+    from httm_jax.models.vggt import VGGTConfig
+
+    tiny = FIXTURES / "tiny"
+    d = tmp_path_factory.mktemp("ckpt_track")
+    cfg = VGGTConfig.from_reference_json(tiny / "config.json")
+    (d / "config.json").write_text(json.dumps(cfg.to_dict()))
+    assert convert_main([str(tiny / "weights.safetensors"), str(d / "tiny"), "--config", str(d / "config.json"),
+                         "-q"]) == 0
     return d / "tiny"

@@ -114,3 +114,58 @@ def test_listing(tmp_path):
     (tmp_path / "sub").mkdir()
     assert [p.name for p in list_images(tmp_path)] == ["a.JPG", "b.png"]
     assert [p.name for p in expand_inputs([tmp_path, tmp_path / "readme.txt"])] == ["a.JPG", "b.png", "readme.txt"]
+
+
+# ---------------------------------------------------------------- the preprocessing as a map of pixels
+
+@pytest.mark.parametrize("mode,size", [("crop", (1036, 784)), ("crop", (600, 1300)), ("pad", (600, 1300)),
+                                       ("pad", (1300, 601))])
+def test_pixel_through_preprocessing_and_back(tmp_path, mode, size):
+    """A red square centred on a known pixel of the original lands where to_processed says, and maps back."""
+    from httm_jax.utils.preprocess import preprocess_transform, to_original, to_processed
+
+    w0, h0 = size
+    x0, y0 = int(w0 * 0.37), int(h0 * 0.61)
+    img = np.zeros((h0, w0, 3), np.uint8)
+    img[y0 - 6:y0 + 7, x0 - 6:x0 + 7, 0] = 255                   # 13 x 13, centred on (x0, y0)
+    Image.fromarray(img).save(tmp_path / "a.png")
+    out = load_and_preprocess_images([tmp_path / "a.png"], mode=mode)[0]
+    t = preprocess_transform((w0, h0), mode, out.shape[:2])
+    u, v = to_processed([x0, y0], t)
+    ys, xs = np.nonzero((out[..., 0] > 0.5) & (out[..., 1] < 0.5))   # red, not the white padding
+    assert abs(xs.mean() - u) < 0.6 and abs(ys.mean() - v) < 0.6, (xs.mean(), ys.mean(), u, v)
+    np.testing.assert_allclose(to_original(to_processed([[x0, y0], [0, 0]], t), t), [[x0, y0], [0, 0]], atol=1e-9)
+
+
+def test_transform_of_a_mixed_size_batch_and_its_steps():
+    from httm_jax.utils.preprocess import (identity_transform, preprocess_steps, preprocess_transform,
+                                           source_pixel_coords)
+
+    t = preprocess_transform((1036, 56), "crop", (42, 518))     # resized to 518 x 28, padded into 518 x 42
+    assert t.tolist() == [1036, 56, 518, 28, 0, 7]
+    assert preprocess_steps(t, (42, 518)) == [
+        {"op": "resize", "from_wh": [1036, 56], "to_wh": [518, 28], "filter": "bicubic"},
+        {"op": "pad", "left_top": [0, 7], "to_wh": [518, 42], "value": "white"}]
+    t = preprocess_transform((600, 1300), "crop", (518, 518))   # resized to 518 x 1120, centre-cropped
+    assert t.tolist() == [600, 1300, 518, 1120, 0, -301]
+    assert preprocess_steps(t, (518, 518))[1] == {"op": "crop", "box_xyxy": [0, 301, 518, 819]}
+    assert preprocess_steps(identity_transform((28, 14)), (14, 28)) == []
+    x, y, valid = source_pixel_coords((1036, 56), "crop", (42, 518))
+    assert valid[7:35].all() and not valid[:7].any() and not valid[35:].any()
+    np.testing.assert_allclose([x[7, 0], y[7, 0]], [0.5, 0.5])
+
+
+def test_projection_of_a_known_point_at_both_resolutions():
+    """Project X with the processed camera, map the pixel back: the original camera gives the same pixel."""
+    from httm_jax.utils.preprocess import intrinsics_to_original, preprocess_transform, to_original
+
+    for mode, size, hw in (("crop", (600, 1300), (518, 518)), ("pad", (1300, 601), (518, 518)),
+                           ("crop", (1036, 56), (42, 518))):
+        t = preprocess_transform(size, mode, hw)
+        k = np.array([[400.0, 0, hw[1] / 2], [0, 410.0, hw[0] / 2], [0, 0, 1]])
+        x = np.array([[0.3, -0.2, 2.0], [-0.5, 0.4, 3.0]])
+        p = (k @ (x / x[:, 2:]).T).T[:, :2]
+        k0 = intrinsics_to_original(k[None], t[None])[0]
+        p0 = (k0 @ (x / x[:, 2:]).T).T[:, :2]
+        np.testing.assert_allclose(p0, to_original(p, t), atol=1e-9)
+        np.testing.assert_allclose([k0[0, 0] / k[0, 0], k0[1, 1] / k[1, 1]], [t[0] / t[2], t[1] / t[3]])

@@ -1,4 +1,5 @@
-"""Readers and writers for what other tools consume: COLMAP sparse models, GLB scenes, the HTML viewer, video.
+"""Readers and writers: the reconstruction folder (export.py), what other tools consume (COLMAP sparse models
+with optional bundle adjustment, nerfstudio transforms.json, GLB scenes, the HTML viewer) and video.
 
 Each module imports only numpy (and the standard library) at import time; an optional dependency is imported
 where it is used, through `require`, so a missing extra is one line naming the pip command.

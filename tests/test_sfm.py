@@ -1,0 +1,153 @@
+"""Bundle adjustment (io.sfm) on a synthetic scene with known cameras: noisy initial poses and points are
+refined by pycolmap toward the truth; track filtering, triangulation and query points; the tiny model end to
+end through the CLI with --ba writes a model pycolmap reads."""
+import numpy as np
+import pytest
+
+from httm_jax.io.colmap import SparseModel, camera_params
+from httm_jax.io.sfm import (bundle_adjust, grid_query_points, keypoint_query_points, query_frame_indices,
+                             tracks_model, triangulate)
+
+pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap: the bundle adjuster")
+
+
+def _rot(axis_angle):
+    a = np.asarray(axis_angle, np.float64)
+    th = np.linalg.norm(a)
+    if th < 1e-12:
+        return np.eye(3)
+    k = a / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+def scene(s=5, n=300, w=160, h=120, seed=0):
+    """S cameras on an arc looking at N points in a box 3-5 units ahead: (extrinsics [S, 3, 4], K [S, 3, 3]
+    (COLMAP pixel convention), points [N, 3], size)."""
+    rng = np.random.default_rng(seed)
+    ext = np.zeros((s, 3, 4))
+    for i in range(s):
+        r = _rot([0.02 * i, -0.12 * i, 0.01 * i])
+        c = np.array([0.4 * i, 0.05 * i, 0.0])            # camera centre
+        ext[i, :, :3], ext[i, :, 3] = r, -r @ c
+    k = np.array([[150.0, 0, w / 2], [0, 150.0, h / 2], [0, 0, 1]])[None].repeat(s, 0)
+    pts = np.stack([rng.uniform(-1.5, 2.5, n), rng.uniform(-1.0, 1.0, n), rng.uniform(3.0, 5.0, n)], -1)
+    return ext, k, pts, (w, h)
+
+
+def project(ext, k, pts):
+    cam = np.einsum("sij,nj->nsi", ext[:, :, :3], pts) + ext[None, :, :, 3]
+    return np.einsum("sij,nsj->nsi", k, cam / cam[..., 2:3])[..., :2], cam[..., 2]
+
+
+def model_of(ext, k, pts, size, xy, seen):
+    params, sz, cam = camera_params(k - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]), [size] * len(ext))
+    n_idx, s_idx = np.nonzero(seen)
+    return SparseModel("PINHOLE", params, sz, cam, ext, [f"{i}.png" for i in range(len(ext))], pts,
+                       np.full((len(pts), 3), 128, np.uint8), n_idx, s_idx, xy[n_idx, s_idx])
+
+
+def centres(ext):
+    return -np.einsum("sji,sj->si", ext[:, :, :3], ext[:, :, 3])
+
+
+def test_bundle_adjustment_lowers_error_and_moves_cameras_toward_the_truth():
+    ext, k, pts, size = scene()
+    rng = np.random.default_rng(1)
+    xy, z = project(ext, k, pts)
+    xy = xy + rng.normal(0, 0.3, xy.shape)                 # observation noise: 0.3 px
+    seen = (z > 0) & np.all((xy >= 0) & (xy <= np.array(size)), -1)
+    noisy = ext.copy()
+    for i in range(2, len(ext)):                           # cameras 0 and 1 fix the gauge: left exact
+        r = _rot(rng.normal(0, 0.02, 3)) @ ext[i, :, :3]
+        c = centres(ext[i:i + 1])[0] + rng.normal(0, 0.1, 3)
+        noisy[i, :, :3], noisy[i, :, 3] = r, -r @ c
+    init = model_of(noisy, k, pts + rng.normal(0, 0.05, pts.shape), size, xy, seen)
+    steps = []
+    refined, stats = bundle_adjust(init, max_reproj_error=50.0, on_step=lambda *a: steps.append(a))
+    assert stats["termination"] == "CONVERGENCE"
+    seen_twice = init.select(np.ones(init.obs_point.size, bool), 2)      # points seen once are left out
+    assert stats["mean_reprojection_error_before"] == pytest.approx(seen_twice.mean_error())
+    assert stats["mean_reprojection_error_after"] < 0.5 and stats["mean_reprojection_error_before"] > 3
+    assert stats["tracks_kept"] == seen_twice.num_points > 0.9 * len(pts) and [s[1:] for s in steps] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    before = np.linalg.norm(centres(noisy) - centres(ext), axis=-1)[2:]
+    after = np.linalg.norm(centres(refined.extrinsics) - centres(ext), axis=-1)[2:]
+    assert np.all(after < 0.3 * before), (before, after)
+    np.testing.assert_array_equal(refined.camera_params, init.camera_params)        # intrinsics held
+    # with the focal lengths refined too, the error still falls (on this narrow scene focal length and depth
+    # trade off, so the cameras are not compared)
+    _, stats_f = bundle_adjust(init, max_reproj_error=50.0, refine_focal_length=True, max_iterations=30)
+    assert stats_f["mean_reprojection_error_after"] < 0.5
+    # a written model reads back in pycolmap with the same error
+    from httm_jax.io.colmap import write_sparse_model
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        write_sparse_model(d, refined)
+        rec = pycolmap.Reconstruction(d)
+        stored = np.array([rec.points3D[i + 1].error for i in range(refined.num_points)])
+        rec.update_point_3d_errors()                          # pycolmap's own reprojection of every track
+        np.testing.assert_allclose([rec.points3D[i + 1].error for i in range(refined.num_points)], stored,
+                                   rtol=1e-6)
+        np.testing.assert_allclose(stored, refined.point_errors(), rtol=1e-9)
+
+
+def test_bundle_adjustment_drops_outliers():
+    ext, k, pts, size = scene(n=100)
+    xy, _ = project(ext, k, pts)
+    xy[:5, 2] += 40.0                                       # five observations 40 px off
+    init = model_of(ext, k, pts, size, xy, np.ones(xy.shape[:2], bool))
+    refined, stats = bundle_adjust(init, max_reproj_error=4.0)
+    assert stats["observations"] <= init.obs_point.size - 5 and stats["mean_reprojection_error_after"] < 0.5
+
+
+def test_triangulate_recovers_points():
+    ext, k, pts, _ = scene(n=50)
+    xy, _ = project(ext, k, pts)
+    seen = np.ones(xy.shape[:2], bool)
+    seen[:, 2:] = False                                     # two views suffice
+    np.testing.assert_allclose(triangulate(ext, k, xy, seen), pts, atol=1e-6)
+    seen[0, 1] = False
+    assert np.isnan(triangulate(ext, k, xy, seen)[0]).all()
+
+
+def test_query_points():
+    valid = np.zeros((40, 60), bool)
+    valid[5:35, 10:50] = True
+    g = grid_query_points(valid, 100)
+    assert 0 < len(g) <= 100 and valid[g[:, 1].astype(int), g[:, 0].astype(int)].all()
+    img = np.zeros((40, 60, 3), np.uint8)
+    img[10:20, 20:30] = 255                                  # a bright square: four corners
+    kp = keypoint_query_points(img, valid, 8)
+    corners = {(20, 10), (29, 10), (20, 19), (29, 19)}
+    found = {(int(x), int(y)) for x, y in kp}
+    assert all(min(abs(x - cx) + abs(y - cy) for x, y in found) <= 2 for cx, cy in corners), found
+    assert query_frame_indices(10, 3) == [0, 4, 9] and query_frame_indices(2, 5) == [0, 1]
+    with pytest.raises(ValueError, match="must be >= 1"):
+        query_frame_indices(3, 0)
+
+
+def test_tracks_model_filters_and_maps_to_the_original_resolution():
+    from httm_jax.utils.preprocess import preprocess_transform, to_processed
+
+    ext, k_orig, pts, (w0, h0) = scene(s=3, n=40, w=1036, h=784)
+    t = np.stack([preprocess_transform((w0, h0), "crop", (392, 518))] * 3)
+    xy_orig, _ = project(ext, k_orig, pts)                   # COLMAP pixels of the originals
+    xy_proc = to_processed(xy_orig - 0.5, t[None])            # -> processed pixels (centres at integers)
+    # processed intrinsics: the original ones mapped through the resize
+    k = k_orig.copy()
+    k[:, :2] *= 0.5
+    k[:, 0, 2], k[:, 1, 2] = to_processed(np.stack([k_orig[:, 0, 2] - 0.5, k_orig[:, 1, 2] - 0.5], -1), t).T
+    q = np.round(xy_proc[:, 0]).astype(int)                  # query pixels of frame 0
+    depth_points = np.full((3, 392, 518, 3), np.nan)
+    depth_points[0, q[:, 1], q[:, 0]] = pts
+    vis = np.ones((3, len(pts)))
+    vis[1, :10] = 0.0                                        # invisible in frame 1: still seen by 0 and 2
+    vis[1:, 10:15] = 0.0                                      # seen by frame 0 only: dropped
+    tracks = [{"frame": 0, "queries": q, "track": np.transpose(xy_proc, (1, 0, 2)), "vis": vis, "conf": None}]
+    images = np.zeros((3, 392, 518, 3), np.uint8)
+    model, stats = tracks_model(tracks, ext, k, t, depth_points, images, ["a", "b", "c"], max_reproj_error=2.0)
+    assert stats["tracks_predicted"] == 40 and stats["tracks_kept"] == 35
+    assert stats["observations"] == 35 * 3 - 10
+    assert tuple(model.camera_size_wh[0]) == (1036, 784)
+    np.testing.assert_allclose(model.camera_params[0], [150, 150, 518, 392], atol=1e-9)
+    assert model.mean_error() < 2.0        # the query pixel is rounded: < 1 processed px = 2 original px
