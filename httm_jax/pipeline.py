@@ -612,13 +612,16 @@ def predict_tracks(recon: Reconstruction, model, params, cfg: BundleAdjustConfig
 
 
 def bundle_adjust(recon: Reconstruction, model, params, cfg: BundleAdjustConfig = BundleAdjustConfig(), *,
+                  tracks: Optional[Sequence[dict]] = None,
                   on_step: Optional[Callable[[str, int, int], None]] = None):
     """The reconstruction's cameras and points refined with its own tracks (predict_tracks -> io.sfm.tracks_model
     -> io.sfm.bundle_adjust), at the original image resolution -> (io.colmap.SparseModel for
     Reconstruction.save(sparse=...), stats: {"tracks_predicted", "tracks_kept", "observations",
     "mean_reprojection_error_before", "mean_reprojection_error_after", ...}).
 
-    model / params: the model and its parameters, the track head included; cfg: BundleAdjustConfig."""
+    model / params: the model and its parameters, the track head included; cfg: BundleAdjustConfig;
+    tracks: predict_tracks' output (or tracks of another tracker in its format) instead of running the track
+    head (model and params are then unused)."""
     from httm_jax.io import require
     from httm_jax.io.sfm import bundle_adjust as adjust, tracks_model
 
@@ -632,7 +635,8 @@ def bundle_adjust(recon: Reconstruction, model, params, cfg: BundleAdjustConfig 
         raise ValueError(f"bundle adjustment cannot start from the predicted cameras: frame(s) {bad[:5]} have a "
                          f"non-finite or non-positive focal length or pose (e.g. fx={k[bad[0], 0, 0]:.4g}); "
                          "run without --ba")
-    tracks = predict_tracks(recon, model, params, cfg, on_step=on_step)
+    if tracks is None:
+        tracks = predict_tracks(recon, model, params, cfg, on_step=on_step)
     sparse, stats = tracks_model(tracks, recon.extrinsics, recon.intrinsics, recon.preprocess,
                                  recon.world_points_from_depth, recon.images, recon.frame_names,
                                  camera_model=cfg.camera_model, shared=cfg.shared_camera,

@@ -151,3 +151,124 @@ def test_tracks_model_filters_and_maps_to_the_original_resolution():
     assert tuple(model.camera_size_wh[0]) == (1036, 784)
     np.testing.assert_allclose(model.camera_params[0], [150, 150, 518, 392], atol=1e-9)
     assert model.mean_error() < 2.0        # the query pixel is rounded: < 1 processed px = 2 original px
+
+
+# ---------------------------------------------------------------- the tiny model end to end
+
+def _frames(folder, n=3, size=(1036, 84)):
+    from PIL import Image
+
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 256, (size[1] // 4, size[0] // 4 + 3 * n, 3), dtype=np.uint8)
+    for i in range(n):                                          # a texture sliding left: something to track
+        crop = base[:, 3 * i: 3 * i + size[0] // 4]
+        Image.fromarray(crop).resize(size, Image.NEAREST).save(folder / f"f{i}.png")
+    return folder
+
+
+def _consistent_geometry(rec):
+    """The tiny model's own cameras are degenerate (its pose encoding decodes to an infinite focal length), so
+    the geometry is replaced by a consistent synthetic scene of the same shape; frames, preprocessing and the
+    track head's input stay the model's."""
+    import dataclasses
+
+    from test_export_colmap import synthetic_recon
+
+    geo = synthetic_recon(s=rec.num_frames, h=rec.image_size_hw[0], w=rec.image_size_hw[1])
+    return dataclasses.replace(rec, **{k: getattr(geo, k) for k in ("depth", "depth_conf", "world_points",
+                                                                   "world_points_conf", "world_points_from_depth",
+                                                                   "extrinsics", "intrinsics", "pose_enc")})
+
+
+LOOSE = dict(query_frames=2, query_points=48, vis_thresh=0.0, conf_thresh=0.0, max_reproj_error=1e4)
+
+
+def test_tiny_model_tracks_bundle_adjust_and_export(tmp_path, tiny_track_checkpoint):
+    from httm_jax import load_pretrained, pipeline
+
+    model, params = load_pretrained(str(tiny_track_checkpoint), dtype=None)
+    rec = _consistent_geometry(pipeline.reconstruct([_frames(tmp_path / "frames")], model, params))
+    cfg = pipeline.BundleAdjustConfig(**LOOSE)
+    steps = []
+    tracks = pipeline.predict_tracks(rec, model, params, cfg, on_step=lambda *a: steps.append(a))
+    assert steps == [("tracks of frame 0", 1, 2), ("tracks of frame 2", 2, 2)]
+    assert [t["frame"] for t in tracks] == [0, 2]
+    for t in tracks:
+        n = len(t["queries"])
+        assert 0 < n <= 48 and t["track"].shape == (3, n, 2) and t["vis"].shape == t["conf"].shape == (3, n)
+        # the query frame's track starts at its query pixels (the track head's first frame is the query frame)
+        np.testing.assert_allclose(t["track"][t["frame"]], t["queries"], atol=1e-3)
+    steps.clear()
+    sparse, stats = pipeline.bundle_adjust(rec, None, None, cfg, tracks=tracks, on_step=lambda *a: steps.append(a))
+    assert [s[1:] for s in steps] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert stats["tracks_predicted"] == sum(len(t["queries"]) for t in tracks)
+    assert 0 < stats["tracks_kept"] <= stats["tracks_predicted"]
+    assert np.isfinite(stats["mean_reprojection_error_after"])
+    assert stats["mean_reprojection_error_after"] <= stats["mean_reprojection_error_before"]
+    assert "px" in pipeline.describe_bundle_adjustment(stats)
+    out = tmp_path / "out"
+    info = rec.save(out, colmap=True, nerfstudio=True, sparse=sparse, preview=False)
+    assert {"sparse/0/", "transforms.json"} <= set(info["files"])
+    m = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert len(m.images) == 3 and len(m.points3D) == stats["tracks_kept"]
+    assert {(c.width, c.height) for c in m.cameras.values()} == {(1036, 84)}
+    assert min(len(p.track.elements) for p in m.points3D.values()) >= 2
+    assert m.compute_mean_reprojection_error() == pytest.approx(
+        np.mean(sparse.point_errors()), rel=1e-4)
+
+
+def test_tiny_model_refusals(tmp_path, tiny_checkpoint, tiny_track_checkpoint):
+    from httm_jax import load_pretrained, pipeline
+
+    frames = _frames(tmp_path / "frames")
+    model, params = load_pretrained(str(tiny_checkpoint), dtype=None)          # converted without the track head
+    rec = _consistent_geometry(pipeline.reconstruct([frames], model, params))
+    with pytest.raises(ValueError, match="needs the track head's weights"):
+        pipeline.bundle_adjust(rec, model, params)
+    # the tiny model's own cameras: an infinite focal length is refused by name, before any tracking
+    model, params = load_pretrained(str(tiny_track_checkpoint), dtype=None)
+    raw = pipeline.reconstruct([frames], model, params)
+    with pytest.raises(ValueError, match="cannot start from the predicted cameras"):
+        pipeline.bundle_adjust(raw, model, params)
+    with pytest.raises(ValueError, match="query method 'sift' is unknown"):
+        pipeline.BundleAdjustConfig(query_method="sift")
+
+
+def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys):
+    """httm-vggt reconstruct --colmap --nerfstudio --ba on the tiny model (its geometry made consistent, see
+    _consistent_geometry): the model pycolmap reads, the BA line, the statistics in cameras.json."""
+    import json
+
+    from httm_jax import cli, pipeline
+
+    real_decode = pipeline.decode
+    monkeypatch.setattr(pipeline, "decode", lambda *a, **k: _consistent_geometry(real_decode(*a, **k)))
+    out = tmp_path / "out"
+    frames = _frames(tmp_path / "frames")
+    argv = ["reconstruct", str(frames), "--out", str(out), "--checkpoint", str(tiny_track_checkpoint),
+            "--colmap", "--nerfstudio", "--ba", "--ba-query-frames", "2", "--ba-query-points", "48",
+            "--ba-vis-thresh", "0", "--ba-conf-thresh", "0", "--ba-max-error", "10000", "--shared-camera",
+            "--camera-model", "SIMPLE_PINHOLE", "--no-preview", "--merge", "none"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    err = " ".join(capsys.readouterr().err.split())
+    assert "bundle adjustment: mean reprojection error" in err
+    m = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert len(m.cameras) == 1 and m.cameras[1].model == pycolmap.CameraModelId.SIMPLE_PINHOLE
+    ba = json.loads((out / "cameras.json").read_text())["run"]["bundle_adjustment"]
+    assert ba["tracks_kept"] == len(m.points3D) > 0
+    meta = json.loads((out / "transforms.json").read_text())
+    assert meta["camera_model"] == "SIMPLE_PINHOLE" and meta["w"] == 1036 and len(meta["frames"]) == 3
+
+
+def test_cli_ba_usage_errors(tmp_path, capsys):
+    from httm_jax import cli
+
+    base = ["reconstruct", "--out", str(tmp_path / "o"), "--quiet"]
+    assert cli.main(base + ["--ba"]) == 1
+    assert "add --colmap and/or --nerfstudio" in " ".join(capsys.readouterr().err.split())
+    assert cli.main(base + ["--shared-camera"]) == 1
+    assert "add one of them" in " ".join(capsys.readouterr().err.split())
+    assert cli.main(base + ["--colmap", "--ba", "--ba-query-points", "0"]) == 1
+    assert "query_points=0 must be >= 1" in " ".join(capsys.readouterr().err.split())
+    assert not (tmp_path / "o").exists()
