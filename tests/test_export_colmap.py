@@ -260,3 +260,15 @@ def test_depth_and_points_at_the_original_resolution(tmp_path):
         np.testing.assert_allclose(to_original([pu, pv], t), [x, y], atol=1e-9)
     with pytest.raises(IndexError, match="out of range"):
         rec.at_original_resolution(2)
+
+
+def test_decoded_frames_go_to_images_at_their_original_size(tmp_path):
+    """A video's frames (decoded, no file): images/ gets them as PNG at their original size."""
+    rec = scene_from_files(tmp_path, [(1036, 700)] * 2)
+    rng = np.random.default_rng(5)
+    originals = [Image.fromarray(rng.integers(0, 256, (700, 1036, 3), dtype=np.uint8)) for _ in range(2)]
+    rec.sources, rec.originals = None, originals
+    rec.save(tmp_path / "r", nerfstudio=True, max_points=100, preview=False)
+    for i, name in enumerate(["im0.png", "im1.png"]):
+        with Image.open(tmp_path / "r" / "images" / name) as im:
+            np.testing.assert_array_equal(np.asarray(im), np.asarray(originals[i]))

@@ -48,7 +48,9 @@ def cli_recon(tmp_path_factory, ckpt, frames_dir):
     return out
 
 
-def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon):
+def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon, frames_dir):
+    from httm_jax.utils.preprocess import intrinsics_to_original
+
     out = cli_recon
     names = sorted(p.name for p in out.iterdir())
     assert names == [safety.MARKER, "cameras.json", "images", "points.ply", "predictions.npz", "scene.glb", "sparse"]
@@ -58,14 +60,16 @@ def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon):
     pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap")
     model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert len(model.images) == s
+    # the COLMAP model describes the input images (original size), images/ holds the inputs themselves
+    k0 = intrinsics_to_original(pred["intrinsics"], pred["preprocess"])
     for i in range(s):
         cam, img = model.cameras[i + 1], model.images[i + 1]
-        assert (cam.width, cam.height) == (w, h) and img.name == f"f{i}.png"
-        k = pred["intrinsics"][i]
+        assert (cam.width, cam.height) == tuple(pred["original_size_wh"][i]) and img.name == f"f{i}.png"
+        k = k0[i]
         np.testing.assert_allclose(cam.params, [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5], rtol=1e-6)
         pose = img.cam_from_world() if callable(img.cam_from_world) else img.cam_from_world
         np.testing.assert_allclose(pose.matrix(), pred["extrinsics"][i], atol=1e-5)
-        assert Image.open(out / "images" / img.name).size == (w, h)
+        assert (out / "images" / img.name).read_bytes() == (frames_dir / img.name).read_bytes()
     conf = pred["depth_conf"]
     assert len(model.points3D) == int(np.sum(conf >= np.percentile(conf, 30)))
     trimesh = pytest.importorskip("trimesh", reason="pip install trimesh")

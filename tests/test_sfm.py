@@ -272,3 +272,15 @@ def test_cli_ba_usage_errors(tmp_path, capsys):
     assert cli.main(base + ["--colmap", "--ba", "--ba-query-points", "0"]) == 1
     assert "query_points=0 must be >= 1" in " ".join(capsys.readouterr().err.split())
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_ba_without_pycolmap_names_the_pip_line(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from httm_jax import cli
+
+    monkeypatch.setitem(sys.modules, "pycolmap", None)        # import pycolmap -> ImportError
+    rc = cli.main(["reconstruct", "--out", str(tmp_path / "o"), "--quiet", "--colmap", "--ba"])
+    err = " ".join(capsys.readouterr().err.split())
+    assert rc == 1 and "pip install 'httm-jax[colmap]'" in err and "--ba" in err, err
+    assert not (tmp_path / "o").exists()

@@ -429,16 +429,16 @@ def scene_writer(*, colmap: bool, nerfstudio: bool, transforms: np.ndarray, fram
         write_images(folder / "images", names, plan, arrays["images"], on_step)
         files = ["images/"]
         if colmap:
-            if on_step is not None:
-                on_step("COLMAP model", 0, 1)
             write_sparse_model(folder / "sparse" / "0", model)
             files.append("sparse/0/")
-        if nerfstudio:
             if on_step is not None:
-                on_step("transforms.json", 0, 1)
+                on_step("COLMAP model", 1, 1)
+        if nerfstudio:
             write_ply(folder / "sparse_pc.ply", model.points, model.colors)
             (folder / "transforms.json").write_text(safety.dumps_strict(transforms_dict(model), indent=1))
             files += ["transforms.json", "sparse_pc.ply"]
+            if on_step is not None:
+                on_step("transforms.json", 1, 1)
         return files
 
     return write
