@@ -256,6 +256,7 @@ def cmd_reconstruct(args) -> int:
                       on_step=_StepProgress(st, "export"))
         for note in info.get("warnings", []):
             st.log(f"[bold red]WARNING:[/] {note}")
+        info["bundle_adjustment"] = meta.get("bundle_adjustment")
 
     _print_summary(out_console, args, st.times, runs, info, n, frames.images.shape[1:3], random_weights)
     return EXIT_OK
@@ -335,6 +336,10 @@ def _print_summary(console, args, times, runs, info, n_frames, hw, random_weight
     elif args.compare:
         console.print("--compare: --merge none is the dense baseline itself; nothing to compare.")
     console.print(f"wrote {', '.join(info['files'])} ({info['num_points']:,} points) to {args.out}")
+    if info.get("bundle_adjustment"):
+        from httm_jax.pipeline import describe_bundle_adjustment
+
+        console.print(describe_bundle_adjustment(info["bundle_adjustment"]))
     if random_weights:
         console.print("[yellow]random weights: the geometry above is meaningless (pass --checkpoint).[/]")
 

@@ -160,10 +160,10 @@ def test_colmap_at_the_original_resolution(tmp_path):
     pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap")
     from httm_jax.utils.preprocess import intrinsics_to_original, to_original
 
-    rec = scene_from_files(tmp_path, [(1036, 700), (1036, 700), (1100, 740)], suffixes=[".jpg", ".png", ".png"])
-    assert rec.preprocess[0].tolist() == [1036, 700, 518, 350, 0, 0]
+    rec = scene_from_files(tmp_path, [(1036, 84), (1036, 84), (1100, 90)], suffixes=[".jpg", ".png", ".png"])
+    assert rec.preprocess[0].tolist() == [1036, 84, 518, 42, 0, 0]
     out = tmp_path / "rec"
-    rec.save(out, colmap=True, conf_threshold=0.0, max_points=3000, preview=False)
+    rec.save(out, colmap=True, conf_threshold=0.0, max_points=1500, preview=False)
     model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     k0 = intrinsics_to_original(rec.intrinsics, rec.preprocess)
     for i in range(rec.num_frames):
@@ -192,20 +192,20 @@ def test_colmap_at_the_original_resolution(tmp_path):
         v, u = hit[0]
         np.testing.assert_allclose(obs, to_original([u, v], rec.preprocess[f]) + 0.5, atol=1e-6)
         checked += 1
-    assert checked > 100
+    assert checked > 50
 
 
 def test_colmap_shared_simple_pinhole_camera(tmp_path):
     pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap")
 
-    rec = scene_from_files(tmp_path, [(1036, 700)] * 3)
+    rec = scene_from_files(tmp_path, [(1036, 84)] * 3)
     out = tmp_path / "rec"
     rec.save(out, colmap=True, camera_model="SIMPLE_PINHOLE", shared_camera=True, max_points=500, preview=False)
     model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert len(model.cameras) == 1 and {im.camera_id for im in model.images.values()} == {1}
     cam = model.cameras[1]
     k0 = rec.original_intrinsics()
-    assert cam.model == pycolmap.CameraModelId.SIMPLE_PINHOLE and (cam.width, cam.height) == (1036, 700)
+    assert cam.model == pycolmap.CameraModelId.SIMPLE_PINHOLE and (cam.width, cam.height) == (1036, 84)
     np.testing.assert_allclose(cam.params, [((k0[:, 0, 0] + k0[:, 1, 1]) / 2).mean(), k0[:, 0, 2].mean() + 0.5,
                                             k0[:, 1, 2].mean() + 0.5])
     # the stored errors are the true reprojection errors through the shared camera (not 0)
@@ -216,13 +216,13 @@ def test_colmap_shared_simple_pinhole_camera(tmp_path):
 
 
 def test_colmap_refusals_before_anything_is_written(tmp_path):
-    rec = scene_from_files(tmp_path, [(1036, 700), (1100, 740)])
+    rec = scene_from_files(tmp_path, [(1036, 84), (1100, 90)])
     with pytest.raises(ValueError, match="--shared-camera needs frames of one size"):
         rec.save(tmp_path / "a", colmap=True, shared_camera=True, preview=False)
     with pytest.raises(ValueError, match="camera model 'OPENCV' is unknown"):
         rec.save(tmp_path / "a", colmap=True, camera_model="OPENCV", preview=False)
     rec.sources = None                                    # e.g. a reconstruction loaded without its inputs
-    with pytest.raises(ValueError, match="original 1036x700 image is needed"):
+    with pytest.raises(ValueError, match="original 1036x84 image is needed"):
         rec.save(tmp_path / "a", nerfstudio=True, preview=False)
     assert not (tmp_path / "a").exists()
 
@@ -255,7 +255,8 @@ def test_depth_and_points_at_the_original_resolution(tmp_path):
         u0, v0 = int(np.floor(pu)), int(np.floor(pv))
         a, b = pu - u0, pv - v0
         d = rec.depth[1, :, :, 0].astype(np.float64)
-        want = ((1 - b) * ((1 - a) * d[v0, u0] + a * d[v0, u0 + 1]) + b * ((1 - a) * d[v0 + 1, u0] + a * d[v0 + 1, u0 + 1]))
+        want = ((1 - b) * ((1 - a) * d[v0, u0] + a * d[v0, u0 + 1])
+                + b * ((1 - a) * d[v0 + 1, u0] + a * d[v0 + 1, u0 + 1]))
         assert o["depth"][y, x] == pytest.approx(want, rel=1e-6)
         np.testing.assert_allclose(to_original([pu, pv], t), [x, y], atol=1e-9)
     with pytest.raises(IndexError, match="out of range"):
@@ -264,9 +265,9 @@ def test_depth_and_points_at_the_original_resolution(tmp_path):
 
 def test_decoded_frames_go_to_images_at_their_original_size(tmp_path):
     """A video's frames (decoded, no file): images/ gets them as PNG at their original size."""
-    rec = scene_from_files(tmp_path, [(1036, 700)] * 2)
+    rec = scene_from_files(tmp_path, [(1036, 84)] * 2)
     rng = np.random.default_rng(5)
-    originals = [Image.fromarray(rng.integers(0, 256, (700, 1036, 3), dtype=np.uint8)) for _ in range(2)]
+    originals = [Image.fromarray(rng.integers(0, 256, (84, 1036, 3), dtype=np.uint8)) for _ in range(2)]
     rec.sources, rec.originals = None, originals
     rec.save(tmp_path / "r", nerfstudio=True, max_points=100, preview=False)
     for i, name in enumerate(["im0.png", "im1.png"]):

@@ -22,7 +22,7 @@ def _project_nerfstudio(c2w_gl, fx, fy, cx, cy, x):
 @pytest.mark.parametrize("shared", [False, True])
 def test_transforms_json_format_and_projection(tmp_path, shared):
     pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap")
-    sizes = [(1036, 700)] * 3
+    sizes = [(1036, 84)] * 3
     rec = scene_from_files(tmp_path, sizes)
     out = tmp_path / "rec"
     info = rec.save(out, colmap=True, nerfstudio=True, shared_camera=shared, max_points=400, preview=False)
@@ -58,7 +58,7 @@ def test_transforms_json_format_and_projection(tmp_path, shared):
 
 
 def test_nerfstudio_alone_writes_images_but_no_colmap_model(tmp_path):
-    rec = scene_from_files(tmp_path, [(1036, 700)] * 2)
+    rec = scene_from_files(tmp_path, [(1036, 84)] * 2)
     info = rec.save(tmp_path / "r", nerfstudio=True, camera_model="SIMPLE_PINHOLE", max_points=100, preview=False)
     assert "sparse/0/" not in info["files"] and not (tmp_path / "r" / "sparse").exists()
     meta = json.loads((tmp_path / "r" / "transforms.json").read_text())

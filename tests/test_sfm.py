@@ -69,7 +69,8 @@ def test_bundle_adjustment_lowers_error_and_moves_cameras_toward_the_truth():
     seen_twice = init.select(np.ones(init.obs_point.size, bool), 2)      # points seen once are left out
     assert stats["mean_reprojection_error_before"] == pytest.approx(seen_twice.mean_error())
     assert stats["mean_reprojection_error_after"] < 0.5 and stats["mean_reprojection_error_before"] > 3
-    assert stats["tracks_kept"] == seen_twice.num_points > 0.9 * len(pts) and [s[1:] for s in steps] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert stats["tracks_kept"] == seen_twice.num_points > 0.9 * len(pts)
+    assert [s[1:] for s in steps] == [(1, 4), (2, 4), (3, 4), (4, 4)]
     before = np.linalg.norm(centres(noisy) - centres(ext), axis=-1)[2:]
     after = np.linalg.norm(centres(refined.extrinsics) - centres(ext), axis=-1)[2:]
     assert np.all(after < 0.3 * before), (before, after)
@@ -251,8 +252,9 @@ def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys)
             "--ba-vis-thresh", "0", "--ba-conf-thresh", "0", "--ba-max-error", "10000", "--shared-camera",
             "--camera-model", "SIMPLE_PINHOLE", "--no-preview", "--merge", "none"]
     assert cli.main(argv) == 0, capsys.readouterr().err
-    err = " ".join(capsys.readouterr().err.split())
-    assert "bundle adjustment: mean reprojection error" in err
+    cap = capsys.readouterr()
+    assert "bundle adjustment: mean reprojection error" in " ".join(cap.err.split())
+    assert "bundle adjustment: mean reprojection error" in " ".join(cap.out.split())      # the summary
     m = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert len(m.cameras) == 1 and m.cameras[1].model == pycolmap.CameraModelId.SIMPLE_PINHOLE
     ba = json.loads((out / "cameras.json").read_text())["run"]["bundle_adjustment"]
