@@ -135,7 +135,11 @@ def _load_model(args, log):
             want = VGGTConfig.from_reference_json(args.config, **overrides)
             if dataclasses.replace(want, merge=None) != dataclasses.replace(config, merge=None):
                 raise CLIError(f"--config {args.config} does not match the config stored in checkpoint {ckpt}")
-        if not getattr(args, "ba", False):
+        if getattr(args, "ba", False):
+            from httm_jax.pipeline import require_track_head
+
+            require_track_head(params)                      # before inference, not after it
+        else:
             params = _drop_track(params)
         return config, params, False
 

@@ -550,9 +550,13 @@ class BundleAdjustConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be in [0, 1)")
 
 
-def _has_track_head(params) -> bool:
+def require_track_head(params) -> None:
+    """ValueError unless params ({"params": ...} or the inner tree) hold the track head's weights."""
     inner = params.get("params", params) if hasattr(params, "get") else params
-    return hasattr(inner, "keys") and "track_head" in inner
+    if not (hasattr(inner, "keys") and "track_head" in inner):
+        raise ValueError("--ba needs the track head's weights, and these parameters have none: convert the "
+                         "released checkpoint with the default config (httm-vggt-convert keeps track_head.* "
+                         "unless the config sets enable_track false)")
 
 
 def predict_tracks(recon: Reconstruction, model, params, cfg: BundleAdjustConfig = BundleAdjustConfig(), *,
@@ -571,10 +575,7 @@ def predict_tracks(recon: Reconstruction, model, params, cfg: BundleAdjustConfig
     from httm_jax.models.vggt import VGGT, VGGTConfig
     from httm_jax.utils.metrics import confidence_mask
 
-    if not _has_track_head(params):
-        raise ValueError("--ba needs the track head's weights, and these parameters have none: convert the "
-                         "released checkpoint with the track head (httm-vggt-convert keeps it unless the torch "
-                         "checkpoint lacks track_head.*)")
+    require_track_head(params)
     config = model if isinstance(model, VGGTConfig) else model.config
     config = dataclasses.replace(config, enable_track=True, enable_camera=False, enable_depth=False,
                                  enable_point=False)

@@ -286,3 +286,14 @@ def test_cli_ba_without_pycolmap_names_the_pip_line(tmp_path, monkeypatch, capsy
     err = " ".join(capsys.readouterr().err.split())
     assert rc == 1 and "pip install 'httm-jax[colmap]'" in err and "--ba" in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_ba_with_a_checkpoint_without_the_track_head(tmp_path, tiny_checkpoint, capsys):
+    from httm_jax import cli
+
+    frames = _frames(tmp_path / "frames")
+    rc = cli.main(["reconstruct", str(frames), "--out", str(tmp_path / "o"), "--checkpoint", str(tiny_checkpoint),
+                   "--colmap", "--ba", "--quiet"])
+    err = " ".join(capsys.readouterr().err.split())
+    assert rc == 1 and "needs the track head's weights" in err, err
+    assert not (tmp_path / "o").exists()
