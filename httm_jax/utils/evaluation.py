@@ -92,9 +92,9 @@ class GroundTruth:
 # ---------------------------------------------------------------- loading
 
 def load_prediction(path: str | os.PathLike) -> Prediction:
-    """Read a reconstruct output folder or its predictions.npz (utils.export.read_predictions; only extrinsics
+    """Read a reconstruct output folder or its predictions.npz (io.export.read_predictions; only extrinsics
     and world_points are required)."""
-    from httm_jax.utils.export import read_predictions
+    from httm_jax.io.export import read_predictions
 
     d = read_predictions(path, required=("extrinsics", "world_points"))
     ext = d["extrinsics"]
@@ -320,7 +320,7 @@ def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align:
     points: "depth" (depth unprojected with the predicted cameras) or "pointmap" (the point head).
     conf_threshold: percentile of the prediction's confidence below which pixels are ignored (0: none).
     """
-    from httm_jax.utils.export import confidence_mask
+    from httm_jax.utils.metrics import confidence_mask
 
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol={protocol!r} is unknown: choose one of {', '.join(PROTOCOLS)}")
