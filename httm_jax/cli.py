@@ -21,7 +21,7 @@ import pathlib
 import sys
 import time
 import warnings
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = 0, 1, 2
 MERGES = ("httm", "fastvggt", "none")
@@ -82,6 +82,11 @@ class _Stages:
     def detail(self, text: str) -> None:
         """Show `text` as the current stage's description (progress inside a long stage)."""
         self._progress.update(self._task, description=text)
+
+
+def _detail_progress(st: _Stages, label: str) -> Callable[[str, int, int], None]:
+    """on_step of a stage without compile / run phases (bundle adjustment, export): each step in the bar."""
+    return lambda stage, done, total: st.detail(f"{label} {done}/{total}: {stage}")
 
 
 class _StepProgress:
@@ -272,13 +277,13 @@ def cmd_reconstruct(args) -> int:
         if ba_config is not None:
             sparse, meta["bundle_adjustment"] = st.run("bundle adjustment", pipeline.bundle_adjust, recon,
                                                        merged_cfg, params, ba_config,
-                                                       on_step=_StepProgress(st, "bundle adjustment"))
+                                                       on_step=_detail_progress(st, "bundle adjustment"))
             st.log(pipeline.describe_bundle_adjustment(meta["bundle_adjustment"]))
         info = st.run("export", recon.save, args.out, conf_threshold=args.conf_threshold,
                       max_points=args.max_points, force=args.force, preview=not args.no_preview,
                       colmap=args.colmap, glb=args.glb, nerfstudio=args.nerfstudio, camera_model=args.camera_model,
                       shared_camera=args.shared_camera, sparse=sparse, meta=meta, inputs=inputs,
-                      on_step=_StepProgress(st, "export"))
+                      on_step=_detail_progress(st, "export"))
         for note in info.get("warnings", []):
             st.log(f"[bold red]WARNING:[/] {note}")
         info["bundle_adjustment"] = meta.get("bundle_adjustment")
