@@ -80,17 +80,24 @@ def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def write_json(obj: dict, path: str | os.PathLike | None, default_name: str) -> pathlib.Path | None:
-    """Strict JSON at `path` (a .json file, or a folder: default_name inside); None: nothing written."""
-    from httm_jax.safety import dumps_strict
-
+def json_target(path: str | os.PathLike | None, default_name: str) -> pathlib.Path | None:
+    """The JSON file `path` names (a .json file, or a folder: default_name inside); None: no file."""
     if not path:
         return None
     p = pathlib.Path(path)
-    if p.suffix != ".json":
-        p = p / default_name
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(dumps_strict(obj, indent=1))
+    return p if p.suffix == ".json" else p / default_name
+
+
+def write_json(obj: dict, path: str | os.PathLike | None, default_name: str) -> pathlib.Path | None:
+    """Strict, signed JSON at json_target(path, default_name), written atomically; None: nothing written.
+    The caller checked the target before its work (check_output_file); what it wrote earlier in the same
+    run is ours and is replaced."""
+    from httm_jax.safety import signed_json, write_output_file
+
+    p = json_target(path, default_name)
+    if p is None:
+        return None
+    write_output_file(p, signed_json(obj, "bench", indent=1), force=True)
     print(f"\nwrote {p}")
     return p
 
@@ -172,7 +179,7 @@ def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
 
 
 def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32", repeats=2, out=None,
-        estimate_dense_above=None, config=None):
+        estimate_dense_above=None, config=None, force=False):
     """Programmatic entry (`httm-vggt bench`): the same as the command line; returns the result dict."""
     argv = ["--frames", *map(str, frames_list), "--methods", *methods, "--height", str(height),
             "--width", str(width), "--dtype", dtype, "--repeats", str(repeats)]
@@ -180,6 +187,8 @@ def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32",
         argv += ["--config", str(config)]
     if out:
         argv += ["--out", str(out)]
+    if force:
+        argv.append("--force")
     if estimate_dense_above:
         argv += ["--estimate-dense-above", str(estimate_dense_above)]
     return main(argv)
@@ -205,6 +214,7 @@ def main(argv=None):
     ap.add_argument("--scale-depth", type=int, default=None, help="fewer aggregator layers (CPU smoke runs)")
     ap.add_argument("--config", default=None, help="architecture JSON (reference format; default VGGT-1B)")
     ap.add_argument("--out", default=None, help="JSON file or folder (default: no file)")
+    ap.add_argument("--force", action="store_true", help="replace an existing --out JSON written by bench")
     args = ap.parse_args(argv)
     for name, v in (("height", args.height), ("width", args.width)):
         if v < 14 or v % 14:
@@ -213,6 +223,11 @@ def main(argv=None):
         ap.error(f"--repeats={args.repeats} must be >= 1")
     if not args.frames or min(args.frames) < 1:
         ap.error(f"--frames {args.frames} must be frame counts >= 1")
+    target = json_target(args.out, "latency.json")
+    if target is not None:
+        from httm_jax.safety import check_output_file
+
+        check_output_file(target, force=args.force, option="--json")     # before any work
 
     import jax
     import jax.numpy as jnp

@@ -33,9 +33,17 @@ class CLIError(Exception):
 # ---------------------------------------------------------------- output helpers
 
 def _consoles(quiet: bool):
+    """(stdout console, stderr console for progress: silent with --quiet)."""
     from rich.console import Console
 
     return Console(file=sys.stdout, highlight=False), Console(file=sys.stderr, highlight=False, quiet=quiet)
+
+
+def _warn_console():
+    """The stderr console of warnings: --quiet drops progress, never a warning."""
+    from rich.console import Console
+
+    return Console(file=sys.stderr, highlight=False)
 
 
 class _Stages:
@@ -67,6 +75,13 @@ class _Stages:
 
     def log(self, msg: str) -> None:
         self._progress.console.print(msg)
+
+    def warn(self, msg: str) -> None:
+        """A warning: printed also with --quiet (which silences the progress console only)."""
+        if self._progress.console.quiet:
+            _warn_console().print(msg)
+        else:
+            self._progress.console.print(msg)
 
     def detail(self, text: str) -> None:
         """Show `text` as the current stage's description (progress inside a long stage)."""
@@ -187,7 +202,7 @@ def cmd_reconstruct(args) -> int:
     stages.append("export")
     with _Stages(stages, err_console) as st:
         frames = st.run("preprocess", pipeline.load_frames, args.images, mode=args.mode, fps=args.fps,
-                        max_frames=args.max_frames, warn=lambda m: st.log(f"[yellow]warning:[/] {m}"))
+                        max_frames=args.max_frames, warn=lambda m: st.warn(f"[yellow]warning:[/] {m}"))
         n = len(frames.names)
         if frames.bundled:
             st.log(f"No images given: using the {n} bundled sample frames in {sample_frames_dir()} "
@@ -242,7 +257,7 @@ def cmd_reconstruct(args) -> int:
                       max_points=args.max_points, force=args.force, preview=not args.no_preview,
                       colmap=args.colmap, glb=args.glb, meta=meta, inputs=inputs)
         for note in info.get("warnings", []):
-            st.log(f"[bold red]WARNING:[/] {note}")
+            st.warn(f"[bold red]WARNING:[/] {note}")
 
     _print_summary(out_console, args, st.times, runs, info, n, frames.images.shape[1:3], random_weights)
     return EXIT_OK
@@ -259,9 +274,7 @@ def cmd_view(args) -> int:
     from httm_jax.io.viewer import write_viewer
 
     out = pathlib.Path(args.out) if args.out else pathlib.Path(args.recon) / "viewer.html"
-    if out.exists() and not args.force:
-        raise CLIError(f"{out} exists: choose another --out or pass --force to replace it")
-    info = write_viewer(args.recon, out, max_points=args.max_points)
+    info = write_viewer(args.recon, out, max_points=args.max_points, force=args.force)
     out_console.print(f"wrote {out} ({info['num_points']:,} points, {info['num_frames']} cameras, "
                       f"{info['bytes'] / 1e6:.1f} MB; self-contained, no network needed)")
     if args.open:
@@ -312,13 +325,23 @@ def cmd_eval(args) -> int:
 
     if args.max_points < 0:
         raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: all points)")
+    if args.json:
+        from httm_jax.safety import check_output_file
+
+        check_output_file(args.json, force=args.force, inputs=[args.pred, args.gt], option="--json")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = evaluate(args.pred, args.gt, align=args.align, points=args.points,
                        conf_threshold=args.conf_threshold, max_points=args.max_points or None,
                        depth_scale=args.depth_scale, pose_convention=args.pose_convention)
     for w in caught:
-        err_console.print(f"[yellow]warning:[/] {w.message}")
+        _warn_console().print(f"[yellow]warning:[/] {w.message}")
+    from httm_jax.utils.evaluation import non_finite_metrics
+
+    bad = non_finite_metrics(res)
+    if bad:
+        raise CLIError(f"the metrics {', '.join(bad)} are not finite (NaN/Inf): the prediction or the ground truth "
+                       "holds degenerate values there; nothing is reported or written")
     table = Table(title="httm-vggt eval",
                   caption=f"{res['num_frames']} frames, {int(res['num_points']):,} points, align={args.align}")
     table.add_column("metric")
@@ -329,14 +352,24 @@ def cmd_eval(args) -> int:
         table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
     out_console.print(table)
     if args.json:
-        from httm_jax.safety import dumps_strict
+        from httm_jax.safety import signed_json, write_output_file
 
-        pathlib.Path(args.json).write_text(dumps_strict(res, indent=1))
+        write_output_file(args.json, signed_json(res, "eval", indent=1), check=False)
         out_console.print(f"wrote {args.json}")
     return EXIT_OK
 
 
-# ---------------------------------------------------------------- study (issue 17)
+# ---------------------------------------------------------------- study
+
+def _check_study_args(args) -> None:
+    """Refuse, before any work, study options that would do nothing or something else."""
+    if args.repeats < 1:
+        raise CLIError(f"--repeats {args.repeats} must be >= 1 (timed attention calls per setting)")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise CLIError(f"--max-frames {args.max_frames} must be >= 1 (leave it out to use every frame)")
+    if args.width is not None and (args.width < 14 or args.width % 14):
+        raise CLIError(f"--width {args.width} must be a positive multiple of 14 (the patch size)")
+
 
 def cmd_study(args) -> int:
     out_console, err_console = _consoles(args.quiet)
@@ -350,22 +383,24 @@ def cmd_study(args) -> int:
     out = pathlib.Path(args.out)
     if out.suffix != ".json":
         raise CLIError(f"--out {out} must name a .json file (the Pareto plot is written beside it as .png)")
-    if out.exists() and not args.force:
-        raise CLIError(f"--out {out} exists: pass --force to replace it")
-    if args.gt and args.width:
+    _check_study_args(args)
+    from httm_jax.safety import check_output_file
+
+    study_inputs = [*args.images, *([args.gt] if args.gt else []), *([args.checkpoint] if args.checkpoint else [])]
+    for target in [out] + ([] if args.no_plot else [out.with_suffix(".png")]):
+        check_output_file(target, force=args.force, inputs=study_inputs, option="--out")
+    if args.gt and args.width is not None:
         raise CLIError("--width rescales the frames, so the ground-truth pixels no longer match: leave out --width "
                        "(or --gt)")
     from httm_jax import pipeline
 
     paths, _ = pipeline.collect_image_paths(args.images)
-    if args.max_frames:
+    if args.max_frames is not None:
         paths = paths[:args.max_frames]
     images = load_and_preprocess_images(paths, mode=args.mode)
-    if args.width:
+    if args.width is not None:
         from PIL import Image
 
-        if args.width % 14:
-            raise CLIError(f"--width {args.width} must be a multiple of 14 (the patch size)")
         h = max(14, round(images.shape[1] * args.width / images.shape[2] / 14) * 14)
         images = np.stack([np.asarray(Image.fromarray(np.uint8(np.round(x * 255))).resize(
             (args.width, h), Image.BICUBIC), np.float32) / 255.0 for x in images])
@@ -437,7 +472,7 @@ def cmd_bench(args) -> int:
     from httm_jax import bench
 
     result = bench.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
-                     dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config)
+                     dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config, force=args.force)
     _print_bench_result(out_console, result)
     return EXIT_OK
 
@@ -473,6 +508,17 @@ def _eval_epilog() -> str:
 
     doc = evaluation.__doc__ or ""
     return doc[doc.index("GT is one of"):] if "GT is one of" in doc else doc
+
+
+def _seed(text: str) -> int:
+    """argparse type of --seed: an integer >= 0 (argparse names the option in its error)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{v} must be >= 0 (a PRNG seed)")
+    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -519,7 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="video input: frames sampled per second (default 2; needs httm-jax[video])")
     r.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="video input: keep at most N sampled frames")
-    r.add_argument("--seed", type=int, default=0, help="PRNG seed of the random weights")
+    r.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the random weights (>= 0)")
     r.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
     r.add_argument("--config", help=argparse.SUPPRESS)      # tests: architecture JSON (reference format)
     r.set_defaults(func=cmd_reconstruct)
@@ -544,7 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--pose-convention", choices=("opencv", "opengl"), default="opencv",
                    help="camera axes of the GT camera-to-world poses (NRGBD: opengl)")
     e.add_argument("--json", metavar="FILE", help="also write the metrics as JSON")
-    e.add_argument("--quiet", action="store_true")
+    e.add_argument("--force", action="store_true", help="replace an existing --json file written by eval")
+    e.add_argument("--quiet", action="store_true", help="no progress output (warnings are still printed)")
     e.set_defaults(func=cmd_eval)
 
     v = sub.add_parser(
@@ -570,6 +617,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--width", type=int, default=154, help="image width (multiple of 14)")
     b.add_argument("--repeats", type=int, default=2)
     b.add_argument("--json", default=None, metavar="FILE", help="also write the result as JSON (default: none)")
+    b.add_argument("--force", action="store_true", help="replace an existing --json file written by bench")
     b.add_argument("--quiet", action="store_true")
     b.add_argument("--config", default=None, help="architecture JSON (default: VGGT-1B), random weights")
     b.set_defaults(func=cmd_bench)
@@ -606,7 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--no-point-head", action="store_true",
                     help="leave the point head out (faster; points = depth unprojected with the cameras)")
     st.add_argument("--no-plot", action="store_true", help="skip the PNG (no matplotlib needed)")
-    st.add_argument("--seed", type=int, default=0, help="PRNG seed of the random weights")
+    st.add_argument("--seed", type=_seed, default=0, help="PRNG seed of the random weights (>= 0)")
     st.add_argument("--quiet", action="store_true")
     st.add_argument("--config", help=argparse.SUPPRESS)      # tests: architecture JSON (reference format)
     st.set_defaults(func=cmd_study)

@@ -25,7 +25,7 @@ import numpy as np
 
 from httm_jax.io.video import is_video, read_video_frames
 from httm_jax.utils.export import write_reconstruction
-from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, list_images, load_and_preprocess_images,
+from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, check_readable_file, list_images, load_and_preprocess_images,
                                        preprocess_image)
 
 PathLike = Union[str, pathlib.Path]
@@ -71,8 +71,8 @@ def collect_image_paths(inputs: Sequence[PathLike]) -> tuple[list[pathlib.Path],
             if not found:
                 raise ValueError(f"no image files in {p}{_folder_hint(p)}; expected {', '.join(IMAGE_EXTENSIONS)}")
             paths.extend(found)
-        elif p.exists():
-            paths.append(p)
+        elif p.exists() or p.is_symlink():
+            paths.append(check_readable_file(p))
         else:
             raise ValueError(f"input not found: {p}")
     return paths, False
@@ -105,6 +105,7 @@ def load_frames(inputs: Sequence[PathLike] = (), mode: str = "crop", fps: Option
         if len(inputs) != 1:
             raise ValueError(f"a video input must be the only input; got {len(inputs)} inputs including "
                              f"{videos[0]}")
+        check_readable_file(videos[0], "video")
         vid = read_video_frames(videos[0], fps=2.0 if fps is None else fps, max_frames=max_frames)
         images = np.stack([preprocess_image(im, mode) for im in vid.images])
         return Frames(images, list(vid.names), np.asarray([vid.size_wh] * len(vid.names), np.int64),

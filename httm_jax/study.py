@@ -460,18 +460,23 @@ def plot_pareto(studies: Sequence[Mapping], path, error: str = "points") -> path
         ax.axis("off")
     fig.tight_layout()
     path = pathlib.Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from httm_jax.safety import atomic_file, png_metadata
+
+    try:
+        with atomic_file(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png", metadata=png_metadata("study"))
+    finally:
+        plt.close(fig)
     return path
 
 
 def write_json(obj: Mapping, path) -> pathlib.Path:
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    from httm_jax.safety import dumps_strict
+    from httm_jax.safety import signed_json, write_output_file
 
     # strict JSON: NaN (e.g. merge quality when nothing merges) is written as null
-    path.write_text(dumps_strict(json.loads(json.dumps(obj, default=_jsonable)), indent=1))
+    write_output_file(path, signed_json(json.loads(json.dumps(obj, default=_jsonable)), "study", indent=1),
+                      check=False)
     return path
 
 

@@ -102,6 +102,8 @@ def write_colmap(folder: str | os.PathLike, images: np.ndarray, extrinsics: np.n
     n = f.size
     names = image_names(frame_names)
 
+    from httm_jax.safety import atomic_file
+
     root = pathlib.Path(folder)
     sparse = root / "sparse" / "0"
     sparse.mkdir(parents=True, exist_ok=True)
@@ -109,7 +111,7 @@ def write_colmap(folder: str | os.PathLike, images: np.ndarray, extrinsics: np.n
     for i, name in enumerate(names):
         Image.fromarray(images[i]).save(root / "images" / name)
 
-    with open(sparse / "cameras.bin", "wb") as fh:
+    with atomic_file(sparse / "cameras.bin") as tmp, open(tmp, "wb") as fh:
         fh.write(struct.pack("<Q", s))
         for i in range(s):
             params = (intr[i, 0, 0], intr[i, 1, 1], intr[i, 0, 2] + 0.5, intr[i, 1, 2] + 0.5)
@@ -124,7 +126,7 @@ def write_colmap(folder: str | os.PathLike, images: np.ndarray, extrinsics: np.n
     point2d_idx[order] = np.arange(n) - np.repeat(starts, counts)
     quats = rotation_to_quaternion_wxyz(ext[:, :, :3])
     obs_dtype = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
-    with open(sparse / "images.bin", "wb") as fh:
+    with atomic_file(sparse / "images.bin") as tmp, open(tmp, "wb") as fh:
         fh.write(struct.pack("<Q", s))
         for i in range(s):
             fh.write(struct.pack("<i4d3di", i + 1, *quats[i], *ext[i, :, 3], i + 1))
@@ -141,7 +143,7 @@ def write_colmap(folder: str | os.PathLike, images: np.ndarray, extrinsics: np.n
     rec["id"] = np.arange(1, n + 1)
     rec["xyz"], rec["rgb"], rec["error"], rec["track_len"] = xyz, rgb, 0.0, 1
     rec["image_id"], rec["point2d"] = f + 1, point2d_idx
-    with open(sparse / "points3D.bin", "wb") as fh:
+    with atomic_file(sparse / "points3D.bin") as tmp, open(tmp, "wb") as fh:
         fh.write(struct.pack("<Q", n))
         fh.write(rec.tobytes())
     return {"num_points": int(n), "image_names": names}

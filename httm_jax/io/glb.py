@@ -52,8 +52,9 @@ def write_glb(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray, e
     segs = frustum_segments(extrinsics, intrinsics, image_size_hw, frustum_scale) @ GLB_FROM_WORLD.T
     for i, seg in enumerate(segs):
         scene.add_geometry(trimesh.load_path(seg), geom_name=f"camera_{i:03d}", node_name=f"camera_{i:03d}")
-    with open(path, "wb") as fh:
-        fh.write(scene.export(file_type="glb"))
+    from httm_jax.safety import write_output_file
+
+    write_output_file(path, scene.export(file_type="glb"), check=False)
 
 
 def glb_writer():

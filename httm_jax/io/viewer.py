@@ -100,20 +100,33 @@ def render_html(payload: dict) -> str:
     template = (files("httm_jax") / "assets" / "viewer" / "viewer.html").read_text(encoding="utf-8")
     data = json.dumps(payload, allow_nan=False, separators=(",", ":")).replace("</", "<\\/")
     title = payload["title"].replace("&", "&amp;").replace("<", "&lt;")
-    return template.replace("__TITLE__", f"httm-vggt view: {title}").replace("__DATA__", data)
+    from httm_jax.safety import html_signature
+
+    page = template.replace("__TITLE__", f"httm-vggt view: {title}").replace("__DATA__", data)
+    return page.replace("<head>", "<head>\n" + html_signature("view"), 1)     # marks the page as ours
 
 
-def write_viewer(recon_dir: str | os.PathLike, out: str | os.PathLike, max_points: int = 300_000) -> dict:
-    """RECON_DIR (written by `httm-vggt reconstruct`) -> a self-contained viewer page at `out`."""
+def write_viewer(recon_dir: str | os.PathLike, out: str | os.PathLike, max_points: int = 300_000, *,
+                 force: bool = False) -> dict:
+    """RECON_DIR (written by `httm-vggt reconstruct`) -> a self-contained viewer page at `out`.
+
+    `out` follows httm_jax.safety.check_output_file (an existing page of ours is replaced only with force;
+    never an input or a user's file); a reconstruction without one finite point is refused.
+    """
+    from httm_jax import safety
     from httm_jax.pipeline import Reconstruction
 
     if max_points < 1:
         raise ValueError(f"--max-points {max_points} must be >= 1")
-    rec = Reconstruction.load(recon_dir)
-    payload = viewer_payload(rec, max_points=max_points, title=pathlib.Path(recon_dir).resolve().name)
+    recon = pathlib.Path(recon_dir)
+    if not recon.exists():
+        raise ValueError(f"no reconstruction at {recon_dir}: pass a folder written by `httm-vggt reconstruct`")
+    safety.check_output_file(out, force=force, inputs=[recon, recon / "predictions.npz"], option="--out")
+    rec = Reconstruction.load(recon)
+    payload = viewer_payload(rec, max_points=max_points, title=recon.resolve().name)
+    if payload["num_points"] == 0:
+        raise ValueError(f"{recon_dir}: no point to show: every predicted point is NaN/Inf (non-finite weights or "
+                         "inputs); nothing was written")
     html = render_html(payload)
-    out = pathlib.Path(out)
-    tmp = out.with_name(f".{out.name}.partial")
-    tmp.write_text(html, encoding="utf-8")
-    os.replace(tmp, out)
+    safety.write_output_file(out, html, check=False)
     return {"num_points": payload["num_points"], "num_frames": len(payload["cameras"]), "bytes": len(html)}

@@ -90,6 +90,33 @@ def check_finite_outputs(recon: Mapping[str, np.ndarray], *, allow_partial: bool
             "points.ply and written as null in cameras.json"]
 
 
+def unusable_cameras(extrinsics: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """[S] bool: frames whose camera cannot place a point (a non-finite extrinsic or intrinsic, or a focal
+    length that is not positive): unprojecting their depth gives NaN, or finite points flattened onto a
+    plane (fy = inf puts every point at y = 0)."""
+    ext = np.asarray(extrinsics, np.float64)
+    k = np.asarray(intrinsics, np.float64)
+    finite = np.all(np.isfinite(ext.reshape(ext.shape[0], -1)), 1) & np.all(np.isfinite(k.reshape(k.shape[0], -1)), 1)
+    with np.errstate(invalid="ignore"):
+        focal = (k[:, 0, 0] > 0) & (k[:, 1, 1] > 0)
+    return ~(finite & focal)
+
+
+def drop_unusable_cameras(arrays: dict, frame_names: Sequence[str]) -> list[str]:
+    """Set world_points_from_depth of the frames with unusable_cameras to NaN (so they are left out of
+    every export of depth points, as the returned warning says) -> the warnings."""
+    bad = unusable_cameras(arrays["extrinsics"], arrays["intrinsics"])
+    if not bad.any():
+        return []
+    pts = np.array(arrays["world_points_from_depth"], np.float32, copy=True)
+    pts[bad] = np.nan
+    arrays["world_points_from_depth"] = pts
+    names = [str(frame_names[i]) for i in np.nonzero(bad)[0]]
+    shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+    return [f"{len(names)} frame(s) have unusable cameras (non-finite or non-positive focal length / pose: {shown}); "
+            "their depth points are left out of points.ply and stored as NaN in world_points_from_depth"]
+
+
 # ---------------------------------------------------------------- point cloud
 
 def confidence_mask(conf: np.ndarray, percentile: float, min_conf: float = 1e-5) -> np.ndarray:
@@ -120,6 +147,12 @@ def colored_points(points: np.ndarray, images: np.ndarray, mask: np.ndarray, max
     return pts, rgb
 
 
+def write_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> None:
+    """Uncompressed .npz of named arrays, written atomically (httm_jax.safety.atomic_file)."""
+    with safety.atomic_file(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
 def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> None:
     """Binary little-endian PLY of [N, 3] float32 vertices, optionally with [N, 3] uint8 colours."""
     points = np.asarray(points, np.float32).reshape(-1, 3)
@@ -138,7 +171,7 @@ def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | 
     if colors is not None:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     header.append("end_header")
-    with open(path, "wb") as f:
+    with safety.atomic_file(path) as tmp, open(tmp, "wb") as f:
         f.write(("\n".join(header) + "\n").encode("ascii"))
         f.write(rec.tobytes())
 
@@ -275,7 +308,8 @@ def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.nda
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
+    with safety.atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", metadata=safety.png_metadata("preview"))
 
 
 # ---------------------------------------------------------------- everything
@@ -326,7 +360,7 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
 
         arrays["world_points_from_depth"] = np.asarray(unproject_depth_map_to_point_map(
             arrays["depth"], arrays["extrinsics"], arrays["intrinsics"]), np.float32)
-    notes = check_finite_outputs(arrays)
+    notes = check_finite_outputs(arrays) + drop_unusable_cameras(arrays, frame_names)
     images = arrays["images"]
     if images.dtype != np.uint8:
         arrays["images"] = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
@@ -358,13 +392,13 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
 def _write_all(out_dir, arrays, pts, rgb, mask, hw, frame_names, meta, preview, force, inputs, frame_times,
                extra_writers) -> dict[str, Any]:
     with atomic_output_dir(out_dir, force=force, inputs=inputs) as tmp:
-        np.savez(tmp / "predictions.npz", **arrays)
+        write_npz(tmp / "predictions.npz", arrays)
         write_ply(tmp / "points.ply", pts, rgb)
         cams = cameras_dict(arrays["extrinsics"], arrays["intrinsics"], hw, frame_names, arrays["pose_enc"],
                             frame_times=frame_times)
         if meta:
             cams["run"] = dict(meta)
-        (tmp / "cameras.json").write_text(safety.dumps_strict(cams, indent=1))
+        safety.write_output_file(tmp / "cameras.json", safety.dumps_strict(cams, indent=1), check=False)
         files = ["predictions.npz", "points.ply", "cameras.json"]
         if preview:
             write_preview(tmp / "preview.png", arrays["depth"], arrays["extrinsics"], arrays["images"])

@@ -231,18 +231,42 @@ def check_image_array(images: Any, name: str = "images") -> np.ndarray:
     return x
 
 
+def check_readable_file(path: str | os.PathLike, what: str = "input") -> pathlib.Path:
+    """Refuse, with its name, an input that is not a regular readable file: a FIFO or device (reading it
+    would block or never end), a folder, a broken symbolic link, a file we may not read."""
+    import stat
+
+    p = pathlib.Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        kind = "a broken symbolic link" if p.is_symlink() else "missing"
+        raise ValueError(f"{what} {p} is {kind}: fix or remove it") from None
+    except OSError as e:
+        raise ValueError(f"{what} {p} cannot be read ({e.strerror}): fix its permissions or remove it") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) \
+            else "not a regular file (a device or socket)"
+        raise ValueError(f"{what} {p} is {kind}, not a regular file: reading it would block or fail; remove it "
+                         "or pass the frames as regular files")
+    if not os.access(p, os.R_OK):
+        raise ValueError(f"{what} {p} cannot be read (permission denied): fix its permissions or remove it")
+    return p
+
+
 def list_images(folder: str | os.PathLike) -> list[pathlib.Path]:
     """Image files directly inside `folder`, sorted by name (hidden files skipped).
 
     Files whose extension is not a known image type are ignored here; pass them explicitly to get an error.
+    An entry with an image extension that cannot be read (a FIFO, a broken link, no permission) is refused
+    with its name, never left out silently.
     """
     folder = pathlib.Path(folder)
     if not folder.is_dir():
         raise ValueError(f"not a directory: {folder}")
-    return sorted(
-        p for p in folder.iterdir()
-        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS
-    )
+    named = sorted(p for p in folder.iterdir() if not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS
+                   and not (p.is_dir() and not p.is_symlink()))
+    return [check_readable_file(p, "frame") for p in named]
 
 
 def expand_inputs(inputs: Iterable[str | os.PathLike]) -> list[pathlib.Path]:
