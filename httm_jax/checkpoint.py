@@ -220,6 +220,19 @@ def leaf_checksum(value: Any) -> str:
     return f"{CHECKSUM_ALGORITHM}:{zlib.crc32(a.view(np.uint8)):08x}"
 
 
+def json_checksum(obj: Any) -> str:
+    """"crc32:xxxxxxxx" of the canonical JSON of obj (sorted keys, no spaces): a change of any value is
+    found, re-indenting the file is not a change."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"))
+    return f"{CHECKSUM_ALGORITHM}:{zlib.crc32(text.encode('utf-8')):08x}"
+
+
+def manifest_checksum(manifest: Mapping[str, Any]) -> str:
+    """The manifest's own checksum: json_checksum of it without the "manifest_checksum" field, so an edit
+    of any field (the leaf list, the config checksum) is found."""
+    return json_checksum({k: v for k, v in manifest.items() if k != "manifest_checksum"})
+
+
 def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, Any], config: Any,
                             *, extra: Mapping[str, Any] | None = None) -> None:
     """Write params, config and manifest into an empty or absent folder (not atomic: see save_pretrained)."""
@@ -237,10 +250,13 @@ def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, A
     n_params = sum(math.prod(s) for s, _ in leaves.values())
     dtypes = sorted({d for _, d in leaves.values()})
     _orbax_save((folder / PARAMS_DIR).absolute(), variables)
-    (folder / CONFIG_FILE).write_text(safety.dumps_strict(config.to_dict(), indent=1) + "\n")
+    config_text = safety.dumps_strict(config.to_dict(), indent=1) + "\n"
+    safety.write_output_file(folder / CONFIG_FILE, config_text, check=False)
     manifest = {"format": FORMAT, "parameters": n_params, "dtype": dtypes[0] if len(dtypes) == 1 else dtypes,
-                **dict(extra or {}), "leaves": leaves, "checksums": checksums}
-    (folder / MANIFEST_FILE).write_text(_dump_manifest(manifest))
+                **dict(extra or {}), "config_checksum": json_checksum(json.loads(config_text)), "leaves": leaves,
+                "checksums": checksums}
+    manifest["manifest_checksum"] = manifest_checksum(manifest)
+    safety.write_output_file(folder / MANIFEST_FILE, _dump_manifest(manifest), check=False)
 
 
 def _dump_manifest(manifest: Mapping[str, Any]) -> str:
@@ -310,9 +326,26 @@ def read_config(path: str | os.PathLike):
         raise CheckpointError(f"{folder}: no {CONFIG_FILE}: not a checkpoint written by httm-vggt-convert "
                               "(convert the torch checkpoint with `httm-vggt-convert SRC DST`)")
     try:
-        return VGGTConfig.from_dict(json.loads(f.read_text()))
-    except (json.JSONDecodeError, TypeError, ValueError) as e:
+        stored = json.loads(f.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{f}: not a valid VGGT config: {e}") from None
+    verify_config(folder, stored)
+    try:
+        return VGGTConfig.from_dict(stored)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{f}: not a valid VGGT config: {e}") from None
+
+
+def verify_config(folder: pathlib.Path, stored: Any) -> None:
+    """config.json against the checksum its manifest recorded at conversion: an edited config would load
+    without a word and change the outputs. Checkpoints written before the checksum existed pass."""
+    if not (folder / MANIFEST_FILE).is_file():
+        return                                   # load_pretrained then fails on the missing manifest
+    want = read_manifest(folder).get("config_checksum")
+    if want is not None and json_checksum(stored) != want:
+        raise CheckpointError(f"{folder / CONFIG_FILE} does not match the checksum recorded at conversion: it was "
+                              "edited or damaged; restore it, pass a config change as load_pretrained(..., "
+                              "overrides={...}), or re-convert the checkpoint with httm-vggt-convert")
 
 
 def read_manifest(path: str | os.PathLike) -> dict:
@@ -328,6 +361,9 @@ def read_manifest(path: str | os.PathLike) -> dict:
     if not isinstance(m, dict) or m.get("format") != FORMAT or not isinstance(m.get("leaves"), dict):
         raise CheckpointError(f"{f}: unknown checkpoint format {m.get('format') if isinstance(m, dict) else m!r}; "
                               f"this version reads {FORMAT!r}")
+    if "manifest_checksum" in m and manifest_checksum(m) != m["manifest_checksum"]:
+        raise CheckpointError(f"{f} does not match its own checksum: it was edited or damaged; re-convert the "
+                              "checkpoint with httm-vggt-convert")
     return m
 
 
@@ -430,6 +466,26 @@ def _unstacked_view(stored: Mapping[str, list], sources: Mapping[str, tuple[str,
     return view
 
 
+def apply_overrides(folder: Any, config: Any, overrides: Mapping[str, Any]) -> Any:
+    """dataclasses.replace(config, **overrides), or a ValueError naming the override(s) that conflict with
+    the stored config (and why), not a derived field the user never wrote."""
+    import dataclasses
+
+    try:
+        return dataclasses.replace(config, **overrides)
+    except (ValueError, TypeError) as e:
+        culprits = []
+        for k, v in overrides.items():
+            try:
+                dataclasses.replace(config, **{k: v})
+            except (ValueError, TypeError):
+                culprits.append(f"{k}={v!r}")
+        named = ", ".join(culprits) if culprits else ", ".join(f"{k}={v!r}" for k, v in overrides.items())
+        raise ValueError(f"override {named} conflicts with the config stored in {folder} ({_first_line(e)}); "
+                         "fields that change the architecture (depth, embed_dim, ...) cannot be overridden: "
+                         "leave them out or convert a matching checkpoint") from None
+
+
 def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any = None,
                     overrides: Mapping[str, Any] | None = None, verify: bool = True) -> tuple[Any, dict]:
     """Load a converted checkpoint folder -> (VGGT(config), {"params": ...}) ready for `jax.jit(model.apply)`.
@@ -462,7 +518,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
         bad = sorted(set(overrides) - known)
         if bad:
             raise ValueError(f"overrides {bad} are not VGGTConfig fields; known: {sorted(known)}")
-        config = dataclasses.replace(config, **overrides)
+        config = apply_overrides(folder, config, overrides)
     manifest = read_manifest(folder)
     params_dir = (folder / PARAMS_DIR).absolute()
     if not params_dir.is_dir():

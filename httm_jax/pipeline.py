@@ -151,10 +151,19 @@ def compile_forward(config, params, batch):
     return jax.jit(VGGT(config).apply).lower(params, batch).compile()
 
 
+def check_batch(batch) -> None:
+    """The image checks model.apply makes eagerly (NaN / Inf, [0, 1], float dtype), made on the concrete
+    batch [B, S, H, W, 3] before a compiled forward pass, where the traced model cannot make them."""
+    from httm_jax.models.vggt import _check_image_values
+
+    _check_image_values(np.asarray(batch))
+
+
 def run_forward(compiled, params, batch) -> dict:
-    """One forward pass, waited for (so that timings are real)."""
+    """One forward pass (the batch checked first: check_batch), waited for (so that timings are real)."""
     import jax
 
+    check_batch(batch)
     return jax.block_until_ready(compiled(params, batch))
 
 
@@ -225,6 +234,7 @@ class StagedForward:
         import jax
         import jax.numpy as jnp
 
+        check_batch(batch)
         p = params["params"] if "params" in params else params
         total, done = self.steps(), 0
 

@@ -48,8 +48,8 @@ def recon(tmp_path_factory, TINY):
     """One reconstruction of the bundled frames with --merge httm --compare --force into a non-empty DIR."""
     out = tmp_path_factory.mktemp("cli") / "recon"
     out.mkdir()
-    write_marker(out, "reconstruction")                   # an earlier reconstruction of ours: --force replaces it
-    (out / "stale.txt").write_text("replaced by --force")
+    write_marker(out, "reconstruction", entries=["stale.txt"])   # an earlier reconstruction of ours: --force
+    (out / "stale.txt").write_text("replaced by --force")                # replaces what it wrote
     import io
     import contextlib
 

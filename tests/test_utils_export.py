@@ -81,7 +81,7 @@ def test_atomic_dir_failure_leaves_nothing(tmp_path):
             with atomic_output_dir(out, force=force):
                 pass
     # One of our reconstructions is refused without force and kept intact when a forced write fails.
-    write_marker(out, "reconstruction")
+    write_marker(out, "reconstruction", entries=["old.txt"])
     with pytest.raises(OutputExistsError, match="--force"):
         with atomic_output_dir(out):
             pass

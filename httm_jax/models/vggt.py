@@ -288,22 +288,37 @@ def _tuplify(v: Any) -> Any:
 
 
 # -------------------------------------------------------------------- input checks
-def _check_image_values(images: Any) -> Array:
+def _check_image_values(images: Any, check_traced: bool = False) -> Array:
     """Integer / bool images are refused (0..255 would pass as 255x too bright); concrete (not traced) float
-    images are checked for NaN / Inf and the [0, 1] range (httm_jax.utils.preprocess.check_image_array)."""
+    images are checked for NaN / Inf and the [0, 1] range (httm_jax.utils.preprocess.check_image_array).
+
+    Traced images (under jax.jit) have no values to look at: only their dtype and shape are checked, unless
+    check_traced, which adds a checkify check of the same rules (see jit_checked)."""
     dt = jnp.dtype(getattr(images, "dtype", jnp.float32))
     if not jnp.issubdtype(dt, jnp.floating):
         raise ValueError(f"images have dtype {dt}: the model takes float RGB in [0, 1]; convert integer images "
                          "with httm_jax.utils.preprocess.check_image_array (uint8 / 255, uint16 / 65535)")
     if isinstance(images, jax.core.Tracer):
+        if check_traced:
+            from jax.experimental import checkify
+
+            x = images.astype(jnp.float32)
+            bad = jnp.sum(~jnp.isfinite(x))
+            lo, hi = jnp.min(jnp.where(jnp.isfinite(x), x, 0.0)), jnp.max(jnp.where(jnp.isfinite(x), x, 0.0))
+            checkify.check(bad == 0, "images hold {n} NaN/Inf values: every output would be NaN; fix or drop "
+                           "those frames", n=bad)
+            checkify.check((lo >= 0.0) & (hi <= 1.0), "images range {lo}..{hi} lies outside [0, 1] (0..255? divide "
+                           "by 255): VGGT takes RGB in [0, 1]", lo=lo, hi=hi)
         return images
     from httm_jax.utils.preprocess import check_image_array
 
     return jnp.asarray(check_image_array(images))
 
 
-def check_inputs(images: Any, query_points: Any, patch_size: int) -> tuple[Array, Optional[Array]]:
-    """Validate and batch the inputs: images -> [B, S, H, W, 3] float32; query points -> [B, N, 2] or None."""
+def check_inputs(images: Any, query_points: Any, patch_size: int, check_traced: bool = False
+                 ) -> tuple[Array, Optional[Array]]:
+    """Validate and batch the inputs: images -> [B, S, H, W, 3] float32; query points -> [B, N, 2] or None.
+    check_traced: also check traced image values (a checkify check; see jit_checked)."""
     shape = tuple(getattr(images, "shape", ()))
     if len(shape) not in (4, 5):
         raise ValueError(f"images must be [B, S, H, W, 3] or [S, H, W, 3] (channels-last, values in [0, 1]); "
@@ -313,7 +328,7 @@ def check_inputs(images: Any, query_points: Any, patch_size: int) -> tuple[Array
         if len(shape) >= 3 and shape[-3] == 3:
             hint = " (this looks like torch layout [..., 3, H, W]: move channels last with jnp.moveaxis(x, -3, -1))"
         raise ValueError(f"images must have 3 RGB channels in the last axis; got shape {shape}{hint}")
-    images = _check_image_values(images)
+    images = _check_image_values(images, check_traced)
     if images.ndim == 4:
         images = images[None]
     b, s, h, w, _ = images.shape
@@ -354,11 +369,19 @@ class VGGT(nn.Module):
 
     @nn.compact
     def __call__(self, images: Array, query_points: Optional[Array] = None, *, return_stats: bool = False,
-                 return_aggregator: bool = False) -> dict[str, Any]:
+                 return_aggregator: bool = False, check_traced: bool = False) -> dict[str, Any]:
         """return_stats: add `merge_stats` (per merging global layer, stacked: see Aggregator);
-        return_aggregator: add `aggregator` = {layer: [B, S, P, 2C]} (the layers the heads read)."""
+        return_aggregator: add `aggregator` = {layer: [B, S, P, 2C]} (the layers the heads read).
+
+        Input checks: eagerly (`model.apply(params, images)`) the images' dtype, shape, NaN / Inf and [0, 1]
+        range are checked. Under `jax.jit(model.apply)` the values are traced: only dtype and shape are
+        checked, so float images in 0..255, with NaN or negative values run and return garbage. To have them
+        checked under jit use `jit_checked(model)` (a checkify check: one min / max / isfinite reduction of
+        the images), or pass check_traced=True inside your own `checkify.checkify`. Query point values are
+        never checked under jit. The CLI and httm_jax.pipeline check the concrete images on the host before
+        the compiled call (pipeline.check_batch)."""
         cfg = self.config
-        images, query_points = check_inputs(images, query_points, cfg.patch_size)
+        images, query_points = check_inputs(images, query_points, cfg.patch_size, check_traced)
         agg = Aggregator(cfg, cfg.output_layers(), collect_stats=return_stats, global_attention=cfg.global_attention(),
                          kept_buffer=True, name="aggregator")(images)
         tokens, merge_stats = agg if return_stats else (agg, None)
@@ -411,6 +434,25 @@ class VGGT(nn.Module):
         unbound = head.clone(parent=None, name=None)
         return sharding.per_frame(lambda p, t, i: unbound.apply({"params": p}, t, i, method=call),
                                   self.variables["params"][head.name], tokens, images)
+
+
+def jit_checked(model: "VGGT", **apply_kwargs: Any):
+    """jax.jit(model.apply) that also checks the image values under jit (checkify, see VGGT.__call__):
+    f(params, images, ...) -> outputs, raising ValueError (checkify.JaxRuntimeError) on NaN / Inf or values
+    outside [0, 1]. The check costs one reduction over the images; the outputs are those of model.apply."""
+    import functools
+
+    from jax.experimental import checkify
+
+    fn = jax.jit(checkify.checkify(functools.partial(model.apply, check_traced=True, **apply_kwargs),
+                                   errors=checkify.user_checks))
+
+    def run(params, images, *args, **kwargs):
+        err, out = fn(params, images, *args, **kwargs)
+        err.throw()
+        return out
+
+    return run
 
 
 def abstract_params(config: VGGTConfig) -> dict:

@@ -39,7 +39,7 @@ import os
 import pathlib
 import re
 import warnings
-from typing import Any, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -75,37 +75,150 @@ class GroundTruth:
     mask: Optional[np.ndarray] = None                # [S, H, W]
 
 
+# ---------------------------------------------------------------- validation
+
+class EvalInputError(ValueError):
+    """A prediction or ground-truth field that cannot be evaluated: one line naming the file, the field, its
+    shape / dtype and what is expected."""
+
+
+def _open_npz(p: pathlib.Path, what: str):
+    """np.load(p) for a zip of arrays, or an EvalInputError saying what p is instead."""
+    import zipfile
+
+    if not p.is_file():
+        raise EvalInputError(f"{what} {p} is not a regular file")
+    try:
+        d = np.load(p, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise EvalInputError(f"{what} {p} is not a readable .npz of arrays ({_reason(e)}): write it with "
+                             "numpy.savez") from None
+    if not isinstance(d, np.lib.npyio.NpzFile):
+        raise EvalInputError(f"{what} {p} holds one array, not an .npz of named arrays: write it with numpy.savez")
+    return d
+
+
+def _reason(e: BaseException) -> str:
+    text = str(e)
+    if "pickle" in text.lower() or "object" in text.lower():
+        return "it holds pickled Python objects, which are not loaded"
+    return text.splitlines()[0][:120] if text else type(e).__name__
+
+
+def _field(d, p: pathlib.Path, name: str) -> np.ndarray:
+    """d[name] as an array; a field of Python objects is an EvalInputError naming it."""
+    try:
+        return np.asarray(d[name])
+    except (ValueError, OSError, EOFError) as e:
+        raise EvalInputError(f"{p}: field `{name}` cannot be read ({_reason(e)}); store numbers / strings") from None
+
+
+def check_field(src: Any, name: str, a: np.ndarray, expected: str, *, ndim: Sequence[int], lead: Optional[int] = None,
+                tail: Sequence[Optional[int]] = (), kind: str = "float", finite: bool = False) -> np.ndarray:
+    """Validate one array field; an EvalInputError names src, the field, its shape and `expected`.
+
+    ndim: allowed numbers of axes; lead: the frame count S the first axis must have; tail: required sizes of
+    the last axes (None: any); kind: "float" (real numbers), "int", "bool" (0/1 or bool), "str";
+    finite: NaN / Inf refused (with their count).
+    """
+    a = np.asarray(a)
+    desc = f"{src}: `{name}` has shape {list(a.shape)} ({a.dtype})"
+    tail_ok = a.ndim >= len(tail) and all(t is None or a.shape[a.ndim - len(tail) + i] == t
+                                          for i, t in enumerate(tail))
+    if a.ndim not in ndim or not tail_ok:
+        raise EvalInputError(f"{desc}; expected {expected}")
+    if lead is not None and a.shape[0] != lead:
+        raise EvalInputError(f"{desc}: {a.shape[0]} frames, but there are {lead}; expected {expected}")
+    ok = {"float": a.dtype.kind in "fiub", "int": a.dtype.kind in "iu", "bool": a.dtype.kind in "biu",
+          "str": a.dtype.kind in "US"}[kind]
+    if not ok:
+        raise EvalInputError(f"{desc}: dtype {a.dtype} is not {kind}; expected {expected}")
+    if finite and a.dtype.kind == "f":
+        bad = a.size - int(np.count_nonzero(np.isfinite(a)))
+        if bad:
+            raise EvalInputError(f"{desc}: {bad:,} NaN/Inf values; expected finite {expected}")
+    return a
+
+
+def check_intrinsics(src: Any, k: np.ndarray, s: int) -> np.ndarray:
+    """[S, 3, 3] finite intrinsics with positive focal lengths (else EvalInputError naming the frames)."""
+    k = check_field(src, "intrinsics", k, "[S, 3, 3] pixel intrinsics K", ndim=(3,), lead=s, tail=(3, 3),
+                    finite=True).astype(np.float64)
+    bad = np.nonzero(~((k[:, 0, 0] > 0) & (k[:, 1, 1] > 0)))[0]
+    if bad.size:
+        raise EvalInputError(f"{src}: `intrinsics` of frame(s) {bad[:5].tolist()} have a focal length <= 0 "
+                             f"(fx {k[bad[0], 0, 0]:g}, fy {k[bad[0], 1, 1]:g}); expected positive fx, fy in pixels")
+    return k
+
+
+def check_extrinsics(src: Any, e: np.ndarray) -> np.ndarray:
+    """[S, 3, 4] / [S, 4, 4] finite camera-from-world extrinsics -> [S, 3, 4] float64."""
+    e = check_field(src, "extrinsics", e, "[S, 3, 4] or [S, 4, 4] camera-from-world matrices (one frame: "
+                    "extrinsics[None])", ndim=(3,), tail=(None, 4), finite=True)
+    if e.shape[1] not in (3, 4) or e.shape[0] == 0:
+        raise EvalInputError(f"{src}: `extrinsics` has shape {list(e.shape)}; expected [S, 3, 4] or [S, 4, 4] with "
+                             "S >= 1")
+    return e[:, :3, :].astype(np.float64)
+
+
+def check_frames(src: Any, f: Optional[np.ndarray], s: int) -> list[str]:
+    """[S] frame names (None: 000000, 000001, ...)."""
+    if f is None:
+        return [f"{i:06d}" for i in range(s)]
+    f = check_field(src, "frames", f, f"[S] = [{s}] frame names", ndim=(1,), lead=s, kind="str")
+    return [str(x) for x in f]
+
+
+def non_finite_metrics(res: Mapping[str, Any]) -> list[str]:
+    """Names of the float metrics in `res` that are NaN / Inf (never to be reported as numbers)."""
+    return [k for k, v in res.items() if isinstance(v, float) and not np.isfinite(v)]
+
+
 # ---------------------------------------------------------------- loading
 
 def load_prediction(path: str | os.PathLike) -> Prediction:
-    """Read a reconstruct output folder or its predictions.npz."""
+    """Read a reconstruct output folder or its predictions.npz; every field is validated (shape, dtype)."""
     p = pathlib.Path(path)
     if p.is_dir():
         p = p / "predictions.npz"
     if not p.is_file():
         raise ValueError(f"no predictions found at {path}: pass a folder written by `httm-vggt reconstruct` "
                          "or its predictions.npz")
-    with np.load(p, allow_pickle=False) as d:
+    with _open_npz(p, "prediction") as d:
         need = [k for k in ("extrinsics", "world_points") if k not in d]
         if need:
             raise ValueError(f"{p} lacks {need}: it was not written by `httm-vggt reconstruct`")
-        ext = d["extrinsics"]
-        s = ext.shape[0]
+        get = lambda k: _field(d, p, k) if k in d else None  # noqa: E731
+        wp = check_field(p, "world_points", get("world_points"), "[S, H, W, 3] points", ndim=(4,), tail=(3,))
+        s, h, w = wp.shape[:3]
+        ext = check_field(p, "extrinsics", get("extrinsics"), f"[S, 3, 4] = [{s}, 3, 4] camera-from-world",
+                          ndim=(3,), lead=s, tail=(3, 4))
+        grid = f"[S, H, W] = {[s, h, w]}"
         if "world_points_from_depth" in d:
-            pdepth = d["world_points_from_depth"]
+            pdepth = check_field(p, "world_points_from_depth", get("world_points_from_depth"),
+                                 f"[S, H, W, 3] = {[s, h, w, 3]}", ndim=(4,), lead=s, tail=(h, w, 3))
         elif all(k in d for k in ("depth", "intrinsics")):
-            pdepth = _unproject(d["depth"][..., 0] if d["depth"].ndim == 4 else d["depth"], d["intrinsics"], ext)
+            dep = check_field(p, "depth", get("depth"), f"{grid} or [S, H, W, 1]", ndim=(3, 4), lead=s)
+            dep = dep[..., 0] if dep.ndim == 4 else dep
+            check_field(p, "depth", dep, grid, ndim=(3,), lead=s, tail=(h, w))
+            k = check_field(p, "intrinsics", get("intrinsics"), "[S, 3, 3]", ndim=(3,), lead=s, tail=(3, 3))
+            pdepth = _unproject(dep, k, ext)
         else:
-            pdepth = d["world_points"]
-        wp = d["world_points"]
-        frames = [str(f) for f in d["frames"]] if "frames" in d else [f"{i:06d}" for i in range(s)]
-        return Prediction(
-            frames=frames, extrinsics=ext, points_depth=pdepth, points_map=wp,
-            depth_conf=d["depth_conf"] if "depth_conf" in d else np.ones(wp.shape[:3], np.float32),
-            points_conf=d["world_points_conf"] if "world_points_conf" in d else np.ones(wp.shape[:3], np.float32),
-            original_size_wh=d["original_size_wh"] if "original_size_wh" in d else None,
-            mode=str(d["mode"]) if "mode" in d else None,
-        )
+            pdepth = wp
+        conf = {}
+        for name in ("depth_conf", "world_points_conf"):
+            conf[name] = (check_field(p, name, get(name), grid, ndim=(3,), lead=s, tail=(h, w)) if name in d
+                          else np.ones((s, h, w), np.float32))
+        size = get("original_size_wh")
+        if size is not None:
+            size = check_field(p, "original_size_wh", size, f"[S, 2] = [{s}, 2] image sizes (w, h)", ndim=(2,), lead=s,
+                               tail=(2,), kind="int")
+        mode = get("mode")
+        if mode is not None:
+            mode = str(check_field(p, "mode", mode, '"crop" or "pad"', ndim=(0,), kind="str"))
+        return Prediction(frames=check_frames(p, get("frames"), s), extrinsics=ext, points_depth=pdepth,
+                          points_map=wp, depth_conf=conf["depth_conf"], points_conf=conf["world_points_conf"],
+                          original_size_wh=size, mode=mode)
 
 
 def _read_matrix(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarray:
@@ -120,9 +233,13 @@ def _read_matrix(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarray:
 
 def _read_depth(path: pathlib.Path, depth_scale: float) -> np.ndarray:
     if path.suffix == ".npy":
-        d = np.load(path).astype(np.float64)
+        try:
+            d = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as e:
+            raise EvalInputError(f"depth map {path} is not a readable .npy array ({_reason(e)})") from None
         if d.ndim == 3 and d.shape[-1] == 1:
             d = d[..., 0]
+        d = check_field(path, "depth", d, "[h, w] float metres", ndim=(2,)).astype(np.float64)
         return np.where(np.isfinite(d) & (d > 0), d, 0.0)
     from PIL import Image
 
@@ -155,6 +272,9 @@ def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
     """Read ground truth in one of the layouts of the module docstring."""
     if pose_convention not in ("opencv", "opengl"):
         raise ValueError(f"pose convention {pose_convention!r} is unknown: choose opencv or opengl")
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise ValueError(f"--depth-scale {depth_scale} must be a positive number (16-bit depth value per metre; "
+                         "1000: millimetres)")
     p = pathlib.Path(path)
     if p.is_file() and p.suffix == ".npz":
         return _load_gt_npz(p)
@@ -177,9 +297,14 @@ def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
     c2w = []
     stacked = p / "poses.txt"
     if layout == "generic" and not (p / "pose").is_dir() and stacked.is_file():
-        allm = np.loadtxt(stacked, dtype=np.float64).reshape(-1, 4, 4)
-        if allm.shape[0] != len(names):
-            raise ValueError(f"{stacked} holds {allm.shape[0]} poses but there are {len(names)} depth maps")
+        try:
+            raw = np.loadtxt(stacked, dtype=np.float64).reshape(-1)
+        except ValueError as e:
+            raise ValueError(f"cannot parse the poses in {stacked}: {e}") from None
+        if raw.size != 16 * len(names):
+            raise ValueError(f"{stacked} holds {raw.size} numbers ({raw.size / 16:g} 4x4 poses) but there are "
+                             f"{len(names)} depth maps: expected {len(names)} stacked 4x4 camera-to-world matrices")
+        allm = raw.reshape(-1, 4, 4)
         c2w = list(allm)
     else:
         for n in names:
@@ -209,26 +334,34 @@ def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
     else:
         raise ValueError(f"no intrinsics in {p}: write intrinsics.txt (3x3 K of the depth maps in pixels; "
                          "for 7-Scenes: 585 0 320 / 0 585 240 / 0 0 1)")
-    return GroundTruth(frames=names, extrinsics=ext, depth=depth, intrinsics=intr)
+    return GroundTruth(frames=names, extrinsics=ext, depth=depth, intrinsics=check_intrinsics(p, intr, len(names)))
 
 
 def _load_gt_npz(p: pathlib.Path) -> GroundTruth:
-    with np.load(p, allow_pickle=False) as d:
+    """An .npz ground truth, every field validated up front (shape, dtype, finiteness; see the docstring)."""
+    with _open_npz(p, "ground truth") as d:
         if "extrinsics" not in d:
             raise ValueError(f"{p} lacks `extrinsics` [S, 3, 4] (camera-from-world)")
-        ext = np.asarray(d["extrinsics"], np.float64)[:, :3, :]
+        get = lambda k: _field(d, p, k) if k in d else None  # noqa: E731
+        ext = check_extrinsics(p, get("extrinsics"))
         s = ext.shape[0]
-        frames = [str(f) for f in d["frames"]] if "frames" in d else [f"{i:06d}" for i in range(s)]
+        frames = check_frames(p, get("frames"), s)
         if "world_points" in d:
-            wp = np.asarray(d["world_points"], np.float64)
-            mask = np.asarray(d["mask"], bool) if "mask" in d else np.ones(wp.shape[:-1], bool)
+            wp = check_field(p, "world_points", get("world_points"), f"[S, H, W, 3] with S = {s} (the extrinsics' "
+                             "frames)", ndim=(4,), lead=s, tail=(3,)).astype(np.float64)
+            grid = list(wp.shape[:3])
+            mask = (check_field(p, "mask", get("mask"), f"[S, H, W] = {grid} (the world_points' grid)", ndim=(3,),
+                                lead=s, tail=tuple(grid[1:]), kind="bool").astype(bool)
+                    if "mask" in d else np.ones(wp.shape[:-1], bool))
             return GroundTruth(frames=frames, extrinsics=ext, world_points=wp, mask=mask)
         if "depth" in d and "intrinsics" in d:
-            dep = np.asarray(d["depth"], np.float64)
+            dep = check_field(p, "depth", get("depth"), f"[S, h, w] (or [S, h, w, 1]) metres with S = {s}",
+                              ndim=(3, 4), lead=s).astype(np.float64)
             if dep.ndim == 4:
-                dep = dep[..., 0]
-            return GroundTruth(frames=frames, extrinsics=ext, depth=list(np.where(dep > 0, dep, 0.0)),
-                               intrinsics=np.asarray(d["intrinsics"], np.float64))
+                dep = check_field(p, "depth", dep, f"[S, h, w, 1] with S = {s}", ndim=(4,), tail=(1,))[..., 0]
+            intr = check_intrinsics(p, get("intrinsics"), s)
+            dep = np.where(np.isfinite(dep) & (dep > 0), dep, 0.0)
+            return GroundTruth(frames=frames, extrinsics=ext, depth=list(dep), intrinsics=intr)
         raise ValueError(f"{p} needs `world_points` (+ `mask`) or `depth` + `intrinsics` beside `extrinsics`")
 
 
@@ -298,6 +431,30 @@ def gt_on_prediction_grid(gt: GroundTruth, pred: Prediction, index: Sequence[int
 
 # ---------------------------------------------------------------- evaluation
 
+def too_few_points_reason(g_valid: np.ndarray, confident: np.ndarray, p_pts: np.ndarray, g_pts: np.ndarray,
+                          conf_threshold: float, depth_scale: float, from_depth: bool) -> str:
+    """Why fewer than 3 corresponding points are left: which filter removed them (masks [S, H, W],
+    point maps [S, H, W, 3]), with the counts."""
+    total = g_valid.size
+    n_gt = int(np.count_nonzero(g_valid))
+    head = f"only {int(np.count_nonzero(g_valid & confident & np.all(np.isfinite(p_pts), -1)))} valid points to " \
+           f"evaluate of {total:,} predicted pixels: "
+    if n_gt == 0:
+        cause = ("no ground-truth depth is valid at the predicted pixels (every sampled depth is 0, 65535 or <= 0 "
+                 f"after --depth-scale {depth_scale:g}; check the depth maps and --depth-scale)" if from_depth else
+                 "the ground-truth mask / world_points leave no valid pixel (mask all False or points all NaN)")
+        return head + cause
+    n_conf = int(np.count_nonzero(g_valid & confident))
+    if n_conf < 3:
+        return head + (f"{n_gt:,} pixels have valid ground truth, but --conf-threshold {conf_threshold:g} leaves "
+                       f"{n_conf} of them (lower it)")
+    n_pred = int(np.count_nonzero(g_valid & confident & np.all(np.isfinite(p_pts), -1)))
+    if n_pred < 3:
+        return head + (f"{n_conf:,} pixels have valid ground truth and confidence, but the predicted points of "
+                       f"{n_conf - n_pred:,} of them are NaN/Inf (non-finite model outputs or cameras)")
+    return head + "the ground-truth points there are NaN/Inf (check the intrinsics and poses)"
+
+
 def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align: str = "sim3",
              points: str = "depth", conf_threshold: float = 0.0, max_points: Optional[int] = 200_000,
              depth_scale: float = 1000.0, pose_convention: str = "opencv", seed: int = 0) -> dict[str, Any]:
@@ -315,7 +472,12 @@ def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align:
         raise ValueError(f"points={points!r} is unknown: choose depth or pointmap")
     p_pts, p_conf = (pred.points_depth, pred.depth_conf) if points == "depth" else (pred.points_map, pred.points_conf)
     g_pts, g_valid = gt_on_prediction_grid(gt, pred, index)
-    mask = g_valid & confidence_mask(p_conf, conf_threshold)
+    confident = confidence_mask(p_conf, conf_threshold)
+    mask = g_valid & confident
+    usable = mask & np.all(np.isfinite(p_pts), -1) & np.all(np.isfinite(g_pts), -1)
+    if np.count_nonzero(usable) < 3:
+        raise ValueError(too_few_points_reason(g_valid, confident, p_pts, g_pts, conf_threshold, depth_scale,
+                                               gt.depth is not None))
     rec = reconstruction_metrics(p_pts, g_pts, mask, align=align, max_points=max_points, seed=seed)
     out: dict[str, Any] = {"num_frames": len(index), **rec}
     if len(index) >= 2:
