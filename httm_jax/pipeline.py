@@ -24,7 +24,7 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from httm_jax.io.video import is_video, read_video_frames
-from httm_jax.utils.export import write_reconstruction
+from httm_jax.utils.export import without_unusable_cameras, write_reconstruction
 from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, check_readable_file, list_images, load_and_preprocess_images,
                                        preprocess_image)
 
@@ -368,7 +368,7 @@ def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Re
     return Reconstruction(
         depth=depth, depth_conf=f32(outputs["depth_conf"]), world_points=f32(outputs["world_points"]),
         world_points_conf=f32(outputs["world_points_conf"]),
-        world_points_from_depth=np.asarray(unproject_depth_map_to_point_map(depth, ext, intr), np.float32),
+        world_points_from_depth=without_unusable_cameras(unproject_depth_map_to_point_map(depth, ext, intr), ext, intr),
         extrinsics=ext, intrinsics=intr, pose_enc=pose_enc, images=images_u8, frame_names=list(frames.names),
         original_size_wh=frames.original_size_wh, mode=mode,
         frame_times=None if frames.times_s is None else np.asarray(frames.times_s, np.float64))

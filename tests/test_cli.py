@@ -14,7 +14,7 @@ from PIL import Image
 
 from httm_jax import cli
 from httm_jax.safety import MARKER, write_marker
-from httm_jax.utils.export import read_ply
+from httm_jax.utils.export import read_ply, without_unusable_cameras
 from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
 
@@ -86,6 +86,7 @@ def test_reconstruct_bundled_frames(recon):
     np.testing.assert_allclose(pred["extrinsics"], np.asarray(ext), atol=1e-6)
     np.testing.assert_allclose(pred["intrinsics"], np.asarray(intr), rtol=1e-6)
     pts = np.asarray(unproject_depth_map_to_point_map(pred["depth"], pred["extrinsics"], pred["intrinsics"]))
+    pts = without_unusable_cameras(pts, pred["extrinsics"], pred["intrinsics"])   # those frames: NaN
     np.testing.assert_allclose(pred["world_points_from_depth"], pts, rtol=1e-5, atol=1e-5)
     # points.ply: the upper half of the depth confidences (default --conf-threshold 50), coloured.
     ply_pts, ply_rgb = read_ply(out / "points.ply")
@@ -110,7 +111,7 @@ def test_eval_of_a_reconstruction_against_its_own_geometry(recon, tmp_path, caps
     rc = cli.main(["eval", str(out), str(tmp_path / "gt.npz"), "--json", str(tmp_path / "m.json"), "--quiet"])
     assert rc == 0
     m = json.loads((tmp_path / "m.json").read_text())
-    assert m["chamfer"] < 1e-4 * np.abs(gt_pts).mean() and abs(m["alignment_scale"] - 3.0) < 1e-3
+    assert m["chamfer"] < 1e-4 * np.nanmean(np.abs(gt_pts)) and abs(m["alignment_scale"] - 3.0) < 1e-3
     assert m["RRA@5"] == 1.0 and m["RTA@5"] == 1.0 and m["AUC@30"] == 1.0
     assert "accuracy" in capsys.readouterr().out
 

@@ -162,8 +162,7 @@ def test_disk_full_during_the_orbax_write(tiny_src, tmp_path, capsys, monkeypatc
         assert rc == 1, err
         lines = [x for x in err.strip().splitlines() if x.strip()]
         assert len(lines) == 1 and "no space left on device while writing" in err and str(small) in err, err
-        time.sleep(0.5)                           # writer threads that outlived the error would show up now
-        assert _ls(small) == []
+        assert _ls(small) == []                   # the writer has exited (subprocess) or raised (in-process)
         if mounted:                               # reconstruct: leave ~40 KB free, then the export fails
             free = os.statvfs(small).f_bavail * os.statvfs(small).f_frsize
             (small / "filler").write_bytes(bytes(max(free - 40_000, 0)))
@@ -177,8 +176,13 @@ def test_disk_full_during_the_orbax_write(tiny_src, tmp_path, capsys, monkeypatc
             subprocess.run(["umount", "-l", str(small)], check=False)
 
 
+# The children restore SIGINT's default first: a test run started in the background of a non-interactive
+# shell inherits SIGINT ignored, which the guard (rightly) keeps ignored, so the signal would be lost. They
+# say READY when the state under test is reached and then wait for the signal without a time limit: the
+# test never races a fixed sleep.
 _CHILD = textwrap.dedent("""
-    import sys, time
+    import signal, sys, threading
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.argv = ["x"] + sys.argv[1:]
     from httm_jax import safety
     which, when = sys.argv[1], sys.argv[2]
@@ -193,18 +197,19 @@ _CHILD = textwrap.dedent("""
             real(d, v)
             if when == "after":
                 print("READY", flush=True)
-                time.sleep(60)
+                threading.Event().wait()
         ck._orbax_save = slow
         sys.exit(main(sys.argv[3:]))
     else:
+        import jax
         from httm_jax import cli, pipeline
+        from httm_jax.models.vggt import VGGT
         safety.install_signal_guard("httm-vggt")
-        real = pipeline.compile_forward
-        def compile_(*a, **k):
-            print("READY", flush=True)
-            out = real(*a, **k)
-            time.sleep(60)
-            return out
+        def compile_(config, params, batch):
+            lowered = jax.jit(VGGT(config).apply).lower(params, batch)
+            print("READY", flush=True)              # XLA compilation starts now
+            lowered.compile()
+            threading.Event().wait()                # a signal that lands after compilation still ends the run
         pipeline.compile_forward = compile_
         sys.exit(cli.main(sys.argv[3:]))
 """)
@@ -216,14 +221,32 @@ def _child(args, tmp_path):
                             stderr=subprocess.PIPE, text=True)
 
 
+def _deadline(seconds: float) -> float:
+    """A deadline for a subprocess step, scaled up on a loaded machine (load average per core above 1)."""
+    try:
+        load = os.getloadavg()[0] / (os.cpu_count() or 1)
+    except OSError:
+        load = 1.0
+    return seconds * max(1.0, load) * 2.0
+
+
 def _wait_ready(p, timeout=240):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        line = p.stdout.readline()
-        if "READY" in line:
-            return
-        if not line and p.poll() is not None:
+    """Block until the child prints READY (its readiness condition); fail with its stderr if it exits."""
+    import selectors
+
+    end = time.monotonic() + _deadline(timeout)
+    sel = selectors.DefaultSelector()
+    sel.register(p.stdout, selectors.EVENT_READ)
+    while time.monotonic() < end:
+        if sel.select(timeout=1.0):
+            line = p.stdout.readline()
+            if "READY" in line:
+                return
+            if not line and p.poll() is not None:
+                raise AssertionError(p.stderr.read())
+        elif p.poll() is not None:
             raise AssertionError(p.stderr.read())
+    p.kill()
     raise AssertionError("child never got ready")
 
 
@@ -234,25 +257,23 @@ def test_signal_during_the_checkpoint_write(tiny_src, tmp_path, sig, when):
     p = _child(["convert", when, str(src), str(tmp_path / "ck"), "--config", str(cfg), "-q"], tmp_path)
     _wait_ready(p)
     p.send_signal(sig)
-    out, err = p.communicate(timeout=60)
+    out, err = p.communicate(timeout=_deadline(60))
     if when == "before" and p.returncode == 0:           # the tiny write can finish before the signal lands
         assert _ls(tmp_path / "ck") == ["config.json", "httm_checkpoint.json", "params"]
         return
     assert p.returncode == 128 + sig, err
     lines = [x for x in err.strip().splitlines() if x.strip()]
     assert len(lines) == 1 and signal.Signals(sig).name in err and "nothing was written" in err, err
-    time.sleep(0.5)
-    assert _ls(tmp_path) == [], _ls(tmp_path)
+    assert _ls(tmp_path) == [], _ls(tmp_path)           # the child has exited: nothing can appear later
 
 
 def test_sigint_during_compile_no_crash_and_nothing_left(tmp_path, tiny_ckpt):
     _frame(tmp_path / "a.png")
     p = _child(["recon", "-", "reconstruct", str(tmp_path / "a.png"), "--out", str(tmp_path / "rec"),
                 "--checkpoint", str(tiny_ckpt), "--quiet"], tmp_path)
-    _wait_ready(p)
-    time.sleep(0.3)                               # now inside jax lowering / XLA compilation
+    _wait_ready(p)                                # now inside XLA compilation
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
+    out, err = p.communicate(timeout=_deadline(120))
     assert p.returncode == 130, (p.returncode, err)   # not -11 (SIGSEGV)
     assert "Traceback" not in err and "SIGINT" in err
     assert _ls(tmp_path) == ["a.png"]
@@ -263,7 +284,7 @@ def test_stale_temporaries_of_a_killed_run_are_removed(tiny_src, tmp_path):
     p = _child(["convert", "after", str(src), str(tmp_path / "ck"), "--config", str(cfg), "-q"], tmp_path)
     _wait_ready(p)
     p.kill()                                      # SIGKILL: no cleanup possible
-    p.wait(timeout=30)
+    p.wait(timeout=_deadline(30))
     left = _ls(tmp_path)
     assert len(left) == 1 and left[0].startswith(".ck.httm-tmp-"), left
     with pytest.warns(UserWarning, match="left by an earlier run"):

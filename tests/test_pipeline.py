@@ -67,10 +67,13 @@ def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon):
         np.testing.assert_allclose(pose.matrix(), pred["extrinsics"][i], atol=1e-5)
         assert Image.open(out / "images" / img.name).size == (w, h)
     conf = pred["depth_conf"]
-    assert len(model.points3D) == int(np.sum(conf >= np.percentile(conf, 30)))
+    depth_points = np.all(np.isfinite(pred["world_points_from_depth"]), -1)  # frames with unusable cameras: none
+    assert len(model.points3D) == int(np.sum((conf >= np.percentile(conf, 30)) & depth_points))
     trimesh = pytest.importorskip("trimesh", reason="pip install trimesh")
     scene = trimesh.load(out / "scene.glb")
-    assert len(scene.geometry["points"].vertices) == len(model.points3D)
+    from httm_jax.utils.export import read_ply
+
+    assert len(scene.geometry["points"].vertices) == len(read_ply(out / "points.ply")[0])   # points.ply's points
     assert sorted(k for k in scene.geometry if k.startswith("camera_")) == [f"camera_{i:03d}" for i in range(s)]
     cams = json.loads((out / "cameras.json").read_text())
     assert all("time_s" not in f for f in cams["frames"]) and "video" not in cams["run"]

@@ -472,6 +472,8 @@ def random_params(config: VGGTConfig, seed: int = 0) -> dict:
     """
     import numpy as np
 
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed={seed!r} must be an integer >= 0 (a PRNG seed)")
     rng = np.random.default_rng(seed)
 
     def leaf(path, x):

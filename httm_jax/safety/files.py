@@ -95,13 +95,13 @@ def check_output_file(dst: PathLike, *, force: bool = False, inputs: Iterable[Pa
         raise UnsafeOutputError(f"{name} exists and is not a regular file (a FIFO or device): refusing to write "
                                 "it; choose another path")
     real = _resolved(out)
-    for src in inputs:
-        s = pathlib.Path(src)
-        if not s.exists():
-            continue
+    inputs = [pathlib.Path(src) for src in inputs if pathlib.Path(src).exists()]
+    for s in inputs:
         if out.exists() and os.path.samefile(out, s):
-            raise UnsafeOutputError(f"{name} is the input {src} of this command: refusing to overwrite it; choose "
+            raise UnsafeOutputError(f"{name} is the input {s} of this command: refusing to overwrite it; choose "
                                     "another path")
+    for s in inputs:
+        src = s
         if s.is_dir() and _resolved(s) in real.parents and out.exists() and not is_ours(out):
             raise UnsafeOutputError(f"{name} is part of the input {src} of this command: refusing to overwrite "
                                     "it; choose another path")

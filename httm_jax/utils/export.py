@@ -102,19 +102,26 @@ def unusable_cameras(extrinsics: np.ndarray, intrinsics: np.ndarray) -> np.ndarr
     return ~(finite & focal)
 
 
+def without_unusable_cameras(points: np.ndarray, extrinsics: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """[S, H, W, 3] depth points with the frames of unusable_cameras set to NaN (a copy)."""
+    pts = np.array(points, np.float32, copy=True)
+    pts[unusable_cameras(extrinsics, intrinsics)] = np.nan
+    return pts
+
+
 def drop_unusable_cameras(arrays: dict, frame_names: Sequence[str]) -> list[str]:
-    """Set world_points_from_depth of the frames with unusable_cameras to NaN (so they are left out of
-    every export of depth points, as the returned warning says) -> the warnings."""
+    """Set world_points_from_depth of the frames with unusable_cameras to NaN, so no export of depth
+    points (points.ply, COLMAP, eval) uses them -> the warnings saying so."""
     bad = unusable_cameras(arrays["extrinsics"], arrays["intrinsics"])
     if not bad.any():
         return []
-    pts = np.array(arrays["world_points_from_depth"], np.float32, copy=True)
-    pts[bad] = np.nan
-    arrays["world_points_from_depth"] = pts
+    arrays["world_points_from_depth"] = without_unusable_cameras(arrays["world_points_from_depth"],
+                                                                 arrays["extrinsics"], arrays["intrinsics"])
     names = [str(frame_names[i]) for i in np.nonzero(bad)[0]]
     shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
-    return [f"{len(names)} frame(s) have unusable cameras (non-finite or non-positive focal length / pose: {shown}); "
-            "their depth points are left out of points.ply and stored as NaN in world_points_from_depth"]
+    return [f"{len(names)} frame(s) have unusable cameras (non-finite or non-positive focal length / pose: {shown}): "
+            "their depth points are left out (NaN in world_points_from_depth, none in the COLMAP model); "
+            "points.ply takes their points from the point head (world_points)"]
 
 
 # ---------------------------------------------------------------- point cloud
@@ -360,7 +367,10 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
 
         arrays["world_points_from_depth"] = np.asarray(unproject_depth_map_to_point_map(
             arrays["depth"], arrays["extrinsics"], arrays["intrinsics"]), np.float32)
-    notes = check_finite_outputs(arrays) + drop_unusable_cameras(arrays, frame_names)
+    usable = ~unusable_cameras(arrays["extrinsics"], arrays["intrinsics"])
+    # the depth points of frames with unusable cameras are NaN by design (drop_unusable_cameras), not a fault
+    notes = check_finite_outputs({**arrays, "world_points_from_depth": arrays["world_points_from_depth"][usable]})
+    notes += drop_unusable_cameras(arrays, frame_names)
     images = arrays["images"]
     if images.dtype != np.uint8:
         arrays["images"] = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
@@ -369,7 +379,10 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
         arrays["frame_times"] = np.asarray(frame_times, np.float64)
 
     if points_source == "depth":
-        pts_map, conf = arrays["world_points_from_depth"], arrays["depth_conf"]
+        # frames whose camera cannot place a depth point contribute their point-head points instead
+        bad = unusable_cameras(arrays["extrinsics"], arrays["intrinsics"])[:, None, None, None]
+        pts_map = np.where(bad, arrays["world_points"], arrays["world_points_from_depth"])
+        conf = arrays["depth_conf"]
     else:
         pts_map, conf = arrays["world_points"], arrays["world_points_conf"]
     mask = confidence_mask(conf, conf_threshold)

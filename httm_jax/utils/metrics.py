@@ -169,7 +169,7 @@ def relative_pose_errors(pred_extrinsics: np.ndarray, gt_extrinsics: np.ndarray,
 def pose_auc(r_err: np.ndarray, t_err: np.ndarray, max_threshold: int = 30) -> float:
     """Mean over k = 1..max_threshold of the fraction of pairs with max(r_err, t_err) below k degrees."""
     err = np.maximum(np.asarray(r_err), np.asarray(t_err))
-    if err.size == 0:
+    if err.size == 0 or not np.all(np.isfinite(err)):
         return float("nan")
     hist, _ = np.histogram(err, bins=np.arange(max_threshold + 1))
     return float(np.mean(np.cumsum(hist) / err.size))
@@ -180,10 +180,14 @@ def pose_metrics(pred_extrinsics: np.ndarray, gt_extrinsics: np.ndarray,
                  translation_ambiguity: bool = True) -> dict[str, float]:
     """RRA@x, RTA@x for each threshold, AUC@auc_threshold and the mean errors; NaN for fewer than 2 cameras."""
     r_err, t_err = relative_pose_errors(pred_extrinsics, gt_extrinsics, translation_ambiguity)
+    if not (np.all(np.isfinite(r_err)) and np.all(np.isfinite(t_err))):
+        # a non-finite camera: a threshold count or histogram would silently drop its pairs; every pose
+        # metric is NaN instead, which callers report as not finite
+        r_err = t_err = np.full(r_err.shape, np.nan)
     out: dict[str, float] = {"num_pairs": float(r_err.size)}
     for x in thresholds:
-        out[f"RRA@{x}"] = float(np.mean(r_err < x)) if r_err.size else float("nan")
-        out[f"RTA@{x}"] = float(np.mean(t_err < x)) if t_err.size else float("nan")
+        out[f"RRA@{x}"] = float(np.mean(r_err < x)) if r_err.size and np.isfinite(r_err).all() else float("nan")
+        out[f"RTA@{x}"] = float(np.mean(t_err < x)) if t_err.size and np.isfinite(t_err).all() else float("nan")
     out[f"AUC@{auc_threshold}"] = pose_auc(r_err, t_err, auc_threshold)
     out["rotation_error_mean_deg"] = float(r_err.mean()) if r_err.size else float("nan")
     out["translation_error_mean_deg"] = float(t_err.mean()) if t_err.size else float("nan")
