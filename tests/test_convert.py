@@ -375,11 +375,21 @@ def _copy(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
     return dst
 
 
+def _write_config(folder: pathlib.Path, cfg: dict) -> None:
+    """Store another config in a checkpoint with its checksums updated (a consistent checkpoint whose config
+    does not fit its params; an edit without them is refused by the checksum first)."""
+    (folder / "config.json").write_text(json.dumps(cfg))
+    m = json.loads((folder / ckpt.MANIFEST_FILE).read_text())
+    m["config_checksum"] = ckpt.json_checksum(cfg)
+    m["manifest_checksum"] = ckpt.manifest_checksum(m)
+    (folder / ckpt.MANIFEST_FILE).write_text(json.dumps(m))
+
+
 def test_load_detects_config_that_does_not_fit(converted, tmp_path):
     bad = _copy(converted, tmp_path / "c")
     cfg = json.loads((bad / "config.json").read_text())
     cfg["camera_head"]["trunk_depth"] += 1
-    (bad / "config.json").write_text(json.dumps(cfg))
+    _write_config(bad, cfg)
     with pytest.raises(ckpt.CheckpointError, match=r"missing[\s\S]*camera_head/trunk_2/"):
         httm_jax.load_pretrained(bad)
 
@@ -411,11 +421,11 @@ def test_loads_checkpoints_with_the_stacked_camera_trunk(loaded, tmp_path):
                 assert v.sharding == rep, k
     cfg = json.loads((old / "config.json").read_text())
     cfg["camera_head"]["trunk_depth"] = 3                      # the stack holds 2 blocks
-    (old / "config.json").write_text(json.dumps(cfg))
+    _write_config(old, cfg)
     with pytest.raises(ckpt.CheckpointError, match=r"missing[\s\S]*camera_head/trunk_2/attn"):
         httm_jax.load_pretrained(old)
     cfg["camera_head"]["trunk_depth"] = 1
-    (old / "config.json").write_text(json.dumps(cfg))
+    _write_config(old, cfg)
     with pytest.raises(ckpt.CheckpointError, match=r"unexpected[\s\S]*camera_head/trunk_1/attn"):
         httm_jax.load_pretrained(old)
 

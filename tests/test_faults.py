@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -38,6 +39,15 @@ def _ls(p):
 
 def _strip(s):
     return " ".join(s.split())
+
+
+_NATIVE_LOG = re.compile(r"^(WARNING: All log messages before absl::InitializeLog\(\)|[IWEF]\d{4} \d\d:\d\d:\d\d)")
+
+
+def _our_lines(err: str) -> list[str]:
+    """The non-empty stderr lines of our program: without the C++ log lines (absl / glog prefix) that jax's
+    CUDA plugin prints at import on a machine without a GPU, before any of our code runs."""
+    return [x for x in err.strip().splitlines() if x.strip() and not _NATIVE_LOG.match(x)]
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +170,7 @@ def test_disk_full_during_the_orbax_write(tiny_src, tmp_path, capsys, monkeypatc
             monkeypatch.setattr(ocp.Checkpointer, "save", full)
             rc, err = _convert(src, small / "ck", cfg), capsys.readouterr().err
         assert rc == 1, err
-        lines = [x for x in err.strip().splitlines() if x.strip()]
+        lines = _our_lines(err)
         assert len(lines) == 1 and "no space left on device while writing" in err and str(small) in err, err
         assert _ls(small) == []                   # the writer has exited (subprocess) or raised (in-process)
         if mounted:                               # reconstruct: leave ~40 KB free, then the export fails
@@ -262,7 +272,7 @@ def test_signal_during_the_checkpoint_write(tiny_src, tmp_path, sig, when):
         assert _ls(tmp_path / "ck") == ["config.json", "httm_checkpoint.json", "params"]
         return
     assert p.returncode == 128 + sig, err
-    lines = [x for x in err.strip().splitlines() if x.strip()]
+    lines = _our_lines(err)
     assert len(lines) == 1 and signal.Signals(sig).name in err and "nothing was written" in err, err
     assert _ls(tmp_path) == [], _ls(tmp_path)           # the child has exited: nothing can appear later
 

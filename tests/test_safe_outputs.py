@@ -185,7 +185,8 @@ def test_eval_json_is_checked_before_work_and_never_an_input(tmp_path, capsys):
     user.write_text("my numbers")
     for extra in ([], ["--force"]):
         _fails(capsys, ["eval", str(rec), str(gt), "--json", str(user), *extra], "--json", "not a file we wrote")
-    _fails(capsys, ["eval", str(rec), str(gt), "--json", str(rec / "predictions.npz"), "--force"], "is part of the input")
+    _fails(capsys, ["eval", str(rec), str(gt), "--json", str(rec / "predictions.npz"), "--force"],
+           "is part of the input")
     _fails(capsys, ["eval", str(rec), str(gt), "--json", str(gt), "--force"], "is the input")
     out = tmp_path / "m.json"
     assert cli.main(["eval", str(rec), str(gt), "--json", str(out), "--quiet"]) == 0
@@ -227,7 +228,8 @@ def test_bench_and_study_outputs_checked_before_any_work(tmp_path, capsys):
     frames.mkdir()
     Image.new("RGB", (28, 14)).save(frames / "a.png")
     (tmp_path / "st.png").write_bytes(b"\x89PNG my plot")
-    _fails(capsys, ["study", str(frames), "--out", str(tmp_path / "st.json"), "--force"], "st.png", "not a file we wrote")
+    _fails(capsys, ["study", str(frames), "--out", str(tmp_path / "st.json"), "--force"], "st.png",
+           "not a file we wrote")
     for argv, needle in ((["--repeats", "0"], "--repeats 0 must be >= 1"),
                          (["--max-frames", "0"], "--max-frames 0 must be >= 1"),
                          (["--max-frames", "-1"], "--max-frames -1 must be >= 1"),

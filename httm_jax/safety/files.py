@@ -23,6 +23,7 @@ import contextlib
 import json
 import os
 import pathlib
+import uuid
 from typing import Any, Iterable, Iterator, Mapping, Union
 
 from httm_jax.safety import temps
@@ -112,10 +113,29 @@ def check_output_file(dst: PathLike, *, force: bool = False, inputs: Iterable[Pa
         if not force:
             raise UnsafeOutputError(f"{name} exists: pass {flag} to replace it, or choose another path")
     if probe:
-        from httm_jax.safety.folders import probe_writable
-
         probe_writable(real.parent)
     return out
+
+
+def probe_writable(folder: pathlib.Path) -> None:
+    """Create and remove a small probe file in `folder` (its nearest existing ancestor if it is missing)."""
+    folder = pathlib.Path(folder)
+    base = folder
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise UnsafeOutputError(f"{base} is not a folder: cannot create {folder}")
+    probe = base / f".httm-probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        with open(probe, "wb") as fh:
+            fh.write(b"x" * 4096)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as e:
+        raise write_error(e, base) from None
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink()
 
 
 # ------------------------------------------------------------------------------------------ writing

@@ -20,12 +20,12 @@ import json
 import os
 import pathlib
 import threading
-import uuid
 import warnings
 from typing import Any, Callable, Iterable, Iterator, Optional
 
 from httm_jax.safety import temps
 from httm_jax.safety.errors import UnsafeOutputError, write_error
+from httm_jax.safety.files import is_ours, probe_writable
 from httm_jax.safety.strict_json import dumps_strict
 
 MARKER = ".httm-jax-output.json"          # in every reconstruction folder we write
@@ -62,8 +62,6 @@ def owner_kind(folder: str | os.PathLike) -> Optional[str]:
 def foreign_entries(folder: str | os.PathLike, kind: str) -> list[str]:
     """Names in a folder of ours that we did not write there: not listed in its marker (or, without a list,
     not among KNOWN_ENTRIES), and not a file carrying our signature (httm_jax.safety.files.is_ours)."""
-    from httm_jax.safety.files import is_ours
-
     f = pathlib.Path(folder)
     m = _read_json(f / MARKER)
     listed = m.get("entries") if isinstance(m, dict) else None
@@ -150,27 +148,6 @@ def check_output_target(dst: str | os.PathLike, *, kind: str, force: bool = Fals
 def _non_empty(folder: pathlib.Path) -> bool:
     with os.scandir(folder) as it:
         return any(True for _ in it)
-
-
-def probe_writable(folder: pathlib.Path) -> None:
-    """Create and remove a small probe file in `folder` (its nearest existing ancestor if it is missing)."""
-    folder = pathlib.Path(folder)
-    base = folder
-    while not base.exists() and base != base.parent:
-        base = base.parent
-    if not base.is_dir():
-        raise UnsafeOutputError(f"{base} is not a folder: cannot create {folder}")
-    probe = base / f".httm-probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    try:
-        with open(probe, "wb") as fh:
-            fh.write(b"x" * 4096)
-            fh.flush()
-            os.fsync(fh.fileno())
-    except OSError as e:
-        raise write_error(e, base) from None
-    finally:
-        with contextlib.suppress(OSError):
-            probe.unlink()
 
 
 # ------------------------------------------------------------------------------------------ atomic folder
