@@ -23,7 +23,7 @@ import statistics
 import time
 from typing import Any, Callable, Sequence
 
-from httm_jax.io.jsonfile import write_json
+from httm_jax.io.jsonfile import json_target, write_json
 
 METHODS = ("dense", "fastvggt", "httm")
 
@@ -156,7 +156,7 @@ def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
 
 
 def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32", repeats=2, out=None,
-        estimate_dense_above=None, config=None):
+        estimate_dense_above=None, config=None, force=False):
     """Programmatic entry (`httm-vggt bench`): the same as the command line; returns the result dict."""
     argv = ["--frames", *map(str, frames_list), "--methods", *methods, "--height", str(height),
             "--width", str(width), "--dtype", dtype, "--repeats", str(repeats)]
@@ -164,6 +164,8 @@ def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32",
         argv += ["--config", str(config)]
     if out:
         argv += ["--out", str(out)]
+    if force:
+        argv.append("--force")
     if estimate_dense_above:
         argv += ["--estimate-dense-above", str(estimate_dense_above)]
     return main(argv)
@@ -188,6 +190,7 @@ def main(argv=None):
     ap.add_argument("--scale-depth", type=int, default=None, help="fewer aggregator layers (CPU smoke runs)")
     ap.add_argument("--config", default=None, help="architecture JSON (reference format; default VGGT-1B)")
     ap.add_argument("--out", default=None, help="JSON file or folder (default: no file)")
+    ap.add_argument("--force", action="store_true", help="replace an existing --out JSON written by bench")
     args = ap.parse_args(argv)
     for name, v in (("height", args.height), ("width", args.width)):
         if v < 14 or v % 14:
@@ -196,6 +199,11 @@ def main(argv=None):
         ap.error(f"--repeats={args.repeats} must be >= 1")
     if not args.frames or min(args.frames) < 1:
         ap.error(f"--frames {args.frames} must be frame counts >= 1")
+    target = json_target(args.out, "latency.json") if args.out else None
+    if target is not None:
+        from httm_jax.safety import check_output_file
+
+        check_output_file(target, force=args.force, option="--json")     # before any work
 
     import jax
     import jax.numpy as jnp
@@ -247,14 +255,14 @@ def main(argv=None):
         # written after every row: a run cut short (a GPU lease, a timeout) keeps what it measured
         if args.out:
             write_json({"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows},
-                       args.out, "latency.json")
+                       args.out, "latency.json", what="bench")
     cols = ["frames", "tokens"] + [f"{m}_s" for m in args.methods] + [
         c for c in ("fastvggt_speedup", "httm_speedup", "httm_flop_bound", "dense_attention_flop_share")
         if any(c in r for r in rows)]
     print_table(rows, cols, title=f"{args.config or 'VGGT-1B'} latency at {args.height}x{args.width}, {args.dtype}")
     result = {"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows}
     if args.out:
-        print(f"\nwrote {write_json(result, args.out, 'latency.json')}")
+        print(f"\nwrote {write_json(result, args.out, 'latency.json', what='bench')}")
     return result
 
 

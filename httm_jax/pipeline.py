@@ -31,8 +31,8 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from httm_jax.io.video import is_video, read_video_frames
-from httm_jax.io.export import read_predictions, write_reconstruction
-from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, identity_transform, intrinsics_to_original,
+from httm_jax.io.export import read_predictions, without_unusable_cameras, write_reconstruction
+from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, check_readable_file, identity_transform, intrinsics_to_original,
                                        list_images, load_and_preprocess_images, preprocess_image,
                                        preprocess_steps, preprocess_transform, to_processed)
 
@@ -85,8 +85,8 @@ def collect_image_paths(inputs: Sequence[PathLike]) -> tuple[list[pathlib.Path],
             if not found:
                 raise ValueError(f"no image files in {p}{_folder_hint(p)}; expected {', '.join(IMAGE_EXTENSIONS)}")
             paths.extend(found)
-        elif p.exists():
-            paths.append(p)
+        elif p.exists() or p.is_symlink():
+            paths.append(check_readable_file(p))
         else:
             raise ValueError(f"input not found: {p}")
     return paths, False
@@ -119,6 +119,7 @@ def load_frames(inputs: Sequence[PathLike] = (), mode: str = "crop", fps: Option
         if len(inputs) != 1:
             raise ValueError(f"a video input must be the only input; got {len(inputs)} inputs including "
                              f"{videos[0]}")
+        check_readable_file(videos[0], "video")
         vid = read_video_frames(videos[0], fps=2.0 if fps is None else fps, max_frames=max_frames)
         images = np.stack([preprocess_image(im, mode) for im in vid.images])
         sizes = np.asarray([vid.size_wh] * len(vid.names), np.int64)
@@ -183,6 +184,14 @@ def compile_forward(config, params, batch):
     return _OneStep(jax.jit(VGGT(config).apply).lower(params, batch).compile())
 
 
+def check_batch(batch) -> None:
+    """The image checks model.apply makes eagerly (NaN / Inf, [0, 1], float dtype), made on the concrete
+    batch [B, S, H, W, 3] before a compiled forward pass, where the traced model cannot make them."""
+    from httm_jax.models.vggt import _check_image_values
+
+    _check_image_values(np.asarray(batch))
+
+
 class _OneStep:
     """A compiled whole forward pass with the on_step interface of StagedForward."""
 
@@ -199,7 +208,9 @@ class _OneStep:
 
 
 def run_forward(forward, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
-    """One forward pass of a `compile_forward` result, waited for (so that timings are real)."""
+    """One forward pass of a `compile_forward` result (the batch checked first: check_batch), waited for (so
+    that timings are real)."""
+    check_batch(batch)
     return forward(params, batch, on_step=on_step)
 
 
@@ -261,6 +272,7 @@ class StagedForward:
         import jax
         import jax.numpy as jnp
 
+        check_batch(batch)
         p = params["params"] if "params" in params else params
         total, done = self.steps(), 0
 
@@ -470,7 +482,7 @@ def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Re
     return Reconstruction(
         depth=depth, depth_conf=f32(outputs["depth_conf"]), world_points=f32(outputs["world_points"]),
         world_points_conf=f32(outputs["world_points_conf"]),
-        world_points_from_depth=np.asarray(unproject_depth_map_to_point_map(depth, ext, intr), np.float32),
+        world_points_from_depth=without_unusable_cameras(unproject_depth_map_to_point_map(depth, ext, intr), ext, intr),
         extrinsics=ext, intrinsics=intr, pose_enc=pose_enc, images=images_u8, frame_names=list(frames.names),
         original_size_wh=frames.original_size_wh, mode=mode,
         frame_times=None if frames.times_s is None else np.asarray(frames.times_s, np.float64),

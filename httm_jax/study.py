@@ -450,8 +450,13 @@ def plot_pareto(studies: Sequence[Mapping], path, error: str = "points") -> path
         ax.axis("off")
     fig.tight_layout()
     path = pathlib.Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from httm_jax.safety import atomic_file, png_metadata
+
+    try:
+        with atomic_file(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png", metadata=png_metadata("study"))
+    finally:
+        plt.close(fig)
     return path
 
 
