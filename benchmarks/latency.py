@@ -26,7 +26,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--out" not in argv and not any(a.startswith("--out=") for a in argv):
-        argv += ["--out", str(RESULTS / "latency.json")]
+        argv += ["--out", str(RESULTS / "latency.json"), "--force"]     # a re-run replaces its own results
     return _bench.main(argv)
 
 

@@ -11,7 +11,8 @@
   OutputWriteError naming the target.
 - `write_output_file(dst, data, ...)`: both, for text or bytes.
 
-"Ours" is a signature inside the file (`is_ours`): JSON objects carry "written_by": "httm_jax ...",
+"Ours" is a signature inside the file (`is_ours`): JSON objects carry "written_by": "httm_jax ..." (or are
+benchmark results: "benchmark" and "machine" keys),
 HTML pages a `<meta name="generator" content="httm_jax ...">`, PNG images a tEXt "Software" chunk
 "httm_jax ...". Files inside our output folders (npz, PLY, GLB, COLMAP) are covered by the folder's marker
 (httm_jax.safety.folders) and are written with atomic_file too.
@@ -62,7 +63,10 @@ def is_ours(path: PathLike) -> bool:
             if p.stat().st_size > 256 * 2**20:
                 return False
             obj = json.loads(p.read_text())
-            return isinstance(obj, dict) and str(obj.get("written_by", "")).startswith(SIGNATURE)
+            if not isinstance(obj, dict):
+                return False
+            # results written by our benchmarks before the signature existed: {"benchmark", "machine", ...}
+            return str(obj.get("written_by", "")).startswith(SIGNATURE) or {"benchmark", "machine"} <= set(obj)
         with open(p, "rb") as fh:
             head = fh.read(1 << 16)
         if suffix in (".html", ".htm"):
