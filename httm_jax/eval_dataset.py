@@ -196,9 +196,11 @@ def collect(out: pathlib.Path) -> list[dict]:
         entry = {"key": d.name, "config": cfg, "num_scenes": len(rows), "scenes": [], "mean": {}}
         for r in rows:
             entry["scenes"].append({k: v for k, v in r.items() if k != "config"})
+        entry["scored"] = {}
         for kind in POINTS:
             metric_rows = [dict(r[kind], frames=r["frames"], seconds=r["seconds"]) for r in rows if kind in r]
             entry["mean"][kind] = protocol.mean_row(metric_rows)
+            entry["scored"][kind] = len(metric_rows)        # scenes whose `kind` row was scored
         for k in ("seconds", "frames"):
             entry["mean"][k] = float(np.mean([r[k] for r in rows]))
         peaks = [r["peak_memory_bytes"] for r in rows if isinstance(r.get("peak_memory_bytes"), int)]
@@ -220,7 +222,7 @@ def table_markdown(runs: list[dict]) -> str:
                 continue
             label = f"{c['label']} · {'point head' if kind == 'points' else 'depth + cameras'}"
             label += f" · kf {c['kf']} · {c['dtype']}"
-            groups.setdefault(label, {})[c["dataset"]] = (r["mean"][kind], r["num_scenes"], r)
+            groups.setdefault(label, {})[c["dataset"]] = (r["mean"][kind], r["scored"][kind], r)
     head = "| Method | " + " | ".join(f"{DATASET_TITLES[d]} {protocol.ROW_LABELS[k]}" for d in datasets
                                      for k in protocol.ROW_KEYS) + " | scenes | s / scene | peak GB |"
     lines = [head, "|" + "---|" * (2 + len(datasets) * len(protocol.ROW_KEYS) + 2)]
@@ -291,10 +293,18 @@ def evaluate_scene(scene: Scene, config, params, m: Method, *, seed: int = 0,
     }
     for kind, pts in (("points", rec.world_points), ("depth", rec.world_points_from_depth)):
         if not np.all(np.isfinite(pts[valid])):
-            raise ValueError(f"{scene.ref.name}: the {m.label} prediction ({kind}) holds non-finite points at "
-                             "valid pixels; not reported")
+            # e.g. depth + cameras of a frame whose predicted camera is unusable (pipeline.decode leaves its
+            # depth points NaN): that row is not scored, and says why, rather than scored on part of the frames
+            bad = [int(scene.frame_ids[i]) for i in range(pts.shape[0])
+                   if not np.all(np.isfinite(pts[i][valid[i]]))]
+            row[f"{kind}_not_scored"] = (f"non-finite {kind} points at valid pixels of frame(s) {bad[:8]}"
+                                         + (" (their predicted cameras are unusable)" if kind == "depth" else ""))
+            continue
         row[kind] = protocol.view_metrics(pts, scene.depth, scene.intrinsics, scene.cam_to_world, seed=seed,
                                           max_points=max_points)
+    if not any(kind in row for kind in POINTS):
+        raise ValueError(f"{scene.ref.name}: the {m.label} prediction holds non-finite points at valid pixels "
+                         f"in both rows ({row['points_not_scored']}); nothing is reported")
     return row
 
 
@@ -361,9 +371,12 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
                 row = evaluate_scene(scene, model[0], model[1], m, seed=seed, max_points=max_points)
                 row["config"] = c
                 write_row(out, run_key(c), row)
-                p = row["points"]
-                log(f"{ref.name} [{m.label}]: {row['frames']} frames, {row['seconds']:.2f} s; point head Acc "
-                    f"{p['acc']:.4f} Comp {p['comp']:.4f} NC {p['nc']:.3f}")
+                scored = [f"{'point head' if k == 'points' else 'depth + cameras'} Acc {row[k]['acc']:.4f} Comp "
+                          f"{row[k]['comp']:.4f} NC {row[k]['nc']:.3f}" for k in POINTS if k in row]
+                log(f"{ref.name} [{m.label}]: {row['frames']} frames, {row['seconds']:.2f} s; " + "; ".join(scored))
+                for k in POINTS:
+                    if f"{k}_not_scored" in row:
+                        log(f"warning: {ref.name} [{m.label}]: {k} row not scored: {row[f'{k}_not_scored']}")
             del scene
             write_summary(out)
     except BaseException:

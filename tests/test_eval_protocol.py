@@ -291,8 +291,14 @@ def test_eval_dataset_end_to_end_resumes(nrgbd, seven, tiny_checkpoint, tmp_path
     row = runs["httm"]["scenes"][0]
     assert row["frames"] == 3 and row["skipped_frames"] == ["4"]
     assert row["tokens_kept"] == {"q": pytest.approx(0.2), "kv": pytest.approx(0.3)}
-    for kind in ("points", "depth"):
-        assert all(np.isfinite(row[kind][k]) for k in protocol.ROW_KEYS)
+    assert all(np.isfinite(row["points"][k]) for k in protocol.ROW_KEYS)
+    # the tiny random model predicts unusable cameras (fy = inf) for some frames: their depth + cameras row is
+    # then not scored, with the reason, instead of a number over part of the frames
+    if "depth" in row:
+        assert all(np.isfinite(row["depth"][k]) for k in protocol.ROW_KEYS)
+    else:
+        assert "cameras are unusable" in row["depth_not_scored"]
+        assert runs["httm"]["scored"] == {"points": 1, "depth": 0}
     table = (out / "table.md").read_text()
     assert "| HTTM (q 0.2, kv 0.3) · point head" in table and "NRGBD Acc med" in table
     printed = capsys.readouterr().out

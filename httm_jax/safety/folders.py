@@ -38,7 +38,7 @@ KNOWN_ENTRIES = {
     "reconstruction": frozenset({MARKER, "predictions.npz", "points.ply", "cameras.json", "preview.png", "sparse",
                                  "images", "scene.glb", "viewer.html"}),
     "checkpoint": frozenset({MARKER, "config.json", CHECKPOINT_MANIFEST, "params"}),
-    "evaluation": frozenset({MARKER, "results.json", "table.md"}),    # + its scene folders (marked)
+    "evaluation": frozenset({MARKER, "results.json", "table.md", "runs"}),   # runs/: one marked folder a scene
 }
 
 
@@ -62,13 +62,12 @@ def owner_kind(folder: str | os.PathLike) -> Optional[str]:
 
 def foreign_entries(folder: str | os.PathLike, kind: str) -> list[str]:
     """Names in a folder of ours that we did not write there: not listed in its marker (or, without a list,
-    not among KNOWN_ENTRIES), not a file carrying our signature (httm_jax.safety.files.is_ours), and not a
-    sub-folder of ours of the same kind (an evaluation's scene folders)."""
+    not among KNOWN_ENTRIES), and not a file carrying our signature (httm_jax.safety.files.is_ours)."""
     f = pathlib.Path(folder)
     m = _read_json(f / MARKER)
     listed = m.get("entries") if isinstance(m, dict) else None
     ours = set(listed) | {MARKER} if isinstance(listed, list) else set(KNOWN_ENTRIES[kind])
-    return sorted(n for n in os.listdir(f) if n not in ours and not is_ours(f / n) and owner_kind(f / n) != kind)
+    return sorted(n for n in os.listdir(f) if n not in ours and not is_ours(f / n))
 
 
 def _read_json(p: pathlib.Path) -> Any:
