@@ -1,39 +1,50 @@
-"""Lower a function for an NVIDIA GPU on a machine without one (CPU-only jaxlib).
+"""Lower and compile for an NVIDIA H100 on a machine without a GPU: the one place for both.
 
-How it works (jax 0.10.2): an `AbstractMesh` carrying an `AbstractDevice(platform="cuda",
-device_kind="NVIDIA H100 80GB HBM3")` is installed with `jax.sharding.use_abstract_mesh`; then
-`jax.jit(fn).trace(*avals).lower(lowering_platforms=("cuda",))` lowers to StableHLO for CUDA without a
-GPU client. The Pallas Triton rule builds the Triton (TTIR) module in Python and embeds it as MLIR
-bytecode in a `__gpu$xla.gpu.triton` custom call, which XLA compiles on the GPU at compile time
-(without a GPU it falls back to compute capability 9.0, i.e. H100).
+Compile (`compile_for_h100`): XLA's whole GPU pipeline and ptxas for sm_90a, without a GPU. The jax CUDA
+plugin (`python3 -m pip install "jax[cuda12-local]"`, the plugin of the installed jax's version) gives
+`jax.experimental.topologies.get_topology_desc(platform="cuda", target_config=TEXT, topology="1x1x1")`, TEXT
+the H100 SXM's `GpuTargetConfigProto` (the package asset `assets/h100_sxm.txtpb`): a compile-only
+"NVIDIA H100 80GB HBM3" device. Abstract arguments placed on a mesh of it lower and compile as for the card
+("deviceless compilation"; the CUDA toolkit's ptxas on PATH assembles the kernels). From the compiled program:
+`memory` (XLA's GPU buffer assignment: argument / output / temp bytes), and with `kernels=True` every kernel
+launch (grid, threads, dynamic shared memory, from the thunk sequence XLA dumps) with its registers and spills
+(ptxas -v on the dumped PTX), checked against the card's limits (`H100Limits`, from the same asset).
+Not available without a GPU: autotuning (XLA's default GEMM configs are used, so GEMM temporaries can differ
+from a GPU run's), the cuDNN workspace (outside the temp bytes), and any timing.
 
-jaxlib newer than 0.10.2 instead compiles Triton to PTX at lowering time through a handler that the
-jax CUDA plugin registers, and emits a `triton_kernel_call_ffi` custom call: lowering there needs the
-plugin (`pip install jax[cuda12]`), which `lower_for_gpu` reports in a clear error.
+Lower (`lower_for_gpu`): StableHLO for CUDA under an `AbstractMesh` whose `AbstractDevice` is an H100 (no plugin
+needed on jaxlib 0.10.2). The Pallas Triton rule embeds each kernel's Triton module in a `__gpu$xla.gpu.triton`
+custom call; jaxlib newer than 0.10.2 compiles Triton to PTX while lowering instead (a `triton_kernel_call_ffi`
+call), through a handler that the CUDA plugin registers.
 
-cuDNN attention (`jax.nn.dot_product_attention(implementation="cudnn")`, jax 0.10.2 to 0.11.1 alike) asks
-the loaded cuDNN for its version while tracing (`jax._src.cudnn.fused_attention_stablehlo.check_cudnn_version`,
-which raises "cuDNN is not detected" on a CPU-only jaxlib) and has no public switch to skip that. The version
-only gates rules that do not apply to an H100 (compute capability 10.3, multi-head latent attention), and
-nothing else in the traced program depends on it, so `lower_for_gpu` states one while it lowers
-(`CUDNN_VERSION_FOR_LOWERING`, see `assumed_cudnn_version`) when no cuDNN is loaded; with a real cuDNN
-(a GPU jaxlib) the real version is used. `cudnn_lowering_supported()` says whether this jax lets it.
-
-Deeper check done by hand (no GPU): `triton_modules` returns the TTIR text of every Pallas kernel of a
-function; the `triton` wheel (3.6) compiles it for sm_90 on a CPU with
-`triton.compile(path, target=GPUTarget("cuda", 90, 32), options={"num_warps": 4, "num_stages": 3})`.
+Both trace with `ops.backend.targets_gpu()` True (the program a GPU runs: cuDNN attention, native Pallas kernels).
+cuDNN attention (`jax.nn.dot_product_attention(implementation="cudnn")`) asks the loaded cuDNN for its version
+while tracing (`jax._src.cudnn.fused_attention_stablehlo.check_cudnn_version`): without a GPU there is either no
+cuDNN module (CPU jaxlib) or the plugin's, whose query raises "cuDNN not found". The version only gates rules
+that do not apply to an H100 (compute capability 10.3, multi-head latent attention), so both entries state one
+while they trace (`assumed_cudnn_version`) when the loaded cuDNN cannot answer.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import functools
+import os
+import pathlib
+import re
+import shutil
+import subprocess
+import tempfile
 import types
 
 import jax
 
 __all__ = ["H100_KIND", "TRITON_CALL_TARGETS", "CUDNN_CALL_PREFIX", "CUDNN_VERSION_FOR_LOWERING",
            "gpu_abstract_mesh", "lower_for_gpu", "triton_call_count", "cudnn_call_count", "triton_modules",
-           "lowering_compiles_triton", "assumed_cudnn_version", "cudnn_lowering_supported"]
+           "lowering_compiles_triton", "assumed_cudnn_version", "cudnn_lowering_supported",
+           "INSTALL_LINE", "H100_SPEC", "H100Limits", "KernelLaunch", "H100Program", "deviceless_compile_missing",
+           "h100_target_config", "h100_limits", "h100_mesh", "h100_sharding", "compile_for_h100", "kernel_table"]
 
 H100_KIND = "NVIDIA H100 80GB HBM3"
 # Custom-call targets of a Pallas Triton kernel: jaxlib <= 0.10.2, then newer jaxlib.
@@ -58,19 +69,31 @@ def cudnn_lowering_supported() -> bool:
     return _fused_attention_module() is not None
 
 
+def _loaded_cudnn_version(versions) -> int | None:
+    """The cuDNN version `versions` (jax's cuda_versions module) reports, None when none is loaded."""
+    if versions is None:
+        return None
+    try:
+        return int(versions.cudnn_get_version())
+    except Exception:  # noqa: BLE001 - the plugin without a cuDNN library raises RuntimeError("cuDNN not found")
+        return None
+
+
 @contextlib.contextmanager
 def assumed_cudnn_version(version: int = CUDNN_VERSION_FOR_LOWERING):
-    """While active, cuDNN attention traces with cuDNN `version` when no cuDNN library is loaded (CPU-only
-    jaxlib); a loaded cuDNN keeps answering for itself. Only for lowering: running such a program needs a GPU."""
+    """While active, cuDNN attention traces with cuDNN `version` when no loaded cuDNN answers (a CPU-only
+    jaxlib, or the CUDA plugin without a cuDNN library); a loaded cuDNN keeps answering for itself. Only for
+    lowering and compiling: running such a program needs a GPU."""
     module = _fused_attention_module()
-    if module is None or module.cuda_versions is not None:
+    if module is None or _loaded_cudnn_version(module.cuda_versions) is not None:
         yield
         return
+    original = module.cuda_versions
     module.cuda_versions = types.SimpleNamespace(cudnn_get_version=lambda: int(version))
     try:
         yield
     finally:
-        module.cuda_versions = None
+        module.cuda_versions = original
 
 
 def gpu_abstract_mesh(device_kind: str = H100_KIND, platform: str = "cuda"):
@@ -104,13 +127,14 @@ def lower_for_gpu(fn, *avals, device_kind: str = H100_KIND, platform: str = "cud
 
 
 def triton_call_count(module_text: str) -> int:
-    """Number of Pallas Triton kernel calls in a lowered module's text."""
-    return sum(module_text.count(f"@{target}(") for target in TRITON_CALL_TARGETS)
+    """Number of Pallas Triton kernel calls in a lowered module's text (StableHLO, or compiled HLO)."""
+    return sum(module_text.count(f"@{target}(") + module_text.count(f'custom_call_target="{target}"')
+               for target in TRITON_CALL_TARGETS)
 
 
 def cudnn_call_count(module_text: str) -> int:
-    """Number of cuDNN fused-attention calls in a lowered module's text."""
-    return module_text.count(f"@{CUDNN_CALL_PREFIX}")
+    """Number of cuDNN fused-attention calls in a lowered module's text (StableHLO, or compiled HLO)."""
+    return module_text.count(f"@{CUDNN_CALL_PREFIX}") + module_text.count(f'custom_call_target="{CUDNN_CALL_PREFIX}')
 
 
 def triton_modules(fn, *avals, device_kind: str = H100_KIND) -> list[str]:
@@ -136,3 +160,253 @@ def triton_modules(fn, *avals, device_kind: str = H100_KIND) -> list[str]:
     with patched():
         lower_for_gpu(fn, *avals, device_kind=device_kind)
     return texts
+
+
+# --- deviceless compilation for the H100 -------------------------------------------------------------------
+
+H100_SPEC = pathlib.Path(__file__).resolve().parents[1] / "assets" / "h100_sxm.txtpb"
+INSTALL_LINE = ('python3 -m pip install "jax[cuda12-local]" (the jax CUDA plugin of the installed jax\'s version) '
+                "and put the CUDA toolkit's ptxas on PATH")
+MAX_REGISTERS_PER_THREAD = 255  # every NVIDIA GPU since Kepler; not a GpuTargetConfigProto field
+
+
+def deviceless_compile_missing() -> str | None:
+    """Why `compile_for_h100` cannot run here (with the install line), or None when it can."""
+    try:
+        import jax_cuda12_plugin  # noqa: F401, PLC0415
+    except ImportError:
+        return f"the jax CUDA plugin is not installed: {INSTALL_LINE}"
+    if shutil.which("ptxas") is None:
+        return f"ptxas (CUDA toolkit) is not on PATH: {INSTALL_LINE}"
+    return None
+
+
+def h100_target_config() -> str:
+    """The H100 SXM `GpuTargetConfigProto` text (package asset) that the compile-only device is made of."""
+    return H100_SPEC.read_text()
+
+
+def _spec_int(field: str) -> int:
+    match = re.search(rf"^\s*{field}: (\d+)\s*$", h100_target_config(), re.MULTILINE)
+    if match is None:
+        raise ValueError(f"{H100_SPEC} has no {field}: restore the package asset")
+    return int(match.group(1))
+
+
+@dataclasses.dataclass(frozen=True)
+class H100Limits:
+    """Per-kernel limits of the card: shared memory per block (opt-in maximum), threads per block, registers
+    per thread and per block."""
+
+    shared_memory_per_block: int
+    threads_per_block: int
+    registers_per_thread: int
+    registers_per_block: int
+    device_memory: int
+
+
+@functools.cache
+def h100_limits() -> H100Limits:
+    """The H100's limits, read from the target config (227 KiB shared memory per block, 1024 threads, 64 Ki
+    registers per block, 80 GiB-class device memory) and 255 registers a thread."""
+    return H100Limits(shared_memory_per_block=_spec_int("shared_memory_per_block_optin"),
+                      threads_per_block=_spec_int("threads_per_block_limit"),
+                      registers_per_thread=MAX_REGISTERS_PER_THREAD,
+                      registers_per_block=_spec_int("registers_per_block_limit"),
+                      device_memory=_spec_int("device_memory_size"))
+
+
+@functools.cache
+def _h100_topology():
+    missing = deviceless_compile_missing()
+    if missing is not None:
+        raise RuntimeError(f"cannot compile for an H100 without a GPU: {missing}")
+    from jax.experimental import topologies  # noqa: PLC0415
+
+    return topologies.get_topology_desc(platform="cuda", target_config=h100_target_config(), topology="1x1x1")
+
+
+def h100_mesh() -> jax.sharding.Mesh:
+    """A one-device mesh ("x") of the compile-only H100."""
+    return jax.sharding.Mesh(_h100_topology().devices, ("x",))
+
+
+def h100_sharding(memory_kind: str | None = None) -> jax.sharding.NamedSharding:
+    """Replicated placement on the compile-only H100 (memory_kind "pinned_host": its host memory)."""
+    return jax.sharding.NamedSharding(h100_mesh(), jax.sharding.PartitionSpec(), memory_kind=memory_kind)
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelLaunch:
+    """One kernel of a compiled H100 program: its launch (XLA's thunk sequence) and, from ptxas -v on its
+    PTX, registers a thread and spilled bytes (None when ptxas did not report the kernel)."""
+
+    name: str
+    grid: tuple[int, int, int]
+    threads: tuple[int, int, int]
+    shared_memory: int
+    registers: int | None = None
+    spill_bytes: int | None = None
+
+    @property
+    def threads_per_block(self) -> int:
+        return self.threads[0] * self.threads[1] * self.threads[2]
+
+    @property
+    def num_warps(self) -> int:
+        return -(-self.threads_per_block // 32)
+
+    def over_limits(self, limits: H100Limits | None = None) -> list[str]:
+        """What in this launch exceeds the card (empty when it fits)."""
+        lim = h100_limits() if limits is None else limits
+        bad = []
+        if self.shared_memory > lim.shared_memory_per_block:
+            bad.append(f"{self.name}: {self.shared_memory} B shared memory > {lim.shared_memory_per_block} B a block")
+        if self.threads_per_block > lim.threads_per_block:
+            bad.append(f"{self.name}: {self.threads_per_block} threads > {lim.threads_per_block} a block")
+        if self.registers is not None:
+            if self.registers > lim.registers_per_thread:
+                bad.append(f"{self.name}: {self.registers} registers > {lim.registers_per_thread} a thread")
+            if self.spill_bytes:
+                bad.append(f"{self.name}: spills {self.spill_bytes} B to local memory (needs more than "
+                           f"{lim.registers_per_thread} registers a thread)")
+            if self.registers * self.threads_per_block > lim.registers_per_block:
+                bad.append(f"{self.name}: {self.registers} registers x {self.threads_per_block} threads > "
+                           f"{lim.registers_per_block} a block")
+        return bad
+
+
+@dataclasses.dataclass(frozen=True)
+class H100Program:
+    """A program compiled for the H100: the jax Compiled, XLA's GPU buffer assignment in bytes (arguments,
+    outputs, temp, alias and their host_* twins) and, when asked for, its kernel launches."""
+
+    compiled: object
+    memory: dict
+    kernels: tuple[KernelLaunch, ...] = ()
+
+    @property
+    def device_bytes(self) -> int:
+        """Arguments + outputs + temporaries on the device (aliased bytes counted once)."""
+        m = self.memory
+        return m["arguments"] + m["outputs"] + m["temp"] - m["alias"]
+
+    def over_limits(self, limits: H100Limits | None = None) -> list[str]:
+        return [line for k in self.kernels for line in k.over_limits(limits)]
+
+    def text(self) -> str:
+        """The optimised HLO of the compiled program."""
+        return self.compiled.as_text()
+
+
+_LAUNCH = re.compile(r"(\S+) grid: \[(\d+), (\d+), (\d+)\] threads: \[(\d+), (\d+), (\d+)\]\s+"
+                     r"shared_memory: (\d+) bytes")
+
+
+def _launches(dump: pathlib.Path) -> list[tuple]:
+    found, seen = [], set()
+    for path in sorted(dump.glob("*thunk_sequence*.txt")):
+        for m in _LAUNCH.finditer(path.read_text()):
+            launch = (m.group(1), tuple(int(v) for v in m.group(2, 3, 4)), tuple(int(v) for v in m.group(5, 6, 7)),
+                      int(m.group(8)))
+            if launch not in seen:
+                seen.add(launch)
+                found.append(launch)
+    return found
+
+
+_PTXAS_ENTRY = re.compile(r"Compiling entry function '([^']+)'")
+_PTXAS_SPILL = re.compile(r"(\d+) bytes spill stores, (\d+) bytes spill loads")
+_PTXAS_REGS = re.compile(r"Used (\d+) registers")
+
+
+def _ptx_arch() -> str:
+    match = re.search(r'platform_version: "Compute Capability (\d+)\.(\d+)(a?)"', h100_target_config())
+    return f"sm_{match.group(1)}{match.group(2)}{match.group(3)}" if match else "sm_90a"
+
+
+def _registers(dump: pathlib.Path) -> dict[str, tuple[int, int]]:
+    """{kernel: (registers a thread, spilled bytes)} from ptxas -v on every dumped PTX file."""
+    out: dict[str, tuple[int, int]] = {}
+    for ptx in sorted(dump.glob("*.ptx")):
+        if ".entry" not in ptx.read_text():  # the constants-only module: no kernel
+            continue
+        run = subprocess.run(["ptxas", f"-arch={_ptx_arch()}", "-v", str(ptx), "-o", os.devnull],
+                             capture_output=True, text=True, check=False)
+        if run.returncode != 0:
+            raise RuntimeError(f"ptxas rejected {ptx.name}: {run.stderr.strip()[-2000:]}")
+        name, spill = None, 0
+        for line in (run.stdout + run.stderr).splitlines():
+            if (m := _PTXAS_ENTRY.search(line)) is not None:
+                name, spill = m.group(1), 0
+            elif (m := _PTXAS_SPILL.search(line)) is not None:
+                spill = int(m.group(1)) + int(m.group(2))
+            elif (m := _PTXAS_REGS.search(line)) is not None and name is not None:
+                out[name] = (int(m.group(1)), spill)
+    return out
+
+
+def _place(aval, sharding):
+    if isinstance(aval, jax.ShapeDtypeStruct) and isinstance(getattr(aval, "sharding", None),
+                                                             jax.sharding.NamedSharding):
+        kind = aval.sharding.memory_kind
+        return jax.ShapeDtypeStruct(aval.shape, aval.dtype,
+                                    sharding=sharding if kind in (None, "device") else h100_sharding(kind))
+    return jax.ShapeDtypeStruct(aval.shape, aval.dtype, sharding=sharding)
+
+
+def _memory(compiled) -> dict:
+    m = compiled.memory_analysis()
+    names = ("argument", "output", "temp", "alias", "generated_code")
+    out = {("arguments" if n == "argument" else "outputs" if n == "output" else n):
+           int(getattr(m, f"{n}_size_in_bytes")) for n in names}
+    out.update({f"host_{k}": int(getattr(m, f"host_{n}_size_in_bytes"))
+                for k, n in (("arguments", "argument"), ("outputs", "output"), ("temp", "temp"))})
+    return out
+
+
+def compile_for_h100(fn, *avals, kernels: bool = False, dump_dir: str | os.PathLike | None = None,
+                     donate_argnums=()) -> H100Program:
+    """Compile jax.jit(fn) for an H100 SXM on this machine (no GPU: see the module docstring).
+
+    avals: pytrees of jax.ShapeDtypeStruct (or arrays) of the positional arguments; each leaf is placed on the
+    compile-only H100 (a leaf already on a "pinned_host" NamedSharding stays in host memory). kernels=True also
+    reports every kernel launch with its registers (XLA dumps the program into `dump_dir`, a temporary folder
+    when None); dump_dir alone keeps XLA's dump (buffer assignment, HLO, PTX) there. The persistent compilation
+    cache is bypassed: a cached program would dump nothing.
+    """
+    sharding = h100_sharding()
+    placed = jax.tree_util.tree_map(lambda a: _place(a, sharding), avals)
+    with jax.sharding.set_mesh(h100_mesh()), assumed_cudnn_version():
+        lowered = jax.jit(fn, donate_argnums=donate_argnums).lower(*placed)
+    with contextlib.ExitStack() as stack:
+        dump = None
+        if dump_dir is not None:
+            dump = pathlib.Path(dump_dir)
+            dump.mkdir(parents=True, exist_ok=True)
+        elif kernels:
+            dump = pathlib.Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="h100_dump_")))
+        options = {} if dump is None else {"xla_dump_to": str(dump)}
+        cache = jax.config.jax_enable_compilation_cache
+        jax.config.update("jax_enable_compilation_cache", False)
+        try:
+            compiled = lowered.compile(compiler_options=options)
+        finally:
+            jax.config.update("jax_enable_compilation_cache", cache)
+        launches = ()
+        if kernels:
+            regs = _registers(dump)
+            launches = tuple(KernelLaunch(name, grid, threads, smem, *regs.get(name, (None, None)))
+                             for name, grid, threads, smem in _launches(dump))
+    return H100Program(compiled=compiled, memory=_memory(compiled), kernels=launches)
+
+
+def kernel_table(kernels, names=None) -> str:
+    """A text table of kernel launches (grid, warps, shared memory, registers); names: only those kernels."""
+    rows = [k for k in kernels if names is None or k.name in names]
+    lines = [f"{'kernel':<34} {'grid':>18} {'warps':>5} {'smem B':>8} {'regs':>5} {'spill':>5}"]
+    for k in rows:
+        lines.append(f"{k.name[:34]:<34} {'x'.join(map(str, k.grid)):>18} {k.num_warps:>5} {k.shared_memory:>8} "
+                     f"{k.registers if k.registers is not None else '-':>5} "
+                     f"{k.spill_bytes if k.spill_bytes is not None else '-':>5}")
+    return "\n".join(lines)

@@ -70,12 +70,20 @@ def _kernel(heads_ref, used_ref, q_ref, k_ref, v_ref, bias_ref, o_ref, *, num_he
         o_ref[...] = (acc / jnp.maximum(s, 1e-30)[:, None]).astype(o_ref.dtype)
 
 
-def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None, interpret=None, num_warps: int = 4,
-                     num_stages: int = 2):
+# (num_warps, num_stages) per query dtype: an fp32 tile at 4 warps needs more than the 255 registers a thread
+# of an H100 (its fp32 dots are IEEE FMAs at precision HIGHEST) and spills; 8 warps in one stage hold it in
+# ~212 (tests/test_h100_compile.py compiles both for sm_90a).
+_LAUNCH = {jnp.dtype(jnp.float32): (8, 1)}
+_DEFAULT_LAUNCH = (4, 2)
+
+
+def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None, interpret=None, num_warps: int | None = None,
+                     num_stages: int | None = None):
     """Flash attention of packed query tiles, each on its own head's keys.
 
     q [B, tiles * BLOCK_Q, E]; tile_head [B, tiles] int32; used_tiles [B] int32; k, v [B, H, Lk, E];
-    bias: optional per-key bias [B, H, Lk]. Returns [B, tiles * BLOCK_Q, E] in q's dtype (0 in unused
+    bias: optional per-key bias [B, H, Lk]. num_warps / num_stages: Triton launch (None: 4 warps in 2
+    stages for half precision, 8 in 1 for fp32). Returns [B, tiles * BLOCK_Q, E] in q's dtype (0 in unused
     tiles). E must be a power of two >= 16 (VGGT: 64); Lk is padded to a multiple of BLOCK_K (masked).
     """
     b, r, e = q.shape
@@ -89,6 +97,9 @@ def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None, interpret=Non
     if k.shape != v.shape or k.shape[0] != b or k.shape[3] != e:
         raise ValueError(f"k, v must be [B, H, Lk, E] with B={b}, E={e}; got {k.shape}, {v.shape}")
     interpret = not targets_gpu() if interpret is None else bool(interpret)
+    warps, stages = _LAUNCH.get(jnp.dtype(q.dtype), _DEFAULT_LAUNCH)
+    num_warps = warps if num_warps is None else num_warps
+    num_stages = stages if num_stages is None else num_stages
     key_blocks = -(-lk // BLOCK_K)
     pad = key_blocks * BLOCK_K - lk
     bias = jnp.zeros((b, h, lk), jnp.float32) if bias is None else bias.astype(jnp.float32)
