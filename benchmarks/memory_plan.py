@@ -44,8 +44,13 @@ def _method_config(method: str):
     return {"dense": None, "httm": HTTMConfig(), "fastvggt": FastVGGTConfig()}[method]
 
 
-def model_memory(frames: int, method: str, dtype: str, height: int, width: int, **overrides) -> dict:
-    """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames."""
+def model_memory(frames: int, method: str, dtype: str, height: int, width: int, target: str = "cpu",
+                 params_dtype: str | None = None, dump_dir: str | None = None, **overrides) -> dict:
+    """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames.
+
+    target "cpu": compiled for the local backend; "h100": for the compile-only H100 (XLA's GPU buffer
+    assignment, httm_jax.kernels.lowering.compile_for_h100). params_dtype: the weights' storage (None: fp32,
+    as `load_pretrained` gives them unless told a dtype). dump_dir: keep XLA's dump there (buffer assignment)."""
     import jax
     import jax.numpy as jnp
 
@@ -53,21 +58,36 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
 
     cfg = VGGTConfig(merge=_method_config(method), dtype=dtype, enable_track=False, **overrides)
     params = abstract_params(cfg)
+    if params_dtype is not None:
+        params = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.dtype(params_dtype)), params)
     images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
     model = VGGT(cfg)
     t0 = time.perf_counter()
-    compiled = jax.jit(lambda p, x: model.apply(p, x)).lower(params, images).compile()
-    m = compiled.memory_analysis()
+    host = {}
+    if target == "h100":
+        from httm_jax.kernels.lowering import compile_for_h100
+
+        program = compile_for_h100(lambda p, x: model.apply(p, x), params, images, dump_dir=dump_dir)
+        mem = program.memory
+        arguments, outputs, temp = mem["arguments"], mem["outputs"], mem["temp"]
+        host = {k: v for k, v in mem.items() if k.startswith("host_")}
+    elif target == "cpu":
+        m = jax.jit(lambda p, x: model.apply(p, x)).lower(params, images).compile().memory_analysis()
+        arguments, outputs, temp = m.argument_size_in_bytes, m.output_size_in_bytes, m.temp_size_in_bytes
+    else:
+        raise ValueError(f"target={target!r}: choose cpu or h100")
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))
     p_tok = 1 + cfg.num_register_tokens + (height // cfg.patch_size) * (width // cfg.patch_size)
     kept_dtype = jnp.dtype(getattr(cfg, "kept_layers_dtype", "float32"))
     kept = (len(set(cfg.output_layers())) + 1) * frames * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
-    total = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+    kept_on_device = 0 if cfg.offload_kept_layers and target == "h100" else kept
+    total = arguments + outputs + temp
     return {
-        "frames": frames, "method": method, "dtype": dtype, "overrides": {k: str(v) for k, v in overrides.items()},
-        "weights": weights, "images": frames * height * width * 3 * 4, "arguments": m.argument_size_in_bytes,
-        "outputs": m.output_size_in_bytes, "temp": m.temp_size_in_bytes, "kept_layers": kept,
-        "rest": total - m.argument_size_in_bytes - m.output_size_in_bytes - kept, "total": total,
+        "frames": frames, "method": method, "dtype": dtype, "target": target, "params_dtype": params_dtype or "float32",
+        "overrides": {k: str(v) for k, v in overrides.items()},
+        "weights": weights, "images": frames * height * width * 3 * 4, "arguments": arguments,
+        "outputs": outputs, "temp": temp, "kept_layers": kept, "kept_layers_on_device": kept_on_device, **host,
+        "rest": total - arguments - outputs - kept_on_device, "total": total,
         "compile_s": time.perf_counter() - t0,
     }
 

@@ -371,12 +371,25 @@ def check_leaves(folder: Any, stored: Mapping[str, list], abstract: Mapping[str,
         raise CheckpointError("\n".join(lines))
 
 
+def default_device():
+    """The device a jitted program runs on by default: the `jax.default_device` in force (a Device, or a
+    platform name such as "cpu"), else this process's first device (a GPU on a GPU machine)."""
+    import jax
+
+    device = jax.config.jax_default_device
+    if device is None:
+        return jax.local_devices()[0]
+    if isinstance(device, str):
+        return jax.local_devices(backend=device)[0]
+    return device
+
+
 def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str, ...], Any]:
     import jax
 
     flat = flatten_tree(abstract)
     if sharding is None:
-        s = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+        s = jax.sharding.SingleDeviceSharding(default_device())
         return {p: s for p in flat}
     if isinstance(sharding, jax.sharding.Sharding):
         return {p: sharding for p in flat}
@@ -436,8 +449,9 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
 
     dtype: None keeps the stored dtype; "float32" / "bfloat16" / a dtype casts every floating leaf while
       restoring (the model's compute dtype stays the config's: see VGGTConfig.dtype).
-    sharding: None puts every leaf on the first CPU device; a jax.sharding.Sharding is used for every leaf;
-      or a tree of Shardings matching the params, or a callable (leaf path "params/a/b", ShapeDtypeStruct)
+    sharding: None puts every leaf on the default device (`default_device()`: the `jax.default_device` in
+      force, else the first device: the GPU on a GPU machine, where `jax.jit(model.apply)` runs); a
+      jax.sharding.Sharding is used for every leaf; or a tree of Shardings matching the params, or a callable (leaf path "params/a/b", ShapeDtypeStruct)
       -> Sharding.
     overrides: VGGTConfig fields to change, e.g. {"merge": HTTMConfig(...)} for merged global attention,
       {"dtype": "bfloat16"} for bf16 compute, {"enable_track": False} to skip a head (its params are then
