@@ -14,8 +14,10 @@ killed and what it measured stays in the JSON. Items run in the order of the val
   kept layers offloaded to host memory against on the device (httm, 100 frames).
 
 All full-model rows use ONE safetensors file with the real VGGT-1B key layout (random values, written by the
-`weights` item into --work-dir, not OUT_DIR), read by httm_jax.weights on our side and by `load_state_dict`
-on the torch side. The torch side needs the reference sources: --refs DIR (default $HTTM_REFS) holding
+`weights` item into --work-dir, not OUT_DIR). Our side loads it as a user does: converted once by
+httm-vggt-convert, then `load_pretrained` (no sharding: the default device); the JSON's "placement" names the
+devices of the params and of each latency row's outputs. The torch side reads the file by `load_state_dict`
+and needs the reference sources: --refs DIR (default $HTTM_REFS) holding
 vggt/ (facebookresearch/vggt), FastVGGT/ (mystorm16/FastVGGT) and optionally stubs/ (a torchvision stand-in).
 
 `--smoke` runs every item that does not need a GPU on CPU with the tiny config (tests/fixtures/tiny) and tiny
@@ -61,7 +63,7 @@ PLAN = [
     ("jax", ["latency:fastvggt:large", "sweep:large", "offload:small"]),
 ]
 ESTIMATE_S = {
-    "env": 2, "weights": 20, "kernels": 10, "httm_attention": 15, "golden": 25,
+    "env": 2, "weights": 60, "kernels": 10, "httm_attention": 15, "golden": 25,
     "latency:dense:small": 40, "latency:fastvggt:small": 40, "latency:httm:small": 40,
     "torch:vggt:small": 40, "torch:fastvggt:small": 35, "split:large": 35,
     "latency:httm:large": 120, "dense_estimate:large": 40,
@@ -196,6 +198,14 @@ def model_config(smoke: bool):
         return VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json", enable_depth=False,
                                               enable_point=False, **common)
     return VGGTConfig(**common)
+
+
+def devices_of(tree) -> list[str]:
+    """The devices holding a pytree's arrays (e.g. ["cuda:0"])."""
+    import jax
+
+    return sorted({str(d) for leaf in jax.tree_util.tree_leaves(tree) if hasattr(leaf, "devices")
+                   for d in leaf.devices()})
 
 
 def head_filter(cfg):
@@ -470,23 +480,46 @@ class JaxPhase(Phase):
     def weights_file(self) -> pathlib.Path:
         return weights_file(self.smoke, self.work)
 
-    def params(self):
-        """{"params": ...} of the base config, read from the one safetensors file (cached per phase)."""
-        if self._params is None:
-            from httm_jax.safetensors_io import iter_tensors, read_header
-            from httm_jax.weights import from_torch_state_dict
+    def checkpoint(self) -> pathlib.Path:
+        """Our checkpoint folder of the one safetensors file (the converter's CLI, httm-vggt-convert, as a user runs
+        it; fp32 storage), in the work dir."""
+        ckpt = self.work / ("tiny_ckpt" if self.smoke else "vggt1b_random_ckpt")
+        if (ckpt / "config.json").exists():  # a rerun on a warm machine reuses the conversion
+            return ckpt
+        path = self.weights_file()
+        if not path.exists():  # a rerun with --only on a fresh machine: write it first
+            self.rep.put("weights", "file", write_weights(path))
+        cmd = [sys.executable, "-m", "convert.cli", str(path), str(ckpt), "-q", "--force"]
+        if self.smoke:  # the tiny architecture, every head (the file holds them all)
+            from httm_jax.models.vggt import VGGTConfig
 
-            path = self.weights_file()
-            if not path.exists():  # a rerun with --only on a fresh machine: write it first
-                self.rep.put("weights", "file", write_weights(path))
-            t = time.time()
+            config = self.work / "tiny_config.json"
+            config.parent.mkdir(parents=True, exist_ok=True)
+            config.write_text(json.dumps(VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json").to_dict()))
+            cmd += ["--config", str(config)]
+        t = time.time()
+        run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
+        if run.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd[2:])} failed: {run.stderr.strip()[-2000:]}")
+        self.rep.put("weights", "checkpoint", {"path": str(ckpt), "convert_s": round(time.time() - t, 1)})
+        return ckpt
+
+    def params(self):
+        """{"params": ...} of the base config, loaded as a user loads them: `load_pretrained` of the converted
+        checkpoint with the run's overrides (no sharding: the default device), cached per phase."""
+        if self._params is None:
+            from httm_jax.checkpoint import load_pretrained
+
             cfg = self.base_config()
-            header = read_header(path)
-            names = [n for n in header.tensors if head_filter(cfg)(n)]
-            sd = dict(iter_tensors(header, names))
-            self._params = self.jax.device_put(from_torch_state_dict(sd, cfg))
-            self._base = cfg
-            log(f"params from {path.name}: {len(names)} tensors in {time.time() - t:.1f} s")
+            ckpt = self.checkpoint()
+            t = time.time()
+            overrides = {k: getattr(cfg, k) for k in ("enable_camera", "enable_depth", "enable_point",
+                                                      "enable_track", "dtype")}
+            model, self._params = load_pretrained(ckpt, overrides=overrides)
+            self._base = dataclasses.replace(model.config, merge=None)
+            self.rep.put("placement", "params", {"devices": devices_of(self._params),
+                                                 "default_device": str(self.jax.devices()[0])})
+            log(f"params from {ckpt.name} (load_pretrained): {time.time() - t:.1f} s on {devices_of(self._params)}")
         return self._params
 
     def merge_config(self, method: str):
@@ -564,11 +597,11 @@ class JaxPhase(Phase):
         path = self.weights_file()
         if self.smoke:
             self.rep.put("weights", "file", {"path": str(path), "note": "smoke: the tiny fixture's weights"})
-            return None
-        if path.exists():  # same seed, same values: a rerun on a warm machine reuses the file
+        elif path.exists():  # same seed, same values: a rerun on a warm machine reuses the file
             self.rep.put("weights", "file", {"path": str(path), "bytes": path.stat().st_size, "reused": True})
-            return None
-        self.rep.put("weights", "file", write_weights(path))
+        else:
+            self.rep.put("weights", "file", write_weights(path))
+        self.checkpoint()  # converted once here: the rows load it with load_pretrained
 
 
 
@@ -694,6 +727,8 @@ class JaxPhase(Phase):
         out, rec = self.timed(VGGT(cfg).apply, params, images)
         finite = all(bool(jnp.all(jnp.isfinite(v))) for k, v in out.items()
                      if k != "images" and hasattr(v, "dtype"))
+        rec["output_devices"] = devices_of(out)
+        self.rep.put("placement", f"outputs:{method}@{frames}", {"devices": rec["output_devices"]})
         del out
         p = 1 + cfg.num_register_tokens + (self.scale.height // 14) * (self.scale.width // 14)
         rec.update({"method": method, "slot": slot, "frames": frames, "tokens": frames * p,

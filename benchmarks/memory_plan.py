@@ -67,7 +67,8 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     if target == "h100":
         from httm_jax.kernels.lowering import compile_for_h100
 
-        program = compile_for_h100(lambda p, x: model.apply(p, x), params, images, dump_dir=dump_dir)
+        program = compile_for_h100(lambda p, x: model.apply(p, x), params, images, dump_dir=dump_dir,
+                                   memory_only=True)
         mem = program.memory
         arguments, outputs, temp = mem["arguments"], mem["outputs"], mem["temp"]
         host = {k: v for k, v in mem.items() if k.startswith("host_")}

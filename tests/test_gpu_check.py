@@ -73,6 +73,10 @@ def test_smoke_run(tmp_path):
         row = data["latency"][f"{method}@2"]
         assert row["run_s"] > 0 and row["compile_s"] > 0 and row["outputs_finite"]
         assert row["compiled_memory"]["temp_size_in_bytes"] >= 0
+    # the weights come through load_pretrained (converted checkpoint) onto the default device, and so do outputs
+    placed = data["placement"]
+    assert placed["params"]["devices"] == [placed["params"]["default_device"]]
+    assert all(placed[f"outputs:{m}@2"]["devices"] == placed["params"]["devices"] for m in ("dense", "httm"))
     assert data["latency"]["dense@3"]["estimated"] is True and "note" in data["latency"]["dense@3"]
     split = data["split"]
     assert set(split["times_s"]) == {"matching", "aggregation_xla", "aggregation_pallas", "attention"}

@@ -365,15 +365,20 @@ def _memory(compiled) -> dict:
     return out
 
 
+# XLA options of a memory-only compile: cheaper LLVM and ptxas passes, after the buffer assignment (unchanged)
+MEMORY_ONLY_OPTIONS = {"xla_llvm_disable_expensive_passes": True, "xla_gpu_disable_gpuasm_optimizations": True}
+
+
 def compile_for_h100(fn, *avals, kernels: bool = False, dump_dir: str | os.PathLike | None = None,
-                     donate_argnums=()) -> H100Program:
+                     donate_argnums=(), memory_only: bool = False) -> H100Program:
     """Compile jax.jit(fn) for an H100 SXM on this machine (no GPU: see the module docstring).
 
     avals: pytrees of jax.ShapeDtypeStruct (or arrays) of the positional arguments; each leaf is placed on the
     compile-only H100 (a leaf already on a "pinned_host" NamedSharding stays in host memory). kernels=True also
     reports every kernel launch with its registers (XLA dumps the program into `dump_dir`, a temporary folder
-    when None); dump_dir alone keeps XLA's dump (buffer assignment, HLO, PTX) there. The persistent compilation
-    cache is bypassed: a cached program would dump nothing.
+    when None); dump_dir alone keeps XLA's dump (buffer assignment, HLO, PTX) there. memory_only: skip the
+    expensive LLVM and ptxas optimisations (same buffer assignment; the kernels are not the production ones).
+    The persistent compilation cache is bypassed: a cached program would dump nothing.
     """
     sharding = h100_sharding()
     placed = jax.tree_util.tree_map(lambda a: _place(a, sharding), avals)
@@ -386,7 +391,9 @@ def compile_for_h100(fn, *avals, kernels: bool = False, dump_dir: str | os.PathL
             dump.mkdir(parents=True, exist_ok=True)
         elif kernels:
             dump = pathlib.Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="h100_dump_")))
-        options = {} if dump is None else {"xla_dump_to": str(dump)}
+        options = dict(MEMORY_ONLY_OPTIONS) if memory_only else {}
+        if dump is not None:
+            options["xla_dump_to"] = str(dump)
         cache = jax.config.jax_enable_compilation_cache
         jax.config.update("jax_enable_compilation_cache", False)
         try:
