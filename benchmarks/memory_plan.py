@@ -16,6 +16,14 @@ H100 80 GB card less nothing; XLA GPU programs differ from CPU ones, so treat it
 
     python -m benchmarks.memory_plan --frames 2 4 8 --methods dense httm --dtypes bfloat16
 
+The H100 plan (`--target h100`): the same program compiled by XLA's GPU compiler for the compile-only H100 of
+httm_jax.kernels.lowering (deviceless: the jax CUDA plugin and ptxas, no GPU): XLA's GPU buffer assignment,
+what the card holds. Not in it: autotuned GEMM configs (defaults are used), the cuDNN workspace, CUB sort
+scratch (a fallback sort is planned), the CUDA context. ~1-4 min of compile and ~3 GB RAM per VGGT-1B row.
+
+    python -m benchmarks.memory_plan --target h100 --dtypes bfloat16 --params-dtype bfloat16 \
+        --kept-layers-dtype bfloat16 --mlp-chunk-tokens 32768 --frames 100 1000 --offload both
+
 Issue 16 follow-ups (options):
     --attention-only --with-projection --methods none dense httm
                               one attention call with the block's qkv projection in the program (where
@@ -316,8 +324,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--with-projection", action="store_true",
                     help="the attention call measured with its qkv projection (as in a block; method 'none': "
                          "the projection alone)")
-    ap.add_argument("--out", default=str(C.RESULTS / "memory_plan_cpu.json"))
+    ap.add_argument("--target", choices=("cpu", "h100"), default="cpu",
+                    help="compile for the local backend or the compile-only H100 (XLA's GPU buffer assignment; "
+                         "needs the jax CUDA plugin and ptxas: see httm_jax.kernels.lowering)")
+    ap.add_argument("--params-dtype", default=None, help="storage of the weights (default: fp32)")
+    ap.add_argument("--offload", choices=("no", "yes", "both"), default="no",
+                    help="offload_kept_layers: off, on, or a row of each")
+    ap.add_argument("--out", default=None, help="JSON path (default: results/memory_plan_{target}.json)")
     args = ap.parse_args(argv)
+    args.out = args.out or str(C.RESULTS / f"memory_plan_{args.target}.json")
     C.setup_jax(cache=False)
     if args.remat_check:
         res = {"remat": [remat_check(s, m, d, args.height, args.width) for s in args.frames for m in args.methods
@@ -340,13 +355,20 @@ def main(argv=None) -> dict:
     if args.mlp_chunk_tokens:
         base["mlp_chunk_tokens"] = args.mlp_chunk_tokens
     chunks = [int(c) for c in args.dpt_chunks.split(",")] if args.dpt_chunks else [None]
+    offloads = {"no": [False], "yes": [True], "both": [False, True]}[args.offload]
     gb = 1e9
     patch_hw = (args.height // 14, args.width // 14)
     result = {"machine": C.machine() if hasattr(C, "machine") else None, "height": args.height,
               "width": args.width, "budget_gb": args.budget_gb, "model": [], "attention": [], "plan": []}
+    result["target"] = args.target
+    if args.target == "h100":
+        result["machine"] = ("compile-only NVIDIA H100 80GB HBM3 (jax CUDA plugin, deviceless XLA GPU compile on "
+                             f"{result['machine'] or 'this CPU machine'}); no autotuning, cuDNN workspace not included")
     for chunk in chunks:
-        overrides = dict(base, **({} if chunk is None else {"dpt_frames_chunk": chunk}))
-        _plan(args, overrides, result, patch_hw, gb, attention=chunk == chunks[0])
+        for off in offloads:
+            overrides = dict(base, **({} if chunk is None else {"dpt_frames_chunk": chunk}),
+                             **({"offload_kept_layers": True} if off else {}))
+            _plan(args, overrides, result, patch_hw, gb, attention=chunk == chunks[0] and off == offloads[0])
         if len(chunks) > 1:
             print(f"dpt_frames_chunk={chunk} done", flush=True)
     print(f"wrote {args.out}")
@@ -359,7 +381,8 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
         for dtype in args.dtypes:
             rows = []
             for s in ([] if args.attention_only else args.frames):
-                r = model_memory(s, method, dtype, args.height, args.width, **overrides)
+                r = model_memory(s, method, dtype, args.height, args.width, target=args.target,
+                                 params_dtype=args.params_dtype, **overrides)
                 rows.append(r)
                 result["model"].append(r)
                 print(f"{method:8s} {dtype:8s} S={s:4d} total {r['total'] / gb:7.2f} GB  weights "
@@ -373,7 +396,7 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                                        "overrides": {k: str(v) for k, v in overrides.items()}})
                 print(f"  -> {icpt / gb:.2f} GB + {slope / 1e6:.1f} MB/frame: max {n} frames in "
                       f"{args.budget_gb} GB", flush=True)
-            for s in (args.attention_frames if attention else []):
+            for s in (args.attention_frames if attention and args.target == "cpu" else []):
                 a = attention_memory(s, method, dtype, patch_hw, projection=args.with_projection)
                 result["attention"].append(a)
                 print(f"{method:8s} {dtype:8s} one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "

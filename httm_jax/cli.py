@@ -209,6 +209,9 @@ def cmd_reconstruct(args) -> int:
             return pipeline.StagedForward(cfg, params, batch) if staged else pipeline.compile_forward(cfg, params,
                                                                                                       batch)
 
+        from httm_jax.device_memory import check_fits
+
+        check_fits(merged_cfg, params, n, batch.shape[2], batch.shape[3])  # before compiling: a clear error
         compiled = st.run("compile", _compile, merged_cfg)
         comparing = args.compare and args.merge != "none"
         runs: dict[str, list[float]] = {"merged": [], "dense": []}
@@ -637,8 +640,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 def console_main() -> None:
     """The `httm-vggt` entry point: Ctrl-C / SIGTERM / SIGHUP go to httm_jax.safety's guard (temporary
     folders removed, one line, exit 128 + signal; no exception inside XLA compilation), then main()."""
+    from httm_jax.device_memory import default_mem_fraction
     from httm_jax.safety import install_signal_guard
 
+    default_mem_fraction()  # JAX's allocator may take more than its default 75% of the GPU
     install_signal_guard("httm-vggt")
     sys.exit(main())
 

@@ -377,6 +377,8 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
       fps, max_frames: video sampling. frames_chunk: frames per DPT-head chunk (memory).
       on_step: progress callback (stage, done, total); given, the forward pass runs in steps (StagedForward:
         the same outputs) and it is called after each.
+    Raises httm_jax.device_memory.DeviceMemoryError (a ValueError) before compiling when the memory plan says
+    the run does not fit the GPU's allocator, naming the fix (XLA_PYTHON_CLIENT_MEM_FRACTION, offload, frames).
     """
     from httm_jax.models.vggt import VGGTConfig
 
@@ -391,6 +393,9 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
     if frames_chunk is not None:
         config = dataclasses.replace(config, dpt_frames_chunk=frames_chunk)
     batch = frames.images[None]
+    from httm_jax.device_memory import check_fits
+
+    check_fits(config, params, batch.shape[1], batch.shape[2], batch.shape[3])  # before compiling
     if on_step is not None:
         out = StagedForward(config, params, batch)(params, batch, on_step=on_step)
     else:
