@@ -23,14 +23,13 @@ MEM_FRACTION = "0.92"   # of the card for JAX's allocator: leaves room for the C
 PLAN_TOKENS = 1041      # tokens a frame at 518x392 (5 special + 28 x 37 patches): the plan's frames
 
 # Device bytes a frame (arguments + outputs + temporaries, less the weights) of VGGT-1B at 518x392, from the
-# H100 buffer assignment (benchmarks/results/memory_plan_h100.json; slope between its frame counts), keyed by
-# (compute dtype, kept-layers storage, kept layers in host memory). mlp_chunk_tokens=None rows; the merge
-# (dense / fastvggt / httm) moves the peak by < 1% (the kept layers and the residual stream dominate).
+# H100 buffer assignment (benchmarks/results/memory_plan_h100.json, httm rows), keyed by (compute dtype, kept
+# layers' storage, kept layers in host memory, MLP chunked: mlp_chunk_tokens set). The merge (dense / fastvggt
+# / httm) moves it by ~1%: the kept layers, the residual stream and the MLP hidden dominate.
 PER_FRAME_BYTES = {
-    ("bfloat16", "float32", False): 78_400_000,
-    ("bfloat16", "bfloat16", False): 57_100_000,
-    ("bfloat16", "float32", True): 35_800_000,
-    ("bfloat16", "bfloat16", True): 35_800_000,
+    ("bfloat16", "float32", False, False): 82_200_000,    # 100 frames, fp32 weights (1000 frames: ~78 MB)
+    ("bfloat16", "bfloat16", False, True): 50_500_000,    # 1000 frames, mlp_chunk_tokens=32768
+    ("bfloat16", "bfloat16", True, True): 52_400_000,     # offloaded: the device still holds a buffer copy
 }
 
 
@@ -52,7 +51,8 @@ def _weights(params) -> int:
 def estimate_bytes(config, params, frames: int, height: int, width: int) -> int | None:
     """Estimated device bytes of VGGT(config).apply(params, images [1, frames, height, width, 3]); None for a
     configuration the plan has not measured (e.g. dtype float32)."""
-    key = (config.dtype, getattr(config, "kept_layers_dtype", "float32"), bool(config.offload_kept_layers))
+    key = (config.dtype, getattr(config, "kept_layers_dtype", "float32"), bool(config.offload_kept_layers),
+           getattr(config, "mlp_chunk_tokens", None) is not None)
     per_frame = PER_FRAME_BYTES.get(key)
     if per_frame is None:
         return None

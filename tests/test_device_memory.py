@@ -15,8 +15,9 @@ def _params(nbytes):
 
 
 def test_estimate_is_weights_plus_the_plans_bytes_per_frame():
-    cfg = VGGTConfig(enable_track=False, dtype="bfloat16", kept_layers_dtype="bfloat16")
-    per = dm.PER_FRAME_BYTES[("bfloat16", "bfloat16", False)]
+    cfg = VGGTConfig(enable_track=False, dtype="bfloat16", kept_layers_dtype="bfloat16",
+                     mlp_chunk_tokens=32768)
+    per = dm.PER_FRAME_BYTES[("bfloat16", "bfloat16", False, True)]
     assert dm.estimate_bytes(cfg, _params(2 * GB), 1000, 392, 518) == 2 * GB + 1000 * per
     # a frame of 518x518 has 1374 tokens instead of 1041
     assert dm.estimate_bytes(cfg, _params(0), 10, 518, 518) == int(10 * per * 1374 / 1041)
@@ -29,7 +30,7 @@ def test_off_gpu_there_is_no_check():
 
 
 def test_a_run_over_the_allocators_share_names_the_fraction():
-    cfg = VGGTConfig(enable_track=False, dtype="bfloat16", kept_layers_dtype="bfloat16")
+    cfg = VGGTConfig(enable_track=False, dtype="bfloat16", kept_layers_dtype="bfloat16", mlp_chunk_tokens=32768)
     need = dm.estimate_bytes(cfg, _params(2 * GB), 1000, 392, 518)
     card = 85 * GB
     assert dm.check_fits(cfg, _params(2 * GB), 1000, 392, 518, limit=need, card=card) == need
