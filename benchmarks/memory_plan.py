@@ -5,7 +5,7 @@ storage) and abstract images, compiled for the local backend (CPU here), and `co
 gives the arguments (weights + images), the outputs and the temporaries of the program. The named parts:
 
     weights        the parameter bytes (fp32 storage)
-    kept layers    the aggregator's carried buffer of the layers the heads read ([n_out + 1, S, P, 2C])
+    kept layers    the aggregator's carried buffer of the layers the heads read ([n_out, S, P, 2C])
     attention      temporaries of one global-attention call alone ([1, H, S * P, E]; dense / fastvggt /
                    httm), compiled separately
     rest           total - weights - images - outputs - kept layers (frame blocks, MLPs, DPT chunks, ...)
@@ -88,7 +88,7 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))
     p_tok = 1 + cfg.num_register_tokens + (height // cfg.patch_size) * (width // cfg.patch_size)
     kept_dtype = jnp.dtype(getattr(cfg, "kept_layers_dtype", "float32"))
-    kept = (len(set(cfg.output_layers())) + 1) * frames * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
+    kept = len(set(cfg.output_layers())) * frames * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
     kept_on_device = 0 if cfg.offload_kept_layers and target == "h100" else kept
     total = arguments + outputs + temp
     return {

@@ -72,7 +72,7 @@ def test_only_requested_layers_are_returned(tiny, fixtures_dir):
     scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan" and e.params["length"] == 3]
     assert len(scans) == 1, "one scan over layers 0..2 (layers after the last requested one never run)"
     buf_shapes = [v.aval.shape for v in scans[0].outvars]
-    assert (3, 1, 2, 135, 2 * cfg.embed_dim) in buf_shapes  # 2 requested + 1 spare slot
+    assert (2, 1, 2, 135, 2 * cfg.embed_dim) in buf_shapes  # one slot per requested layer, no more
 
 
 def test_bad_output_layer(tiny):

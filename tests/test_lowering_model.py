@@ -115,7 +115,7 @@ def test_offloaded_kept_layers_go_to_pinned_host_for_h100(fixtures_dir):
     placed = [line for line in texts[True].splitlines() if "annotate_device_placement" in line]
     host = [line for line in placed if '_xla_buffer_placement = "pinned_host"' in line]
     assert host and "pinned_host" not in texts[False]
-    n_kept = len(set(_tiny(fixtures_dir).output_layers())) + 1  # the kept slots + the spare one
+    n_kept = len(set(_tiny(fixtures_dir).output_layers()))  # one slot per layer the heads read
     assert any(f"tensor<{n_kept}x1x2x" in line for line in host)  # the whole buffer starts on the host
     # the heads read device copies of what each needs, never a whole layer: the camera tokens [1, 2, 1, 2C]
     # and, per DPT step, one frame of each of its 4 layers [1, P, 2C] (2 heads x 4 layers)

@@ -163,7 +163,7 @@ def test_heads_never_read_a_whole_kept_layer():
     jaxpr = jax.make_jaxpr(lambda p, x: VGGT(cfg).apply(p, x))(params, images).jaxpr
     layer = (1, 3, 1 + cfg.num_register_tokens + 5 * 7, 2 * cfg.embed_dim)
     shapes = [tuple(v.aval.shape) for e in jaxpr.eqns for v in e.outvars]
-    assert (len(set(cfg.output_layers())) + 1,) + layer in shapes  # the buffer itself (the scan's output)
+    assert (len(set(cfg.output_layers())),) + layer in shapes  # the buffer itself (the scan's output)
     assert layer not in shapes, "a whole kept layer is sliced out of the buffer"
 
 

@@ -140,16 +140,16 @@ class Aggregator(nn.Module):
             return ({}, {}) if self.collect_stats else {}
 
         # One scan body per run of equal merge setting (usually one run). The layers the heads read are
-        # written into a carried buffer [n_out + 1, B, S, P, 2C] in place; every other layer writes the
-        # spare last slot, so nothing else is ever stacked.
+        # written into a carried buffer [n_out, B, S, P, 2C] in place, one slot each; every other layer writes
+        # the slot of the next layer the heads read, which overwrites it (layers after the last one read are
+        # never computed), so the buffer holds only what the heads read and nothing else is ever stacked.
         wanted = sorted(set(self.output_layers))
         stop_at = wanted[-1] + 1
-        slot_of = np.full((stop_at,), len(wanted), np.int32)
-        slot_of[wanted] = np.arange(len(wanted), dtype=np.int32)
+        slot_of = np.searchsorted(np.asarray(wanted), np.arange(stop_at)).astype(np.int32)
         merged = self.merged_layers()
         frame_block = self.block()
         kept = jnp.dtype(getattr(c, "kept_layers_dtype", "float32"))  # VGGTConfig.kept_layers_dtype
-        buf = jnp.zeros((len(wanted) + 1, b, s, n_tok, 2 * dim), kept)
+        buf = jnp.zeros((len(wanted), b, s, n_tok, 2 * dim), kept)
         offload = bool(getattr(c, "offload_kept_layers", False))  # VGGTConfig.offload_kept_layers
         to_buf = (lambda t: jax.device_put(t, jax.memory.Space.Host)) if offload else (lambda t: t)
         buf = to_buf(buf)
