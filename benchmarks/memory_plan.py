@@ -5,7 +5,7 @@ storage) and abstract images, compiled for the local backend (CPU here), and `co
 gives the arguments (weights + images), the outputs and the temporaries of the program. The named parts:
 
     weights        the parameter bytes (fp32 storage)
-    kept layers    the aggregator's carried buffer of the layers the heads read ([n_out + 1, S, P, 2C])
+    kept layers    the aggregator's carried buffer of the layers the heads read ([n_out, S, P, 2C])
     attention      temporaries of one global-attention call alone ([1, H, S * P, E]; dense / fastvggt /
                    httm), compiled separately
     rest           total - weights - images - outputs - kept layers (frame blocks, MLPs, DPT chunks, ...)
@@ -15,6 +15,14 @@ through the measured S gives the extrapolation, and the largest S that fits `--b
 H100 80 GB card less nothing; XLA GPU programs differ from CPU ones, so treat it as an estimate).
 
     python -m benchmarks.memory_plan --frames 2 4 8 --methods dense httm --dtypes bfloat16
+
+The H100 plan (`--target h100`): the same program compiled by XLA's GPU compiler for the compile-only H100 of
+httm_jax.kernels.lowering (deviceless: the jax CUDA plugin and ptxas, no GPU): XLA's GPU buffer assignment,
+what the card holds. Not in it: autotuned GEMM configs (defaults are used), the cuDNN workspace, CUB sort
+scratch (a fallback sort is planned), the CUDA context. ~1-4 min of compile and ~3 GB RAM per VGGT-1B row.
+
+    python -m benchmarks.memory_plan --target h100 --dtypes bfloat16 --params-dtype bfloat16 \
+        --kept-layers-dtype bfloat16 --mlp-chunk-tokens 32768 --frames 100 1000 --offload both
 
 Issue 16 follow-ups (options):
     --attention-only --with-projection --methods none dense httm
@@ -39,8 +47,13 @@ from benchmarks import _common as C
 from httm_jax.ops.config import merge_config
 
 
-def model_memory(frames: int, method: str, dtype: str, height: int, width: int, **overrides) -> dict:
-    """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames."""
+def model_memory(frames: int, method: str, dtype: str, height: int, width: int, target: str = "cpu",
+                 params_dtype: str | None = None, dump_dir: str | None = None, **overrides) -> dict:
+    """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames.
+
+    target "cpu": compiled for the local backend; "h100": for the compile-only H100 (XLA's GPU buffer
+    assignment, httm_jax.kernels.lowering.compile_for_h100). params_dtype: the weights' storage (None: fp32,
+    as `load_pretrained` gives them unless told a dtype). dump_dir: keep XLA's dump there (buffer assignment)."""
     import jax
     import jax.numpy as jnp
 
@@ -48,21 +61,37 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
 
     cfg = VGGTConfig(merge=merge_config(method), dtype=dtype, enable_track=False, **overrides)
     params = abstract_params(cfg)
+    if params_dtype is not None:
+        params = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.dtype(params_dtype)), params)
     images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
     model = VGGT(cfg)
     t0 = time.perf_counter()
-    compiled = jax.jit(lambda p, x: model.apply(p, x)).lower(params, images).compile()
-    m = compiled.memory_analysis()
+    host = {}
+    if target == "h100":
+        from httm_jax.kernels.lowering import compile_for_h100
+
+        program = compile_for_h100(lambda p, x: model.apply(p, x), params, images, dump_dir=dump_dir,
+                                   memory_only=True)
+        mem = program.memory
+        arguments, outputs, temp = mem["arguments"], mem["outputs"], mem["temp"]
+        host = {k: v for k, v in mem.items() if k.startswith("host_")}
+    elif target == "cpu":
+        m = jax.jit(lambda p, x: model.apply(p, x)).lower(params, images).compile().memory_analysis()
+        arguments, outputs, temp = m.argument_size_in_bytes, m.output_size_in_bytes, m.temp_size_in_bytes
+    else:
+        raise ValueError(f"target={target!r}: choose cpu or h100")
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))
     p_tok = 1 + cfg.num_register_tokens + (height // cfg.patch_size) * (width // cfg.patch_size)
     kept_dtype = jnp.dtype(getattr(cfg, "kept_layers_dtype", "float32"))
-    kept = (len(set(cfg.output_layers())) + 1) * frames * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
-    total = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+    kept = len(set(cfg.output_layers())) * frames * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
+    kept_on_device = 0 if cfg.offload_kept_layers and target == "h100" else kept
+    total = arguments + outputs + temp
     return {
-        "frames": frames, "method": method, "dtype": dtype, "overrides": {k: str(v) for k, v in overrides.items()},
-        "weights": weights, "images": frames * height * width * 3 * 4, "arguments": m.argument_size_in_bytes,
-        "outputs": m.output_size_in_bytes, "temp": m.temp_size_in_bytes, "kept_layers": kept,
-        "rest": total - m.argument_size_in_bytes - m.output_size_in_bytes - kept, "total": total,
+        "frames": frames, "method": method, "dtype": dtype, "target": target, "params_dtype": params_dtype or "float32",
+        "overrides": {k: str(v) for k, v in overrides.items()},
+        "weights": weights, "images": frames * height * width * 3 * 4, "arguments": arguments,
+        "outputs": outputs, "temp": temp, "kept_layers": kept, "kept_layers_on_device": kept_on_device, **host,
+        "rest": total - arguments - outputs - kept_on_device, "total": total,
         "compile_s": time.perf_counter() - t0,
     }
 
@@ -290,8 +319,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--with-projection", action="store_true",
                     help="the attention call measured with its qkv projection (as in a block; method 'none': "
                          "the projection alone)")
-    ap.add_argument("--out", default=str(C.RESULTS / "memory_plan_cpu.json"))
+    ap.add_argument("--target", choices=("cpu", "h100"), default="cpu",
+                    help="compile for the local backend or the compile-only H100 (XLA's GPU buffer assignment; "
+                         "needs the jax CUDA plugin and ptxas: see httm_jax.kernels.lowering)")
+    ap.add_argument("--params-dtype", default=None, help="storage of the weights (default: fp32)")
+    ap.add_argument("--offload", choices=("no", "yes", "both"), default="no",
+                    help="offload_kept_layers: off, on, or a row of each")
+    ap.add_argument("--out", default=None, help="JSON path (default: results/memory_plan_{target}.json)")
     args = ap.parse_args(argv)
+    args.out = args.out or str(C.RESULTS / f"memory_plan_{args.target}.json")
     C.setup_jax(cache=False)
     if args.remat_check:
         res = {"remat": [remat_check(s, m, d, args.height, args.width) for s in args.frames for m in args.methods
@@ -314,13 +350,20 @@ def main(argv=None) -> dict:
     if args.mlp_chunk_tokens:
         base["mlp_chunk_tokens"] = args.mlp_chunk_tokens
     chunks = [int(c) for c in args.dpt_chunks.split(",")] if args.dpt_chunks else [None]
+    offloads = {"no": [False], "yes": [True], "both": [False, True]}[args.offload]
     gb = 1e9
     patch_hw = (args.height // 14, args.width // 14)
     result = {"machine": C.machine() if hasattr(C, "machine") else None, "height": args.height,
               "width": args.width, "budget_gb": args.budget_gb, "model": [], "attention": [], "plan": []}
+    result["target"] = args.target
+    if args.target == "h100":
+        result["machine"] = ("compile-only NVIDIA H100 80GB HBM3 (jax CUDA plugin, deviceless XLA GPU compile on "
+                             f"{result['machine'] or 'this CPU machine'}); no autotuning, cuDNN workspace not included")
     for chunk in chunks:
-        overrides = dict(base, **({} if chunk is None else {"dpt_frames_chunk": chunk}))
-        _plan(args, overrides, result, patch_hw, gb, attention=chunk == chunks[0])
+        for off in offloads:
+            overrides = dict(base, **({} if chunk is None else {"dpt_frames_chunk": chunk}),
+                             **({"offload_kept_layers": True} if off else {}))
+            _plan(args, overrides, result, patch_hw, gb, attention=chunk == chunks[0] and off == offloads[0])
         if len(chunks) > 1:
             print(f"dpt_frames_chunk={chunk} done", flush=True)
     print(f"wrote {args.out}")
@@ -333,7 +376,8 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
         for dtype in args.dtypes:
             rows = []
             for s in ([] if args.attention_only else args.frames):
-                r = model_memory(s, method, dtype, args.height, args.width, **overrides)
+                r = model_memory(s, method, dtype, args.height, args.width, target=args.target,
+                                 params_dtype=args.params_dtype, **overrides)
                 rows.append(r)
                 result["model"].append(r)
                 print(f"{method:8s} {dtype:8s} S={s:4d} total {r['total'] / gb:7.2f} GB  weights "
@@ -347,7 +391,7 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                                        "overrides": {k: str(v) for k, v in overrides.items()}})
                 print(f"  -> {icpt / gb:.2f} GB + {slope / 1e6:.1f} MB/frame: max {n} frames in "
                       f"{args.budget_gb} GB", flush=True)
-            for s in (args.attention_frames if attention else []):
+            for s in (args.attention_frames if attention and args.target == "cpu" else []):
                 a = attention_memory(s, method, dtype, patch_hw, projection=args.with_projection)
                 result["attention"].append(a)
                 print(f"{method:8s} {dtype:8s} one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "

@@ -850,8 +850,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 def console_main() -> None:
     """The `httm-vggt` entry point: Ctrl-C / SIGTERM / SIGHUP go to httm_jax.safety's guard (temporary
     folders removed, one line, exit 128 + signal; no exception inside XLA compilation), then main()."""
+    from httm_jax.device_memory import default_mem_fraction
     from httm_jax.safety import install_signal_guard
 
+    default_mem_fraction()  # JAX's allocator may take more than its default 75% of the GPU
     install_signal_guard("httm-vggt")
     sys.exit(main())
 
