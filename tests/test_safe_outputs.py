@@ -19,7 +19,7 @@ from PIL import Image
 
 from httm_jax import cli, safety
 from httm_jax.safety import temps
-from httm_jax.utils import export
+from httm_jax.io import export
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

@@ -53,6 +53,22 @@ def test_rotation_known_answers():
     np.testing.assert_allclose(np.asarray(mat_to_quat(rz)), [0, 0, s, s], atol=1e-6)
 
 
+def test_mat_to_quat_in_float64_on_the_host():
+    """xp=np keeps the host's float64 (the COLMAP export's quaternions): the round trip is exact to 1e-12,
+    including the 180-degree turns, where float32 would leave ~1e-7."""
+    rng = np.random.default_rng(1)
+    q = _random_quats(rng, 200).astype(np.float64)
+    q[:3] = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]
+    q = np.where(q[:, 3:] < 0, -q, q) / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q.T
+    rot = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                    2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                    2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
+    out = mat_to_quat(rot, xp=np)
+    assert isinstance(out, np.ndarray) and out.dtype == np.float64
+    np.testing.assert_allclose(out, q, atol=1e-12)
+
+
 def test_quaternion_round_trip():
     rng = np.random.default_rng(0)
     q = _random_quats(rng, 500)

@@ -39,12 +39,10 @@ _COPYABLE = (".jpg", ".jpeg", ".png")                     # formats every splatt
 
 def rotation_to_quaternion_wxyz(rot: np.ndarray) -> np.ndarray:
     """[S, 3, 3] rotation matrices -> [S, 4] unit quaternions in COLMAP's order (w, x, y, z), w >= 0
-    (utils.rotation.mat_to_quat, reordered)."""
-    import jax
-
+    (utils.rotation.mat_to_quat in float64 on the host, reordered)."""
     from httm_jax.utils.rotation import mat_to_quat
 
-    xyzw = np.asarray(jax.jit(mat_to_quat)(np.asarray(rot, np.float32)), np.float64)
+    xyzw = mat_to_quat(np.asarray(rot, np.float64), xp=np)
     return xyzw[..., [3, 0, 1, 2]]
 
 
