@@ -64,7 +64,9 @@ def main(argv=None) -> dict:
     missing = lowering.deviceless_compile_missing()
     if missing:
         raise SystemExit(f"no H100 compile here: {missing}")
-    result = {"machine": C.machine() if hasattr(C, "machine") else None,
+    import os
+
+    result = {"machine": f"{os.cpu_count()}-core CPU machine, no GPU (compile only)",
               "device": "compile-only NVIDIA H100 80GB HBM3 (sm_90a), deviceless XLA GPU compile",
               "limits": vars(lowering.h100_limits()), "cases": {}}
     for name, (fn, avals) in cases().items():

@@ -27,9 +27,9 @@ PLAN_TOKENS = 1041      # tokens a frame at 518x392 (5 special + 28 x 37 patches
 # layers' storage, kept layers in host memory, MLP chunked: mlp_chunk_tokens set). The merge (dense / fastvggt
 # / httm) moves it by ~1%: the kept layers, the residual stream and the MLP hidden dominate.
 PER_FRAME_BYTES = {
-    ("bfloat16", "float32", False, False): 82_200_000,    # 100 frames, fp32 weights (1000 frames: ~78 MB)
-    ("bfloat16", "bfloat16", False, True): 50_500_000,    # 1000 frames, mlp_chunk_tokens=32768
-    ("bfloat16", "bfloat16", True, True): 52_400_000,     # offloaded: the device still holds a buffer copy
+    ("bfloat16", "float32", False, False): 69_400_000,    # the defaults, fp32 weights: 74.2 GB at 1000 frames
+    ("bfloat16", "bfloat16", False, True): 46_300_000,    # mlp_chunk_tokens=32768, bf16 weights: 48.6 GB at 1000
+    ("bfloat16", "bfloat16", True, True): 48_100_000,     # offloaded: the device still holds a buffer copy
 }
 
 
@@ -50,7 +50,9 @@ def _weights(params) -> int:
 
 def estimate_bytes(config, params, frames: int, height: int, width: int) -> int | None:
     """Estimated device bytes of VGGT(config).apply(params, images [1, frames, height, width, 3]); None for a
-    configuration the plan has not measured (e.g. dtype float32)."""
+    configuration the plan has not measured (e.g. dtype float32, or frames sharded over devices)."""
+    if getattr(config, "frame_axis", None) is not None:  # frame-sharded: the plan is of one device's whole run
+        return None
     key = (config.dtype, getattr(config, "kept_layers_dtype", "float32"), bool(config.offload_kept_layers),
            getattr(config, "mlp_chunk_tokens", None) is not None)
     per_frame = PER_FRAME_BYTES.get(key)

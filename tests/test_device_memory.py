@@ -22,6 +22,9 @@ def test_estimate_is_weights_plus_the_plans_bytes_per_frame():
     # a frame of 518x518 has 1374 tokens instead of 1041
     assert dm.estimate_bytes(cfg, _params(0), 10, 518, 518) == int(10 * per * 1374 / 1041)
     assert dm.estimate_bytes(VGGTConfig(enable_track=False), _params(0), 10, 392, 518) is None  # fp32: unmeasured
+    sharded = VGGTConfig(enable_track=False, dtype="bfloat16", kept_layers_dtype="bfloat16", mlp_chunk_tokens=32768,
+                         frame_axis="frames")
+    assert dm.estimate_bytes(sharded, _params(0), 10, 392, 518) is None      # per-device plan unknown
 
 
 def test_off_gpu_there_is_no_check():
