@@ -2,7 +2,7 @@
 
 `communication_bytes` states what one frame-sharded global-attention layer moves (dense and HTTM as
 `httm_jax.ops.sharded.frame_sharded_attention` runs them; FastVGGT as a static-shape scheme);
-`hlo_collectives` / `received_bytes` read the collectives of a compiled module so tests/test_sharding.py can
+`hlo_collectives` / `received_bytes` read the collectives of a compiled module so tests/parallel/test_sharding.py can
 check the two agree. Analysis only: nothing in the model imports this module.
 """
 

@@ -17,7 +17,7 @@ shard. Global attention, whose keys span the whole sequence, moves data inside `
     its top-r rank is global, and a cluster can hold tokens of any device). It runs the global-view op and
     leaves the partitioning to XLA.
 The bytes each moves: `httm_jax.analysis.comm.communication_bytes` (checked against the compiled HLO by
-tests/test_sharding.py).
+tests/parallel/test_sharding.py).
 
 Frame 0 (the reference frame: its own camera/register tokens, first-frame anchoring) lives on device 0.
 The special tokens are chosen in the global view before attention, so frame 0 keeps its own tokens.

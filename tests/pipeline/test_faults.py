@@ -29,7 +29,7 @@ from httm_jax import checkpoint as ckpt
 from httm_jax import cli, safety
 from httm_jax.utils import preprocess
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 FIX = ROOT / "tests" / "fixtures" / "tiny"
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from httm_jax.io.glb import GLB_FROM_WORLD
 from httm_jax.io.export import read_ply
-from tests.test_export_colmap import synthetic_recon
+from tests.io.test_export_colmap import synthetic_recon
 
 
 def test_glb_points_and_frustums_read_back_with_trimesh(tmp_path):

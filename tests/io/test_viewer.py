@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from httm_jax import cli
-from tests.test_export_colmap import synthetic_recon
+from tests.io.test_export_colmap import synthetic_recon
 
 pytestmark = pytest.mark.slow  # a headless chromium in a subprocess
 

@@ -1,14 +1,14 @@
 """Multi-process frame sharding (httm_jax.distributed): 2 processes x 2 CPU devices on 127.0.0.1 with JAX's
 own distributed runtime (gloo collectives), equal to the single-device model on the tiny golden weights.
 
-The workers are this file run as a script (`python tests/test_distributed.py --worker PID PORT DIR`); each
+The workers are this file run as a script (`python tests/parallel/test_distributed.py --worker PID PORT DIR`); each
 restores the orbax checkpoint with the replicated target sharding, feeds only its own frames and writes its
 outputs (its own frames, and every frame via the all-gather) to DIR/out_PID.npz.
 The same workers then run the model with HTTM on every global block (8 frames, 2 a device; spatial_block
 8 so the 4 x 5 patch grid of these small images merges; temporal_block 4 >= 2 frames a device, which
 `shard_local_config` makes one temporal group per device) and write its outputs of every frame; the test
 compares them with the single-device model under the same per-device config.
-Tolerance, both runs: as tests/test_sharding.py, max |sharded - single| <= 1e-5 * max |single| per output
+Tolerance, both runs: as tests/parallel/test_sharding.py, max |sharded - single| <= 1e-5 * max |single| per output
 (fp32, highest precision; only the summation order of attention over the gathered keys and of the global
 outlier selection's inputs differs). HTTM's discrete choices (matching argmax, outlier top-k) could flip on a
 near-tie between the two orders; the bound would catch a flip, and the test checks that HTTM changes the
@@ -25,7 +25,7 @@ import sys
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 FIXTURE = ROOT / "tests" / "fixtures" / "tiny"
 NUM_PROCESSES, DEVICES_PER_PROCESS, FRAMES = 2, 2, 4
 HEIGHT, WIDTH = 56, 70
@@ -42,7 +42,8 @@ def _httm_merge():
 
 
 def _worker(pid: int, port: int, folder: str) -> None:
-    from _jax_env import configure_jax  # tests/ is this script's folder
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
+    from _jax_env import configure_jax
 
     jax = configure_jax(DEVICES_PER_PROCESS)
     import numpy as np
@@ -186,4 +187,4 @@ if __name__ == "__main__":
     if len(sys.argv) == 5 and sys.argv[1] == "--worker":
         _worker(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
     else:
-        raise SystemExit("usage: python tests/test_distributed.py --worker PID PORT DIR")
+        raise SystemExit("usage: python tests/parallel/test_distributed.py --worker PID PORT DIR")

@@ -22,7 +22,7 @@ from convert import core as convert_core
 from httm_jax import checkpoint as ckpt
 from httm_jax import hub
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 FIX = ROOT / "tests" / "fixtures" / "tiny"
 REPO = "tiny-org/VGGT-tiny"
 C1, C2 = "1" * 40, "2" * 40

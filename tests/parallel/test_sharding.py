@@ -2,7 +2,7 @@
 
 The multi-device checks need several devices, which a CPU jax only fakes when XLA_FLAGS is set before jax
 starts; the test process already started jax with one device, so they run in a subprocess: this file run as
-a script (`python tests/test_sharding.py --worker OUT.json`) with 4 fake CPU devices, writing its results
+a script (`python tests/parallel/test_sharding.py --worker OUT.json`) with 4 fake CPU devices, writing its results
 as JSON for the tests below to assert on.
 
 Tolerances (fp32, highest matmul precision): sharded and single-device runs differ only in the summation
@@ -24,7 +24,7 @@ import subprocess
 import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 NUM_DEVICES = 4
 RTOL_MODEL = 1e-5
 RTOL_TRACK = 1e-4
@@ -35,7 +35,8 @@ HEIGHT, WIDTH = 56, 70
 
 # ============================================================================================ worker side
 def _worker(out_path: str) -> None:
-    from _jax_env import configure_jax  # tests/ is this script's folder
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
+    from _jax_env import configure_jax
 
     jax = configure_jax(NUM_DEVICES)
     import jax.numpy as jnp

@@ -15,7 +15,7 @@ from httm_jax.ops import HTTMConfig, attention, dense_attention, httm_attention
 from httm_jax.ops import matching as mt
 from httm_jax.ops import reorder as ro
 
-FIXTURE = pathlib.Path(__file__).parent / "fixtures" / "tiny"
+FIXTURE = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "tiny"
 
 
 def _temp(fn, *shapes):

@@ -14,7 +14,7 @@ import pytest
 
 from benchmarks import gpu_check
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _plan_items():

@@ -14,7 +14,7 @@ from PIL import Image
 from httm_jax import safety
 from httm_jax import cli, pipeline
 
-FIX = pathlib.Path(__file__).parent / "fixtures" / "tiny"
+FIX = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "tiny"
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 """`httm-vggt` end to end with the tiny model (tests/fixtures/tiny) on the bundled sample frames, every bad
-input, eval on a reconstruction's own geometry, and the bench argument checks (failure behaviour: tests/test_faults.py).
+input, eval on a reconstruction's own geometry, and the bench argument checks (failure behaviour: tests/pipeline/test_faults.py).
 
 Cost control: the model runs use a checkpoint converted (httm-vggt-convert) from the tiny golden weights, so
 nothing compiles an init; one small run uses random weights (hidden --config) to check the warning. Frames of
@@ -18,7 +18,7 @@ from httm_jax.io.export import read_ply, without_unusable_cameras
 from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
 
-FIX = pathlib.Path(__file__).parent / "fixtures" / "tiny"
+FIX = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "tiny"
 MERGE = "httm"
 
 
@@ -219,7 +219,7 @@ def test_checkpoint_whose_config_does_not_match(ckpt, tmp_path, capsys):
 
 
 def test_bench_argument_errors(capsys):
-    # the benchmark itself runs in tests/test_faults.py::test_bench_from_any_folder_without_the_checkout
+    # the benchmark itself runs in tests/pipeline/test_faults.py::test_bench_from_any_folder_without_the_checkout
     assert cli.main(["bench", "--frames", "two"]) == 1
     assert cli.main(["bench", "--merge", "tome"]) == 1
     assert cli.main(["bench", "--height", "30"]) == 1

@@ -2,7 +2,7 @@
 else the first device (the GPU of a GPU machine), where `jax.jit(model.apply)(params, images)` then runs.
 
 Two devices need XLA_FLAGS before jax starts, so the checks run in a subprocess: this file run as a script
-(`python tests/test_checkpoint_placement.py --worker CKPT OUT.json`) with 2 fake CPU devices, the second set as
+(`python tests/weights/test_checkpoint_placement.py --worker CKPT OUT.json`) with 2 fake CPU devices, the second set as
 the default device for part of it; it writes the devices it saw as JSON for the tests below.
 """
 
@@ -14,10 +14,11 @@ import pathlib
 import subprocess
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _worker(ckpt: str, out: str) -> None:
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
     from _jax_env import configure_jax
 
     jax = configure_jax(num_devices=2)

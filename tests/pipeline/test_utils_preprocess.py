@@ -14,7 +14,7 @@ from PIL import Image
 from httm_jax.pipeline import collect_image_paths
 from httm_jax.utils.preprocess import ImageLoadError, list_images, load_and_preprocess_images, target_size_hw
 
-INPUTS = pathlib.Path(__file__).parent / "fixtures" / "preprocess_inputs"
+INPUTS = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "preprocess_inputs"
 FILES = [INPUTS / "kitchen_00.png", INPUTS / "room_no_overlap_1.png"]
 
 
