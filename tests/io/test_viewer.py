@@ -121,4 +121,5 @@ def test_view_refuses_to_overwrite_and_names_a_bad_folder(page, tmp_path, capsys
     assert cli.main(["view", str(html.parent), "--quiet"]) == 1
     assert "--force" in capsys.readouterr().err
     assert cli.main(["view", str(tmp_path), "--quiet"]) == 1
-    assert "predictions.npz not found" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"no predictions found at {tmp_path}" in err and ".partial" not in err     # the user's path
