@@ -201,6 +201,7 @@ class _OneStep:
     def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
         import jax
 
+        check_batch(batch)
         out = jax.block_until_ready(self.compiled(params, batch))
         if on_step is not None:
             on_step("forward", 1, 1)
@@ -208,9 +209,8 @@ class _OneStep:
 
 
 def run_forward(forward, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
-    """One forward pass of a `compile_forward` result (the batch checked first: check_batch), waited for (so
-    that timings are real)."""
-    check_batch(batch)
+    """One forward pass of a `compile_forward` result, waited for (so that timings are real); both kinds of
+    result check the batch first (check_batch)."""
     return forward(params, batch, on_step=on_step)
 
 
