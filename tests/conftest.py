@@ -80,3 +80,18 @@ def tiny_track_checkpoint(tmp_path_factory):
     assert convert_main([str(tiny / "weights.safetensors"), str(d / "tiny"), "--config", str(d / "config.json"),
                          "-q"]) == 0
     return d / "tiny"
+
+
+@pytest.fixture
+def orbax_disk_full(monkeypatch):
+    """Call it to make orbax's Checkpointer.save fail as a full disk does (a partial chunk written, then
+    RESOURCE_EXHAUSTED with errno 28), for the converter's and the hub cache's disk-full tests."""
+    import orbax.checkpoint as ocp
+
+    def full(self, directory, *a, **k):
+        pathlib.Path(directory).mkdir(parents=True, exist_ok=True)
+        (pathlib.Path(directory) / "chunk").write_bytes(b"x" * 100)
+        raise ValueError(f'RESOURCE_EXHAUSTED: Error writing local file "{directory}/x/0": No space left on '
+                         "device [os_error_code='28']")
+
+    return lambda: monkeypatch.setattr(ocp.Checkpointer, "save", full)

@@ -147,7 +147,7 @@ def _mount_tmpfs(path: pathlib.Path, size: str) -> bool:
 
 
 @pytest.mark.slow
-def test_disk_full_during_the_orbax_write(tiny_src, tmp_path, capsys, monkeypatch):
+def test_disk_full_during_the_orbax_write(tiny_src, tmp_path, capsys, orbax_disk_full):
     """The real converter entry point (`python -m convert.cli`) onto a 2 MB tmpfs (the tiny checkpoint needs
     ~9 MB); without mount rights, the error tensorstore raises on ENOSPC is injected in-process."""
     src, cfg = tiny_src
@@ -160,15 +160,7 @@ def test_disk_full_during_the_orbax_write(tiny_src, tmp_path, capsys, monkeypatc
                                 str(cfg), "-q"], env=env, capture_output=True, text=True, timeout=300)
             rc, err = r.returncode, r.stderr
         else:
-            import orbax.checkpoint as ocp
-
-            def full(self, directory, *a, **k):
-                pathlib.Path(directory).mkdir(parents=True, exist_ok=True)
-                (pathlib.Path(directory) / "chunk").write_bytes(b"x" * 100)
-                raise ValueError(f'RESOURCE_EXHAUSTED: Error writing local file "{directory}/x/0": No space left '
-                                 "on device [os_error_code='28']")
-
-            monkeypatch.setattr(ocp.Checkpointer, "save", full)
+            orbax_disk_full()
             rc, err = _convert(src, small / "ck", cfg), capsys.readouterr().err
         assert rc == 1, err
         lines = _our_lines(err)

@@ -284,20 +284,11 @@ def test_two_processes_converting_at_once(repo, env, reference):
     _assert_same(ckpt.load_pretrained(entry), reference)
 
 
-def test_disk_full_while_converting_leaves_nothing(repo, env, monkeypatch):
-    import orbax.checkpoint as ocp
-
+def test_disk_full_while_converting_leaves_nothing(repo, env, orbax_disk_full):
     from httm_jax.safety import OutputWriteError
 
     _, cache = env
-
-    def full(self, directory, *a, **k):
-        pathlib.Path(directory).mkdir(parents=True, exist_ok=True)
-        (pathlib.Path(directory) / "chunk").write_bytes(b"x" * 100)
-        raise ValueError(f'RESOURCE_EXHAUSTED: Error writing local file "{directory}/x/0": No space left on '
-                         "device [os_error_code='28']")
-
-    monkeypatch.setattr(ocp.Checkpointer, "save", full)
+    orbax_disk_full()
     with pytest.raises(OutputWriteError) as e:
         hub.load_pretrained(REPO, progress=False)
     assert "no space left on device" in e.value.strerror and "HTTM_JAX_CACHE" in e.value.strerror
