@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import time
 from typing import Any, Callable, Optional, Sequence
@@ -148,19 +147,6 @@ def remove_if_empty(out: pathlib.Path) -> None:
         pass
 
 
-def write_text(path: pathlib.Path, text: str) -> None:
-    """Write a file of ours atomically: a temporary sibling renamed over it (removed on any error)."""
-    tmp = safety.temp_sibling(path)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException as e:
-        tmp.unlink(missing_ok=True)
-        if isinstance(e, OSError):
-            raise safety.write_error(e, path) from None
-        raise
-
-
 def read_row(out: pathlib.Path, key: str, scene: str, cfg: dict) -> Optional[dict]:
     """The finished row of `scene` under run `key` if its stored configuration equals `cfg`."""
     p = out / "runs" / key / _slug(scene) / "row.json"
@@ -242,8 +228,9 @@ def table_markdown(runs: list[dict]) -> str:
 def write_summary(out: pathlib.Path) -> dict:
     runs = collect(out)
     res = {"protocol": PROTOCOL_VERSION, "runs": runs}
-    write_text(out / "results.json", safety.dumps_strict(res, indent=1) + "\n")
-    write_text(out / "table.md", table_markdown(runs))
+    # files of ours inside our folder (checked before the work): replaced atomically, no second check
+    safety.write_output_file(out / "results.json", safety.dumps_strict(res, indent=1) + "\n", check=False)
+    safety.write_output_file(out / "table.md", table_markdown(runs), check=False)
     return res
 
 
