@@ -31,7 +31,8 @@ from typing import Any, Callable, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from httm_jax.io.video import is_video, read_video_frames
-from httm_jax.io.export import read_predictions, without_unusable_cameras, write_reconstruction
+from httm_jax.io.export import without_unusable_cameras, write_reconstruction
+from httm_jax.utils.predictions import read_predictions
 from httm_jax.utils.preprocess import (IMAGE_EXTENSIONS, check_readable_file, identity_transform, intrinsics_to_original,
                                        list_images, load_and_preprocess_images, preprocess_image,
                                        preprocess_steps, preprocess_transform, to_processed)
@@ -439,7 +440,7 @@ class Reconstruction:
 
     @classmethod
     def load(cls, folder: PathLike) -> "Reconstruction":
-        """Read back a folder written by save (or its predictions.npz; io.export.read_predictions)."""
+        """Read back a folder written by save (or its predictions.npz; utils.predictions.read_predictions)."""
         z = read_predictions(folder, required=cls.ARRAYS + ("frames",))
         return cls(**{k: z[k] for k in cls.ARRAYS}, frame_names=[str(x) for x in z["frames"]],
                    original_size_wh=z.get("original_size_wh"), mode=str(z.get("mode", "crop")),

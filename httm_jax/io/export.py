@@ -5,13 +5,9 @@ renames it into place only when every file is complete, so a failure never leave
 An existing non-empty `out_dir` is replaced only with `force=True` (and then only after the new one is
 complete).
 
-predictions.npz (frames S, processed image H x W; float32 unless noted):
-  depth [S, H, W, 1], depth_conf [S, H, W], world_points [S, H, W, 3] (point head), world_points_conf
-  [S, H, W], world_points_from_depth [S, H, W, 3] (depth unprojected with the predicted cameras),
-  extrinsics [S, 3, 4] (camera-from-world, OpenCV axes), intrinsics [S, 3, 3] (pixels of the processed image),
-  pose_enc [S, 9], images [S, H, W, 3] uint8 (the processed frames), frames [S] str (input file names),
-  original_size_wh [S, 2] int (input image sizes), mode str ("crop" | "pad"), frame_times [S] float64
-  (seconds into the source video; video input only).
+predictions.npz holds the fields of httm_jax.utils.predictions (depth, confidences, points, cameras, the
+processed frames, their names and preprocessing), checked with `check_predictions` before anything is
+written; `utils.predictions.read_predictions` is the one reader of it.
 """
 
 from __future__ import annotations
@@ -32,6 +28,7 @@ CONVENTION = (
 
 from httm_jax import safety
 from httm_jax.utils.metrics import confidence_mask
+from httm_jax.utils.predictions import check_predictions
 
 OutputExistsError = safety.UnsafeOutputError      # a ValueError: existing, not-ours or unsafe --out
 
@@ -313,22 +310,6 @@ def write_preview(path: str | os.PathLike, depth: np.ndarray, extrinsics: np.nda
 
 # ---------------------------------------------------------------- everything
 
-def read_predictions(path: str | os.PathLike, required: Sequence[str] = ()) -> dict[str, np.ndarray]:
-    """The one reader of a saved reconstruction: a folder written by `httm-vggt reconstruct` (or its
-    predictions.npz) -> {name: array} of predictions.npz (see the module docstring). `required`: names that
-    must be present (a ValueError names the missing ones)."""
-    p = pathlib.Path(path)
-    npz = p / "predictions.npz" if p.is_dir() else p
-    if not npz.is_file():
-        raise ValueError(f"no predictions found at {path}: pass a folder written by `httm-vggt reconstruct` "
-                         "or its predictions.npz")
-    with np.load(npz, allow_pickle=False) as z:
-        missing = [k for k in required if k not in z]
-        if missing:
-            raise ValueError(f"{npz} is missing {missing}: not written by `httm-vggt reconstruct`?")
-        return {k: z[k] for k in z.files}
-
-
 def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndarray], frame_names: Sequence[str],
                          conf_threshold: float = 50.0, max_points: int | None = 2_000_000, force: bool = False,
                          preview: bool = True, meta: Mapping[str, Any] | None = None,
@@ -385,6 +366,7 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
     arrays["frames"] = np.asarray([str(n) for n in frame_names])
     if frame_times is not None:
         arrays["frame_times"] = np.asarray(frame_times, np.float64)
+    arrays = check_predictions(arrays, "reconstruction")     # what read_predictions will accept
 
     if points_source == "depth":
         # frames whose camera cannot place a depth point contribute their point-head points instead

@@ -57,6 +57,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 
 from httm_jax.utils.metrics import pose_metrics, reconstruction_metrics
+from httm_jax.utils.predictions import ArrayInputError, check_field, open_npz, read_field, read_predictions, reason
 from httm_jax.utils.preprocess import source_pixel_coords
 
 _DEPTH_EXT = (".png", ".npy")
@@ -91,76 +92,13 @@ class GroundTruth:
 
 # ---------------------------------------------------------------- validation
 
-class EvalInputError(ValueError):
-    """A prediction or ground-truth field that cannot be evaluated: one line naming the file, the field, its
-    shape / dtype and what is expected."""
-
-
-def _open_npz(p: pathlib.Path, what: str):
-    """np.load(p) for a zip of arrays, or an EvalInputError saying what p is instead."""
-    import zipfile
-
-    if not p.is_file():
-        raise EvalInputError(f"{what} {p} is not a regular file")
-    try:
-        d = np.load(p, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise EvalInputError(f"{what} {p} is not a readable .npz of arrays ({_reason(e)}): write it with "
-                             "numpy.savez") from None
-    if not isinstance(d, np.lib.npyio.NpzFile):
-        raise EvalInputError(f"{what} {p} holds one array, not an .npz of named arrays: write it with numpy.savez")
-    return d
-
-
-def _reason(e: BaseException) -> str:
-    text = str(e)
-    if "pickle" in text.lower() or "object" in text.lower():
-        return "it holds pickled Python objects, which are not loaded"
-    return text.splitlines()[0][:120] if text else type(e).__name__
-
-
-def _field(d, p: pathlib.Path, name: str) -> np.ndarray:
-    """d[name] as an array; a field of Python objects is an EvalInputError naming it."""
-    try:
-        return np.asarray(d[name])
-    except (ValueError, OSError, EOFError) as e:
-        raise EvalInputError(f"{p}: field `{name}` cannot be read ({_reason(e)}); store numbers / strings") from None
-
-
-def check_field(src: Any, name: str, a: np.ndarray, expected: str, *, ndim: Sequence[int], lead: Optional[int] = None,
-                tail: Sequence[Optional[int]] = (), kind: str = "float", finite: bool = False) -> np.ndarray:
-    """Validate one array field; an EvalInputError names src, the field, its shape and `expected`.
-
-    ndim: allowed numbers of axes; lead: the frame count S the first axis must have; tail: required sizes of
-    the last axes (None: any); kind: "float" (real numbers), "int", "bool" (0/1 or bool), "str";
-    finite: NaN / Inf refused (with their count).
-    """
-    a = np.asarray(a)
-    desc = f"{src}: `{name}` has shape {list(a.shape)} ({a.dtype})"
-    tail_ok = a.ndim >= len(tail) and all(t is None or a.shape[a.ndim - len(tail) + i] == t
-                                          for i, t in enumerate(tail))
-    if a.ndim not in ndim or not tail_ok:
-        raise EvalInputError(f"{desc}; expected {expected}")
-    if lead is not None and a.shape[0] != lead:
-        raise EvalInputError(f"{desc}: {a.shape[0]} frames, but there are {lead}; expected {expected}")
-    ok = {"float": a.dtype.kind in "fiub", "int": a.dtype.kind in "iu", "bool": a.dtype.kind in "biu",
-          "str": a.dtype.kind in "US"}[kind]
-    if not ok:
-        raise EvalInputError(f"{desc}: dtype {a.dtype} is not {kind}; expected {expected}")
-    if finite and a.dtype.kind == "f":
-        bad = a.size - int(np.count_nonzero(np.isfinite(a)))
-        if bad:
-            raise EvalInputError(f"{desc}: {bad:,} NaN/Inf values; expected finite {expected}")
-    return a
-
-
 def check_intrinsics(src: Any, k: np.ndarray, s: int) -> np.ndarray:
-    """[S, 3, 3] finite intrinsics with positive focal lengths (else EvalInputError naming the frames)."""
+    """[S, 3, 3] finite intrinsics with positive focal lengths (else ArrayInputError naming the frames)."""
     k = check_field(src, "intrinsics", k, "[S, 3, 3] pixel intrinsics K", ndim=(3,), lead=s, tail=(3, 3),
                     finite=True).astype(np.float64)
     bad = np.nonzero(~((k[:, 0, 0] > 0) & (k[:, 1, 1] > 0)))[0]
     if bad.size:
-        raise EvalInputError(f"{src}: `intrinsics` of frame(s) {bad[:5].tolist()} have a focal length <= 0 "
+        raise ArrayInputError(f"{src}: `intrinsics` of frame(s) {bad[:5].tolist()} have a focal length <= 0 "
                              f"(fx {k[bad[0], 0, 0]:g}, fy {k[bad[0], 1, 1]:g}); expected positive fx, fy in pixels")
     return k
 
@@ -170,7 +108,7 @@ def check_extrinsics(src: Any, e: np.ndarray) -> np.ndarray:
     e = check_field(src, "extrinsics", e, "[S, 3, 4] or [S, 4, 4] camera-from-world matrices (one frame: "
                     "extrinsics[None])", ndim=(3,), tail=(None, 4), finite=True)
     if e.shape[1] not in (3, 4) or e.shape[0] == 0:
-        raise EvalInputError(f"{src}: `extrinsics` has shape {list(e.shape)}; expected [S, 3, 4] or [S, 4, 4] with "
+        raise ArrayInputError(f"{src}: `extrinsics` has shape {list(e.shape)}; expected [S, 3, 4] or [S, 4, 4] with "
                              "S >= 1")
     return e[:, :3, :].astype(np.float64)
 
@@ -191,48 +129,24 @@ def non_finite_metrics(res: Mapping[str, Any]) -> list[str]:
 # ---------------------------------------------------------------- loading
 
 def load_prediction(path: str | os.PathLike) -> Prediction:
-    """Read a reconstruct output folder or its predictions.npz; every field is validated (shape, dtype)."""
-    p = pathlib.Path(path)
-    if p.is_dir():
-        p = p / "predictions.npz"
-    if not p.is_file():
-        raise ValueError(f"no predictions found at {path}: pass a folder written by `httm-vggt reconstruct` "
-                         "or its predictions.npz")
-    with _open_npz(p, "prediction") as d:
-        need = [k for k in ("extrinsics", "world_points") if k not in d]
-        if need:
-            raise ValueError(f"{p} lacks {need}: it was not written by `httm-vggt reconstruct`")
-        get = lambda k: _field(d, p, k) if k in d else None  # noqa: E731
-        wp = check_field(p, "world_points", get("world_points"), "[S, H, W, 3] points", ndim=(4,), tail=(3,))
-        s, h, w = wp.shape[:3]
-        ext = check_field(p, "extrinsics", get("extrinsics"), f"[S, 3, 4] = [{s}, 3, 4] camera-from-world",
-                          ndim=(3,), lead=s, tail=(3, 4))
-        grid = f"[S, H, W] = {[s, h, w]}"
-        if "world_points_from_depth" in d:
-            pdepth = check_field(p, "world_points_from_depth", get("world_points_from_depth"),
-                                 f"[S, H, W, 3] = {[s, h, w, 3]}", ndim=(4,), lead=s, tail=(h, w, 3))
-        elif all(k in d for k in ("depth", "intrinsics")):
-            dep = check_field(p, "depth", get("depth"), f"{grid} or [S, H, W, 1]", ndim=(3, 4), lead=s)
-            dep = dep[..., 0] if dep.ndim == 4 else dep
-            check_field(p, "depth", dep, grid, ndim=(3,), lead=s, tail=(h, w))
-            k = check_field(p, "intrinsics", get("intrinsics"), "[S, 3, 3]", ndim=(3,), lead=s, tail=(3, 3))
-            pdepth = _unproject(dep, k, ext)
-        else:
-            pdepth = wp
-        conf = {}
-        for name in ("depth_conf", "world_points_conf"):
-            conf[name] = (check_field(p, name, get(name), grid, ndim=(3,), lead=s, tail=(h, w)) if name in d
-                          else np.ones((s, h, w), np.float32))
-        size = get("original_size_wh")
-        if size is not None:
-            size = check_field(p, "original_size_wh", size, f"[S, 2] = [{s}, 2] image sizes (w, h)", ndim=(2,), lead=s,
-                               tail=(2,), kind="int")
-        mode = get("mode")
-        if mode is not None:
-            mode = str(check_field(p, "mode", mode, '"crop" or "pad"', ndim=(0,), kind="str"))
-        return Prediction(frames=check_frames(p, get("frames"), s), extrinsics=ext, points_depth=pdepth,
-                          points_map=wp, depth_conf=conf["depth_conf"], points_conf=conf["world_points_conf"],
-                          original_size_wh=size, mode=mode)
+    """Read a reconstruct output folder or its predictions.npz (utils.predictions.read_predictions: every
+    field validated, shape and dtype) -> Prediction. Depth points: world_points_from_depth, else depth
+    unprojected with intrinsics and extrinsics, else the point head's world_points."""
+    z = read_predictions(path, required=("extrinsics", "world_points"))
+    wp, ext = z["world_points"], z["extrinsics"]
+    s, h, w = wp.shape[:3]
+    if "world_points_from_depth" in z:
+        pdepth = z["world_points_from_depth"]
+    elif "depth" in z and "intrinsics" in z:
+        pdepth = _unproject(z["depth"][..., 0], z["intrinsics"], ext)
+    else:
+        pdepth = wp
+    conf = {name: z[name] if name in z else np.ones((s, h, w), np.float32)
+            for name in ("depth_conf", "world_points_conf")}
+    return Prediction(frames=check_frames(path, z.get("frames"), s), extrinsics=ext, points_depth=pdepth,
+                      points_map=wp, depth_conf=conf["depth_conf"], points_conf=conf["world_points_conf"],
+                      original_size_wh=z.get("original_size_wh"),
+                      mode=str(z["mode"]) if "mode" in z else None)
 
 
 def _read_matrix(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarray:
@@ -250,7 +164,7 @@ def _read_depth(path: pathlib.Path, depth_scale: float) -> np.ndarray:
         try:
             d = np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as e:
-            raise EvalInputError(f"depth map {path} is not a readable .npy array ({_reason(e)})") from None
+            raise ArrayInputError(f"depth map {path} is not a readable .npy array ({reason(e)})") from None
         if d.ndim == 3 and d.shape[-1] == 1:
             d = d[..., 0]
         d = check_field(path, "depth", d, "[h, w] float metres", ndim=(2,)).astype(np.float64)
@@ -356,10 +270,10 @@ def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
 
 def _load_gt_npz(p: pathlib.Path) -> GroundTruth:
     """An .npz ground truth, every field validated up front (shape, dtype, finiteness; see the docstring)."""
-    with _open_npz(p, "ground truth") as d:
+    with open_npz(p, "ground truth") as d:
         if "extrinsics" not in d:
             raise ValueError(f"{p} lacks `extrinsics` [S, 3, 4] (camera-from-world)")
-        get = lambda k: _field(d, p, k) if k in d else None  # noqa: E731
+        get = lambda k: read_field(d, p, k) if k in d else None  # noqa: E731
         ext = check_extrinsics(p, get("extrinsics"))
         s = ext.shape[0]
         frames = check_frames(p, get("frames"), s)
