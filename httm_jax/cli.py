@@ -514,9 +514,9 @@ def cmd_study(args) -> int:
     for p in paths:
         with Image.open(p) as im:
             original_wh.append(im.size)
-    extra = {"original_size_wh": np.asarray(original_wh, np.int64), "mode": np.asarray(args.mode)}
     res = study.run_study(config, params, images[None], variants, gt=args.gt, frame_names=[p.name for p in paths],
-                          repeats=args.repeats, log=err_console.print, prediction_extra=extra,
+                          repeats=args.repeats, log=err_console.print,
+                          original_size_wh=np.asarray(original_wh, np.int64), mode=args.mode,
                           eval_kwargs={"depth_scale": args.depth_scale, "pose_convention": args.pose_convention})
     res.update(title=f"{pathlib.Path(args.images[0]).name if args.images else 'samples'} ({len(paths)} frames)",
                random_weights=random_weights, checkpoint=args.checkpoint)

@@ -469,7 +469,8 @@ def _bilinear(img: np.ndarray, uv: np.ndarray, transform: np.ndarray, hw) -> tup
 
 def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Reconstruction:
     """Model outputs (batch 1) + their Frames -> Reconstruction: cameras decoded from the pose encoding
-    (intrinsics in pixels of the processed frames), depth unprojected to world points."""
+    (intrinsics in pixels of the processed frames), depth unprojected to world points. A model without a
+    point head (no world_points in outputs) gets those depth points, with depth_conf, as its point map."""
     from httm_jax.utils.geometry import unproject_depth_map_to_point_map
     from httm_jax.utils.pose_enc import pose_encoding_to_extri_intri
 
@@ -480,11 +481,15 @@ def decode(outputs: Mapping[str, Any], frames: Frames, mode: str = "crop") -> Re
     depth = f32(outputs["depth"])
     ext, intr = np.asarray(ext, np.float32), np.asarray(intr, np.float32)
     images_u8 = np.clip(np.round(frames.images * 255.0), 0, 255).astype(np.uint8)
+    depth_conf = f32(outputs["depth_conf"])
+    depth_points = without_unusable_cameras(unproject_depth_map_to_point_map(depth, ext, intr), ext, intr)
+    point_head = "world_points" in outputs
     return Reconstruction(
-        depth=depth, depth_conf=f32(outputs["depth_conf"]), world_points=f32(outputs["world_points"]),
-        world_points_conf=f32(outputs["world_points_conf"]),
-        world_points_from_depth=without_unusable_cameras(unproject_depth_map_to_point_map(depth, ext, intr), ext, intr),
-        extrinsics=ext, intrinsics=intr, pose_enc=pose_enc, images=images_u8, frame_names=list(frames.names),
+        depth=depth, depth_conf=depth_conf,
+        world_points=f32(outputs["world_points"]) if point_head else depth_points,
+        world_points_conf=f32(outputs["world_points_conf"]) if point_head else depth_conf,
+        world_points_from_depth=depth_points, extrinsics=ext, intrinsics=intr, pose_enc=pose_enc, images=images_u8,
+        frame_names=list(frames.names),
         original_size_wh=frames.original_size_wh, mode=mode,
         frame_times=None if frames.times_s is None else np.asarray(frames.times_s, np.float64),
         preprocess=frames.transforms, sources=frames.paths, originals=frames.originals)

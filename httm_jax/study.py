@@ -5,8 +5,9 @@ VGGTConfig with its merge) and records for each:
 
 - error against dense: relative L2 error of depth, world points and pose encodings, and the relative pose
   errors of the decoded cameras (RRA/RTA/AUC@30 of `utils.metrics.pose_metrics` with dense as the truth);
-- error against ground truth when `gt` is given (the reconstruction written to a scratch folder and scored by
-  `utils.evaluation.evaluate`, as `httm-vggt eval` does), for dense as well;
+- error against ground truth when `gt` is given (the reconstruction written to a temporary folder as
+  `httm-vggt reconstruct` writes it and scored by `utils.evaluation.evaluate`, as `httm-vggt eval` does), for
+  dense as well;
 - tokens kept per merged global layer (query rows, keys; mean over heads), merge quality per layer (10th
   percentile of the src-to-dst cosine, higher is better);
 - attention cost: analytic FLOPs of all global attention calls (the two attention matmuls on the kept rows
@@ -293,30 +294,28 @@ def _cameras(out, hw):
     return np.asarray(ext, np.float64), np.asarray(intr, np.float64)
 
 
-def _gt_metrics(out, images, frame_names, gt, scratch: pathlib.Path, name: str, eval_kwargs) -> dict:
-    """Write the reconstruction as `httm-vggt reconstruct` would (predictions.npz) and score it."""
+def _gt_metrics(out, images, frame_names, gt, folder: pathlib.Path, eval_kwargs, original_size_wh=None,
+               mode: str = "crop") -> dict:
+    """Write the reconstruction into `folder` exactly as `httm-vggt reconstruct` does (pipeline.decode ->
+    Reconstruction.save: predictions.npz, points.ply, cameras.json) and score it as `httm-vggt eval` does
+    (utils.evaluation.evaluate). out: model outputs (batch 1); images [1, S, H, W, 3] in [0, 1];
+    original_size_wh [S, 2] the input image sizes (None: unknown, then a GT of depth maps cannot be sampled)."""
+    from httm_jax import pipeline
     from httm_jax.utils.evaluation import evaluate
-    from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 
-    hw = images.shape[2:4]
-    ext, intr = _cameras(out, hw)
-    depth = np.asarray(out["depth"], np.float32)[0]
-    d = scratch / name
-    d.mkdir(parents=True, exist_ok=True)
-    pdepth = np.asarray(unproject_depth_map_to_point_map(depth, ext, intr), np.float32)
-    dconf = np.asarray(out["depth_conf"])[0]
-    np.savez(d / "predictions.npz", frames=np.asarray(frame_names), extrinsics=ext.astype(np.float32),
-             intrinsics=intr.astype(np.float32), depth=depth, depth_conf=dconf,
-             world_points=np.asarray(out["world_points"])[0] if "world_points" in out else pdepth,
-             world_points_conf=np.asarray(out["world_points_conf"])[0] if "world_points_conf" in out else dconf,
-             world_points_from_depth=pdepth, **eval_kwargs.pop("prediction_extra", {}))
-    return evaluate(d, gt, **eval_kwargs)
+    frames = pipeline.Frames(images=images[0], names=list(frame_names), original_size_wh=original_size_wh)
+    pipeline.decode(out, frames, mode).save(folder, preview=False)
+    return evaluate(folder, gt, **eval_kwargs)
 
 
 def run_study(config, params, images, variants: Sequence[Mapping], *, gt=None, frame_names=None,
               time_layer: Optional[int] = None, repeats: int = 2, log=print, eval_kwargs=None,
-              prediction_extra=None) -> dict:
-    """Dense reference + every variant on `images` [1, S, H, W, 3]; see the module doc. -> JSON-able dict."""
+              original_size_wh=None, mode: str = "crop") -> dict:
+    """Dense reference + every variant on `images` [1, S, H, W, 3]; see the module doc. -> JSON-able dict.
+
+    With `gt`: eval_kwargs go to utils.evaluation.evaluate; original_size_wh [S, 2] (the input images'
+    sizes) and mode (their preprocessing, "crop" | "pad") are recorded in each scored predictions.npz as
+    `httm-vggt reconstruct` records them (a GT of depth maps is sampled through them)."""
     from httm_jax.utils.metrics import pose_metrics
 
     images = np.asarray(images, np.float32)
@@ -331,14 +330,13 @@ def run_study(config, params, images, variants: Sequence[Mapping], *, gt=None, f
     qkv = global_qkv(config, params, images, layer)
     ref_ext, _ = _cameras(ref, images.shape[2:4])
     frame_names = list(frame_names or [f"{i:06d}" for i in range(s)])
-    scratch = pathlib.Path(tempfile.mkdtemp(prefix="httm_study_")) if gt is not None else None
 
     def _gt(out, name):
         if gt is None:
             return None
-        kw = dict(eval_kwargs or {})
-        kw["prediction_extra"] = dict(prediction_extra or {})
-        return _gt_metrics(out, images, frame_names, gt, scratch, name, kw)
+        with tempfile.TemporaryDirectory(prefix="httm_study_") as scratch:    # removed once scored
+            return _gt_metrics(out, images, frame_names, gt, pathlib.Path(scratch) / name, dict(eval_kwargs or {}),
+                               original_size_wh, mode)
 
     dense_row = {"name": "dense", "option": "dense", "q": 1.0, "kv": 1.0,
                  "flops": attention_flops(dense_cfg, s, ppf),

@@ -107,9 +107,12 @@ def test_study_scores_against_ground_truth(fixtures_dir, tmp_path, monkeypatch):
     """`run_study(gt=...)` (the --gt path): a synthetic GT made from the dense reference's own reconstruction,
     moved by a known Sim(3) (scale 2.5) and with one camera turned by a known 12 degrees. Dense must score ~0
     Chamfer with alignment scale 2.5 and rotation errors {0, 12, 12} deg; the merged config's GT scores must
-    equal an independent evaluation of its own outputs against the same GT."""
+    equal an independent evaluation of its own outputs against the same GT. The study scores the
+    predictions.npz `httm-vggt reconstruct` writes, so the frames whose cameras cannot place a point (the tiny
+    model predicts fy = inf for some) have no depth points there and are left out of the Chamfer scores."""
     from safetensors.numpy import load_file
 
+    from httm_jax.io.export import unusable_cameras, without_unusable_cameras
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.utils.metrics import pose_metrics, reconstruction_metrics
     from httm_jax.weights import from_torch_state_dict
@@ -153,7 +156,8 @@ def test_study_scores_against_ground_truth(fixtures_dir, tmp_path, monkeypatch):
         gt_pts, gt_ext = d["world_points"], d["extrinsics"]
 
     g = res["dense"]["gt"]
-    assert g["num_frames"] == 3 and g["num_points"] == 3 * 42 * 56
+    usable = int(np.count_nonzero(~unusable_cameras(*study._cameras(outputs[0], hw))))
+    assert usable >= 1 and g["num_frames"] == 3 and g["num_points"] == usable * 42 * 56
     assert g["alignment_scale"] == pytest.approx(scale, rel=1e-4)
     extent = np.linalg.norm(gt_pts.reshape(-1, 3).std(0))
     assert g["chamfer"] < 1e-4 * extent and g["accuracy_median"] < 1e-4 * extent
@@ -162,8 +166,8 @@ def test_study_scores_against_ground_truth(fixtures_dir, tmp_path, monkeypatch):
 
     # the merged config: its GT scores are those of its own reconstruction against the GT
     out = outputs[1]
-    v_ext, _ = study._cameras(out, hw)
-    want = reconstruction_metrics(study._points(out, hw), gt_pts)
+    v_ext, v_intr = study._cameras(out, hw)
+    want = reconstruction_metrics(without_unusable_cameras(study._points(out, hw), v_ext, v_intr), gt_pts)
     want.update(pose_metrics(v_ext, gt_ext))
     got = res["rows"][0]["gt"]
     for key in ("chamfer", "accuracy", "completeness", "alignment_scale", "rotation_error_mean_deg", "RRA@5",
