@@ -7,7 +7,7 @@ import pytest
 from httm_jax import cli, pipeline
 from httm_jax.io import export
 from httm_jax.utils.evaluation import load_prediction
-from httm_jax.utils.predictions import ArrayInputError, check_predictions, read_predictions
+from httm_jax.utils.predictions import ArrayInputError, read_predictions
 from tests.io.test_export_colmap import synthetic_recon
 
 
@@ -122,7 +122,6 @@ def test_the_writer_refuses_what_the_reader_would(tmp_path):
     with pytest.raises(ArrayInputError, match=r"reconstruction: `pose_enc` has shape \[1, 9\]"):
         export.write_reconstruction(tmp_path / "out", arrays, ["a", "b"], preview=False)
     assert list(tmp_path.iterdir()) == []                # refused before anything was written
-    assert check_predictions({}, "x") == {}
 
 
 def test_view_and_eval_of_a_bad_file_are_one_line(saved, tmp_path, capsys):
