@@ -248,7 +248,7 @@ class StagedForward:
         self._agg = step("aggregator", VGGT.aggregate).lower(p["aggregator"], batch).compile()
         kept = jax.eval_shape(lambda pp, x: model.apply({"params": {"aggregator": pp}}, x, method=VGGT.aggregate),
                               p["aggregator"], batch)
-        layer_shape, dtype = kept.buffer.shape[1:], kept.buffer.dtype
+        layer_shape, dtype = kept.layer_shape(), kept.dtype
         if config.enable_camera:
             self._cam = step("camera_head", VGGT.camera).lower(
                 p["camera_head"], jax.ShapeDtypeStruct((*layer_shape[:2], 1, layer_shape[3]), dtype)).compile()

@@ -4,13 +4,13 @@ Params under `aggregator`: `patch_embed` (DinoViT), `camera_token` [1, 2, 1, C],
 [1, 2, R, C] (index 0 for frame 0, index 1 for every other frame), and the stacks `frame_blocks` and
 `global_blocks` (leading axis = depth).
 
-Memory (as FastVGGT's VGGT*): only the layers the heads read are kept. The depth loop is one `lax.scan`
-(one per run of layers with the same merge setting) that writes each requested layer into a carried
-buffer in place; no other layer is stacked, and layers after the last requested one are never computed.
-The buffer's dtype is `config.kept_layers_dtype` (bf16 halves it; the heads read the rounded tokens).
-With `config.offload_kept_layers` the buffer lives in host memory (`jax.memory.Space.Host`): every layer
-is put to the host before it is written into it, and the returned layers are host-resident (with
-`kept_buffer`, a `KeptLayers` whose reads return device copies of what they read).
+Memory (as FastVGGT's VGGT*): only the layers the heads read are kept. The depth loop is one `lax.scan` per
+segment (`segments`: a run of layers with one merge setting, ending at each layer the heads read), each
+requested layer is allocated when its segment ends, no other layer is stacked, and layers after the last
+requested one are never computed. Their dtype is `config.kept_layers_dtype` (bf16 halves them; the heads read
+the rounded tokens). With `config.offload_kept_layers` each one is put to host memory
+(`jax.memory.Space.Host`) as it is produced, so the device holds none of them (with `kept_buffer`, a
+`KeptLayers` whose reads return device copies of what they read).
 """
 
 from __future__ import annotations
@@ -57,12 +57,13 @@ def frame_tokens(camera_token: Array, register_token: Array, patches: Array, bat
     return jnp.concatenate([special, patches.astype(jnp.float32)], axis=1)
 
 
-def merge_runs(num_layers: int, merged: tuple) -> list[tuple[int, int]]:
+def segments(num_layers: int, merged: tuple, ends: tuple = ()) -> list[tuple[int, int]]:
     """Split layers 0..num_layers-1 into maximal [start, stop) runs of equal `merged[i]` (a merge config, None
-    or a bool: a scan body has one static merge setting)."""
+    or a bool: a scan body has one static merge setting) that end at every layer in `ends` (the layers the
+    heads read: a segment's last layer is the one it outputs)."""
     out, start = [], 0
     for i in range(num_layers):
-        if i == num_layers - 1 or merged[i] != merged[i + 1]:
+        if i == num_layers - 1 or merged[i] != merged[i + 1] or i in ends:
             out.append((start, i + 1))
             start = i + 1
     return out
@@ -82,7 +83,7 @@ class Aggregator(nn.Module):
     output_layers: tuple[int, ...]
     collect_stats: bool = False  # default of __call__'s collect_stats
     global_attention: Any = None
-    kept_buffer: bool = False  # return the kept layers as one `KeptLayers` buffer instead of a dict of copies
+    kept_buffer: bool = False  # return the kept layers as a `KeptLayers` (chunked reads) instead of a dict
 
     def attention(self) -> Any:
         """The global blocks' attention strategy (a GlobalAttention)."""
@@ -114,8 +115,8 @@ class Aggregator(nn.Module):
 
     @nn.compact
     def __call__(self, images: Array, collect_stats: bool | None = None):
-        """-> {layer: [B, S, P, 2C]} (kept_buffer: a `KeptLayers` over the carried buffer, read per layer or
-        per chunk of frames without copying whole layers); with collect_stats (default: the field), (that,
+        """-> {layer: [B, S, P, 2C]} (kept_buffer: a `KeptLayers` of them, read per layer or per chunk of
+        frames without copying whole layers); with collect_stats (default: the field), (that,
         stats): stats maps each stat name of the merge op to an array stacked over the merging global layers
         [n_merged, ...], plus "layer" [n_merged] (their indices); empty when nothing merges."""
         c = self.config
@@ -127,7 +128,7 @@ class Aggregator(nn.Module):
                 raise ValueError(f"aggregator output layer {i} is out of range: the model has {c.depth} layers")
 
         patches = DinoViT(c.dino, img_size=c.img_size, patch_size=p, dtype=c.compute_dtype,
-                          name="patch_embed")(normalize(images))  # [B*S, h*w, C]
+                          mlp_chunk_tokens=c.mlp_chunk_tokens, name="patch_embed")(normalize(images))  # [B*S, h*w, C]
         init = nn.initializers.normal(1e-6)
         camera_token = self.param("camera_token", init, (1, 2, 1, dim), jnp.float32)
         register_token = self.param("register_token", init, (1, 2, reg, dim), jnp.float32)
@@ -149,22 +150,22 @@ class Aggregator(nn.Module):
             return ({}, {}) if collect_stats else {}
         pos, pos_global = self.positions(patch_hw, s)
 
-        # One scan body per run of equal merge setting (usually one run). The layers the heads read are
-        # written into a carried buffer [n_out, B, S, P, 2C] in place, one slot each; every other layer writes
-        # the slot of the next layer the heads read, which overwrites it (layers after the last one read are
-        # never computed), so the buffer holds only what the heads read and nothing else is ever stacked.
+        # The depth loop is one scan per segment: a run of layers with one merge setting that ends at a layer
+        # the heads read (or where the setting changes). The carry is the residual stream and the latest
+        # frame-block output; a segment that ends at a read layer concatenates the two into that layer's output
+        # (in kept_layers_dtype; put to the host with offload_kept_layers). So each kept layer is allocated when
+        # it is computed and nothing else is stacked; layers after the last one read are never computed.
         wanted = sorted(set(self.output_layers))
         stop_at = wanted[-1] + 1
-        slot_of = np.searchsorted(np.asarray(wanted), np.arange(stop_at)).astype(np.int32)
         merged = self.merged_layers()
         frame_block = self.block()
-        buf = jnp.zeros((len(wanted), b, s, n_tok, 2 * dim), jnp.dtype(c.kept_layers_dtype))
+        kept_dtype = jnp.dtype(c.kept_layers_dtype)
         offload = c.offload_kept_layers
-        to_buf = (lambda t: jax.device_put(t, jax.memory.Space.Host)) if offload else (lambda t: t)
-        buf = to_buf(buf)
-        run_stats = []
+        to_kept = (lambda t: jax.device_put(t, jax.memory.Space.Host)) if offload else (lambda t: t)
+        layers, run_stats = {}, []
         attention = self.attention()
-        for start, stop in merge_runs(stop_at, merged):
+        frame_out = jnp.zeros_like(tokens)
+        for start, stop in segments(stop_at, merged, wanted):
             if merged[start] is not None:
                 global_block = self.block(dataclasses.replace(attention, merge=merged[start]), collect_stats)
             else:
@@ -172,8 +173,8 @@ class Aggregator(nn.Module):
             sow = global_block.collect_stats
 
             def layer(carry, xs, global_block=global_block, sow=sow):
-                x_in, out = carry
-                pf, pg, slot = xs
+                x_in, _ = carry
+                pf, pg = xs
                 f = frame_block.apply({"params": pf}, x_in, pos)  # [B*S, P, C]
                 g = global_block.apply({"params": pg}, f.reshape(b, s * n_tok, dim), pos_global,
                                        num_frames=s, patch_hw=patch_hw, mutable=["intermediates"] if sow else False)
@@ -181,19 +182,17 @@ class Aggregator(nn.Module):
                 if sow:  # (output, {"intermediates": {"attn": {"merge_stats": (stats,)}}})
                     g, state = g
                     stats = state["intermediates"]["attn"]["merge_stats"][0]
-                both = jnp.concatenate([f.reshape(b, s, n_tok, dim), g.reshape(b, s, n_tok, dim)], axis=-1)
-                out = jax.lax.dynamic_update_index_in_dim(out, to_buf(both.astype(out.dtype)), slot, axis=0)
-                return (g.reshape(b * s, n_tok, dim), out), stats
+                return (g.reshape(b * s, n_tok, dim), f), stats
 
-            xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop),
-                  jnp.asarray(slot_of[start:stop]))
-            (tokens, buf), ys = jax.lax.scan(layer, (tokens, buf), xs)
+            xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop))
+            (tokens, frame_out), ys = jax.lax.scan(layer, (tokens, frame_out), xs)
+            if stop - 1 in wanted:
+                both = jnp.concatenate([frame_out.reshape(b, s, n_tok, dim), tokens.reshape(b, s, n_tok, dim)], -1)
+                layers[stop - 1] = to_kept(both.astype(kept_dtype))
             if sow:
                 run_stats.append({"layer": jnp.arange(start, stop, dtype=jnp.int32), **ys})
         if self.kept_buffer:
-            layers = KeptLayers(buf, {layer_idx: i for i, layer_idx in enumerate(wanted)}, on_host=offload)
-        else:  # host-resident slices when offloaded
-            layers = {layer_idx: buf[i] for i, layer_idx in enumerate(wanted)}
+            layers = KeptLayers(layers, on_host=offload)
         if not collect_stats:
             return layers
         stats = {}

@@ -8,7 +8,7 @@ conv), `cls_token`, `register_tokens`, `mask_token` (unused at inference, kept s
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -95,11 +95,12 @@ class DinoViT(nn.Module):
     img_size: int = 518
     patch_size: int = 14
     dtype: Any = jnp.float32
+    mlp_chunk_tokens: Optional[int] = None  # the blocks' MLPs run on this many tokens at a time (layers.Block)
 
     def block(self) -> Block:
         c = self.config
         return Block(c.num_heads, mlp_ratio=c.mlp_ratio, qk_norm=False, init_values=c.init_values,
-                     norm_eps=DINO_NORM_EPS, dtype=self.dtype, parent=None)
+                     norm_eps=DINO_NORM_EPS, dtype=self.dtype, mlp_chunk_tokens=self.mlp_chunk_tokens, parent=None)
 
     @nn.compact
     def __call__(self, x: Array) -> Array:

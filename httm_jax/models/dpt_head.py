@@ -389,7 +389,7 @@ class DPTHead(nn.Module):
         n_steps = math.ceil(n_frames / chunk)
         if kept is not None:  # the chunks are read from the buffer (the whole sequence: one chunk)
             read = lambda start, n: tuple(kept.frames(i, start, n) for i in cfg.intermediate_layer_idx)  # noqa: E731
-            in_dtype = kept.buffer.dtype
+            in_dtype = kept.dtype
         else:
             read = lambda start, n: tuple(jax.lax.dynamic_slice_in_dim(t, start, n, axis=0) for t in tokens)  # noqa: E731
             in_dtype = tokens[0].dtype

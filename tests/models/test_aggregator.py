@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from safetensors.numpy import load_file
 
-from httm_jax.models.aggregator import Aggregator, merge_runs, special_tokens
+from httm_jax.models.aggregator import Aggregator, segments, special_tokens
 from httm_jax.models.rope import apply_rope_2d, grid_positions, rope_tables
 from httm_jax.models.vggt import VGGTConfig
 from httm_jax.weights import from_torch_state_dict
@@ -67,12 +67,17 @@ def test_only_requested_layers_are_returned(tiny, fixtures_dir):
     fn = jax.jit(Aggregator(cfg, (2, 0)).apply)
     out = fn(params, images)
     assert sorted(out) == [0, 2]
-    # The jaxpr stacks nothing but the requested layers: no [depth, ...] or [3, ...] activation buffer.
+    # One scan per segment (layers 0, then 1..2: each ends at a requested layer; layers after the last requested
+    # one never run), and no scan carries or stacks a layer buffer: its outputs are the residual stream and
+    # the frame-block output, [B*S, P, C] each.
     jaxpr = jax.make_jaxpr(Aggregator(cfg, (2, 0)).apply)(params, images)
-    scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan" and e.params["length"] == 3]
-    assert len(scans) == 1, "one scan over layers 0..2 (layers after the last requested one never run)"
-    buf_shapes = [v.aval.shape for v in scans[0].outvars]
-    assert (2, 1, 2, 135, 2 * cfg.embed_dim) in buf_shapes  # one slot per requested layer, no more
+    carry = (2, 135, cfg.embed_dim)
+    scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"
+             and sum(v.aval.shape == carry for v in e.outvars) == 2]  # the depth loop's: not DINO's
+    assert [e.params["length"] for e in scans] == [1, 2]
+    for e in scans:
+        assert {v.aval.shape for v in e.outvars if v.aval.ndim == 3} == {carry}
+        assert not [v.aval.shape for v in e.outvars if v.aval.ndim > 3 and v.aval.shape[-1] == 2 * cfg.embed_dim]
 
 
 def test_bad_output_layer(tiny):
@@ -91,9 +96,11 @@ def test_special_tokens_frame0_vs_others():
     np.testing.assert_array_equal(out1, tok[:, :1])
 
 
-def test_merge_runs():
-    assert merge_runs(4, (False,) * 4) == [(0, 4)]
-    assert merge_runs(5, (False, True, True, False, False)) == [(0, 1), (1, 3), (3, 5)]
+def test_segments():
+    assert segments(4, (False,) * 4) == [(0, 4)]
+    assert segments(5, (False, True, True, False, False)) == [(0, 1), (1, 3), (3, 5)]
+    assert segments(6, (None,) * 6, ends=(0, 2, 3, 5)) == [(0, 1), (1, 3), (3, 4), (4, 6)]
+    assert segments(5, (False, True, True, False, False), ends=(1, 4)) == [(0, 1), (1, 2), (2, 3), (3, 5)]
 
 
 def test_rope_positions_and_relative_property():

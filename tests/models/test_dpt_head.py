@@ -96,22 +96,21 @@ def test_frames_chunk_does_not_change_results(tiny, depth, chunk):
 
 
 def test_kept_layers_buffer_input(tiny, depth):
-    """The aggregator's buffer (`KeptLayers`: layers in slots of [slots, B, S, P, 2C], here in shuffled slots
-    beside an unused one) gives the dict input's result exactly, read chunk by chunk from the buffer (chunks of
-    3 of the 4 frames: the ragged last chunk overlaps; the one-chunk path runs in every model test)."""
+    """The aggregator's output (`KeptLayers`, given in shuffled order: a pytree in layer order) gives the dict
+    input's result exactly, read chunk by chunk (chunks of 3 of the 4 frames: the ragged last chunk overlaps;
+    the one-chunk path runs in every model test)."""
     chunk = 3
     from httm_jax.models.kept import KeptLayers
 
     model, params, _ = depth
     layers = sorted(tiny["tokens"])
-    slot_of = {layer: i for layer, i in zip(layers, (2, 0, 4, 1))}
-    buf = jnp.zeros((5,) + tiny["tokens"][layers[0]].shape, jnp.float32)
-    for layer, i in slot_of.items():
-        buf = buf.at[i].set(tiny["tokens"][layer])
-    kept = KeptLayers(buf, slot_of)
-    assert set(kept) == set(layers) and len(kept) == 4 and kept.layer_shape(layers[0]) == buf.shape[1:]
+    kept = KeptLayers({layer: jnp.asarray(tiny["tokens"][layer]) for layer in reversed(layers)})
+    shape = tuple(tiny["tokens"][layers[0]].shape)
+    assert list(kept) == layers and len(kept) == 4 and kept.layer_shape(layers[0]) == shape
+    leaves, tree = jax.tree_util.tree_flatten(kept)
+    assert list(jax.tree_util.tree_unflatten(tree, leaves)) == layers and len(leaves) == 4
     np.testing.assert_array_equal(np.asarray(kept.frames(layers[1], 2, 2)),
-                                  np.asarray(tiny["tokens"][layers[1]].reshape(-1, *buf.shape[3:])[2:4]))
+                                  np.asarray(tiny["tokens"][layers[1]].reshape(-1, *shape[2:])[2:4]))
     np.testing.assert_array_equal(np.asarray(kept.tokens(layers[2], 0, 1)),
                                   np.asarray(tiny["tokens"][layers[2]][:, :, :1]))
     ref = _run(model, params, tiny, chunk)
@@ -119,7 +118,7 @@ def test_kept_layers_buffer_input(tiny, depth):
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="lacks layer"):
-        model.apply(params, KeptLayers(buf, {layers[0]: 0}), tiny["images"], PATCH_START, chunk)
+        model.apply(params, KeptLayers({layers[0]: kept[layers[0]]}), tiny["images"], PATCH_START, chunk)
 
 
 def test_list_input_and_chunked_init(tiny, depth):

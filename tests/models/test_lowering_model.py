@@ -46,7 +46,10 @@ def test_abstract_gpu_mesh_selects_the_gpu_branches():
 # dense: frame attention, global attention and the camera trunk are cuDNN; HTTM: the global attention is the
 # Pallas packed flash-attention kernel (work in proportion to the rows each head uses), so cuDNN runs
 # the frame attention and the camera trunk, and Triton the 8 aggregation kernels + the attention kernel.
-@pytest.mark.parametrize("merge, cudnn_calls, triton_calls", [(None, 3, 0), (HTTMConfig(), 2, 9)])
+# The aggregator has one scan body per segment (the tiny model's heads read 4 layers: 4 segments), each
+# with its own cuDNN calls; the camera trunk has one. Kernels inside functions the bodies share are one call
+# site in the module text, so a body's 9 Triton kernels count at least 9 times, not 4 x 9.
+@pytest.mark.parametrize("merge, cudnn_calls, triton_calls", [(None, 4 * 2 + 1, 0), (HTTMConfig(), 4 + 1, 9)])
 def test_tiny_model_lowers_for_h100(fixtures_dir, merge, cudnn_calls, triton_calls):
     _skip_unless_lowerable()
     cfg = _tiny(fixtures_dir, merge=merge)
@@ -55,7 +58,7 @@ def test_tiny_model_lowers_for_h100(fixtures_dir, merge, cudnn_calls, triton_cal
     text = low.as_text()
     # no XLA softmax fallback: every attention is cuDNN or the packed Pallas kernel
     assert lowering.cudnn_call_count(text) == cudnn_calls
-    assert lowering.triton_call_count(text) == triton_calls
+    assert (lowering.triton_call_count(text) >= triton_calls) if triton_calls else not lowering.triton_call_count(text)
     assert low.out_info["depth"].shape == (1, 4, 140, 182, 1)
 
 
@@ -75,7 +78,7 @@ def test_vggt_1b_httm_lowers_for_h100_at_8_frames():
     cfg = VGGTConfig(enable_track=False, dtype="bfloat16", merge=HTTMConfig())
     images = jax.ShapeDtypeStruct((1, 8, 392, 518, 3), jnp.float32)
     text = lowering.lower_for_gpu(VGGT(cfg).apply, abstract_params(cfg), images).as_text()
-    assert lowering.triton_call_count(text) == 9       # 8 aggregation kernels + the packed attention kernel
+    assert lowering.triton_call_count(text) >= 9       # 8 aggregation kernels + the packed attention kernel
     assert lowering.cudnn_call_count(text) >= 2        # frame attention, camera trunk
 
 
@@ -106,7 +109,7 @@ def test_folded_key_bias_equals_the_bias(monkeypatch):
 
 
 def test_offloaded_kept_layers_go_to_pinned_host_for_h100(fixtures_dir):
-    # VGGTConfig(offload_kept_layers=True) places the aggregator's kept-layer buffer in host memory
+    # VGGTConfig(offload_kept_layers=True) puts each layer the heads read in host memory as it is produced
     _skip_unless_lowerable()
     images = jax.ShapeDtypeStruct((1, 2, 70, 98, 3), jnp.float32)
     texts = {}
@@ -116,12 +119,13 @@ def test_offloaded_kept_layers_go_to_pinned_host_for_h100(fixtures_dir):
     placed = [line for line in texts[True].splitlines() if "annotate_device_placement" in line]
     host = [line for line in placed if '_xla_buffer_placement = "pinned_host"' in line]
     assert host and "pinned_host" not in texts[False]
-    n_kept = len(set(_tiny(fixtures_dir).output_layers()))  # one slot per layer the heads read
-    assert any(f"tensor<{n_kept}x1x2x" in line for line in host)  # the whole buffer starts on the host
+    n_kept = len(set(_tiny(fixtures_dir).output_layers()))
+    p_tok, c2 = 40, 2 * cfg.embed_dim
+    assert sum(f"tensor<1x2x{p_tok}x{c2}x" in line for line in host) == n_kept  # each kept layer, once
+    assert len(host) == n_kept                                                 # and nothing else
     # the heads read device copies of what each needs, never a whole layer: the camera tokens [1, 2, 1, 2C]
     # and, per DPT step, one frame of each of its 4 layers [1, P, 2C] (2 heads x 4 layers)
     device = [line for line in placed if '_xla_buffer_placement = "device"' in line]
-    p_tok, c2 = 40, 2 * cfg.embed_dim
     assert sum(f"tensor<1x2x1x{c2}x" in line for line in device) == 1
     assert sum(f"tensor<1x{p_tok}x{c2}x" in line for line in device) == 8
     assert len(device) == 9

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from httm_jax import HTTMConfig
-from httm_jax.models.aggregator import merge_runs
+from httm_jax.models.aggregator import segments
 from httm_jax.models.vggt import VGGTConfig
 from httm_jax.ops import reorder as ro
 from httm_jax.ops.attention import dense_attention
@@ -192,7 +192,7 @@ def test_schedule_validation_and_layer_configs():
     assert keep_fractions(layers[0]) == pytest.approx((0.2, 0.3))
     assert keep_fractions(layers[2]) == pytest.approx((0.1, 0.2))
     assert layers[2] == layers[3]
-    assert merge_runs(4, tuple(layers)) == [(0, 1), (1, 2), (2, 4)]
+    assert segments(4, tuple(layers)) == [(0, 1), (1, 2), (2, 4)]
     assert VGGTConfig.from_dict(cfg.to_dict()) == cfg
 
 
