@@ -8,7 +8,7 @@ gives the arguments (weights + images), the outputs and the temporaries of the p
     kept layers    the aggregator's carried buffer of the layers the heads read ([n_out, S, P, 2C])
     attention      temporaries of one global-attention call alone ([1, H, S * P, E]; dense / fastvggt /
                    httm), compiled separately
-    rest           total - weights - images - outputs - kept layers (frame blocks, MLPs, DPT chunks, ...)
+    temp_other     temp - kept layers on the device (residual stream, q/k/v, MLP chunks, DPT chunks, ...)
 
 The peak grows linearly in the frame count S at these sizes (no L x L buffer), so a least-squares line
 through the measured S gives the extrapolation, and the largest S that fits `--budget-gb` (80 GB: one
@@ -24,7 +24,7 @@ scratch (a fallback sort is planned), the CUDA context. ~1-4 min of compile and 
     python -m benchmarks.memory_plan --target h100 --dtypes bfloat16 --params-dtype bfloat16 \
         --kept-layers-dtype bfloat16 --mlp-chunk-tokens 32768 --frames 100 1000 --offload both
 
-Issue 16 follow-ups (options):
+Other options:
     --attention-only --with-projection --methods none dense httm
                               one attention call with the block's qkv projection in the program (where
                               XLA CPU's bf16 GEMM keeps f32 copies of its input and output)
@@ -48,12 +48,17 @@ from httm_jax.ops.config import merge_config
 
 
 def model_memory(frames: int, method: str, dtype: str, height: int, width: int, target: str = "cpu",
-                 params_dtype: str | None = None, dump_dir: str | None = None, **overrides) -> dict:
+                 params_dtype: str | None = None, dump_dir: str | None = None, echo: bool = False,
+                 **overrides) -> dict:
     """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames.
 
-    target "cpu": compiled for the local backend; "h100": for the compile-only H100 (XLA's GPU buffer
-    assignment, httm_jax.kernels.lowering.compile_for_h100). params_dtype: the weights' storage (None: fp32,
-    as `load_pretrained` gives them unless told a dtype). dump_dir: keep XLA's dump there (buffer assignment)."""
+    The program is httm_jax.pipeline's one-step forward: `model.apply(params, images, return_images=False)` with
+    the images donated (their buffer becomes `world_points`); echo=True measures a plain
+    `jax.jit(model.apply)` instead (the `images` echo, nothing donated). total = arguments + outputs + temp less
+    what aliases (the donated images). target "cpu": compiled for the local backend; "h100": for the
+    compile-only H100 (XLA's GPU buffer assignment, httm_jax.kernels.lowering.compile_for_h100). params_dtype:
+    the weights' storage (None: fp32, as `load_pretrained` gives them unless told a dtype). dump_dir: keep
+    XLA's dump there (buffer assignment)."""
     import jax
     import jax.numpy as jnp
 
@@ -65,19 +70,21 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
         params = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.dtype(params_dtype)), params)
     images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
     model = VGGT(cfg)
+    fn = (lambda p, x: model.apply(p, x)) if echo else (lambda p, x: model.apply(p, x, return_images=False))  # noqa: E731
+    donate = () if echo or not cfg.enable_point else (1,)
     t0 = time.perf_counter()
     host = {}
     if target == "h100":
         from httm_jax.kernels.lowering import compile_for_h100
 
-        program = compile_for_h100(lambda p, x: model.apply(p, x), params, images, dump_dir=dump_dir,
-                                   memory_only=True)
+        program = compile_for_h100(fn, params, images, dump_dir=dump_dir, memory_only=True, donate_argnums=donate)
         mem = program.memory
-        arguments, outputs, temp = mem["arguments"], mem["outputs"], mem["temp"]
+        arguments, outputs, temp, alias = mem["arguments"], mem["outputs"], mem["temp"], mem["alias"]
         host = {k: v for k, v in mem.items() if k.startswith("host_")}
     elif target == "cpu":
-        m = jax.jit(lambda p, x: model.apply(p, x)).lower(params, images).compile().memory_analysis()
+        m = jax.jit(fn, donate_argnums=donate).lower(params, images).compile().memory_analysis()
         arguments, outputs, temp = m.argument_size_in_bytes, m.output_size_in_bytes, m.temp_size_in_bytes
+        alias = m.alias_size_in_bytes
     else:
         raise ValueError(f"target={target!r}: choose cpu or h100")
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))
@@ -85,13 +92,14 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     kept_dtype = jnp.dtype(getattr(cfg, "kept_layers_dtype", "float32"))
     kept = len(set(cfg.output_layers())) * frames * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
     kept_on_device = 0 if cfg.offload_kept_layers and target == "h100" else kept
-    total = arguments + outputs + temp
+    total = arguments + outputs + temp - alias
     return {
         "frames": frames, "method": method, "dtype": dtype, "target": target, "params_dtype": params_dtype or "float32",
+        "program": "model.apply (images echo)" if echo else "return_images=False, images donated",
         "overrides": {k: str(v) for k, v in overrides.items()},
         "weights": weights, "images": frames * height * width * 3 * 4, "arguments": arguments,
-        "outputs": outputs, "temp": temp, "kept_layers": kept, "kept_layers_on_device": kept_on_device, **host,
-        "rest": total - arguments - outputs - kept_on_device, "total": total,
+        "outputs": outputs, "temp": temp, "alias": alias, "kept_layers": kept,
+        "kept_layers_on_device": kept_on_device, **host, "temp_other": temp - kept_on_device, "total": total,
         "compile_s": time.perf_counter() - t0,
     }
 
@@ -325,6 +333,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--params-dtype", default=None, help="storage of the weights (default: fp32)")
     ap.add_argument("--offload", choices=("no", "yes", "both"), default="no",
                     help="offload_kept_layers: off, on, or a row of each")
+    ap.add_argument("--echo", action="store_true",
+                    help="measure jax.jit(model.apply) as is (images echo, nothing donated) instead of the "
+                         "pipeline's program")
     ap.add_argument("--out", default=None, help="JSON path (default: results/memory_plan_{target}.json)")
     args = ap.parse_args(argv)
     args.out = args.out or str(C.RESULTS / f"memory_plan_{args.target}.json")
@@ -377,7 +388,7 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
             rows = []
             for s in ([] if args.attention_only else args.frames):
                 r = model_memory(s, method, dtype, args.height, args.width, target=args.target,
-                                 params_dtype=args.params_dtype, **overrides)
+                                 params_dtype=args.params_dtype, echo=args.echo, **overrides)
                 rows.append(r)
                 result["model"].append(r)
                 print(f"{method:8s} {dtype:8s} S={s:4d} total {r['total'] / gb:7.2f} GB  weights "

@@ -173,16 +173,21 @@ def runs_in_steps(config, num_frames: int) -> bool:
 
 
 def compile_forward(config, params, batch):
-    """Compile VGGT(config)'s forward pass for batch [1, S, H, W, 3] -> forward(params, batch, on_step=None) ->
-    outputs: a StagedForward when `runs_in_steps`, else one executable (on_step then sees one step,
-    ("forward", 1, 1))."""
+    """Compile VGGT(config)'s forward pass for batch [1, S, H, W, 3] (a host array) -> forward(params, batch,
+    on_step=None) -> the outputs of `VGGT.apply(..., return_images=False)`: a StagedForward when `runs_in_steps`,
+    else one executable (on_step then sees one step, ("forward", 1, 1))."""
     import jax
 
     from httm_jax.models.vggt import VGGT
 
     if runs_in_steps(config, batch.shape[1]):
         return StagedForward(config, params, batch)
-    return _OneStep(jax.jit(VGGT(config).apply).lower(params, batch).compile())
+    model = VGGT(config)
+    # no `images` echo (the caller has the frames); the batch (host data, transferred for each call) is donated,
+    # so its device copy becomes `world_points`, the one output of its shape and dtype
+    donate = (1,) if config.enable_point else ()
+    fn = jax.jit(lambda p, x: model.apply(p, x, return_images=False), donate_argnums=donate)
+    return _OneStep(fn.lower(params, batch).compile())
 
 
 def check_batch(batch) -> None:
@@ -219,7 +224,7 @@ class StagedForward:
     """VGGT(config)'s forward pass run as its own steps (`VGGT.aggregate`, `VGGT.camera`, `VGGT.depth` /
     `VGGT.points`), each compiled separately, so that a long sequence reports where it is: the aggregator, the
     camera head, then the depth and point heads `config.dpt_frames_chunk` frames at a time. Same outputs as
-    VGGT(config).apply (the DPT heads see every frame on its own; the ragged last chunk overlaps the previous
+    VGGT(config).apply(..., return_images=False) (the DPT heads see every frame on its own; the ragged last chunk overlaps the previous
     one instead of being padded, as DPTHead._chunked does).
 
         staged = StagedForward(config, params, batch)      # compiles every step
@@ -302,7 +307,6 @@ class StagedForward:
                 step(f"{name.replace('_', ' ')} {k + 1}/{len(starts)}")
             for j, key in enumerate(keys):
                 out[key] = jnp.concatenate([pt[j] for pt in parts], axis=1)
-        out["images"] = batch
         return out
 
 

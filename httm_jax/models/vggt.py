@@ -375,7 +375,7 @@ class VGGT(nn.Module):
       depth [B, S, H, W, 1], depth_conf [B, S, H, W]                       (enable_depth)
       world_points [B, S, H, W, 3], world_points_conf [B, S, H, W]          (enable_point)
       track [B, S, N, 2], vis [B, S, N], conf [B, S, N]                     (enable_track and query points)
-      images [B, S, H, W, 3] (the batched input)
+      images [B, S, H, W, 3] (the batched input, as the reference returns it; return_images=False leaves it out)
 
     The forward pass is its steps, each callable alone with `model.apply(params, ..., method=...)` (only the
     params of the step's submodule are read; httm_jax.pipeline.StagedForward compiles them one by one):
@@ -399,9 +399,13 @@ class VGGT(nn.Module):
             self.track_head = TrackHead(cfg.track_head)
 
     def __call__(self, images: Array, query_points: Optional[Array] = None, *, return_stats: bool = False,
-                 return_aggregator: bool = False, check_traced: bool = False) -> dict[str, Any]:
+                 return_aggregator: bool = False, check_traced: bool = False,
+                 return_images: bool = True) -> dict[str, Any]:
         """return_stats: add `merge_stats` (per merging global layer, stacked: see Aggregator);
-        return_aggregator: add `aggregator` = {layer: [B, S, P, 2C]} (the layers the heads read).
+        return_aggregator: add `aggregator` = {layer: [B, S, P, 2C]} (the layers the heads read);
+        return_images=False: leave out the `images` echo, an output buffer of its own under jit (2.4 MB a frame
+        at 518x392; the caller has the images). Donating the images (`jax.jit(..., donate_argnums=1)`) lets
+        XLA reuse their buffer for an output of the same shape: `world_points` without the echo.
 
         Input checks: eagerly (`model.apply(params, images)`) the images' dtype, shape, NaN / Inf and [0, 1]
         range are checked. Under `jax.jit(model.apply)` the values are traced: only dtype and shape are
@@ -429,7 +433,8 @@ class VGGT(nn.Module):
             tracks, vis, conf = self.track(tokens, images, queries)
             if query_points is not None:
                 preds["track"], preds["vis"], preds["conf"] = tracks[-1], vis, conf
-        preds["images"] = images
+        if return_images:
+            preds["images"] = images
         if return_stats:
             preds["merge_stats"] = merge_stats
         if return_aggregator:
