@@ -22,14 +22,15 @@ __all__ = ["MEM_FRACTION", "PLAN_TOKENS", "PER_FRAME_BYTES", "DeviceMemoryError"
 MEM_FRACTION = "0.92"   # of the card for JAX's allocator: leaves room for the CUDA context and cuDNN workspaces
 PLAN_TOKENS = 1041      # tokens a frame at 518x392 (5 special + 28 x 37 patches): the plan's frames
 
-# Device bytes a frame (arguments + outputs + temporaries, less the weights) of VGGT-1B at 518x392, from the
-# H100 buffer assignment (benchmarks/results/memory_plan_h100.json, httm rows), keyed by (compute dtype, kept
-# layers' storage, kept layers in host memory, MLP chunked: mlp_chunk_tokens set). The merge (dense / fastvggt
-# / httm) moves it by ~1%: the kept layers, the residual stream and the MLP hidden dominate.
+# Device bytes a frame (arguments + outputs + temporaries less the aliased images, less the weights) of
+# VGGT-1B at 518x392, from the H100 buffer assignment of the pipeline's forward pass (no images echo, the batch
+# donated; benchmarks/results/memory_plan_h100*.json, httm rows), keyed by (compute dtype, kept layers' storage,
+# kept layers in host memory, MLP chunked: mlp_chunk_tokens set). The merge (dense / fastvggt / httm) moves it
+# by ~1%: the kept layers, the residual stream and the outputs dominate.
 PER_FRAME_BYTES = {
-    ("bfloat16", "float32", False, False): 69_400_000,    # the defaults, fp32 weights: 74.2 GB at 1000 frames
-    ("bfloat16", "bfloat16", False, True): 46_300_000,    # mlp_chunk_tokens=32768, bf16 weights: 48.6 GB at 1000
-    ("bfloat16", "bfloat16", True, True): 48_100_000,     # offloaded: the device still holds a buffer copy
+    ("bfloat16", "float32", False, False): 58_800_000,    # the defaults, fp32 weights: 63.5 GB at 1000 frames
+    ("bfloat16", "bfloat16", False, True): 39_600_000,    # mlp_chunk_tokens=32768, bf16 weights: 42.0 GB at 1000
+    ("bfloat16", "bfloat16", True, True): 52_100_000,     # offloaded: XLA keeps device copies (docs/MEMORY.md)
 }
 
 

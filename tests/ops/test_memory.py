@@ -135,7 +135,7 @@ def test_mlp_chunk_tokens_option_same_outputs():
     assert cfg.mlp_chunk_tokens is None
     images = jax.random.uniform(jax.random.PRNGKey(3), (1, 3, 70, 98, 3))
     hidden = int(cfg.embed_dim * cfg.mlp_ratio)
-    whole = f"tensor<1x120x{hidden}x"  # a global block's hidden over its 3 x 40 tokens (DINOv2's [3, 40] stay)
+    whole = f"tensor<1x120x{hidden}x"  # a global block's hidden over its 3 x 40 tokens
     outs = {}
     for chunk in (None, 37):
         lowered = jax.jit(lambda p, x, c=chunk: VGGT(dataclasses.replace(cfg, mlp_chunk_tokens=c, enable_track=False))
@@ -143,6 +143,7 @@ def test_mlp_chunk_tokens_option_same_outputs():
         text = lowered.as_text()
         assert (whole in text) == (chunk is None), chunk
         assert (f"tensor<37x{hidden}x" in text) == (chunk == 37)   # one chunk's hidden only
+        assert (f"tensor<3x40x{hidden}x" in text) == (chunk is None)  # DINOv2's blocks chunk too
         outs[chunk] = lowered.compile()(params, images)
     for key in ("depth", "world_points", "pose_enc"):
         np.testing.assert_array_equal(np.asarray(outs[37][key]), np.asarray(outs[None][key]), err_msg=key)
@@ -153,10 +154,10 @@ def test_mlp_chunk_tokens_option_same_outputs():
 
 @pytest.mark.slow
 def test_heads_never_read_a_whole_kept_layer():
-    """The camera head reads the camera tokens and the chunked DPT heads their chunks straight from the
-    aggregator's kept-layer buffer: outside the scans no value of the program has a whole layer's shape
-    [B, S, P, 2C] (such a slice was a copy: 4 layers x 34 MB a frame at 518x392 in fp32, the largest avoidable
-    per-frame buffer of the whole model)."""
+    """Each kept layer is made once, by its segment's concatenation [B, S, P, 2C], and the camera head reads
+    the camera tokens and the chunked DPT heads their chunks straight from it: no other value of the program
+    has a whole layer's shape (such a copy would be 4 layers x 34 MB a frame at 518x392 in fp32, the largest
+    avoidable per-frame buffer of the whole model), and no value stacks several layers."""
     from httm_jax.models.vggt import VGGT
 
     cfg, params = _tiny()
@@ -164,9 +165,10 @@ def test_heads_never_read_a_whole_kept_layer():
     images = jax.ShapeDtypeStruct((1, 3, 70, 98, 3), jnp.float32)
     jaxpr = jax.make_jaxpr(lambda p, x: VGGT(cfg).apply(p, x))(params, images).jaxpr
     layer = (1, 3, 1 + cfg.num_register_tokens + 5 * 7, 2 * cfg.embed_dim)
+    made = [e.primitive.name for e in jaxpr.eqns for v in e.outvars if tuple(v.aval.shape) == layer]
+    assert made == ["concatenate"] * len(set(cfg.output_layers())), made
     shapes = [tuple(v.aval.shape) for e in jaxpr.eqns for v in e.outvars]
-    assert (len(set(cfg.output_layers())),) + layer in shapes  # the buffer itself (the scan's output)
-    assert layer not in shapes, "a whole kept layer is sliced out of the buffer"
+    assert not [s for s in shapes if len(s) == 5 and s[1:] == layer], "a buffer stacking several kept layers"
 
 
 def test_offload_kept_layers_option_same_outputs_on_cpu():
