@@ -185,6 +185,7 @@ def _consistent_geometry(rec):
 LOOSE = dict(query_frames=2, query_points=48, vis_thresh=0.0, conf_thresh=0.0, max_reproj_error=1e4)
 
 
+@pytest.mark.slow
 def test_tiny_model_tracks_bundle_adjust_and_export(tmp_path, tiny_track_checkpoint):
     from httm_jax import load_pretrained, pipeline
 
@@ -236,6 +237,7 @@ def test_tiny_model_refusals(tmp_path, tiny_checkpoint, tiny_track_checkpoint):
         pipeline.BundleAdjustConfig(query_method="sift")
 
 
+@pytest.mark.slow
 def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys):
     """httm-vggt reconstruct --colmap --nerfstudio --ba on the tiny model (its geometry made consistent, see
     _consistent_geometry): the model pycolmap reads, the BA line, the statistics in cameras.json."""

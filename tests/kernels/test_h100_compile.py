@@ -122,6 +122,7 @@ def test_global_attention_compiles(method):
         assert lowering.cudnn_call_count(text) == 1 and "httm_cluster_sums" not in names
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["dense", "httm", "fastvggt"])
 def test_tiny_model_compiles(fixtures_dir, method):
     from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params

@@ -108,6 +108,7 @@ def test_folded_key_bias_equals_the_bias(monkeypatch):
     assert math.isfinite(err)
 
 
+@pytest.mark.slow
 def test_offloaded_kept_layers_go_to_pinned_host_for_h100(fixtures_dir):
     # VGGTConfig(offload_kept_layers=True) puts each layer the heads read in host memory as it is produced
     _skip_unless_lowerable()

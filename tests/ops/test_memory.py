@@ -102,6 +102,7 @@ def _tiny():
     return cfg, from_torch_state_dict(sd, cfg)
 
 
+@pytest.mark.slow
 def test_kept_layers_bf16_option():
     """kept_layers_dtype: "float32" (default) is the model as before; "bfloat16" stays within 2e-2 relative
     of it on the tiny golden weights (the heads read tokens rounded to bf16: ~3 significant digits)."""
@@ -125,6 +126,7 @@ def test_kept_layers_bf16_option():
         dataclasses.replace(cfg, kept_layers_dtype="float16")
 
 
+@pytest.mark.slow
 def test_mlp_chunk_tokens_option_same_outputs():
     """VGGTConfig(mlp_chunk_tokens=N): the aggregator blocks' MLPs on N tokens at a time (37: ragged, the last
     chunk overlapping) give the model's outputs exactly (per-token MLP, same products), with one scan per
@@ -171,6 +173,7 @@ def test_heads_never_read_a_whole_kept_layer():
     assert not [s for s in shapes if len(s) == 5 and s[1:] == layer], "a buffer stacking several kept layers"
 
 
+@pytest.mark.slow
 def test_offload_kept_layers_option_same_outputs_on_cpu():
     """offload_kept_layers=True (the kept layers in host memory) gives the model's outputs exactly on CPU
     (the CPU backend keeps one memory space: the placement is dropped), aggregator layers included."""

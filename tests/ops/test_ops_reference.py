@@ -27,6 +27,8 @@ CASES = [
     (1, 14, 4, 3, 5),    # S = 1
     (5, 11, 3, 2, 2),    # 9 patches in 3 full blocks; groups 2,2,1
 ]
+# The whole-HTTM references loop in Python (seconds a case): the fast lane runs the first, most ragged case
+WHOLE_CASES = [CASES[0]] + [pytest.param(*c, marks=pytest.mark.slow) for c in CASES[1:]]
 
 
 def half_up(x):
@@ -301,14 +303,14 @@ def test_histogram_quantile_matches_exact():
     np.testing.assert_array_equal(np.asarray(hi.count).sum(-1), [budget] * B)
 
 
-@pytest.mark.parametrize("S,P,n_s,n_t,nsp", CASES)
+@pytest.mark.parametrize("S,P,n_s,n_t,nsp", WHOLE_CASES)
 def test_httm_matches_numpy_reference(S, P, n_s, n_t, nsp):
     """Whole call (reorder, matching, aggregation, quantile mask, centroids without outliers, proportional
     attention, unmerge, inverse permutation) against the loop reference."""
     _check_httm(S, P, n_s, n_t, nsp, proportional=True)
 
 
-@pytest.mark.parametrize("S,P,n_s,n_t,nsp", CASES[:2])
+@pytest.mark.parametrize("S,P,n_s,n_t,nsp", WHOLE_CASES[:2])
 def test_httm_default_non_proportional_matches_numpy_reference(S, P, n_s, n_t, nsp):
     """The default proportional_attention=False against the same reference."""
     _check_httm(S, P, n_s, n_t, nsp, proportional=False)

@@ -277,6 +277,7 @@ def test_metric_input_errors(gt_scene):
 
 # ---------------------------------------------------------------- end to end
 
+@pytest.mark.slow
 def test_eval_dataset_end_to_end_resumes(nrgbd, seven, tiny_checkpoint, tmp_path, capsys):
     from httm_jax.cli import main
 

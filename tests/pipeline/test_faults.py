@@ -386,6 +386,7 @@ def test_arrays_given_to_the_model(tiny_ckpt):
         model.apply(params, x8.astype(np.float32))
 
 
+@pytest.mark.slow
 def test_nan_weights_are_an_error_not_zero_points(tiny_ckpt, tmp_path, capsys):
     import httm_jax
 

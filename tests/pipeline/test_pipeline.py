@@ -137,6 +137,7 @@ def _write_clip(path, n=15, rate=10):
             c.mux(packet)
 
 
+@pytest.mark.slow
 def test_video_input_samples_frames_and_records_their_times(ckpt, tmp_path):
     clip = tmp_path / "clip.mp4"
     _write_clip(clip)                                  # 1.5 s at 10 fps

@@ -57,6 +57,8 @@ if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "--worker":
 
 import pytest  # noqa: E402
 
+pytestmark = pytest.mark.slow  # one worker subprocess with two fake devices
+
 
 @pytest.fixture(scope="module")
 def seen(tiny_checkpoint, tmp_path_factory):

@@ -264,6 +264,7 @@ print("RESULT", r.folder, len(calls))
 """
 
 
+@pytest.mark.slow
 def test_two_processes_converting_at_once(repo, env, reference):
     """Two interpreters resolve the same repo at the same moment: one converts, the other waits on the key's
     lock and then reads that conversion; one complete cache entry, no temporary folder left."""
@@ -445,6 +446,7 @@ def test_convert_cli_with_a_repo_id(repo, env, tmp_path, capsys, reference):
     assert "hf download facebook/none model.safetensors config.json" in err and len(err.strip().splitlines()) <= 3
 
 
+@pytest.mark.slow
 def test_reconstruct_cli_with_a_repo_id(repo, env, tmp_path, capsys, conversions):
     from PIL import Image
 
