@@ -47,6 +47,7 @@ def _worker(out_path: str) -> None:
 
     from httm_jax import sharding as sh
     from httm_jax.analysis import comm
+    from httm_jax.models.aggregator import segments
     from httm_jax.models.vggt import VGGT, VGGTConfig
     from httm_jax.ops.attention import dense_attention
     from httm_jax.ops.config import HTTMConfig
@@ -141,7 +142,8 @@ def _worker(out_path: str) -> None:
     attn = [c for c in cols if "shard_map" in c["op_name"] and "attend" in c["op_name"]]
     tracker = [c for c in cols if "tracker" in c["op_name"]]
     res["model_dense_collectives"] = {
-        "attention_all_gather_bytes": sum(c["bytes"] for c in attn),  # one scan body = one layer
+        "attention_all_gather_bytes": sum(c["bytes"] for c in attn),  # one layer per scan body
+        "scan_bodies": len(segments(base.depth, (None,) * base.depth, base.output_layers())),
         "tracker_ops": len(tracker),
         "others": [(c["kind"], c["bytes"], c["op_name"][-80:]) for c in cols if c not in attn and c not in tracker],
         "camera_tokens_bytes": 8 * 2 * 64 * 4,                        # [S, 2C] f32
@@ -258,7 +260,8 @@ def test_sharded_model_moves_only_attention_keys_values(worker):
     k/v (and the tracker's time attention) only the camera head's S tokens and the frame-0/other
     special-token split move."""
     r = worker["model_dense_collectives"]
-    assert r["attention_all_gather_bytes"] == worker["layer_dense"]["hlo_all_gather_bytes"]
+    # the aggregator's depth loop has one scan body per segment, each holding one global attention
+    assert r["attention_all_gather_bytes"] == r["scan_bodies"] * worker["layer_dense"]["hlo_all_gather_bytes"]
     assert r["tracker_ops"] > 0
     for kind, nbytes, name in r["others"]:
         assert nbytes <= r["camera_tokens_bytes"], (kind, nbytes, name)
