@@ -5,7 +5,7 @@ storage) and abstract images, compiled for the local backend (CPU here), and `co
 gives the arguments (weights + images), the outputs and the temporaries of the program. The named parts:
 
     weights        the parameter bytes (fp32 storage)
-    kept layers    the aggregator's carried buffer of the layers the heads read ([n_out, S, P, 2C])
+    kept layers    the layers the heads read, [S, P, 2C] each (not all live at the peak: see docs/MEMORY.md)
     attention      temporaries of one global-attention call alone ([1, H, S * P, E]; dense / fastvggt /
                    httm), compiled separately
     temp_other     temp - kept layers on the device (residual stream, q/k/v, MLP chunks, DPT chunks, ...)

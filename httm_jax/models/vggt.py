@@ -479,7 +479,7 @@ class VGGT(nn.Module):
 
     def _dpt(self, head: nn.Module, tokens: Any, images: Array) -> tuple[Array, Array]:
         cfg = self.config
-        # unsharded: the head reads its chunks straight from the kept buffer; under frame sharding it gets its
+        # unsharded: the head reads its chunks straight from the kept layers; under frame sharding it gets its
         # layers, split over the shards
         direct = cfg.frame_sharding() is None or self.is_initializing()
         layers = tokens if direct else {i: tokens[i] for i in head.config.intermediate_layer_idx}
