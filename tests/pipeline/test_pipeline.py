@@ -104,6 +104,28 @@ def test_python_api_matches_the_cli(cli_recon, ckpt, frames_dir, tmp_path):
     assert back.frame_names == rec.frame_names and back.mode == "crop"
 
 
+def test_one_step_forward_drops_the_echo_and_donates_the_batch(ckpt):
+    """The pipeline's one-step program is model.apply(..., return_images=False) with the batch donated: XLA
+    aliases the batch's device copy to world_points (the one output of its shape), the outputs equal
+    model.apply's less `images`, and a host batch can be run twice (each call transfers a fresh copy)."""
+    import jax
+
+    from httm_jax import load_pretrained
+
+    model, params = load_pretrained(str(ckpt), dtype=None)
+    batch = np.random.default_rng(0).uniform(size=(1, 2, 28, 42, 3)).astype(np.float32)
+    forward = pipeline.compile_forward(model.config, params, batch)
+    memory = forward.compiled.memory_analysis()
+    assert memory.alias_size_in_bytes == batch.nbytes
+    out = pipeline.run_forward(forward, params, batch)
+    again = pipeline.run_forward(forward, params, batch)
+    ref = jax.jit(model.apply)(params, batch)
+    assert set(ref) - set(out) == {"images"} and "images" not in out
+    for k in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(ref[k]), err_msg=k)
+        np.testing.assert_array_equal(np.asarray(again[k]), np.asarray(out[k]), err_msg=k)
+
+
 @pytest.mark.slow
 def test_long_runs_report_steps_and_an_eta_with_the_same_outputs(cli_recon, ckpt, frames_dir, tmp_path, capsys):
     # 3 frames in DPT chunks of 2: aggregator, camera head, 2 chunks per head (the last overlapping).
