@@ -28,8 +28,8 @@ PLAN_TOKENS = 1041      # tokens a frame at 518x392 (5 special + 28 x 37 patches
 # kept layers in host memory, MLP chunked: mlp_chunk_tokens set). The merge (dense / fastvggt / httm) moves it
 # by ~1%: the kept layers, the residual stream and the outputs dominate.
 PER_FRAME_BYTES = {
-    ("bfloat16", "float32", False, False): 58_800_000,    # the defaults, fp32 weights: 63.5 GB at 1000 frames
-    ("bfloat16", "bfloat16", False, True): 39_600_000,    # mlp_chunk_tokens=32768, bf16 weights: 42.0 GB at 1000
+    ("bfloat16", "float32", False, False): 57_900_000,    # the defaults, fp32 weights: 62.6 GB at 1000 frames
+    ("bfloat16", "bfloat16", False, True): 38_300_000,    # mlp_chunk_tokens=32768, bf16 weights: 40.7 GB at 1000
     ("bfloat16", "bfloat16", True, True): 52_100_000,     # offloaded: XLA keeps device copies (docs/MEMORY.md)
 }
 

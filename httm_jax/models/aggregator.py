@@ -4,13 +4,14 @@ Params under `aggregator`: `patch_embed` (DinoViT), `camera_token` [1, 2, 1, C],
 [1, 2, R, C] (index 0 for frame 0, index 1 for every other frame), and the stacks `frame_blocks` and
 `global_blocks` (leading axis = depth).
 
-Memory (as FastVGGT's VGGT*): only the layers the heads read are kept. The depth loop is one `lax.scan` per
-segment (`segments`: a run of layers with one merge setting, ending at each layer the heads read), each
-requested layer is allocated when its segment ends, no other layer is stacked, and layers after the last
-requested one are never computed. Their dtype is `config.kept_layers_dtype` (bf16 halves them; the heads read
-the rounded tokens). With `config.offload_kept_layers` each one is put to host memory
-(`jax.memory.Space.Host`) as it is produced, so the device holds none of them (with `kept_buffer`, a
-`KeptLayers` whose reads return device copies of what they read).
+Memory (as FastVGGT's VGGT*): only the layers the heads read are kept, and layers after the last one read are
+never computed. The depth loop is one `lax.scan` per segment (`segments`: a run of layers with one merge
+setting); every layer read but the last is written in place into a carried buffer with one slot each, and the
+last is the final carry (the residual stream and the frame-block output), so the buffer is one layer smaller
+than the layers read and two scan bodies cover the usual case. Their dtype is `config.kept_layers_dtype` (bf16
+halves them; the heads read the rounded tokens). With `config.offload_kept_layers` a segment ends at every
+layer read and each is put to host memory (`jax.memory.Space.Host`) as it is produced, with no device buffer
+(with `kept_buffer`, a `KeptLayers` whose reads return device copies of what they read).
 """
 
 from __future__ import annotations
@@ -150,31 +151,44 @@ class Aggregator(nn.Module):
             return ({}, {}) if collect_stats else {}
         pos, pos_global = self.positions(patch_hw, s)
 
-        # The depth loop is one scan per segment: a run of layers with one merge setting that ends at a layer
-        # the heads read (or where the setting changes). The carry is the residual stream and the latest
-        # frame-block output; a segment that ends at a read layer concatenates the two into that layer's output
-        # (in kept_layers_dtype; put to the host with offload_kept_layers). So each kept layer is allocated when
-        # it is computed and nothing else is stacked; layers after the last one read are never computed.
+        # The depth loop is one scan per segment (a run of layers with one merge setting); the carry is the
+        # residual stream and the latest frame-block output, so the last layer the heads read is the final
+        # carry's concatenation. On the device the others are written in place into a carried buffer with one
+        # slot each (every layer up to the second-to-last one read writes the slot of the next one read, which
+        # overwrites it; the segments after that carry no buffer), so two scan bodies cover the usual case.
+        # With offload_kept_layers a segment ends at every layer read instead, and each is put to the host as
+        # it is produced: the device holds no buffer. Either way layers after the last one read never run.
         wanted = sorted(set(self.output_layers))
         stop_at = wanted[-1] + 1
         merged = self.merged_layers()
         frame_block = self.block()
         kept_dtype = jnp.dtype(c.kept_layers_dtype)
         offload = c.offload_kept_layers
+        slotted = [] if offload else wanted[:-1]
+        ends = wanted if offload else slotted[-1:]
+        slot_of = np.searchsorted(np.asarray(slotted, np.int64), np.arange(stop_at)).astype(np.int32)
+        buf = jnp.zeros((len(slotted), b, s, n_tok, 2 * dim), kept_dtype) if slotted else None
         to_kept = (lambda t: jax.device_put(t, jax.memory.Space.Host)) if offload else (lambda t: t)
+
+        def kept(f, x):
+            """[B*S, P, C] frame-block and global-block outputs -> one kept layer [B, S, P, 2C]."""
+            both = jnp.concatenate([f.reshape(b, s, n_tok, dim), x.reshape(b, s, n_tok, dim)], axis=-1)
+            return both.astype(kept_dtype)
+
         layers, run_stats = {}, []
         attention = self.attention()
         frame_out = jnp.zeros_like(tokens)
-        for start, stop in segments(stop_at, merged, wanted):
+        for start, stop in segments(stop_at, merged, ends):
             if merged[start] is not None:
                 global_block = self.block(dataclasses.replace(attention, merge=merged[start]), collect_stats)
             else:
                 global_block = self.block(attention.without_merge())
             sow = global_block.collect_stats
+            writes = bool(slotted) and start <= slotted[-1]
 
-            def layer(carry, xs, global_block=global_block, sow=sow):
-                x_in, _ = carry
-                pf, pg = xs
+            def layer(carry, xs, global_block=global_block, sow=sow, writes=writes):
+                x_in, _, out = carry
+                pf, pg, slot = xs
                 f = frame_block.apply({"params": pf}, x_in, pos)  # [B*S, P, C]
                 g = global_block.apply({"params": pg}, f.reshape(b, s * n_tok, dim), pos_global,
                                        num_frames=s, patch_hw=patch_hw, mutable=["intermediates"] if sow else False)
@@ -182,17 +196,26 @@ class Aggregator(nn.Module):
                 if sow:  # (output, {"intermediates": {"attn": {"merge_stats": (stats,)}}})
                     g, state = g
                     stats = state["intermediates"]["attn"]["merge_stats"][0]
-                return (g.reshape(b * s, n_tok, dim), f), stats
+                g = g.reshape(b * s, n_tok, dim)
+                if writes:
+                    out = jax.lax.dynamic_update_index_in_dim(out, kept(f, g), slot, axis=0)
+                return (g, f, out), stats
 
-            xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop))
-            (tokens, frame_out), ys = jax.lax.scan(layer, (tokens, frame_out), xs)
-            if stop - 1 in wanted:
-                both = jnp.concatenate([frame_out.reshape(b, s, n_tok, dim), tokens.reshape(b, s, n_tok, dim)], -1)
-                layers[stop - 1] = to_kept(both.astype(kept_dtype))
+            xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop),
+                  jnp.asarray(slot_of[start:stop]))
+            carry = (tokens, frame_out, buf if writes else None)
+            (tokens, frame_out, out), ys = jax.lax.scan(layer, carry, xs)
+            if writes:
+                buf = out
+            if stop - 1 in wanted and stop - 1 not in slotted:
+                layers[stop - 1] = to_kept(kept(frame_out, tokens))
             if sow:
                 run_stats.append({"layer": jnp.arange(start, stop, dtype=jnp.int32), **ys})
         if self.kept_buffer:
-            layers = KeptLayers(layers, on_host=offload)
+            layers = KeptLayers(layers, buf, {layer_idx: i for i, layer_idx in enumerate(slotted)}, on_host=offload)
+        else:
+            layers.update({layer_idx: buf[i] for i, layer_idx in enumerate(slotted)})
+            layers = dict(sorted(layers.items()))
         if not collect_stats:
             return layers
         stats = {}

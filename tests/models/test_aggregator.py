@@ -67,17 +67,15 @@ def test_only_requested_layers_are_returned(tiny, fixtures_dir):
     fn = jax.jit(Aggregator(cfg, (2, 0)).apply)
     out = fn(params, images)
     assert sorted(out) == [0, 2]
-    # One scan per segment (layers 0, then 1..2: each ends at a requested layer; layers after the last requested
-    # one never run), and no scan carries or stacks a layer buffer: its outputs are the residual stream and
-    # the frame-block output, [B*S, P, C] each.
+    # Two scans: layers 0 (writing layer 0 into a one-slot buffer, the layers read but the last) and 1..2 (no
+    # buffer: layer 2 is the final carry); layers after the last requested one never run; nothing stacks more.
     jaxpr = jax.make_jaxpr(Aggregator(cfg, (2, 0)).apply)(params, images)
     carry = (2, 135, cfg.embed_dim)
     scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"
              and sum(v.aval.shape == carry for v in e.outvars) == 2]  # the depth loop's: not DINO's
     assert [e.params["length"] for e in scans] == [1, 2]
-    for e in scans:
-        assert {v.aval.shape for v in e.outvars if v.aval.ndim == 3} == {carry}
-        assert not [v.aval.shape for v in e.outvars if v.aval.ndim > 3 and v.aval.shape[-1] == 2 * cfg.embed_dim]
+    stacked = [[v.aval.shape for v in e.outvars if v.aval.ndim > 3] for e in scans]
+    assert stacked == [[(1, 1, 2, 135, 2 * cfg.embed_dim)], []]
 
 
 def test_bad_output_layer(tiny):

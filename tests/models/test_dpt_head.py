@@ -117,6 +117,18 @@ def test_kept_layers_buffer_input(tiny, depth):
     got = jax.jit(model.apply, static_argnums=(3, 4))(params, kept, tiny["images"], PATCH_START, chunk)
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # three layers in shuffled slots of a buffer (as the depth loop writes them), one of its own
+    slot_of = {layer: i for layer, i in zip(layers[:3], (2, 0, 1))}
+    buf = jnp.zeros((3,) + shape, jnp.float32)
+    for layer, i in slot_of.items():
+        buf = buf.at[i].set(tiny["tokens"][layer])
+    mixed = KeptLayers({layers[3]: jnp.asarray(tiny["tokens"][layers[3]])}, buf, slot_of)
+    assert list(mixed) == layers and mixed.layer_shape() == shape
+    np.testing.assert_array_equal(np.asarray(mixed.frames(layers[0], 1, 2)),
+                                  np.asarray(tiny["tokens"][layers[0]].reshape(-1, *shape[2:])[1:3]))
+    got = jax.jit(model.apply, static_argnums=(3, 4))(params, mixed, tiny["images"], PATCH_START, chunk)
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="lacks layer"):
         model.apply(params, KeptLayers({layers[0]: kept[layers[0]]}), tiny["images"], PATCH_START, chunk)
 

@@ -46,10 +46,10 @@ def test_abstract_gpu_mesh_selects_the_gpu_branches():
 # dense: frame attention, global attention and the camera trunk are cuDNN; HTTM: the global attention is the
 # Pallas packed flash-attention kernel (work in proportion to the rows each head uses), so cuDNN runs
 # the frame attention and the camera trunk, and Triton the 8 aggregation kernels + the attention kernel.
-# The aggregator has one scan body per segment (the tiny model's heads read 4 layers: 4 segments), each
-# with its own cuDNN calls; the camera trunk has one. Kernels inside functions the bodies share are one call
-# site in the module text, so a body's 9 Triton kernels count at least 9 times, not 4 x 9.
-@pytest.mark.parametrize("merge, cudnn_calls, triton_calls", [(None, 4 * 2 + 1, 0), (HTTMConfig(), 4 + 1, 9)])
+# The aggregator has two scan bodies (up to the second-to-last layer read, and the rest), each with its own
+# cuDNN calls; the camera trunk has one. Kernels inside functions the bodies share are one call site in the
+# module text, so a body's 9 Triton kernels count at least 9 times.
+@pytest.mark.parametrize("merge, cudnn_calls, triton_calls", [(None, 2 * 2 + 1, 0), (HTTMConfig(), 2 + 1, 9)])
 def test_tiny_model_lowers_for_h100(fixtures_dir, merge, cudnn_calls, triton_calls):
     _skip_unless_lowerable()
     cfg = _tiny(fixtures_dir, merge=merge)

@@ -156,10 +156,11 @@ def test_mlp_chunk_tokens_option_same_outputs():
 
 @pytest.mark.slow
 def test_heads_never_read_a_whole_kept_layer():
-    """Each kept layer is made once, by its segment's concatenation [B, S, P, 2C], and the camera head reads
-    the camera tokens and the chunked DPT heads their chunks straight from it: no other value of the program
-    has a whole layer's shape (such a copy would be 4 layers x 34 MB a frame at 518x392 in fp32, the largest
-    avoidable per-frame buffer of the whole model), and no value stacks several layers."""
+    """The kept layers reach the heads as the depth loop's buffer (every layer read but the last, one slot
+    each) and the last layer's concatenation; the camera head reads the camera tokens and the chunked DPT heads
+    their chunks straight from them: no other value of the program has a whole layer's shape (such a copy
+    would be 4 layers x 34 MB a frame at 518x392 in fp32, the largest avoidable per-frame buffer of the whole
+    model)."""
     from httm_jax.models.vggt import VGGT
 
     cfg, params = _tiny()
@@ -167,13 +168,14 @@ def test_heads_never_read_a_whole_kept_layer():
     images = jax.ShapeDtypeStruct((1, 3, 70, 98, 3), jnp.float32)
     jaxpr = jax.make_jaxpr(lambda p, x: VGGT(cfg).apply(p, x))(params, images).jaxpr
     layer = (1, 3, 1 + cfg.num_register_tokens + 5 * 7, 2 * cfg.embed_dim)
+    n_kept = len(set(cfg.output_layers()))
     made = [e.primitive.name for e in jaxpr.eqns for v in e.outvars if tuple(v.aval.shape) == layer]
-    assert made == ["concatenate"] * len(set(cfg.output_layers())), made
+    assert made == ["concatenate"], made
     shapes = [tuple(v.aval.shape) for e in jaxpr.eqns for v in e.outvars]
-    assert not [s for s in shapes if len(s) == 5 and s[1:] == layer], "a buffer stacking several kept layers"
+    assert (n_kept - 1,) + layer in shapes  # the buffer (a scan's output)
+    assert not [s for s in shapes if len(s) == 5 and s[1:] == layer and s[0] != n_kept - 1]
 
 
-@pytest.mark.slow
 def test_offload_kept_layers_option_same_outputs_on_cpu():
     """offload_kept_layers=True (the kept layers in host memory) gives the model's outputs exactly on CPU
     (the CPU backend keeps one memory space: the placement is dropped), aggregator layers included."""

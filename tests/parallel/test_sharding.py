@@ -143,7 +143,7 @@ def _worker(out_path: str) -> None:
     tracker = [c for c in cols if "tracker" in c["op_name"]]
     res["model_dense_collectives"] = {
         "attention_all_gather_bytes": sum(c["bytes"] for c in attn),  # one layer per scan body
-        "scan_bodies": len(segments(base.depth, (None,) * base.depth, base.output_layers())),
+        "scan_bodies": len(segments(base.depth, (None,) * base.depth, sorted(set(base.output_layers()))[-2:-1])),
         "tracker_ops": len(tracker),
         "others": [(c["kind"], c["bytes"], c["op_name"][-80:]) for c in cols if c not in attn and c not in tracker],
         "camera_tokens_bytes": 8 * 2 * 64 * 4,                        # [S, 2C] f32
