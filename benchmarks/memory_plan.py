@@ -70,8 +70,12 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
         params = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.dtype(params_dtype)), params)
     images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
     model = VGGT(cfg)
-    fn = (lambda p, x: model.apply(p, x)) if echo else (lambda p, x: model.apply(p, x, return_images=False))  # noqa: E731
-    donate = () if echo or not cfg.enable_point else (1,)
+    if echo:
+        fn, donate = (lambda p, x: model.apply(p, x)), ()  # noqa: E731
+    else:
+        from httm_jax.pipeline import one_step_program
+
+        fn, donate = one_step_program(model)
     t0 = time.perf_counter()
     host = {}
     if target == "h100":

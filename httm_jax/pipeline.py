@@ -182,12 +182,19 @@ def compile_forward(config, params, batch):
 
     if runs_in_steps(config, batch.shape[1]):
         return StagedForward(config, params, batch)
-    model = VGGT(config)
-    # no `images` echo (the caller has the frames); the batch (host data, transferred for each call) is donated,
-    # so its device copy becomes `world_points`, the one output of its shape and dtype
-    donate = (1,) if config.enable_point else ()
-    fn = jax.jit(lambda p, x: model.apply(p, x, return_images=False), donate_argnums=donate)
-    return _OneStep(fn.lower(params, batch).compile())
+    fn, donate = one_step_program(VGGT(config))
+    return _OneStep(jax.jit(fn, donate_argnums=donate).lower(params, batch).compile())
+
+
+def one_step_program(model) -> tuple[Callable, tuple[int, ...]]:
+    """The one-step forward pass of `compile_forward` (and of benchmarks/memory_plan.py): fn(params, batch) ->
+    outputs without the `images` echo (the caller has the frames), and the argnums to donate: the batch (host
+    data, transferred for each call), whose device copy becomes `world_points`, the one output of its shape and
+    dtype (nothing when the point head is off)."""
+    def fn(p, x):
+        return model.apply(p, x, return_images=False)
+
+    return fn, ((1,) if model.config.enable_point else ())
 
 
 def check_batch(batch) -> None:

@@ -60,8 +60,8 @@ def frame_tokens(camera_token: Array, register_token: Array, patches: Array, bat
 
 def segments(num_layers: int, merged: tuple, ends: tuple = ()) -> list[tuple[int, int]]:
     """Split layers 0..num_layers-1 into maximal [start, stop) runs of equal `merged[i]` (a merge config, None
-    or a bool: a scan body has one static merge setting) that end at every layer in `ends` (the layers the
-    heads read: a segment's last layer is the one it outputs)."""
+    or a bool: a scan body has one static merge setting), also ending at every layer in `ends` (the aggregator
+    ends a segment after the last layer it writes into its buffer, or, offloading, at every layer read)."""
     out, start = [], 0
     for i in range(num_layers):
         if i == num_layers - 1 or merged[i] != merged[i + 1] or i in ends:
