@@ -13,7 +13,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 FRAMES = ROOT / "benchmarks" / "frames"
 
 # timing, the machine's description and tables: one copy, in the package (what `httm-vggt bench` runs)
-from httm_jax.bench import machine, print_table, time_fn  # noqa: E402,F401
+from httm_jax.run.bench import machine, print_table, time_fn  # noqa: E402,F401
 
 
 def setup_jax(precision: str = "highest", cache: bool = True) -> None:

@@ -68,7 +68,7 @@ def write_random_checkpoint(path: pathlib.Path, keys: dict, seed: int = 0) -> in
     """Random N(0, 0.02) float32 tensors, one at a time (never the whole file in memory)."""
     import numpy as np
 
-    from httm_jax.safetensors_io import write_safetensors_streaming
+    from httm_jax.weights.safetensors_io import write_safetensors_streaming
 
     rng = np.random.default_rng(seed)
     specs = [(k, np.float32, keys[k]) for k in sorted(keys)]
@@ -86,7 +86,7 @@ CONVERT_CHILD = "import sys\nfrom convert.cli import main\nrc = main(sys.argv[1:
 LOAD_CHILD = ("import sys, time, jax, httm_jax\nt = time.perf_counter()\n"
               "m, p = httm_jax.load_pretrained(sys.argv[1])\njax.block_until_ready(p)\n"
               "print('LOAD_S', time.perf_counter() - t)" + _REPORT)
-BASE_CHILD = ("import convert.cli, convert.core, httm_jax.checkpoint, orbax.checkpoint, httm_jax.models.vggt"
+BASE_CHILD = ("import convert.cli, httm_jax.weights.convert, httm_jax.weights.checkpoint, orbax.checkpoint, httm_jax.models.vggt"
               + _REPORT)
 
 
@@ -131,7 +131,7 @@ def main(argv=None) -> int:
 
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     sys.path.insert(0, str(ROOT))
-    from convert.core import abstract_target
+    from httm_jax.weights.convert import abstract_target
     from httm_jax.models.vggt import VGGTConfig
 
     config = scaled_config(args.scale)

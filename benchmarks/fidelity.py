@@ -43,7 +43,7 @@ def load_model(name: str, args):
     from safetensors.numpy import load_file
 
     from httm_jax.models.vggt import VGGTConfig, random_params
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     if name == "tiny":
         cfg = VGGTConfig.from_reference_json(TINY / "config.json", enable_track=False)

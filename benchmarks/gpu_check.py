@@ -461,7 +461,7 @@ def write_weights(path: pathlib.Path, shapes: dict | None = None) -> dict:
     torch-layout weights N(0, 1/fan_in), norm scales 1, biases 0, LayerScale gammas 0.1, tokens N(0, 0.02)."""
     import numpy as np
 
-    from httm_jax.safetensors_io import write_safetensors_streaming
+    from httm_jax.weights.safetensors_io import write_safetensors_streaming
 
     log(f"writing {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -551,7 +551,7 @@ class JaxPhase(Phase):
         """{"params": ...} of the base config, loaded as a user loads them: `load_pretrained` of the converted
         checkpoint with the run's overrides (no sharding: the default device), cached per phase."""
         if self._params is None:
-            from httm_jax.checkpoint import load_pretrained
+            from httm_jax.weights.checkpoint import load_pretrained
 
             cfg = self.base_config()
             ckpt = self.checkpoint()
@@ -723,8 +723,8 @@ class JaxPhase(Phase):
         import numpy as np
 
         from httm_jax.models.vggt import VGGT, VGGTConfig
-        from httm_jax.safetensors_io import iter_tensors, read_header
-        from httm_jax.weights import from_torch_state_dict
+        from httm_jax.weights.safetensors_io import iter_tensors, read_header
+        from httm_jax.weights.keys import from_torch_state_dict
 
         track = full = self.scale.golden_track  # smoke: camera head only (compile time)
         cfg = VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json", enable_track=track,
@@ -1058,7 +1058,7 @@ class TorchPhase(Phase):
         import numpy as np
         import torch
 
-        from httm_jax.safetensors_io import iter_tensors, read_header
+        from httm_jax.weights.safetensors_io import iter_tensors, read_header
 
         _, impl, slot = item.split(":")
         frames = self.scale.frames[slot]

@@ -3,7 +3,7 @@
 The kernels at their production tiles and the paper's 1000-frame shapes (aggregation: 16 heads x 306 merging
 blocks of 3840 tokens, 512 query / 1280 key clusters; the packed flash attention over the plan's query tiles),
 and one HTTM global attention of VGGT-1B at 8 frames (every kernel it launches), in bf16 and fp32, compiled by
-`httm_jax.kernels.lowering.compile_for_h100` (XLA's GPU pipeline and ptxas; no GPU). Prints a table per case
+`httm_jax.aot.lowering.compile_for_h100` (XLA's GPU pipeline and ptxas; no GPU). Prints a table per case
 and writes results/h100_kernels.json; a launch over the card's limits is listed under "over_limits".
 
     python -m benchmarks.h100_kernels
@@ -59,7 +59,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=str(C.RESULTS / "h100_kernels.json"))
     args = ap.parse_args(argv)
     C.setup_jax(cache=False)
-    from httm_jax.kernels import lowering
+    from httm_jax.aot import lowering
 
     missing = lowering.deviceless_compile_missing()
     if missing:

@@ -1,6 +1,6 @@
 """Whole-model latency vs number of frames: dense / fastvggt / httm (the shape of the paper's Table 4).
 
-A thin script over `httm_jax.bench` (what `httm-vggt bench` runs): the same options; without --out the JSON
+A thin script over `httm_jax.run.bench` (what `httm-vggt bench` runs): the same options; without --out the JSON
 goes to benchmarks/results/latency.json.
 
 CPU (minutes):   python3 benchmarks/latency.py --frames 2 4 8 --height 112 --width 154
@@ -16,7 +16,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
-from httm_jax.bench import (METHODS, aggregator_flops, global_attention_call, keep_fractions,  # noqa: E402,F401
+from httm_jax.run.bench import (METHODS, aggregator_flops, global_attention_call, keep_fractions,  # noqa: E402,F401
                             merge_of, run)
 from httm_jax import bench as _bench  # noqa: E402
 

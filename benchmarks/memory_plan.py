@@ -17,7 +17,7 @@ H100 80 GB card less nothing; XLA GPU programs differ from CPU ones, so treat it
     python -m benchmarks.memory_plan --frames 2 4 8 --methods dense httm --dtypes bfloat16
 
 The H100 plan (`--target h100`): the same program compiled by XLA's GPU compiler for the compile-only H100 of
-httm_jax.kernels.lowering (deviceless: the jax CUDA plugin and ptxas, no GPU): XLA's GPU buffer assignment,
+httm_jax.aot.lowering (deviceless: the jax CUDA plugin and ptxas, no GPU): XLA's GPU buffer assignment,
 what the card holds. Not in it: autotuned GEMM configs (defaults are used), the cuDNN workspace, CUB sort
 scratch (a fallback sort is planned), the CUDA context. ~1-4 min of compile and ~3 GB RAM per VGGT-1B row.
 
@@ -52,11 +52,11 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
                  **overrides) -> dict:
     """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames.
 
-    The program is httm_jax.pipeline's one-step forward: `model.apply(params, images, return_images=False)` with
+    The program is httm_jax.run.pipeline's one-step forward: `model.apply(params, images, return_images=False)` with
     the images donated (their buffer becomes `world_points`); echo=True measures a plain
     `jax.jit(model.apply)` instead (the `images` echo, nothing donated). total = arguments + outputs + temp less
     what aliases (the donated images). target "cpu": compiled for the local backend; "h100": for the
-    compile-only H100 (XLA's GPU buffer assignment, httm_jax.kernels.lowering.compile_for_h100). params_dtype:
+    compile-only H100 (XLA's GPU buffer assignment, httm_jax.aot.lowering.compile_for_h100). params_dtype:
     the weights' storage (None: fp32, as `load_pretrained` gives them unless told a dtype). dump_dir: keep
     XLA's dump there (buffer assignment)."""
     import jax
@@ -73,13 +73,13 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     if echo:
         fn, donate = (lambda p, x: model.apply(p, x)), ()  # noqa: E731
     else:
-        from httm_jax.pipeline import one_step_program
+        from httm_jax.run.pipeline import one_step_program
 
         fn, donate = one_step_program(model)
     t0 = time.perf_counter()
     host = {}
     if target == "h100":
-        from httm_jax.kernels.lowering import compile_for_h100
+        from httm_jax.aot.lowering import compile_for_h100
 
         program = compile_for_h100(fn, params, images, dump_dir=dump_dir, memory_only=True, donate_argnums=donate)
         mem = program.memory
@@ -333,7 +333,7 @@ def main(argv=None) -> dict:
                          "the projection alone)")
     ap.add_argument("--target", choices=("cpu", "h100"), default="cpu",
                     help="compile for the local backend or the compile-only H100 (XLA's GPU buffer assignment; "
-                         "needs the jax CUDA plugin and ptxas: see httm_jax.kernels.lowering)")
+                         "needs the jax CUDA plugin and ptxas: see httm_jax.aot.lowering)")
     ap.add_argument("--params-dtype", default=None, help="storage of the weights (default: fp32)")
     ap.add_argument("--offload", choices=("no", "yes", "both"), default="no",
                     help="offload_kept_layers: off, on, or a row of each")

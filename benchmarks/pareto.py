@@ -1,8 +1,8 @@
-"""Error against attention cost of merge settings on the bundled scenes: a thin call of httm_jax.study.
+"""Error against attention cost of merge settings on the bundled scenes: a thin call of httm_jax.eval.study.
 
 For each model (the tiny golden weights of tests/fixtures; the VGGT-1B architecture with RANDOM weights at a
 reduced resolution) and scene (kitchen 25 frames, llff_fern 20, room 8; --frames caps them), one dense
-reference and every grid point x option set (`httm_jax.study.grid_variants`); writes the JSON of all studies
+reference and every grid point x option set (`httm_jax.eval.study.grid_variants`); writes the JSON of all studies
 and a Pareto plot (relative world-point error against global-attention GFLOP) beside it.
 
     python3 benchmarks/pareto.py --models tiny --scenes room --grid q=0.15,0.2 kv=0.25,0.3
@@ -55,7 +55,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     setup_jax("highest")
 
-    from httm_jax import study
+    from httm_jax.eval import study
 
     grid = study.parse_grid(args.grid)
     option_sets = [study.parse_options(o) for o in args.options]

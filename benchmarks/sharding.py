@@ -1,6 +1,6 @@
 """Frame-sharded VGGT: bytes moved per global-attention layer (the main figure) and wall time vs one device.
 
-1. Communication volume (analytic, `httm_jax.analysis.comm.communication_bytes`) of ONE global layer of VGGT-1B
+1. Communication volume (analytic, `httm_jax.parallel.comm.communication_bytes`) of ONE global layer of VGGT-1B
    (C 1024, 16 heads, bf16) at 518x392 for dense / fastvggt / httm, over frames and device counts. HTTM's
    temporal block is the paper's 30 made shard-aligned (`aligned_temporal_block`).
 2. Validation: one global layer at VGGT-1B head sizes is compiled on `--cpu-devices` fake CPU devices and
@@ -53,8 +53,8 @@ def gpu_note() -> str:
     """What a multi-GPU user runs, with the interconnect time the volume table implies (arithmetic)."""
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.ops.config import HTTMConfig
-    from httm_jax.analysis.comm import communication_bytes
-    from httm_jax.sharding import aligned_temporal_block
+    from httm_jax.parallel.comm import communication_bytes
+    from httm_jax.parallel.sharding import aligned_temporal_block
 
     s, d, link = 1000, 8, 450e9  # frames, GPUs, NVLink bytes/s per direction (H100 SXM)
     dense = communication_bytes(VGGTConfig(dtype="bfloat16"), s, 28, 37, "dense", d)["per_device_bytes"]
@@ -63,9 +63,9 @@ def gpu_note() -> str:
     return (
         "Multi-GPU: on a machine with N GPUs run `python3 benchmarks/sharding.py --model 1b --frames 1000 "
         "--height 392 --width 518 --skip-validation` (S a multiple of N). In your own code: "
-        "`mesh = httm_jax.sharding.frame_mesh(); out = httm_jax.sharding.sharded_apply(model, params, images, "
+        "`mesh = httm_jax.parallel.sharding.frame_mesh(); out = httm_jax.parallel.sharding.sharded_apply(model, params, images, "
         "mesh)` with model = VGGT(VGGTConfig(dtype='bfloat16', enable_track=False, merge=HTTMConfig("
-        "temporal_block=httm_jax.sharding.aligned_temporal_block(30, S, N)))). Every device then holds S/N "
+        "temporal_block=httm_jax.parallel.sharding.aligned_temporal_block(30, S, N)))). Every device then holds S/N "
         "frames of activations and each global layer all-gathers only the merged keys/values. Arithmetic "
         f"from the volume table (not a measurement; no multi-GPU machine was available): {s} frames on {d} "
         f"GPUs, each GPU receives {dense / 1e9:.2f} GB per dense global layer and {httm / 1e9:.2f} GB per "
@@ -78,8 +78,8 @@ def gpu_note() -> str:
 def volume_table(args) -> list[dict]:
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
-    from httm_jax.analysis.comm import communication_bytes
-    from httm_jax.sharding import aligned_temporal_block
+    from httm_jax.parallel.comm import communication_bytes
+    from httm_jax.parallel.sharding import aligned_temporal_block
 
     h, w = 392 // 14, 518 // 14
     rows = []
@@ -151,8 +151,8 @@ def validation(args) -> list[dict]:
 
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
-    from httm_jax.analysis.comm import communication_bytes, hlo_collectives, received_bytes
-    from httm_jax.sharding import aligned_temporal_block, frame_mesh
+    from httm_jax.parallel.comm import communication_bytes, hlo_collectives, received_bytes
+    from httm_jax.parallel.sharding import aligned_temporal_block, frame_mesh
 
     d = jax.device_count()
     s = args.layer_frames
@@ -187,7 +187,7 @@ def wall_times(args) -> list[dict]:
 
     from httm_jax.models.vggt import VGGT, VGGTConfig
     from httm_jax.ops.config import HTTMConfig
-    from httm_jax.sharding import aligned_temporal_block, frame_mesh, shard_frames, sharded_apply
+    from httm_jax.parallel.sharding import aligned_temporal_block, frame_mesh, shard_frames, sharded_apply
 
     d = jax.device_count()
     mesh = frame_mesh(d)

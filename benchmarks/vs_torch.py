@@ -8,7 +8,7 @@ where torchvision is not installed. Without torch or VGGT_SRC the script says so
 What runs: the VGGT-1B architecture (camera + depth + point heads, no track head), fp32, dense attention,
 `--frames` llff_fern frames (default 2) through the official preprocessing (518 wide: 518x392). Both sides get
 the same weights: `--weights model.safetensors` (a torch-named state dict, e.g. the released checkpoint), or
-else the official model's own random init, mapped onto httm_jax by `httm_jax.weights` (the torch parameters then
+else the official model's own random init, mapped onto httm_jax by `httm_jax.weights.keys` (the torch parameters then
 view the jax buffers, so the 5 GB of weights exist once).
 Stages, each timed on its own inputs (the upstream outputs of the same side):
 
@@ -245,7 +245,7 @@ def shared_params(torch, tmodel, cfg) -> dict:
     from httm_jax.models.vggt import abstract_params
     from flax.traverse_util import flatten_dict as flatten_tree, unflatten_dict as unflatten_tree
 
-    from httm_jax.weights import convert_tensors, key_mapping as plan
+    from httm_jax.weights.keys import convert_tensors, key_mapping as plan
 
     tensors = dict(tmodel.named_parameters())
     tensors.update(dict(tmodel.named_buffers()))
@@ -307,7 +307,7 @@ def main(argv=None):
 
     from httm_jax.models.vggt import VGGTConfig, random_params
     from httm_jax.utils.preprocess import load_and_preprocess_images
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     if args.config:
         args.jax_only = True

@@ -1,5 +1,5 @@
 """`httm-vggt-convert SRC DST`: a torch VGGT checkpoint (.safetensors or .pt, or a hub repo id such as
-facebook/VGGT-1B, downloaded through httm_jax.hub with its config.json) -> httm_jax checkpoint folder.
+facebook/VGGT-1B, downloaded through httm_jax.weights.hub with its config.json) -> httm_jax checkpoint folder.
 
 Exit codes: 0 success; 1 error (unreadable / truncated / corrupt source, non-float or NaN/Inf tensors, bad
 config, a DST we may not replace, write failure such as a full disk); 2 usage; 3 the checkpoint does not fit
@@ -74,7 +74,7 @@ def _console(stderr: bool = False):
 
 
 def _run_check(args, config, out) -> int:
-    from convert.core import check_checkpoint
+    from httm_jax.weights.convert import check_checkpoint
 
     r = check_checkpoint(args.src, config)
     dtypes = ", ".join(f"{k} x{v}" for k, v in sorted(r.dtypes.items()))
@@ -95,8 +95,8 @@ def _run_check(args, config, out) -> int:
 
 
 def _mismatch_text(args, config, err) -> str:
-    from convert.report import mismatch_report
-    from convert.sources import open_source
+    from httm_jax.weights.report import mismatch_report
+    from httm_jax.weights.sources import open_source
 
     try:
         shapes = open_source(args.src).shapes()
@@ -106,8 +106,8 @@ def _mismatch_text(args, config, err) -> str:
 
 
 def _run_convert(args, config, out) -> int:
-    from convert.core import convert_checkpoint
-    from httm_jax.hub import conversion_progress
+    from httm_jax.weights.convert import convert_checkpoint
+    from httm_jax.weights.hub import conversion_progress
 
     callbacks, stop = conversion_progress(not args.quiet, dst=args.dst)
     try:
@@ -122,9 +122,9 @@ def _run_convert(args, config, out) -> int:
 
 
 def _from_hub(args, config):
-    """SRC a hub repo id (httm_jax.hub.parse_name): download its weights (and config.json unless --config) into
+    """SRC a hub repo id (httm_jax.weights.hub.parse_name): download its weights (and config.json unless --config) into
     the hub cache with huggingface_hub's bar; args.src becomes the cached weights file. -> the config to use."""
-    import httm_jax.hub as hub
+    import httm_jax.weights.hub as hub
 
     name = hub.parse_name(args.src)
     if name.kind != "hub":
@@ -153,16 +153,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.check and args.dst:
         print("httm-vggt-convert: note: --check writes nothing; DST is ignored", file=sys.stderr)
 
-    from convert.core import ConfigError, SourceError
-    from httm_jax.hub import HubError
+    from httm_jax.weights.convert import ConfigError, SourceError
+    from httm_jax.weights.hub import HubError
     from httm_jax.safety import OutputWriteError, UnsafeOutputError
-    from httm_jax.weights import CheckpointMismatchError
+    from httm_jax.weights.keys import CheckpointMismatchError
 
     out = _console()
     t0 = time.perf_counter()
     config = None
     try:
-        from convert.core import load_config
+        from httm_jax.weights.convert import load_config
 
         config = load_config(args.config)
         config = _from_hub(args, config)

@@ -149,7 +149,7 @@ def _load_model(args, log):
     if args.checkpoint:
         ckpt = args.checkpoint
         resolved = getattr(args, "checkpoint_resolved", None) or _resolve_checkpoint(args)
-        from httm_jax import hub
+        from httm_jax.weights import hub
 
         try:
             model, params = hub.load_resolved(resolved, dtype=None, progress=False, on_note=log)
@@ -164,7 +164,7 @@ def _load_model(args, log):
             if dataclasses.replace(want, merge=None) != dataclasses.replace(config, merge=None):
                 raise CLIError(f"--config {args.config} does not match the config stored in checkpoint {ckpt}")
         if getattr(args, "ba", False):
-            from httm_jax.pipeline import require_track_head
+            from httm_jax.run.pipeline import require_track_head
 
             require_track_head(params)                      # before inference, not after it
         else:
@@ -185,16 +185,16 @@ def _load_model(args, log):
 
 
 def _checkpoint_is_local(name: str) -> bool:
-    from httm_jax import hub
+    from httm_jax.weights import hub
 
     return hub.parse_name(name).kind == "local"
 
 
 def _resolve_checkpoint(args):
-    """--checkpoint (a hub repo id, a converted folder, a torch file) -> httm_jax.hub.Resolved: downloaded and
+    """--checkpoint (a hub repo id, a converted folder, a torch file) -> httm_jax.weights.hub.Resolved: downloaded and
     converted once into the cache, with huggingface_hub's bar and a conversion bar unless --quiet."""
-    from convert.core import ConfigError
-    from httm_jax import hub
+    from httm_jax.weights.convert import ConfigError
+    from httm_jax.weights import hub
 
     try:
         return hub.resolve(args.checkpoint, progress=not getattr(args, "quiet", False))
@@ -214,7 +214,7 @@ def _drop_track(params):
 
 def cmd_reconstruct(args) -> int:
     out_console, err_console = _consoles(args.quiet)
-    from httm_jax import pipeline
+    from httm_jax.run import pipeline
     from httm_jax.ops.config import merge_config
     from httm_jax.io.export import check_output_dir
 
@@ -341,8 +341,19 @@ def cmd_view(args) -> int:
     out_console, _ = _consoles(args.quiet)
     from httm_jax.io.viewer import write_viewer
 
-    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.recon) / "viewer.html"
-    info = write_viewer(args.recon, out, max_points=args.max_points, force=args.force)
+    from httm_jax.run.pipeline import Reconstruction
+
+    recon = pathlib.Path(args.recon)
+    if not recon.exists():
+        raise CLIError(f"no reconstruction at {args.recon}: pass a folder written by `httm-vggt reconstruct`")
+    out = pathlib.Path(args.out) if args.out else recon / "viewer.html"
+    if args.max_points < 1:
+        raise CLIError(f"--max-points {args.max_points} must be >= 1")
+    from httm_jax import safety
+
+    safety.check_output_file(out, force=args.force, inputs=[recon, recon / "predictions.npz"], option="--out")
+    info = write_viewer(Reconstruction.load(recon), out, max_points=args.max_points,
+                        title=recon.resolve().name, inputs=[recon, recon / "predictions.npz"], force=args.force)
     out_console.print(f"wrote {out} ({info['num_points']:,} points, {info['num_frames']} cameras, "
                       f"{info['bytes'] / 1e6:.1f} MB; self-contained, no network needed)")
     if args.open:
@@ -373,7 +384,7 @@ def _print_summary(console, args, times, runs, info, n_frames, hw, random_weight
         console.print("--compare: --merge none is the dense baseline itself; nothing to compare.")
     console.print(f"wrote {', '.join(info['files'])} ({info['num_points']:,} points) to {args.out}")
     if info.get("bundle_adjustment"):
-        from httm_jax.pipeline import describe_bundle_adjustment
+        from httm_jax.run.pipeline import describe_bundle_adjustment
 
         console.print(describe_bundle_adjustment(info["bundle_adjustment"]))
     if random_weights:
@@ -386,7 +397,7 @@ def cmd_eval(args) -> int:
     out_console, err_console = _consoles(args.quiet)
     from rich.table import Table
 
-    from httm_jax.utils.evaluation import evaluate
+    from httm_jax.eval.evaluation import evaluate
 
     if args.max_points < 0:
         raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: all points)")
@@ -412,7 +423,7 @@ def cmd_eval(args) -> int:
         _warn_console().print(f"[yellow]warning:[/] {w.message}")
     how = (f"align={args.align} (Sim(3) protocol)" if args.protocol == "sim3" else
            "FastVGGT protocol: median-z shift + scale, central 224x224, ICP 0.1")
-    from httm_jax.utils.evaluation import non_finite_metrics
+    from httm_jax.eval.evaluation import non_finite_metrics
 
     bad = non_finite_metrics(res)
     if bad:
@@ -438,7 +449,7 @@ def cmd_eval(args) -> int:
 
 def cmd_eval_dataset(args) -> int:
     out_console, err_console = _consoles(args.quiet)
-    from httm_jax import eval_dataset
+    from httm_jax.eval import runner as eval_dataset
     from httm_jax.io import MissingExtraError
 
     if args.max_points < 0:
@@ -472,7 +483,7 @@ def cmd_study(args) -> int:
     out_console, err_console = _consoles(args.quiet)
     import numpy as np
 
-    from httm_jax import study
+    from httm_jax.eval import study
     from httm_jax.utils.preprocess import load_and_preprocess_images
 
     grid = study.parse_grid(args.grid)
@@ -489,7 +500,7 @@ def cmd_study(args) -> int:
     if args.gt and args.width is not None:
         raise CLIError("--width rescales the frames, so the ground-truth pixels no longer match: leave out --width "
                        "(or --gt)")
-    from httm_jax import pipeline
+    from httm_jax.run import pipeline
 
     paths, _ = pipeline.collect_image_paths(args.images)
     if args.max_frames is not None:
@@ -568,7 +579,7 @@ def cmd_bench(args) -> int:
             raise CLIError(f"--{name} {v} must be a positive multiple of 14 (the patch size)")
     if args.repeats < 1:
         raise CLIError(f"--repeats {args.repeats} must be >= 1 (timed runs after the compiling one)")
-    from httm_jax import bench
+    from httm_jax.run import bench
 
     result = bench.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
                      dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config, force=args.force)
@@ -603,14 +614,14 @@ def _print_bench_result(console, result) -> None:
 # ---------------------------------------------------------------- parser
 
 def _eval_epilog() -> str:
-    from httm_jax.utils import evaluation
+    from httm_jax.eval import evaluation
 
     doc = evaluation.__doc__ or ""
     return doc[doc.index("GT is one of"):] if "GT is one of" in doc else doc
 
 
 def _dataset_layouts() -> str:
-    from httm_jax import datasets
+    from httm_jax.eval import datasets
 
     doc = datasets.__doc__ or ""
     return doc[doc.index("Layouts"):] if "Layouts" in doc else doc
@@ -772,7 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=cmd_view)
 
-    b = sub.add_parser("bench", help="latency benchmark: dense / fastvggt / httm, random weights (httm_jax.bench)",
+    b = sub.add_parser("bench", help="latency benchmark: dense / fastvggt / httm, random weights (httm_jax.run.bench)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     b.add_argument("--frames", default="2,4,8", help="comma-separated frame counts")
     b.add_argument("--merge", default="none,fastvggt,httm", help="merges to time, comma-separated")
@@ -850,7 +861,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 def console_main() -> None:
     """The `httm-vggt` entry point: Ctrl-C / SIGTERM / SIGHUP go to httm_jax.safety's guard (temporary
     folders removed, one line, exit 128 + signal; no exception inside XLA compilation), then main()."""
-    from httm_jax.device_memory import default_mem_fraction
+    from httm_jax.parallel.device_memory import default_mem_fraction
     from httm_jax.safety import install_signal_guard
 
     default_mem_fraction()  # JAX's allocator may take more than its default 75% of the GPU

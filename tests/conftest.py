@@ -14,7 +14,7 @@ FIXTURES = pathlib.Path(__file__).resolve().parent / "fixtures"
 
 @pytest.fixture(autouse=True, scope="session")
 def _converted_checkpoint_cache(tmp_path_factory):
-    """httm_jax.hub's cache of converted checkpoints in a temporary folder: no test writes ~/.cache/httm_jax
+    """httm_jax.weights.hub's cache of converted checkpoints in a temporary folder: no test writes ~/.cache/httm_jax
     (tests/weights/test_hub.py points each test at its own)."""
     import os
 

@@ -1,10 +1,16 @@
 """The layering of the package: no import cycle, and every import points down (docs/ARCHITECTURE.md).
 
 Layers, bottom to top (a module may import its own layer and the layers below it, never above):
-  0  httm_jax.ops, httm_jax.kernels, httm_jax.utils, httm_jax.safety   pure functions / stdlib-only helpers
-  1  httm_jax.models                                  Flax Linen port of VGGT
-  2  httm_jax.weights, httm_jax.safetensors_io, httm_jax.analysis, httm_jax.sharding
-  3  everything else (checkpoint, cli, pipeline, the convert/ package)
+  0  httm_jax.utils, httm_jax.safety                  numpy / stdlib helpers, the accelerator query (utils.backend)
+  1  httm_jax.kernels                                 Pallas kernels
+  2  httm_jax.ops                                     pure HTTM / attention ops (dispatch to the kernels)
+  3  httm_jax.models, httm_jax.aot                    the Flax port of VGGT; the deviceless GPU compile
+  4  httm_jax.weights, httm_jax.io                    checkpoints in and out; files a reconstruction is written to
+  5  httm_jax.parallel                                frame mesh, sharded / distributed forward, memory plans
+  6  httm_jax.run                                     frames in, one compile-and-run path, the Reconstruction
+  7  httm_jax.eval                                    datasets, protocols, eval-dataset, study
+  8  httm_jax.cli, httm_jax (the package's lazy names)  the `httm-vggt` command
+  9  convert                                          `httm-vggt-convert`: imports httm_jax, never imported by it
 The graph holds every `import` in the source, module level or inside a function, so a deferred import
 cannot hide an upward arrow.
 """
@@ -21,9 +27,16 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("httm_jax", "convert")
 LAYER_OF_PREFIX = (
-    ("httm_jax.ops", 0), ("httm_jax.kernels", 0), ("httm_jax.utils", 0), ("httm_jax.safety", 0),
-    ("httm_jax.models", 1),
-    ("httm_jax.weights", 2), ("httm_jax.safetensors_io", 2), ("httm_jax.analysis", 2), ("httm_jax.sharding", 2),
+    ("httm_jax.utils", 0), ("httm_jax.safety", 0),
+    ("httm_jax.kernels", 1),
+    ("httm_jax.ops", 2),
+    ("httm_jax.models", 3), ("httm_jax.aot", 3),
+    ("httm_jax.weights", 4), ("httm_jax.io", 4),
+    ("httm_jax.parallel", 5),
+    ("httm_jax.run", 6),
+    ("httm_jax.eval", 7),
+    ("httm_jax.cli", 8),
+    ("convert", 9),
 )
 
 
@@ -76,10 +89,12 @@ def _graph():
 
 
 def _layer(mod: str) -> int:
+    if mod == "httm_jax":
+        return 8
     for prefix, layer in LAYER_OF_PREFIX:
         if mod == prefix or mod.startswith(prefix + "."):
             return layer
-    return 3
+    raise AssertionError(f"{mod} is in no layer: add its package to LAYER_OF_PREFIX")
 
 
 def _is_package_edge(src: str, dst: str) -> bool:
@@ -116,6 +131,18 @@ def test_every_import_points_down():
               for m, ds in sorted(graph.items()) for d in sorted(ds)
               if _layer(d) > _layer(m) and not _is_package_edge(m, d)]
     assert not upward, "imports that point up:\n" + "\n".join(upward)
+
+
+def test_every_module_has_a_layer():
+    modules, _ = _graph()
+    for m in modules:
+        _layer(m)
+
+
+def test_convert_is_imported_by_nothing_in_httm_jax():
+    _, graph = _graph()
+    bad = [(m, d) for m, ds in graph.items() for d in ds if m.startswith("httm_jax") and d.startswith("convert")]
+    assert not bad, bad
 
 
 def test_ops_and_kernels_never_import_models():

@@ -12,6 +12,8 @@ behind frame 0's camera, looking along it, with its -y axis up.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import base64
 import io
 import json
@@ -106,26 +108,22 @@ def render_html(payload: dict) -> str:
     return page.replace("<head>", "<head>\n" + html_signature("view"), 1)     # marks the page as ours
 
 
-def write_viewer(recon_dir: str | os.PathLike, out: str | os.PathLike, max_points: int = 300_000, *,
-                 force: bool = False) -> dict:
-    """RECON_DIR (written by `httm-vggt reconstruct`) -> a self-contained viewer page at `out`.
+def write_viewer(rec, out: str | os.PathLike, max_points: int = 300_000, *, title: str = "reconstruction",
+                 inputs: Sequence = (), force: bool = False) -> dict:
+    """A reconstruction (anything with Reconstruction's arrays, e.g. `run.Reconstruction.load(folder)`) -> a
+    self-contained viewer page at `out`.
 
     `out` follows httm_jax.safety.check_output_file (an existing page of ours is replaced only with force;
-    never an input or a user's file); a reconstruction without one finite point is refused.
+    never one of `inputs` or a user's file); a reconstruction without one finite point is refused.
     """
     from httm_jax import safety
-    from httm_jax.pipeline import Reconstruction
 
     if max_points < 1:
         raise ValueError(f"--max-points {max_points} must be >= 1")
-    recon = pathlib.Path(recon_dir)
-    if not recon.exists():
-        raise ValueError(f"no reconstruction at {recon_dir}: pass a folder written by `httm-vggt reconstruct`")
-    safety.check_output_file(out, force=force, inputs=[recon, recon / "predictions.npz"], option="--out")
-    rec = Reconstruction.load(recon)
-    payload = viewer_payload(rec, max_points=max_points, title=recon.resolve().name)
+    safety.check_output_file(out, force=force, inputs=list(inputs), option="--out")
+    payload = viewer_payload(rec, max_points=max_points, title=title)
     if payload["num_points"] == 0:
-        raise ValueError(f"{recon_dir}: no point to show: every predicted point is NaN/Inf (non-finite weights or "
+        raise ValueError(f"{title}: no point to show: every predicted point is NaN/Inf (non-finite weights or "
                          "inputs); nothing was written")
     html = render_html(payload)
     safety.write_output_file(out, html, check=False)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
-from httm_jax.ops.backend import check_int, targets_gpu
+from httm_jax.utils.backend import check_int, targets_gpu
 
 __all__ = [
     "cluster_means",
@@ -52,7 +52,7 @@ _F32_DOTS = ("bf16x3", "ieee")
 
 def default_interpret() -> bool:
     """True (use Pallas' interpreter) unless the traced program targets a GPU (the default backend, or an
-    abstract GPU mesh: see httm_jax.kernels.lowering)."""
+    abstract GPU mesh: see httm_jax.aot.lowering)."""
     return not targets_gpu()
 
 

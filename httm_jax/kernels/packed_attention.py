@@ -11,7 +11,7 @@ padding is at most H * (BLOCK_Q - 1) + BLOCK_Q rows of the static buffer whateve
 
 `packed_attention(q, tile_head, used_tiles, k, v, bias=None, interpret=None)` has the signature and the
 semantics of `httm_jax.ops.attention.packed_attention` (the XLA path used off GPU, the reference of the
-tests). interpret: None runs natively when the program targets a GPU (httm_jax.ops.backend.targets_gpu)
+tests). interpret: None runs natively when the program targets a GPU (httm_jax.utils.backend.targets_gpu)
 and in Pallas' interpreter elsewhere.
 """
 
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
-from httm_jax.ops.backend import targets_gpu
+from httm_jax.utils.backend import targets_gpu
 
 __all__ = ["BLOCK_Q", "BLOCK_K", "packed_attention"]
 

@@ -7,7 +7,7 @@ Pipeline per frame (frames are independent; see docs/VGGT_PORT.md "DPT heads"):
   (/ down_ratio) -> (+pos-embed) -> [feature_only: stop here] -> 3x3 conv, ReLU, 1x1 conv -> activations.
 
 Submodules are named after the checkpoint keys (`norm`, `projects_N`, `resize_layers_N`, `scratch/...`), so
-`httm_jax.weights` maps a torch state dict onto them by rule. Tensors are channels-last: images
+`httm_jax.weights.keys` maps a torch state dict onto them by rule. Tensors are channels-last: images
 [B, S, H, W, 3], feature maps [N, h, w, C].
 """
 

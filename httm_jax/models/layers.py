@@ -1,7 +1,7 @@
 """Transformer building blocks of VGGT in Flax Linen: LayerScale, Mlp, Attention, Block, stacked blocks.
 
 Submodule and parameter names mirror the PyTorch checkpoint (`norm1`, `attn/qkv`, `attn/q_norm`, `ls1/gamma`,
-`mlp/fc1`, ...) so that `httm_jax.weights` maps keys by rule.
+`mlp/fc1`, ...) so that `httm_jax.weights.keys` maps keys by rule.
 
 Precision: `dtype` is the compute dtype of matmuls and attention (float32 or bfloat16); LayerNorms, RoPE,
 LayerScale and the residual stream always run in float32, parameters are stored in float32.

@@ -60,7 +60,7 @@ class VGGTConfig:
     per-layer (q, kv) kept fractions of an HTTM merge (`layer_merge`; None: `merge` everywhere). frame_axis:
     None, or the name of the context-mesh axis the frames are sharded over: global attention then runs
     frame-sharded and the DPT heads per shard (`frame_sharding()`; see httm_jax.ops.sharded and
-    httm_jax.sharding.sharded_apply).
+    httm_jax.parallel.sharding.sharded_apply).
     """
 
     img_size: int = 518
@@ -378,7 +378,7 @@ class VGGT(nn.Module):
       images [B, S, H, W, 3] (the batched input, as the reference returns it; return_images=False leaves it out)
 
     The forward pass is its steps, each callable alone with `model.apply(params, ..., method=...)` (only the
-    params of the step's submodule are read; httm_jax.pipeline.StagedForward compiles them one by one):
+    params of the step's submodule are read; httm_jax.run.pipeline.StagedForward compiles them one by one):
     `aggregate` (images -> the kept layers), `camera` (camera tokens -> pose encodings), `depth` / `points`
     (layers + images -> map and confidence) and `track`.
     """
@@ -412,7 +412,7 @@ class VGGT(nn.Module):
         checked, so float images in 0..255, with NaN or negative values run and return garbage. To have them
         checked under jit use `jit_checked(model)` (a checkify check: one min / max / isfinite reduction of
         the images), or pass check_traced=True inside your own `checkify.checkify`. Query point values are
-        never checked under jit. The CLI and httm_jax.pipeline check the concrete images on the host before
+        never checked under jit. The CLI and httm_jax.run.pipeline check the concrete images on the host before
         the compiled call (pipeline.check_batch)."""
         cfg = self.config
         images, query_points = check_inputs(images, query_points, cfg.patch_size, check_traced)

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from httm_jax.ops.backend import targets_gpu
+from httm_jax.utils.backend import targets_gpu
 
 # ------------------------------------------------------------------------------------------ block functions
 

@@ -18,7 +18,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from httm_jax.ops.backend import step_read, targets_gpu
+from httm_jax.utils.backend import step_read, targets_gpu
 
 # Kept for callers that pass an explicit chunk; `dense_attention` sizes chunks itself by default.
 DEFAULT_QUERY_CHUNK = 1024

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from httm_jax.ops.backend import check_int
+from httm_jax.utils.backend import check_int
 
 _AGGREGATIONS = ("auto", "xla", "pallas")
 _QUANTILES = ("exact", "histogram")

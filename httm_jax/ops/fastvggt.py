@@ -38,7 +38,7 @@ import numpy as np
 from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import FastVGGTConfig
 from httm_jax.ops.matching import first_argmax
-from httm_jax.ops.backend import step_read
+from httm_jax.utils.backend import step_read
 
 # Bytes of one similarity tile [chunk, D] f32 (its candidate rows are read straight from x).
 SIM_BYTES = 16 * 2**20

@@ -13,7 +13,7 @@ time them as separately jitted functions:
                                 which also undoes the reordering)
 
 `httm_deviations(matched)` is the first half of `httm_aggregate` (query deviations), and `httm_aggregate`
-accepts an outlier selection made elsewhere (`outliers=`): frame-sharded execution (httm_jax.sharding)
+accepts an outlier selection made elsewhere (`outliers=`): frame-sharded execution (httm_jax.parallel.sharding)
 selects the outliers over all devices between the two.
 
 Static layout (numpy, cached per (S, P, config)): `httm_plan`. Blocks are processed per `BlockClass` (at most
@@ -41,7 +41,7 @@ import numpy as np
 
 from httm_jax.ops import aggregate as agg
 from httm_jax.ops import reorder as ro
-from httm_jax.ops.backend import targets_gpu
+from httm_jax.utils.backend import targets_gpu
 from httm_jax.ops.attention import auto_chunk, packed_attention, RAGGED_LOGITS_BYTES
 from httm_jax.ops.config import HTTMConfig
 from httm_jax.ops.matching import DstPlan, match_class, select_dst

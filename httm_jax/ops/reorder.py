@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from httm_jax.ops.config import check_int
-from httm_jax.ops.backend import step_read, targets_gpu
+from httm_jax.utils.backend import step_read, targets_gpu
 
 # f32 bytes of the block data of one streamed step (`chunk_box`): small enough that the temporaries of a
 # step are a rounding error next to q/k/v at thousands of frames, large enough that the steps stay few (on

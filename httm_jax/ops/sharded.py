@@ -16,7 +16,7 @@ shard. Global attention, whose keys span the whole sequence, moves data inside `
   * FastVGGT: its matching is global (every candidate is compared with the dst tokens of the whole sequence,
     its top-r rank is global, and a cluster can hold tokens of any device). It runs the global-view op and
     leaves the partitioning to XLA.
-The bytes each moves: `httm_jax.analysis.comm.communication_bytes` (checked against the compiled HLO by
+The bytes each moves: `httm_jax.parallel.comm.communication_bytes` (checked against the compiled HLO by
 tests/parallel/test_sharding.py).
 
 Frame 0 (the reference frame: its own camera/register tokens, first-frame anchoring) lives on device 0.
@@ -77,7 +77,7 @@ def _mesh_axis_size(axis: str) -> int:
         raise ValueError(
             f"frame_axis={axis!r} is set but the context mesh {tuple(mesh.axis_names) if not mesh.empty else '()'} "
             f"has no axis {axis!r}: run under `with jax.set_mesh(frame_mesh(axis={axis!r})):` or call "
-            "httm_jax.sharding.sharded_apply")
+            "httm_jax.parallel.sharding.sharded_apply")
     return mesh.shape[axis]
 
 

@@ -29,7 +29,7 @@ from httm_jax.safety.files import is_ours, probe_writable
 from httm_jax.safety.strict_json import dumps_strict
 
 MARKER = ".httm-jax-output.json"          # in every reconstruction folder we write
-CHECKPOINT_MANIFEST = "httm_checkpoint.json"  # = httm_jax.checkpoint.MANIFEST_FILE (kept here: no jax import)
+CHECKPOINT_MANIFEST = "httm_checkpoint.json"  # = httm_jax.weights.checkpoint.MANIFEST_FILE (kept here: no jax import)
 CHECKPOINT_FORMAT_PREFIX = "httm-jax-vggt-checkpoint/"
 KINDS = ("reconstruction", "checkpoint", "evaluation")  # evaluation: an `httm-vggt eval-dataset` folder
 # What a folder of each kind holds when its marker does not list its entries (reconstructions written

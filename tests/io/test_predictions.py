@@ -4,9 +4,10 @@ error naming the path, the field and the fix."""
 import numpy as np
 import pytest
 
-from httm_jax import cli, pipeline
+from httm_jax import cli
+from httm_jax.run import pipeline
 from httm_jax.io import export
-from httm_jax.utils.evaluation import load_prediction
+from httm_jax.eval.evaluation import load_prediction
 from httm_jax.utils.predictions import ArrayInputError, read_predictions
 from tests.io.test_export_colmap import synthetic_recon
 

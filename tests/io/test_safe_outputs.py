@@ -330,7 +330,7 @@ def test_unusable_cameras_are_left_out_as_the_warning_says(tmp_path):
 # ================================================================================ checkpoints and the model
 def test_checkpoint_config_and_manifest_are_verified(tiny_checkpoint, tmp_path):
     import httm_jax
-    from httm_jax import checkpoint as ckpt
+    from httm_jax.weights import checkpoint as ckpt
 
     with pytest.raises(ValueError, match=r"override depth=3 conflicts with the config stored"):
         httm_jax.load_pretrained(tiny_checkpoint, overrides={"depth": 3})

@@ -187,7 +187,8 @@ LOOSE = dict(query_frames=2, query_points=48, vis_thresh=0.0, conf_thresh=0.0, m
 
 @pytest.mark.slow
 def test_tiny_model_tracks_bundle_adjust_and_export(tmp_path, tiny_track_checkpoint):
-    from httm_jax import load_pretrained, pipeline
+    from httm_jax import load_pretrained
+    from httm_jax.run import pipeline
 
     model, params = load_pretrained(str(tiny_track_checkpoint), dtype=None)
     rec = _consistent_geometry(pipeline.reconstruct([_frames(tmp_path / "frames")], model, params))
@@ -221,7 +222,8 @@ def test_tiny_model_tracks_bundle_adjust_and_export(tmp_path, tiny_track_checkpo
 
 
 def test_tiny_model_refusals(tmp_path, tiny_checkpoint, tiny_track_checkpoint):
-    from httm_jax import load_pretrained, pipeline
+    from httm_jax import load_pretrained
+    from httm_jax.run import pipeline
 
     frames = _frames(tmp_path / "frames")
     model, params = load_pretrained(str(tiny_checkpoint), dtype=None)          # converted without the track head
@@ -243,7 +245,8 @@ def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys)
     _consistent_geometry): the model pycolmap reads, the BA line, the statistics in cameras.json."""
     import json
 
-    from httm_jax import cli, pipeline
+    from httm_jax import cli
+    from httm_jax.run import pipeline
 
     real_decode = pipeline.decode
     monkeypatch.setattr(pipeline, "decode", lambda *a, **k: _consistent_geometry(real_decode(*a, **k)))

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import pytest
 
 from httm_jax.kernels import aggregation as agg
-from httm_jax.kernels import lowering
+from httm_jax.aot import lowering
 from httm_jax.kernels import packed_attention as pk
 
 _missing = lowering.deviceless_compile_missing()

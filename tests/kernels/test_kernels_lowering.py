@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from httm_jax.kernels import aggregation as agg
-from httm_jax.kernels import lowering
+from httm_jax.aot import lowering
 
 if lowering.lowering_compiles_triton():
     from jax._src.lib import triton as _triton

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from httm_jax.kernels import lowering
+from httm_jax.aot import lowering
 from httm_jax.kernels import packed_attention as pk
 from httm_jax.ops import HTTMConfig
 from httm_jax.ops import attention as at

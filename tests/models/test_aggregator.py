@@ -15,7 +15,7 @@ from safetensors.numpy import load_file
 from httm_jax.models.aggregator import Aggregator, segments, special_tokens
 from httm_jax.models.rope import apply_rope_2d, grid_positions, rope_tables
 from httm_jax.models.vggt import VGGTConfig
-from httm_jax.weights import from_torch_state_dict
+from httm_jax.weights.keys import from_torch_state_dict
 
 RTOL = 1e-5
 

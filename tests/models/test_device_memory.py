@@ -1,10 +1,10 @@
-"""The memory-plan estimate and the fit check told before compiling (httm_jax.device_memory)."""
+"""The memory-plan estimate and the fit check told before compiling (httm_jax.parallel.device_memory)."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-from httm_jax import device_memory as dm
+from httm_jax.parallel import device_memory as dm
 from httm_jax.models.vggt import VGGTConfig
 
 GB = 10**9

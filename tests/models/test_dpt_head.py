@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from httm_jax import weights
+from httm_jax.weights import keys as weights
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig, uv_pos_embed
 from httm_jax.models.track_head import TrackHeadConfig
 from httm_jax.models.vggt import VGGTConfig

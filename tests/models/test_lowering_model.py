@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from httm_jax.kernels import lowering
+from httm_jax.aot import lowering
 from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
 from httm_jax.ops import attention
-from httm_jax.ops.backend import targets_gpu
+from httm_jax.utils.backend import targets_gpu
 from httm_jax.ops.config import HTTMConfig
 
 

@@ -15,7 +15,7 @@ from safetensors.numpy import load_file
 
 from httm_jax import FastVGGTConfig, HTTMConfig
 from httm_jax.models.vggt import VGGT, VGGTConfig
-from httm_jax.weights import from_torch_state_dict
+from httm_jax.weights.keys import from_torch_state_dict
 
 # small enough to compile fast, ragged enough to exercise every block class (10x13 patches, 3 frames)
 SMALL_HTTM = HTTMConfig(spatial_block=32, temporal_block=2)

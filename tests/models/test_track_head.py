@@ -11,7 +11,7 @@ from safetensors.numpy import load_file
 
 from httm_jax.models.track_head import TrackHead, TrackHeadConfig
 from httm_jax.models.track_utils import bilinear_sample, corr_offsets, sample_correlation
-from httm_jax.weights import convert_tensors, key_mapping
+from httm_jax.weights.keys import convert_tensors, key_mapping
 
 PREFIX = "track_head."
 

@@ -19,7 +19,7 @@ from safetensors.numpy import load_file
 from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params, check_inputs
 from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
-from httm_jax.weights import from_torch_state_dict
+from httm_jax.weights.keys import from_torch_state_dict
 
 RTOL_POSE = 1e-5
 RTOL_DENSE = 1e-4

@@ -94,7 +94,7 @@ def _tiny():
     from safetensors.numpy import load_file
 
     from httm_jax.models.vggt import VGGTConfig
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     cfg = VGGTConfig.from_reference_json(FIXTURE / "config.json", enable_track=False)
     sd = {k: v for k, v in load_file(str(FIXTURE / "weights.safetensors")).items()

@@ -200,7 +200,7 @@ def test_schedule_validation_and_layer_configs():
 def tiny_agg(fixtures_dir):
     from safetensors.numpy import load_file
 
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_depth=False,
                                          enable_point=False, enable_track=False)
@@ -240,7 +240,7 @@ def test_schedule_in_the_model(fixtures_dir, tiny_agg):
     from safetensors.numpy import load_file
 
     from httm_jax.models.vggt import VGGT
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     cfg, _, images = tiny_agg
     sd = {k: v for k, v in load_file(str(fixtures_dir / "tiny" / "weights.safetensors")).items()

@@ -1,4 +1,4 @@
-"""Multi-process frame sharding (httm_jax.distributed): 2 processes x 2 CPU devices on 127.0.0.1 with JAX's
+"""Multi-process frame sharding (httm_jax.parallel.distributed): 2 processes x 2 CPU devices on 127.0.0.1 with JAX's
 own distributed runtime (gloo collectives), equal to the single-device model on the tiny golden weights.
 
 The workers are this file run as a script (`python tests/parallel/test_distributed.py --worker PID PORT DIR`); each
@@ -48,7 +48,7 @@ def _worker(pid: int, port: int, folder: str) -> None:
     jax = configure_jax(DEVICES_PER_PROCESS)
     import numpy as np
 
-    from httm_jax import distributed as dist
+    from httm_jax.parallel import distributed as dist
 
     # a long heartbeat timeout: on a loaded 2-core machine a starved worker misses the default 100 s
     dist.initialize(f"127.0.0.1:{port}", NUM_PROCESSES, pid, heartbeat_timeout_seconds=900)
@@ -100,9 +100,9 @@ def test_two_processes_equal_single_device(tmp_path):
     import pytest
     from safetensors.numpy import load_file
 
-    from httm_jax.checkpoint import save_pretrained
+    from httm_jax.weights.checkpoint import save_pretrained
     from httm_jax.models.vggt import VGGT, VGGTConfig
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     if not (FIXTURE / "weights.safetensors").exists():
         pytest.skip("tiny fixture weights are absent")
@@ -175,7 +175,7 @@ def test_two_processes_equal_single_device(tmp_path):
 def test_bad_process_arguments():
     import pytest
 
-    from httm_jax import distributed as dist
+    from httm_jax.parallel import distributed as dist
 
     with pytest.raises(ValueError, match="process_id"):
         dist.initialize("127.0.0.1:1", 2, 2)

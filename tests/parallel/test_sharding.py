@@ -1,4 +1,4 @@
-"""Frame-sharded execution (httm_jax.sharding, httm_jax.ops.sharded) and its accounting (httm_jax.analysis.comm).
+"""Frame-sharded execution (httm_jax.parallel.sharding, httm_jax.ops.sharded) and its accounting (httm_jax.parallel.comm).
 
 The multi-device checks need several devices, which a CPU jax only fakes when XLA_FLAGS is set before jax
 starts; the test process already started jax with one device, so they run in a subprocess: this file run as
@@ -45,14 +45,14 @@ def _worker(out_path: str) -> None:
     from jax.sharding import PartitionSpec as P
     from safetensors.numpy import load_file
 
-    from httm_jax import sharding as sh
-    from httm_jax.analysis import comm
+    from httm_jax.parallel import sharding as sh
+    from httm_jax.parallel import comm
     from httm_jax.models.aggregator import segments
     from httm_jax.models.vggt import VGGT, VGGTConfig
     from httm_jax.ops.attention import dense_attention
     from httm_jax.ops.config import HTTMConfig
     from httm_jax.ops.httm import httm_attention
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     res: dict = {"devices": len(jax.devices()), "timings": {}}
     mesh = sh.frame_mesh(NUM_DEVICES)

@@ -1,4 +1,4 @@
-"""FastVGGT's 7-Scenes / NRGBD protocol: the loaders (httm_jax.datasets), the metric (httm_jax.utils.protocol)
+"""FastVGGT's 7-Scenes / NRGBD protocol: the loaders (httm_jax.eval.datasets), the metric (httm_jax.eval.protocol)
 and `httm-vggt eval-dataset` end to end, on tiny synthetic scenes written in both layouts: 640 x 480 frames of
 the inside of a box room rendered with numpy (exact depth, known poses, a checker texture)."""
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from httm_jax import datasets
-from httm_jax.utils import protocol
+from httm_jax.eval import datasets
+from httm_jax.eval import protocol
 
 W, H = 640, 480
 LO, HI = np.array([-2.0, -1.5, -2.0]), np.array([2.0, 1.5, 3.0])      # the box room (world, metres)
@@ -340,7 +340,7 @@ def test_eval_dataset_refuses_a_foreign_folder_and_a_bad_root(nrgbd, tiny_checkp
 def test_eval_protocol_fastvggt_on_a_prediction_made_from_the_gt(seven, tmp_path, capsys):
     """`httm-vggt eval PRED GT --protocol fastvggt`: a prediction equal to the GT moved by a Sim(3) scores ~0."""
     from httm_jax.cli import main
-    from httm_jax.utils import evaluation
+    from httm_jax.eval import evaluation
 
     seq = seven / "chess" / "seq-01"
     (seq / "intrinsics.txt").write_text("525 0 320\n0 525 240\n0 0 1\n")

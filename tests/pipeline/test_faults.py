@@ -25,7 +25,7 @@ import pytest
 from PIL import Image
 
 from convert import cli as convert_cli
-from httm_jax import checkpoint as ckpt
+from httm_jax.weights import checkpoint as ckpt
 from httm_jax import cli, safety
 from httm_jax.utils import preprocess
 
@@ -192,7 +192,7 @@ _CHILD = textwrap.dedent("""
     if which == "convert":
         from convert.cli import console_main, main
         safety.install_signal_guard("httm-vggt-convert")
-        from httm_jax import checkpoint as ck
+        from httm_jax.weights import checkpoint as ck
         real = ck._orbax_save
         def slow(d, v):
             if when == "before":
@@ -205,7 +205,8 @@ _CHILD = textwrap.dedent("""
         sys.exit(main(sys.argv[3:]))
     else:
         import jax
-        from httm_jax import cli, pipeline
+        from httm_jax import cli
+        from httm_jax.run import pipeline
         from httm_jax.models.vggt import VGGT
         safety.install_signal_guard("httm-vggt")
         def compile_(config, params, batch):

@@ -119,7 +119,7 @@ def test_weights_file_follows_the_checkpoint_layout(tmp_path):
     # the writer of the one file both sides read, on a slice of the real VGGT-1B keys
     import numpy as np
 
-    from httm_jax.safetensors_io import iter_tensors, read_header
+    from httm_jax.weights.safetensors_io import iter_tensors, read_header
 
     keys = json.loads((ROOT / "tests" / "fixtures" / "vggt_1b_keys.json").read_text())
     pick = ["aggregator.camera_token", "aggregator.frame_blocks.0.attn.qkv.weight",

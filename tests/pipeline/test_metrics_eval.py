@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from httm_jax.utils.evaluation import evaluate, load_ground_truth, match_frames
+from httm_jax.eval.evaluation import evaluate, load_ground_truth, match_frames
 from httm_jax.utils.metrics import apply_sim3
 
 H, W = 350, 518          # crop-mode size of a 518x350 image (no resize) ...

@@ -12,7 +12,8 @@ import pytest
 from PIL import Image
 
 from httm_jax import safety
-from httm_jax import cli, pipeline
+from httm_jax import cli
+from httm_jax.run import pipeline
 
 FIX = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "tiny"
 

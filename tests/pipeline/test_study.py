@@ -1,4 +1,4 @@
-"""httm_jax.study: grid and option parsing, the ratio schedule, variants, the summary, FLOPs.
+"""httm_jax.eval.study: grid and option parsing, the ratio schedule, variants, the summary, FLOPs.
 
 The end-to-end run (dense + a config on the tiny model, JSON + plot) is `test_cli.py::test_study_cli`.
 """
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from httm_jax import HTTMConfig
-from httm_jax import study
+from httm_jax.eval import study
 from httm_jax.models.vggt import VGGTConfig
 from httm_jax.ops.config import keep_fractions
 
@@ -115,7 +115,7 @@ def test_study_scores_against_ground_truth(fixtures_dir, tmp_path, monkeypatch):
     from httm_jax.io.export import unusable_cameras, without_unusable_cameras
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.utils.metrics import pose_metrics, reconstruction_metrics
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False)
     params = from_torch_state_dict({k: v for k, v in load_file(fixtures_dir / "tiny" / "weights.safetensors").items()

@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 
 import httm_jax
-from convert import cli, core
-from convert.sources import SourceError, open_source
-from httm_jax import checkpoint as ckpt
-from httm_jax import safetensors_io as st
-from httm_jax import weights
+from convert import cli
+from httm_jax.weights import convert as core
+from httm_jax.weights.sources import SourceError, open_source
+from httm_jax.weights import checkpoint as ckpt
+from httm_jax.weights import safetensors_io as st
+from httm_jax.weights import keys as weights
 from httm_jax.models.vggt import VGGTConfig
 
 N_1B_KEYS = 1797
@@ -364,7 +365,7 @@ def test_load_errors_are_clear(converted, tmp_path):
         httm_jax.load_pretrained(tmp_path / "empty")
     f = tmp_path / "model.safetensors"
     f.write_bytes(b"x")
-    with pytest.raises(core.SourceError, match="model.safetensors"):   # a torch file is converted (httm_jax.hub)
+    with pytest.raises(core.SourceError, match="model.safetensors"):   # a torch file is converted (httm_jax.weights.hub)
         httm_jax.load_pretrained(f)
     with pytest.raises(ckpt.CheckpointError, match="convert it first"):   # the folder loader refuses files
         ckpt.load_pretrained(f)

@@ -1,4 +1,4 @@
-"""httm_jax.hub: load_pretrained from a Hugging Face hub repo id, converted once, cached, verified, offline.
+"""httm_jax.weights.hub: load_pretrained from a Hugging Face hub repo id, converted once, cached, verified, offline.
 
 Every test runs against a hub cache built in a temporary folder exactly as huggingface_hub lays it out
 (models--ORG--NAME/blobs/<sha256>, snapshots/<commit>/FILE -> ../../blobs/<sha256>, refs/main), holding the
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from convert import cli as convert_cli
-from convert import core as convert_core
-from httm_jax import checkpoint as ckpt
-from httm_jax import hub
+from httm_jax.weights import convert as convert_core
+from httm_jax.weights import checkpoint as ckpt
+from httm_jax.weights import hub
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 FIX = ROOT / "tests" / "fixtures" / "tiny"
@@ -151,7 +151,7 @@ def test_env_is_read_on_every_call(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------------------ configs
 def test_config_json_in_the_mixin_form_ours_or_a_clear_error(tmp_path):
-    from convert.core import ConfigError
+    from httm_jax.weights.convert import ConfigError
     from httm_jax.models.vggt import VGGTConfig
 
     f = tmp_path / "config.json"
@@ -254,8 +254,8 @@ def test_concurrent_loads_convert_once_and_leave_no_partial_folder(repo, env, co
 
 _CHILD = """
 import sys
-from convert import core
-from httm_jax import hub
+from httm_jax.weights import convert as core
+from httm_jax.weights import hub
 calls = []
 real = core.convert_checkpoint
 core.convert_checkpoint = lambda *a, **k: (calls.append(1), real(*a, **k))[1]

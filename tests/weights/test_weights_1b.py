@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from httm_jax.models.vggt import VGGTConfig, abstract_params
-from httm_jax.weights import CheckpointMismatchError, key_mapping
+from httm_jax.weights.keys import CheckpointMismatchError, key_mapping
 
 N_KEYS = 1797
 N_PARAMS = 1_256_537_516

@@ -54,7 +54,7 @@ class CheckpointError(ValueError):
 
 class CorruptCheckpointError(CheckpointError):
     """A checkpoint whose stored data is damaged (checksums fail, chunks unreadable, manifest unparsable):
-    re-converting the source fixes it (httm_jax.hub does so for its cache)."""
+    re-converting the source fixes it (httm_jax.weights.hub does so for its cache)."""
 
 
 def _as_variables(tree: Mapping[str, Any]) -> dict:

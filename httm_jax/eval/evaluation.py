@@ -36,7 +36,7 @@ giving per-pixel correspondences. Two protocols, each labelled in the result ("p
 
 - sim3 (default): a Sim(3) Umeyama fit on the correspondences aligns the prediction, then Chamfer accuracy and
   completeness are measured (see httm_jax.utils.metrics).
-- fastvggt: the HTTM paper's table metric (httm_jax.utils.protocol): the GT moved into its first frame's
+- fastvggt: the HTTM paper's table metric (httm_jax.eval.protocol): the GT moved into its first frame's
   camera, median-z shift and median scale, the central 224 x 224 pixels of each frame, ICP (threshold 0.1)
   and nearest-neighbour accuracy, completeness and normal consistency, means and medians. It needs the
   `eval` extra (open3d, scipy); --align and --max-points do not apply (the protocol caps each cloud at
@@ -416,7 +416,7 @@ def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align:
         raise ValueError(too_few_points_reason(g_valid, confident, p_pts, g_pts, conf_threshold, depth_scale,
                                                gt.depth is not None))
     if protocol == "fastvggt":
-        from httm_jax.utils.protocol import protocol_metrics
+        from httm_jax.eval.protocol import protocol_metrics
 
         first = gt.extrinsics[index[0]]                       # GT camera-from-world of the reference frame
         g_cam = np.asarray(g_pts, np.float64) @ first[:3, :3].T + first[:3, 3]

@@ -20,16 +20,16 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from convert.sources import Source, SourceError, open_source
-import httm_jax.checkpoint as ckpt
-import httm_jax.weights as weights
+from httm_jax.weights.sources import Source, SourceError, open_source
+import httm_jax.weights.checkpoint as ckpt
+import httm_jax.weights.keys as weights
 
 # keys VGGTConfig.to_dict() always writes and constructor-argument configs never hold (the reference's
 # enable_* switches are shared by both forms, so they do not tell them apart)
 _OWN_KEYS = ("dtype", "dpt_frames_chunk", "merge", "merge_layers", "kept_layers_dtype")
 
 # The version of what a conversion writes (key mapping, layout, manifest): part of the key of every cached
-# conversion (httm_jax.hub), so a change here converts hub checkpoints again. Bump it when the output of
+# conversion (httm_jax.weights.hub), so a change here converts hub checkpoints again. Bump it when the output of
 # convert_checkpoint for the same input changes.
 CONVERTER_VERSION = 1
 
@@ -149,11 +149,11 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
                        on_tensor: Callable[[str, np.ndarray], None] | None = None,
                        on_save: Callable[[], None] | None = None,
                        extra: Mapping[str, Any] | None = None) -> Summary:
-    """Convert a torch checkpoint file into a checkpoint folder at dst (see httm_jax.checkpoint).
+    """Convert a torch checkpoint file into a checkpoint folder at dst (see httm_jax.weights.checkpoint).
 
     config: VGGTConfig (default VGGT-1B); dtype: "float32" | "bfloat16" for the stored params.
     Callbacks: on_start(n_tensors, n_bytes), on_tensor(key, array) after each tensor, on_save() before the
-    orbax write. extra: more manifest entries (httm_jax.hub records a cached conversion's key there).
+    orbax write. extra: more manifest entries (httm_jax.weights.hub records a cached conversion's key there).
     Raises SourceError (unreadable / truncated / corrupt source), CheckpointMismatchError (keys or shapes
     that do not fit the config, all listed), httm_jax.safety.UnsafeOutputError (a dst we may not
     replace: not a checkpoint of ours, ours without force, holding src, the working folder). On any
@@ -200,7 +200,7 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
 
 def require_float_tensors(source: Source) -> None:
     """Refuse integer / bool tensors (VGGT weights are floating point; a silent cast would hide a wrong file)."""
-    from convert.report import is_float_dtype
+    from httm_jax.weights.report import is_float_dtype
 
     bad = sorted((k, m.dtype) for k, m in source.tensors.items() if not is_float_dtype(m.dtype))
     if bad:

@@ -172,7 +172,7 @@ def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32",
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="httm_jax.bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="httm_jax.run.bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, nargs="+", default=[2, 4, 8])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--height", type=int, default=112)

@@ -18,7 +18,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-import httm_jax.safetensors_io as st
+import httm_jax.weights.safetensors_io as st
 from httm_jax.utils.errors import first_line as _first_line
 
 TORCH_EXTRA_HINT = 'pip install "httm-jax[torch]"'

@@ -6,7 +6,7 @@ per frame (the DINO patch embed, the frame-attention blocks, every MLP) is left 
 frame sharding, the DPT heads run per shard inside shard_map (`VGGT.per_frame`), global attention runs
 frame-sharded (`httm_jax.ops.sharded.frame_sharded_attention`: only k/v, merged under HTTM, are
 all-gathered), and the camera head's trunk and the tracker (attention over the frames) are left to XLA.
-What moves: `httm_jax.analysis.comm`. The rules for S, D and HTTM's temporal groups:
+What moves: `httm_jax.parallel.comm`. The rules for S, D and HTTM's temporal groups:
 `httm_jax.ops.sharded` (re-exported here: check_frames, shard_local_config, aligned_temporal_block).
 
 Use:

@@ -1,13 +1,13 @@
 """`httm-vggt eval-dataset {7scenes,nrgbd}`: the HTTM paper's reconstruction table (FastVGGT's protocol) for
 one or more methods, scene by scene, resumable.
 
-    from httm_jax.eval_dataset import run
+    from httm_jax.eval.runner import run
     res = run("nrgbd", "data/neural_rgbd_data", "ckpt/vggt_tracker_fixed", kf=10,
               methods=["dense", "fastvggt", "httm"], out="eval/nrgbd")
 
-For every scene of `httm_jax.datasets.list_scenes` (read lazily, one at a time) and every method, the
-keyframes go through one forward pass (`httm_jax.pipeline`: compile_forward, run_forward, decode), and two
-rows are scored with `httm_jax.utils.protocol.protocol_metrics` against the scene's ground truth: "points"
+For every scene of `httm_jax.eval.datasets.list_scenes` (read lazily, one at a time) and every method, the
+keyframes go through one forward pass (`httm_jax.run.pipeline`: compile_forward, run_forward, decode), and two
+rows are scored with `httm_jax.eval.protocol.protocol_metrics` against the scene's ground truth: "points"
 (the point head's world points, the paper's table) and "depth" (depth unprojected with the predicted
 cameras). Each row also records the frames, the fraction of global-attention tokens kept, the forward
 pass's seconds (compile excluded), the device's peak memory where the backend reports one, and XLA's
@@ -37,8 +37,8 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from httm_jax import safety
-from httm_jax.datasets import DATASETS, Scene, SceneRef, list_scenes, load_scene
-from httm_jax.utils import protocol
+from httm_jax.eval.datasets import DATASETS, Scene, SceneRef, list_scenes, load_scene
+from httm_jax.eval import protocol
 
 METHODS = ("dense", "fastvggt", "httm")
 POINTS = ("points", "depth")          # point head; depth + predicted cameras
@@ -256,7 +256,7 @@ def _plan_bytes(compiled) -> Optional[int]:
 def evaluate_scene(scene: Scene, config, params, m: Method, *, seed: int = 0,
                    max_points: Optional[int] = protocol.MAX_POINTS) -> dict:
     """One forward pass of `config` (merge set to m.merge) on the scene's keyframes and both rows."""
-    from httm_jax import pipeline
+    from httm_jax.run import pipeline
 
     config = dataclasses.replace(config, merge=m.merge, enable_track=False)
     frames = pipeline.frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in scene.frame_ids])
@@ -311,7 +311,7 @@ def resolve_dtype(dtype: str) -> str:
 def load_model(checkpoint: str, dtype: str):
     """(config, params) of a converted checkpoint (httm_jax.load_pretrained), compute and weights in dtype
     (the protocol casts the whole model to bf16), without the track head."""
-    from httm_jax.checkpoint import load_pretrained
+    from httm_jax.weights.checkpoint import load_pretrained
 
     model, params = load_pretrained(checkpoint, dtype=dtype, overrides={"enable_track": False, "dtype": dtype})
     return model.config, params

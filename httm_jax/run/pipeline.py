@@ -1,7 +1,7 @@
 """The reconstruction pipeline: frames -> VGGT forward pass -> decoded cameras and points -> files on disk.
 
     from httm_jax import load_pretrained
-    from httm_jax.pipeline import reconstruct
+    from httm_jax.run.pipeline import reconstruct
 
     model, params = load_pretrained("ckpt/vggt-1b")
     rec = reconstruct(["frames/"], model, params)          # or a video, or an [S, H, W, 3] array
@@ -524,7 +524,7 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
         DPT chunk runs in steps (`runs_in_steps`: aggregator, camera head, each DPT chunk); a shorter one in one
         step ("forward").
       on_compiled: called once the forward pass is compiled, before the first run.
-    Raises httm_jax.device_memory.DeviceMemoryError (a ValueError) before compiling when the memory plan says
+    Raises httm_jax.parallel.device_memory.DeviceMemoryError (a ValueError) before compiling when the memory plan says
     the run does not fit the GPU's allocator, naming the fix (XLA_PYTHON_CLIENT_MEM_FRACTION, offload, frames).
     """
     from httm_jax.models.vggt import VGGTConfig
@@ -542,7 +542,7 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
     if frames_chunk is not None:
         config = dataclasses.replace(config, dpt_frames_chunk=frames_chunk)
     batch = frames.images[None]
-    from httm_jax.device_memory import check_fits
+    from httm_jax.parallel.device_memory import check_fits
 
     check_fits(config, params, batch.shape[1], batch.shape[2], batch.shape[3])  # before compiling
     forward = compile_forward(config, params, batch)

@@ -2,7 +2,7 @@
 
 `targets_gpu()` is True when jax's default backend is a GPU (or the device set by `jax.default_device` is
 one: a CPU reference run on a GPU machine sets a CPU device), or while tracing under an abstract mesh whose
-device is a GPU (`httm_jax.kernels.lowering.lower_for_gpu` lowers for an H100 on a CPU-only machine that way).
+device is a GPU (`httm_jax.aot.lowering.lower_for_gpu` lowers for an H100 on a CPU-only machine that way).
 Every branch that differs on GPU (cuDNN attention, the padded HTTM attention, native Pallas kernels) asks
 this function, so a CPU test that lowers for CUDA sees the same program a GPU would run.
 """

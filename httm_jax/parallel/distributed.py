@@ -9,7 +9,7 @@ range of frames (`local_frames`). Each process then
     only what this process's devices hold; the params are replicated over the frame axis, so every process
     reads every leaf once, for its own devices, and nothing of another process's);
   * feeds only its own frames (`global_images`: `jax.make_array_from_process_local_data`);
-  * runs the same frame-sharded forward pass as one host (`httm_jax.sharding.sharded_forward_fn`: global
+  * runs the same frame-sharded forward pass as one host (`httm_jax.parallel.sharding.sharded_forward_fn`: global
     attention gathers keys/values over the mesh, everything per frame stays on its device);
   * gets the outputs it asks for (`gather_outputs`): "local" (its own frames, numpy), "all" (every frame on
     every process: `multihost_utils.process_allgather`) or "none" (the global jax.Arrays as they are).
@@ -17,7 +17,7 @@ range of frames (`local_frames`). Each process then
 Launch (one command per process, same arguments except the process id):
 
     # on every host (process id 0 on the coordinator's host, 1, 2, ... elsewhere)
-    from httm_jax import distributed as dist
+    from httm_jax.parallel import distributed as dist
     dist.initialize("10.0.0.1:1234", num_processes=2, process_id=PID)
     mesh = dist.global_frame_mesh()
     model, params = dist.load_params("vggt-1b-ckpt", mesh)
@@ -25,7 +25,7 @@ Launch (one command per process, same arguments except the process id):
     out = dist.distributed_apply(model, params, images[:, mine], S, mesh, gather="local")
 
 The number of processes must divide the number of frames (and the mesh size must divide it too: see
-`httm_jax.sharding.check_frames`); `local_frames` raises a ValueError naming the valid frame counts.
+`httm_jax.parallel.sharding.check_frames`); `local_frames` raises a ValueError naming the valid frame counts.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from httm_jax import sharding as sh
+from httm_jax.parallel import sharding as sh
 
 GATHER = ("local", "all", "none")
 
@@ -108,7 +108,7 @@ def load_params(path, mesh=None, *, dtype: Any = None, overrides: Optional[dict]
                 axis: str = sh.DEFAULT_AXIS):
     """(model, {"params": ...}) from a converted checkpoint folder, restored straight into the replicated
     sharding of the global mesh (each process reads the leaves for its own devices)."""
-    from httm_jax.checkpoint import load_pretrained  # noqa: PLC0415
+    from httm_jax.weights.checkpoint import load_pretrained  # noqa: PLC0415
 
     mesh = global_frame_mesh(axis) if mesh is None else mesh
     return load_pretrained(path, dtype=dtype, sharding=NamedSharding(mesh, P()), overrides=overrides)

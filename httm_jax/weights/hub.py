@@ -23,7 +23,7 @@ Converted checkpoints are cached (`cache_dir()`: $HTTM_JAX_CACHE, else $XDG_CACH
 sha256 that names it in the hub cache), stored dtype, config and converter version; for a local torch
 file its real path, size and modification time instead of repo and commit. So the next load of the same
 revision reads only the cache (the weights file is not opened), a new commit converts again, and a cache
-whose checksums fail (httm_jax.checkpoint) is converted again. Conversions hold a lock per key and write a
+whose checksums fail (httm_jax.weights.checkpoint) is converted again. Conversions hold a lock per key and write a
 temporary folder renamed into place when complete (httm_jax.safety.atomic_dir): two processes never leave
 a half-written cache, a full disk or a signal leaves nothing behind.
 """
@@ -41,7 +41,7 @@ import shlex
 import warnings
 from typing import Any, Callable, Iterator, Mapping
 
-from httm_jax import checkpoint as ckpt
+from httm_jax.weights import checkpoint as ckpt
 from httm_jax import safety
 
 # model.safetensors, then model.pt: the order VGGT.from_pretrained prefers them in; then the file that
@@ -339,7 +339,7 @@ def _find_config(repo_id, revision, commit, *, token, offline, progress) -> path
 # ------------------------------------------------------------------------------------------ configs
 def config_of(config: Any, *, where: str = "config"):
     """A VGGTConfig from config= (a VGGTConfig, a dict in either config.json form, or a JSON file path)."""
-    from convert.core import config_from_dict, load_config
+    from httm_jax.weights.convert import config_from_dict, load_config
     from httm_jax.models.vggt import VGGTConfig
 
     if config is None or isinstance(config, VGGTConfig):
@@ -354,7 +354,7 @@ def config_of(config: Any, *, where: str = "config"):
 def read_repo_config(path: pathlib.Path | None, label: str):
     """VGGTConfig from a repo's config.json (None: no config.json, the VGGT-1B default). A file in neither
     form is a ConfigError naming its keys and the fix."""
-    from convert.core import ConfigError, config_from_dict
+    from httm_jax.weights.convert import ConfigError, config_from_dict
     from httm_jax.models.vggt import VGGTConfig
 
     if path is None:
@@ -376,7 +376,7 @@ def read_repo_config(path: pathlib.Path | None, label: str):
 # ------------------------------------------------------------------------------------------ the cache
 @dataclasses.dataclass(frozen=True)
 class Resolved:
-    """A converted checkpoint folder ready for httm_jax.checkpoint.load_pretrained, and where it came from.
+    """A converted checkpoint folder ready for httm_jax.weights.checkpoint.load_pretrained, and where it came from.
 
     source: the torch file it was converted from (None: a folder converted by the user); cached: it lives
     in cache_dir() (ours to rebuild); key: the cache key recorded in its manifest ("cache_key")."""
@@ -479,7 +479,7 @@ def _convert_into(entry: pathlib.Path, key: Mapping[str, Any], source: pathlib.P
     """Convert source into the cache entry under the key's lock; a valid entry another process finished
     meanwhile is kept (unless it is the damaged one we saw: `stale`). A source that cannot be read is a
     SourceError naming `label` (the repo) and the file."""
-    from convert.core import SourceError, convert_checkpoint
+    from httm_jax.weights.convert import SourceError, convert_checkpoint
 
     with _lock(entry):
         if _entry_matches(entry, key) and (stale is None or _identity(entry) != stale):
@@ -503,7 +503,7 @@ def _convert_into(entry: pathlib.Path, key: Mapping[str, Any], source: pathlib.P
 
 
 def _hub_key(files: HubFiles, config: Any, dtype: str) -> dict:
-    from convert.core import CONVERTER_VERSION
+    from httm_jax.weights.convert import CONVERTER_VERSION
 
     return {"source": {"repo": files.repo_id, "commit": files.commit, "file": files.filename,
                        "file_hash": files.file_hash},
@@ -511,7 +511,7 @@ def _hub_key(files: HubFiles, config: Any, dtype: str) -> dict:
 
 
 def _file_key(path: pathlib.Path, config: Any, dtype: str) -> dict:
-    from convert.core import CONVERTER_VERSION
+    from httm_jax.weights.convert import CONVERTER_VERSION
 
     real = pathlib.Path(os.path.realpath(path))
     st = os.stat(real)
@@ -532,7 +532,7 @@ def _entry_for(key: Mapping[str, Any]) -> pathlib.Path:
 def _local_source(path: pathlib.Path) -> tuple[pathlib.Path | None, pathlib.Path | None]:
     """(weights, config.json or None) of a local torch file or a folder holding model.safetensors / model.pt
     (a snapshot, e.g. `hf download --local-dir`); (None, None): any other folder, read as a converted one
-    (httm_jax.checkpoint names what it lacks)."""
+    (httm_jax.weights.checkpoint names what it lacks)."""
     if path.is_dir():
         if not (path / ckpt.MANIFEST_FILE).is_file():
             for name in WEIGHTS_FILES:
@@ -619,7 +619,7 @@ def load_pretrained(name_or_path: str | os.PathLike, *, dtype: Any = None, shard
       `hf auth login`'s); local_files_only (or HF_HUB_OFFLINE=1): the hub cache only, no network.
     config: the architecture of a torch file or repo (VGGTConfig, dict or JSON path; default: its
       config.json, else VGGT-1B). progress: huggingface_hub's download bar and a conversion bar (stderr).
-    dtype, sharding, overrides, verify: as httm_jax.checkpoint.load_pretrained (the loader of the converted
+    dtype, sharding, overrides, verify: as httm_jax.weights.checkpoint.load_pretrained (the loader of the converted
       folder). A cached conversion whose checksums fail is converted again (on_note is told; default: a
       warning).
     Raises HubError (the hub: gated, offline with nothing cached, no weights file, ...), ConfigError (a
@@ -634,7 +634,7 @@ def load_pretrained(name_or_path: str | os.PathLike, *, dtype: Any = None, shard
 
 def load_resolved(r: Resolved, *, progress: bool = True, on_note: Callable[[str], None] | None = None,
                   **kw: Any) -> tuple[Any, dict]:
-    """httm_jax.checkpoint.load_pretrained(r.folder, **kw); a cached conversion whose data is damaged is
+    """httm_jax.weights.checkpoint.load_pretrained(r.folder, **kw); a cached conversion whose data is damaged is
     converted again (on_note is told; default: a warning) and loaded once more."""
     try:
         return ckpt.load_pretrained(r.folder, **kw)
