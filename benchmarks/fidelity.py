@@ -43,10 +43,11 @@ def load_model(name: str, args):
     from safetensors.numpy import load_file
 
     from httm_jax.models.vggt import VGGTConfig, random_params
+    from httm_jax.weights.config import read_config
     from httm_jax.weights.keys import from_torch_state_dict
 
     if name == "tiny":
-        cfg = VGGTConfig.from_reference_json(TINY / "config.json", enable_track=False)
+        cfg = read_config(TINY / "config.json", enable_track=False)
         params = from_torch_state_dict(
             {k: v for k, v in load_file(TINY / "weights.safetensors").items() if not k.startswith("track_head")},
             cfg)

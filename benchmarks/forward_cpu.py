@@ -38,8 +38,9 @@ def main(argv=None):
     import numpy as np
 
     from httm_jax.models.vggt import VGGT, VGGTConfig, random_params
+    from httm_jax.weights.config import read_config
 
-    cfg = VGGTConfig(dtype=args.dtype) if args.config is None else VGGTConfig.from_reference_json(
+    cfg = VGGTConfig(dtype=args.dtype) if args.config is None else read_config(
         args.config, dtype=args.dtype)
     model = VGGT(cfg)
 

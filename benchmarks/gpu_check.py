@@ -235,10 +235,11 @@ def weights_file(smoke: bool, work: pathlib.Path) -> pathlib.Path:
 def model_config(smoke: bool):
     """The architecture of the full-model rows: VGGT-1B (tiny in the smoke run), no track head, bf16."""
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights.config import read_config
 
     common = dict(enable_track=False, dtype="bfloat16")
     if smoke:  # the tiny model with the camera head only: a few seconds of compile per row on a CPU
-        return VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json", enable_depth=False,
+        return read_config(FIXTURES / "tiny" / "config.json", enable_depth=False,
                                               enable_point=False, **common)
     return VGGTConfig(**common)
 
@@ -535,10 +536,11 @@ class JaxPhase(Phase):
         cmd = [sys.executable, "-m", "convert.cli", str(path), str(ckpt), "-q", "--force"]
         if self.smoke:  # the tiny architecture, every head (the file holds them all)
             from httm_jax.models.vggt import VGGTConfig
+            from httm_jax.weights.config import read_config
 
             config = self.work / "tiny_config.json"
             config.parent.mkdir(parents=True, exist_ok=True)
-            config.write_text(json.dumps(VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json").to_dict()))
+            config.write_text(json.dumps(read_config(FIXTURES / "tiny" / "config.json").to_dict()))
             cmd += ["--config", str(config)]
         t = time.time()
         run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
@@ -551,7 +553,7 @@ class JaxPhase(Phase):
         """{"params": ...} of the base config, loaded as a user loads them: `load_pretrained` of the converted
         checkpoint with the run's overrides (no sharding: the default device), cached per phase."""
         if self._params is None:
-            from httm_jax.weights.checkpoint import load_pretrained
+            from httm_jax.weights.load import load_pretrained
 
             cfg = self.base_config()
             ckpt = self.checkpoint()
@@ -723,11 +725,12 @@ class JaxPhase(Phase):
         import numpy as np
 
         from httm_jax.models.vggt import VGGT, VGGTConfig
+        from httm_jax.weights.config import read_config
         from httm_jax.weights.safetensors_io import iter_tensors, read_header
         from httm_jax.weights.keys import from_torch_state_dict
 
         track = full = self.scale.golden_track  # smoke: camera head only (compile time)
-        cfg = VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json", enable_track=track,
+        cfg = read_config(FIXTURES / "tiny" / "config.json", enable_track=track,
                                              enable_depth=full, enable_point=full)
         header = read_header(FIXTURES / "tiny" / "weights.safetensors")
         names = [n for n in header.tensors if head_filter(cfg)(n)]

@@ -52,7 +52,7 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
                  **overrides) -> dict:
     """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames.
 
-    The program is httm_jax.run.pipeline's one-step forward: `model.apply(params, images, return_images=False)` with
+    The program is httm_jax.run's one-step forward: `model.apply(params, images, return_images=False)` with
     the images donated (their buffer becomes `world_points`); echo=True measures a plain
     `jax.jit(model.apply)` instead (the `images` echo, nothing donated). total = arguments + outputs + temp less
     what aliases (the donated images). target "cpu": compiled for the local backend; "h100": for the
@@ -73,7 +73,7 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     if echo:
         fn, donate = (lambda p, x: model.apply(p, x)), ()  # noqa: E731
     else:
-        from httm_jax.run.pipeline import one_step_program
+        from httm_jax.run import one_step_program
 
         fn, donate = one_step_program(model)
     t0 = time.perf_counter()

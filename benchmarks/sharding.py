@@ -186,6 +186,7 @@ def wall_times(args) -> list[dict]:
     import jax.numpy as jnp
 
     from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.weights.config import read_config
     from httm_jax.ops.config import HTTMConfig
     from httm_jax.parallel.sharding import aligned_temporal_block, frame_mesh, shard_frames, sharded_apply
 
@@ -216,7 +217,7 @@ def wall_times(args) -> list[dict]:
     if args.model == "tiny":  # the test fixture's architecture (random weights here)
         from _common import ROOT
 
-        base = VGGTConfig.from_reference_json(ROOT / "tests" / "fixtures" / "tiny" / "config.json",
+        base = read_config(ROOT / "tests" / "fixtures" / "tiny" / "config.json",
                                               enable_track=False, dtype=dt)
     else:
         base = VGGTConfig(enable_track=False, dtype=dt)

@@ -306,6 +306,7 @@ def main(argv=None):
     import numpy as np
 
     from httm_jax.models.vggt import VGGTConfig, random_params
+    from httm_jax.weights.config import read_config
     from httm_jax.utils.preprocess import load_and_preprocess_images
     from httm_jax.weights.keys import from_torch_state_dict
 
@@ -315,7 +316,7 @@ def main(argv=None):
     print(f"torch side: {'official VGGT at ' + os.environ['VGGT_SRC'] if official else 'none: ' + why_not}")
     paths = frame_paths(args.scene, args.frames)
     cfg = (VGGTConfig(enable_track=False) if args.config is None
-           else VGGTConfig.from_reference_json(args.config, enable_track=False))
+           else read_config(args.config, enable_track=False))
 
     t0 = time.perf_counter()
     torch_stages = None

@@ -107,7 +107,7 @@ def _mismatch_text(args, config, err) -> str:
 
 def _run_convert(args, config, out) -> int:
     from httm_jax.weights.convert import convert_checkpoint
-    from httm_jax.weights.hub import conversion_progress
+    from httm_jax.weights.cache import conversion_progress
 
     callbacks, stop = conversion_progress(not args.quiet, dst=args.dst)
     try:
@@ -125,6 +125,7 @@ def _from_hub(args, config):
     """SRC a hub repo id (httm_jax.weights.hub.parse_name): download its weights (and config.json unless --config) into
     the hub cache with huggingface_hub's bar; args.src becomes the cached weights file. -> the config to use."""
     import httm_jax.weights.hub as hub
+    from httm_jax.weights.config import read_config
 
     name = hub.parse_name(args.src)
     if name.kind != "hub":
@@ -133,7 +134,7 @@ def _from_hub(args, config):
                             need_config=args.config is None)
     args.src = str(files.weights)
     if args.config is None:
-        config = hub.read_repo_config(files.config, f"{files.repo_id}@{files.commit[:12]}")
+        config = read_config(files.config)
     if not args.quiet:
         print(f"httm-vggt-convert: {files.repo_id}@{files.commit} ({files.filename}"
               f"{', ' + hub.CONFIG_FILE if files.config else ', no config.json: VGGT-1B'})", file=sys.stderr)
@@ -153,7 +154,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.check and args.dst:
         print("httm-vggt-convert: note: --check writes nothing; DST is ignored", file=sys.stderr)
 
-    from httm_jax.weights.convert import ConfigError, SourceError
+    from httm_jax.weights.convert import SourceError
+    from httm_jax.weights.errors import ConfigError
     from httm_jax.weights.hub import HubError
     from httm_jax.safety import OutputWriteError, UnsafeOutputError
     from httm_jax.weights.keys import CheckpointMismatchError
@@ -162,9 +164,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     config = None
     try:
-        from httm_jax.weights.convert import load_config
+        from httm_jax.weights.config import read_config
 
-        config = load_config(args.config)
+        config = read_config(args.config)
         config = _from_hub(args, config)
         if args.check:
             return _run_check(args, config, out)

@@ -12,8 +12,8 @@ def __getattr__(name):
         from httm_jax.models import vggt
 
         return getattr(vggt, name)
-    if name == "load_pretrained":  # any name: a hub repo id, a converted folder, a torch file (httm_jax.weights.hub)
-        from httm_jax.weights.hub import load_pretrained
+    if name == "load_pretrained":  # any name: a hub repo id, a converted folder, a torch file (httm_jax.weights.load)
+        from httm_jax.weights.load import load_pretrained
 
         return load_pretrained
     raise AttributeError(f"module 'httm_jax' has no attribute {name!r}")

@@ -142,6 +142,7 @@ class _StepProgress:
 def _load_model(args, log):
     """-> (config, params, random_weights: bool), from --checkpoint or random (hidden --config: architecture)."""
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights.config import read_config
 
     overrides = dict(enable_track=False, dtype=args.dtype)
     if args.frames_chunk is not None:
@@ -149,10 +150,10 @@ def _load_model(args, log):
     if args.checkpoint:
         ckpt = args.checkpoint
         resolved = getattr(args, "checkpoint_resolved", None) or _resolve_checkpoint(args)
-        from httm_jax.weights import hub
+        from httm_jax.weights.load import load_resolved
 
         try:
-            model, params = hub.load_resolved(resolved, dtype=None, progress=False, on_note=log)
+            model, params = load_resolved(resolved, dtype=None, progress=False, on_note=log)
         except FileNotFoundError as e:
             raise CLIError(f"cannot load checkpoint {ckpt}: {e}") from None
         except (ValueError, KeyError, TypeError) as e:
@@ -160,20 +161,21 @@ def _load_model(args, log):
                            f"httm-vggt-convert):\n{e}") from None
         config = dataclasses.replace(model.config, **overrides)
         if args.config:
-            want = VGGTConfig.from_reference_json(args.config, **overrides)
+            want = read_config(args.config, **overrides)
             if dataclasses.replace(want, merge=None) != dataclasses.replace(config, merge=None):
                 raise CLIError(f"--config {args.config} does not match the config stored in checkpoint {ckpt}")
         if getattr(args, "ba", False):
-            from httm_jax.run.pipeline import require_track_head
+            from httm_jax.run import require_track_head
 
             require_track_head(params)                      # before inference, not after it
         else:
             params = _drop_track(params)
         return config, params, False
 
-    config = (VGGTConfig.from_reference_json(args.config, **overrides) if args.config
+    config = (read_config(args.config, **overrides) if args.config
               else VGGTConfig(**overrides))
     from httm_jax.models.vggt import random_params
+    from httm_jax.weights.config import read_config
 
     arch = "VGGT-1B" if not args.config else f"the architecture of {args.config}"
     log(f"[bold yellow]No --checkpoint: running {arch} with RANDOM weights.[/] Depth, cameras and points "
@@ -191,13 +193,14 @@ def _checkpoint_is_local(name: str) -> bool:
 
 
 def _resolve_checkpoint(args):
-    """--checkpoint (a hub repo id, a converted folder, a torch file) -> httm_jax.weights.hub.Resolved: downloaded and
+    """--checkpoint (a hub repo id, a converted folder, a torch file) -> httm_jax.weights.cache.Resolved: downloaded and
     converted once into the cache, with huggingface_hub's bar and a conversion bar unless --quiet."""
-    from httm_jax.weights.convert import ConfigError
     from httm_jax.weights import hub
+    from httm_jax.weights.errors import ConfigError
+    from httm_jax.weights.load import resolve
 
     try:
-        return hub.resolve(args.checkpoint, progress=not getattr(args, "quiet", False))
+        return resolve(args.checkpoint, progress=not getattr(args, "quiet", False))
     except FileNotFoundError as e:
         raise CLIError(f"checkpoint not found: {e}") from None
     except (hub.HubError, ConfigError) as e:
@@ -214,7 +217,7 @@ def _drop_track(params):
 
 def cmd_reconstruct(args) -> int:
     out_console, err_console = _consoles(args.quiet)
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
     from httm_jax.ops.config import merge_config
     from httm_jax.io.export import check_output_dir
 
@@ -341,7 +344,7 @@ def cmd_view(args) -> int:
     out_console, _ = _consoles(args.quiet)
     from httm_jax.io.viewer import write_viewer
 
-    from httm_jax.run.pipeline import Reconstruction
+    from httm_jax.run import Reconstruction
 
     recon = pathlib.Path(args.recon)
     if not recon.exists():
@@ -384,7 +387,7 @@ def _print_summary(console, args, times, runs, info, n_frames, hw, random_weight
         console.print("--compare: --merge none is the dense baseline itself; nothing to compare.")
     console.print(f"wrote {', '.join(info['files'])} ({info['num_points']:,} points) to {args.out}")
     if info.get("bundle_adjustment"):
-        from httm_jax.run.pipeline import describe_bundle_adjustment
+        from httm_jax.run import describe_bundle_adjustment
 
         console.print(describe_bundle_adjustment(info["bundle_adjustment"]))
     if random_weights:
@@ -500,7 +503,7 @@ def cmd_study(args) -> int:
     if args.gt and args.width is not None:
         raise CLIError("--width rescales the frames, so the ground-truth pixels no longer match: leave out --width "
                        "(or --gt)")
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
 
     paths, _ = pipeline.collect_image_paths(args.images)
     if args.max_frames is not None:

@@ -42,12 +42,13 @@ def tiny_source(tmp_path_factory):
     from safetensors.numpy import load_file, save_file
 
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights.config import read_config
 
     tiny = FIXTURES / "tiny"
     d = tmp_path_factory.mktemp("tiny_source")
     state = {k: v for k, v in load_file(tiny / "weights.safetensors").items() if not k.startswith("track_head.")}
     save_file(state, d / "tiny.safetensors")
-    cfg = VGGTConfig.from_reference_json(tiny / "config.json", enable_track=False)
+    cfg = read_config(tiny / "config.json", enable_track=False)
     (d / "config.json").write_text(json.dumps(cfg.to_dict()))
     return d / "tiny.safetensors", d / "config.json"
 
@@ -72,10 +73,11 @@ def tiny_track_checkpoint(tmp_path_factory):
 
     from convert.cli import main as convert_main
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights.config import read_config
 
     tiny = FIXTURES / "tiny"
     d = tmp_path_factory.mktemp("ckpt_track")
-    cfg = VGGTConfig.from_reference_json(tiny / "config.json")
+    cfg = read_config(tiny / "config.json")
     (d / "config.json").write_text(json.dumps(cfg.to_dict()))
     assert convert_main([str(tiny / "weights.safetensors"), str(d / "tiny"), "--config", str(d / "config.json"),
                          "-q"]) == 0

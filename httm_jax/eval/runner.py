@@ -6,7 +6,7 @@ one or more methods, scene by scene, resumable.
               methods=["dense", "fastvggt", "httm"], out="eval/nrgbd")
 
 For every scene of `httm_jax.eval.datasets.list_scenes` (read lazily, one at a time) and every method, the
-keyframes go through one forward pass (`httm_jax.run.pipeline`: compile_forward, run_forward, decode), and two
+keyframes go through one forward pass (`httm_jax.run`: compile_forward, run_forward, decode), and two
 rows are scored with `httm_jax.eval.protocol.protocol_metrics` against the scene's ground truth: "points"
 (the point head's world points, the paper's table) and "depth" (depth unprojected with the predicted
 cameras). Each row also records the frames, the fraction of global-attention tokens kept, the forward
@@ -256,7 +256,7 @@ def _plan_bytes(compiled) -> Optional[int]:
 def evaluate_scene(scene: Scene, config, params, m: Method, *, seed: int = 0,
                    max_points: Optional[int] = protocol.MAX_POINTS) -> dict:
     """One forward pass of `config` (merge set to m.merge) on the scene's keyframes and both rows."""
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
 
     config = dataclasses.replace(config, merge=m.merge, enable_track=False)
     frames = pipeline.frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in scene.frame_ids])
@@ -309,9 +309,10 @@ def resolve_dtype(dtype: str) -> str:
 
 
 def load_model(checkpoint: str, dtype: str):
-    """(config, params) of a converted checkpoint (httm_jax.load_pretrained), compute and weights in dtype
+    """(config, params) of any checkpoint name: a hub repo id, a converted folder, a torch file
+    (httm_jax.load_pretrained), compute and weights in dtype
     (the protocol casts the whole model to bf16), without the track head."""
-    from httm_jax.weights.checkpoint import load_pretrained
+    from httm_jax.weights.load import load_pretrained
 
     model, params = load_pretrained(checkpoint, dtype=dtype, overrides={"enable_track": False, "dtype": dtype})
     return model.config, params

@@ -18,7 +18,6 @@ import base64
 import io
 import json
 import os
-import pathlib
 from importlib.resources import files
 
 import numpy as np

@@ -11,8 +11,6 @@ every output then carries B = 1.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 from typing import Any, Mapping, Optional, Union
 
 import jax
@@ -42,7 +40,7 @@ _NESTED = {"dino": DinoConfig, "camera_head": CameraHeadConfig, "dpt": DPTHeadCo
 class VGGTConfig:
     """Architecture, switches and precision of VGGT. Defaults: VGGT-1B (the released checkpoint).
 
-    Architecture fields use the names of the golden config.json (`from_reference_json` reads it).
+    Architecture fields use the names of the golden config.json (`httm_jax.weights.config.read_config` reads it).
     `dpt` holds the sizes shared by the depth and point heads (dim_in, features, out_channels,
     intermediate_layer_idx); their output recipes are fixed as in VGGT (`depth_head_config` /
     `point_head_config`), so dpt's output_dim / activation / feature_only / down_ratio / pos_embed are
@@ -251,13 +249,6 @@ class VGGTConfig:
         return cls(**kw)
 
     @classmethod
-    def from_reference_json(cls, path: Union[str, os.PathLike], **overrides) -> "VGGTConfig":
-        """Config from a reference constructor-arguments JSON file (see `from_reference_dict`)."""
-        with open(path) as fh:
-            d = json.load(fh)
-        return cls.from_reference_dict(d, **overrides)
-
-    @classmethod
     def from_reference_dict(cls, d: Mapping[str, Any], **overrides) -> "VGGTConfig":
         """Config from reference constructor arguments: the golden tiny/config.json, or the config.json that
         the official model's hub mixin writes (VGGT's init arguments: img_size, patch_size, embed_dim,
@@ -378,7 +369,7 @@ class VGGT(nn.Module):
       images [B, S, H, W, 3] (the batched input, as the reference returns it; return_images=False leaves it out)
 
     The forward pass is its steps, each callable alone with `model.apply(params, ..., method=...)` (only the
-    params of the step's submodule are read; httm_jax.run.pipeline.StagedForward compiles them one by one):
+    params of the step's submodule are read; httm_jax.run.StagedForward compiles them one by one):
     `aggregate` (images -> the kept layers), `camera` (camera tokens -> pose encodings), `depth` / `points`
     (layers + images -> map and confidence) and `track`.
     """
@@ -412,7 +403,7 @@ class VGGT(nn.Module):
         checked, so float images in 0..255, with NaN or negative values run and return garbage. To have them
         checked under jit use `jit_checked(model)` (a checkify check: one min / max / isfinite reduction of
         the images), or pass check_traced=True inside your own `checkify.checkify`. Query point values are
-        never checked under jit. The CLI and httm_jax.run.pipeline check the concrete images on the host before
+        never checked under jit. The CLI and httm_jax.run check the concrete images on the host before
         the compiled call (pipeline.check_batch)."""
         cfg = self.config
         images, query_points = check_inputs(images, query_points, cfg.patch_size, check_traced)

@@ -106,9 +106,10 @@ def global_images(local_images, frames: int, mesh=None, axis: str = sh.DEFAULT_A
 
 def load_params(path, mesh=None, *, dtype: Any = None, overrides: Optional[dict] = None,
                 axis: str = sh.DEFAULT_AXIS):
-    """(model, {"params": ...}) from a converted checkpoint folder, restored straight into the replicated
+    """(model, {"params": ...}) from any checkpoint name (httm_jax.load_pretrained: a hub repo id, a converted
+    folder, a torch file), restored straight into the replicated
     sharding of the global mesh (each process reads the leaves for its own devices)."""
-    from httm_jax.weights.checkpoint import load_pretrained  # noqa: PLC0415
+    from httm_jax.weights.load import load_pretrained  # noqa: PLC0415
 
     mesh = global_frame_mesh(axis) if mesh is None else mesh
     return load_pretrained(path, dtype=dtype, sharding=NamedSharding(mesh, P()), overrides=overrides)

@@ -124,9 +124,10 @@ def keep_fractions(method: str, args) -> tuple[float, float]:
 
 def build(args):
     from httm_jax.models.vggt import VGGTConfig, random_params
+    from httm_jax.weights.config import read_config
 
     common = dict(enable_track=False, dtype=args.dtype, dpt_frames_chunk=args.frames_chunk)
-    base = (VGGTConfig.from_reference_json(args.config, **common) if args.config else VGGTConfig(**common))
+    base = (read_config(args.config, **common) if args.config else VGGTConfig(**common))
     if args.scale_depth:
         base = dataclasses.replace(base, depth=args.scale_depth,
                                    dpt=dataclasses.replace(base.dpt, intermediate_layer_idx=tuple(

@@ -65,8 +65,7 @@ def is_ours(path: PathLike) -> bool:
             obj = json.loads(p.read_text())
             if not isinstance(obj, dict):
                 return False
-            # results written by our benchmarks before the signature existed: {"benchmark", "machine", ...}
-            return str(obj.get("written_by", "")).startswith(SIGNATURE) or {"benchmark", "machine"} <= set(obj)
+            return str(obj.get("written_by", "")).startswith(SIGNATURE)
         with open(p, "rb") as fh:
             head = fh.read(1 << 16)
         if suffix in (".html", ".htm"):

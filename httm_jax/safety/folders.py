@@ -32,8 +32,8 @@ MARKER = ".httm-jax-output.json"          # in every reconstruction folder we wr
 CHECKPOINT_MANIFEST = "httm_checkpoint.json"  # = httm_jax.weights.checkpoint.MANIFEST_FILE (kept here: no jax import)
 CHECKPOINT_FORMAT_PREFIX = "httm-jax-vggt-checkpoint/"
 KINDS = ("reconstruction", "checkpoint", "evaluation")  # evaluation: an `httm-vggt eval-dataset` folder
-# What a folder of each kind holds when its marker does not list its entries (reconstructions written
-# before the list existed; a checkpoint's manifest is its marker).
+# What a folder of each kind may hold when its marker does not list its entries (an evaluation folder grows
+# scene by scene; a checkpoint's manifest is its marker).
 KNOWN_ENTRIES = {
     "reconstruction": frozenset({MARKER, "predictions.npz", "points.ply", "cameras.json", "preview.png", "sparse",
                                  "images", "scene.glb", "viewer.html"}),
@@ -54,9 +54,6 @@ def owner_kind(folder: str | os.PathLike) -> Optional[str]:
     c = _read_json(f / CHECKPOINT_MANIFEST)
     if isinstance(c, dict) and str(c.get("format", "")).startswith(CHECKPOINT_FORMAT_PREFIX):
         return "checkpoint"
-    cams = _read_json(f / "cameras.json")                  # reconstructions written before the marker
-    if isinstance(cams, dict) and "convention" in cams and "frames" in cams and (f / "predictions.npz").is_file():
-        return "reconstruction"
     return None
 
 

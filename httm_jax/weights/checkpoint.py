@@ -31,8 +31,6 @@ import logging
 import math
 import os
 import pathlib
-import re
-import zlib
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -40,21 +38,11 @@ from flax.traverse_util import flatten_dict as flatten_tree, unflatten_dict as u
 
 from httm_jax import safety
 from httm_jax.utils.errors import first_line as _first_line
-
-FORMAT = "httm-jax-vggt-checkpoint/1"
-CONFIG_FILE = "config.json"
-MANIFEST_FILE = "httm_checkpoint.json"
+from httm_jax.weights.config import CONFIG_FILE, config_from_dict
+from httm_jax.weights.errors import CheckpointError, ConfigError, CorruptCheckpointError
+from httm_jax.weights.manifest import (FORMAT, MANIFEST_FILE, dump_manifest, json_checksum, leaf_checksum,
+                                       manifest_checksum, read_manifest)
 PARAMS_DIR = "params"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint folder that cannot be loaded (missing parts, corrupt data, or a tree that does not fit
-    its config); the message names the folder and the fix."""
-
-
-class CorruptCheckpointError(CheckpointError):
-    """A checkpoint whose stored data is damaged (checksums fail, chunks unreadable, manifest unparsable):
-    re-converting the source fixes it (httm_jax.weights.hub does so for its cache)."""
 
 
 def _as_variables(tree: Mapping[str, Any]) -> dict:
@@ -215,28 +203,6 @@ def temp_path_for(dst: pathlib.Path) -> pathlib.Path:
     return safety.temp_sibling(dst)
 
 
-CHECKSUM_ALGORITHM = "crc32"
-
-
-def leaf_checksum(value: Any) -> str:
-    """"crc32:xxxxxxxx" of a leaf's bytes in C order (its stored dtype); streams over the buffer."""
-    a = np.ascontiguousarray(np.asarray(value)).reshape(-1)
-    return f"{CHECKSUM_ALGORITHM}:{zlib.crc32(a.view(np.uint8)):08x}"
-
-
-def json_checksum(obj: Any) -> str:
-    """"crc32:xxxxxxxx" of the canonical JSON of obj (sorted keys, no spaces): a change of any value is
-    found, re-indenting the file is not a change."""
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"))
-    return f"{CHECKSUM_ALGORITHM}:{zlib.crc32(text.encode('utf-8')):08x}"
-
-
-def manifest_checksum(manifest: Mapping[str, Any]) -> str:
-    """The manifest's own checksum: json_checksum of it without the "manifest_checksum" field, so an edit
-    of any field (the leaf list, the config checksum) is found."""
-    return json_checksum({k: v for k, v in manifest.items() if k != "manifest_checksum"})
-
-
 def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, Any], config: Any,
                             *, extra: Mapping[str, Any] | None = None) -> None:
     """Write params, config and manifest into an empty or absent folder (not atomic: see save_pretrained)."""
@@ -260,20 +226,7 @@ def write_checkpoint_folder(folder: str | os.PathLike, variables: Mapping[str, A
                 **dict(extra or {}), "config_checksum": json_checksum(json.loads(config_text)), "leaves": leaves,
                 "checksums": checksums}
     manifest["manifest_checksum"] = manifest_checksum(manifest)
-    safety.write_output_file(folder / MANIFEST_FILE, _dump_manifest(manifest), check=False)
-
-
-def _dump_manifest(manifest: Mapping[str, Any]) -> str:
-    """Strict JSON with one line per leaf in "leaves" and "checksums" (readable, diffable)."""
-    per_leaf = [k for k in ("leaves", "checksums") if k in manifest]
-    head = {k: v for k, v in manifest.items() if k not in per_leaf}
-    dump = safety.dumps_strict
-    parts = [f" {dump(k)}: {dump(v)}" for k, v in head.items()]
-    for key in per_leaf:
-        items = list(manifest[key].items())
-        body = ",\n".join(f"  {dump(k)}: {dump(v)}" for k, v in items)
-        parts.append(f" {dump(key)}: {{\n{body}\n }}" if items else f" {dump(key)}: {{}}")
-    return "{\n" + ",\n".join(parts) + "\n}\n"
+    safety.write_output_file(folder / MANIFEST_FILE, dump_manifest(manifest), check=False)
 
 
 def _is_jax_array(v: Any) -> bool:
@@ -319,10 +272,9 @@ def atomic_folder(dst: pathlib.Path, *, force: bool = False, inputs=()):
 
 
 # ------------------------------------------------------------------------------------------------ load
-def read_config(path: str | os.PathLike):
-    """The VGGTConfig stored in a checkpoint folder."""
-    from httm_jax.models.vggt import VGGTConfig
-
+def stored_config(path: str | os.PathLike):
+    """The VGGTConfig stored in a checkpoint folder, checked against the checksum its manifest recorded at
+    conversion (an edited config would load without a word and change the outputs)."""
     folder = pathlib.Path(path)
     _require_folder(folder)
     f = folder / CONFIG_FILE
@@ -333,42 +285,14 @@ def read_config(path: str | os.PathLike):
         stored = json.loads(f.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{f}: not a valid VGGT config: {e}") from None
-    verify_config(folder, stored)
+    if json_checksum(stored) != read_manifest(folder)["config_checksum"]:
+        raise CheckpointError(f"{f} does not match the checksum recorded at conversion: it was edited or damaged; "
+                              "restore it, pass a config change as load_pretrained(..., overrides={...}), or "
+                              "re-convert the checkpoint with httm-vggt-convert")
     try:
-        return VGGTConfig.from_dict(stored)
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{f}: not a valid VGGT config: {e}") from None
-
-
-def verify_config(folder: pathlib.Path, stored: Any) -> None:
-    """config.json against the checksum its manifest recorded at conversion: an edited config would load
-    without a word and change the outputs. Checkpoints written before the checksum existed pass."""
-    if not (folder / MANIFEST_FILE).is_file():
-        return                                   # load_pretrained then fails on the missing manifest
-    want = read_manifest(folder).get("config_checksum")
-    if want is not None and json_checksum(stored) != want:
-        raise CheckpointError(f"{folder / CONFIG_FILE} does not match the checksum recorded at conversion: it was "
-                              "edited or damaged; restore it, pass a config change as load_pretrained(..., "
-                              "overrides={...}), or re-convert the checkpoint with httm-vggt-convert")
-
-
-def read_manifest(path: str | os.PathLike) -> dict:
-    folder = pathlib.Path(path)
-    f = folder / MANIFEST_FILE
-    if not f.is_file():
-        raise CheckpointError(f"{folder}: no {MANIFEST_FILE}: not a checkpoint written by httm-vggt-convert, "
-                              "or an incomplete copy of one")
-    try:
-        m = json.loads(f.read_text())
-    except json.JSONDecodeError as e:
-        raise CorruptCheckpointError(f"{f}: corrupt ({e})") from None
-    if not isinstance(m, dict) or m.get("format") != FORMAT or not isinstance(m.get("leaves"), dict):
-        raise CheckpointError(f"{f}: unknown checkpoint format {m.get('format') if isinstance(m, dict) else m!r}; "
-                              f"this version reads {FORMAT!r}")
-    if "manifest_checksum" in m and manifest_checksum(m) != m["manifest_checksum"]:
-        raise CheckpointError(f"{f} does not match its own checksum: it was edited or damaged; re-convert the "
-                              "checkpoint with httm-vggt-convert")
-    return m
+        return config_from_dict(stored, f)
+    except ConfigError as e:
+        raise CheckpointError(str(e)) from None
 
 
 def _require_folder(folder: pathlib.Path) -> None:
@@ -446,43 +370,6 @@ def _shardings_for(abstract: Mapping[str, Any], sharding: Any) -> dict[tuple[str
                      f"callable (path, ShapeDtypeStruct) -> Sharding; got {type(sharding).__name__}")
 
 
-_LIST_ITEM = re.compile(r"^(.*)/([A-Za-z][A-Za-z0-9]*(?:_[A-Za-z][A-Za-z0-9]*)*)_(\d+)/(.*)$")
-
-
-def stacked_sources(stored: Mapping[str, list], abstract: Mapping[str, Any]) -> dict[str, tuple[str, int]]:
-    """Leaves the model keeps as a module list (`a/name_i/leaf`) that an older checkpoint stores stacked
-    (`a/name/leaf`, block i at index i of the leading axis): {model path: (stored path, index)}.
-
-    The camera head's trunk was one stacked tree (`camera_head/trunk`) before it became `trunk_0` ..
-    `trunk_{depth-1}`; checkpoints converted before that still load (each block sliced out on the host).
-    """
-    out = {}
-    for p, leaf in flatten_tree(abstract).items():
-        key = "/".join(p)
-        m = None if key in stored else _LIST_ITEM.match(key)
-        if m is None:
-            continue
-        src = f"{m.group(1)}/{m.group(2)}/{m.group(4)}"
-        if src in stored and tuple(stored[src][0][1:]) == tuple(leaf.shape):
-            out[key] = (src, int(m.group(3)))
-    return out
-
-
-def _unstacked_view(stored: Mapping[str, list], sources: Mapping[str, tuple[str, int]]) -> dict[str, list]:
-    """The stored leaf list named as the model names it: each stacked source replaced by its items
-    (`a/name_i/leaf` for every index of the stored stack, wanted or not, so check_leaves reports extra and
-    missing blocks under the model's names)."""
-    view = dict(stored)
-    for key, (src, _) in sources.items():
-        if src not in view:
-            continue
-        shape, dt = view.pop(src)
-        m = _LIST_ITEM.match(key)
-        for i in range(shape[0]):
-            view[f"{m.group(1)}/{m.group(2)}_{i}/{m.group(4)}"] = [list(shape[1:]), dt]
-    return view
-
-
 def apply_overrides(folder: Any, config: Any, overrides: Mapping[str, Any]) -> Any:
     """dataclasses.replace(config, **overrides), or a ValueError naming the override(s) that conflict with
     the stored config (and why), not a derived field the user never wrote."""
@@ -503,7 +390,7 @@ def apply_overrides(folder: Any, config: Any, overrides: Mapping[str, Any]) -> A
                          "leave them out or convert a matching checkpoint") from None
 
 
-def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any = None,
+def load_folder(path: str | os.PathLike, *, dtype: Any = None, sharding: Any = None,
                     overrides: Mapping[str, Any] | None = None, verify: bool = True) -> tuple[Any, dict]:
     """Load a converted checkpoint folder -> (VGGT(config), {"params": ...}) ready for `jax.jit(model.apply)`.
 
@@ -517,7 +404,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
       {"dtype": "bfloat16"} for bf16 compute, {"enable_track": False} to skip a head (its params are then
       not read). Fields that change param shapes (embed_dim, depth, ...) fail the leaf check.
     verify: check every restored leaf against the CRC-32 recorded at conversion (one pass over the bytes,
-      ~1.5 s per GB on 2 CPU cores; checkpoints written before checksums existed are loaded unverified).
+      one pass over the bytes).
     Raises FileNotFoundError (no folder), CheckpointError (not a checkpoint, corrupt data, stored tree that
     does not fit its config).
     """
@@ -528,7 +415,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     from httm_jax.models.vggt import VGGT
 
     folder = pathlib.Path(path)
-    config = read_config(folder)
+    config = stored_config(folder)
     if overrides:
         import dataclasses
 
@@ -542,8 +429,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     if not params_dir.is_dir():
         raise CorruptCheckpointError(f"{folder}: no {PARAMS_DIR}/ folder: an incomplete checkpoint; re-convert it")
     abstract = _as_variables(abstract_target(config))
-    sources = stacked_sources(manifest["leaves"], abstract)         # older checkpoints: stacked module lists
-    stored = _unstacked_view(manifest["leaves"], sources)
+    stored = manifest["leaves"]
     check_leaves(folder, stored, abstract, allow_unused=bool(overrides))
     want_dtype = resolve_dtype(dtype)
     shardings = _shardings_for(abstract, sharding)
@@ -551,7 +437,6 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
     sums = manifest.get("checksums") if verify else None
     sums = sums if isinstance(sums, dict) else None
     target, restore_args, casts = {}, {}, {}
-    host = jax.sharding.SingleDeviceSharding(jax.local_devices(backend="cpu")[0])
     for p, leaf in flat.items():
         key = "/".join(p)
         stored_dt = np.dtype(_stored_dtype(stored[key][1]))
@@ -560,11 +445,7 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
                                   "not a VGGT checkpoint of ours; re-convert it with httm-vggt-convert")
         dt = want_dtype if want_dtype is not None else stored_dt
         rdt = stored_dt if sums is not None else dt           # verify the stored bytes, then cast
-        if key in sources:                                    # read the whole stack once, on the host
-            src = sources[key][0]
-            tp, shape, sharding_p = tuple(src.split("/")), tuple(manifest["leaves"][src][0]), host
-        else:
-            tp, shape, sharding_p = p, tuple(leaf.shape), shardings[p]
+        tp, shape, sharding_p = p, tuple(leaf.shape), shardings[p]
         target[tp] = jax.ShapeDtypeStruct(shape, dt, sharding=sharding_p)
         if rdt != dt:
             casts[tp] = dt
@@ -592,13 +473,6 @@ def load_pretrained(path: str | os.PathLike, *, dtype: Any = None, sharding: Any
         raise CorruptCheckpointError(f"{folder}: cannot restore the params ({type(e).__name__}: "
                                      f"{_first_line(e)}); the checkpoint is corrupt or incomplete: re-convert it "
                                      "with httm-vggt-convert") from e
-    for key, (src, i) in sources.items():                     # split the stacks onto the model's leaves
-        p, sp = tuple(key.split("/")), tuple(src.split("/"))
-        item = np.asarray(got[sp][i])
-        target[p] = jax.ShapeDtypeStruct(item.shape, item.dtype, sharding=shardings[p])
-        got[p] = jax.make_array_from_callback(item.shape, shardings[p], lambda idx, item=item: item[idx])
-    for src in {s_ for s_, _ in sources.values()}:
-        del target[tuple(src.split("/"))], got[tuple(src.split("/"))]
     for p, t in target.items():
         v = got.get(p)
         if v is None or tuple(v.shape) != t.shape or v.dtype != t.dtype:

@@ -1,6 +1,6 @@
 """Torch VGGT checkpoint -> httm_jax checkpoint folder (orbax params + config), streaming, atomic.
 
-    from convert import convert_checkpoint, check_checkpoint
+    from httm_jax.weights.convert import convert_checkpoint, check_checkpoint
     report = check_checkpoint("model.safetensors")                  # header only
     summary = convert_checkpoint("model.safetensors", "vggt_1b", dtype="bfloat16")
 
@@ -11,7 +11,7 @@ place in the output tree right away, and the tree is written without further cop
 from __future__ import annotations
 
 import dataclasses
-import json
+
 import math
 import os
 import pathlib
@@ -20,54 +20,15 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from httm_jax.weights.sources import Source, SourceError, open_source
 import httm_jax.weights.checkpoint as ckpt
 import httm_jax.weights.keys as weights
-
-# keys VGGTConfig.to_dict() always writes and constructor-argument configs never hold (the reference's
-# enable_* switches are shared by both forms, so they do not tell them apart)
-_OWN_KEYS = ("dtype", "dpt_frames_chunk", "merge", "merge_layers", "kept_layers_dtype")
+from httm_jax.weights.config import read_config
+from httm_jax.weights.sources import Source, SourceError, open_source
 
 # The version of what a conversion writes (key mapping, layout, manifest): part of the key of every cached
 # conversion (httm_jax.weights.hub), so a change here converts hub checkpoints again. Bump it when the output of
 # convert_checkpoint for the same input changes.
 CONVERTER_VERSION = 1
-
-
-class ConfigError(ValueError):
-    """A config file that cannot be read as a VGGT config; names the file."""
-
-
-def load_config(path: str | os.PathLike | None = None):
-    """VGGTConfig from a JSON file (`config_from_dict`). None: the VGGT-1B default."""
-    from httm_jax.models.vggt import VGGTConfig
-
-    if path is None:
-        return VGGTConfig()
-    p = pathlib.Path(path)
-    try:
-        d = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such config file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{p}: not a JSON file ({e})") from None
-    return config_from_dict(d, p)
-
-
-def config_from_dict(d: Any, where: Any):
-    """VGGTConfig from a parsed config.json, in either form, detected by its keys: our `VGGTConfig.to_dict()`,
-    or constructor arguments (the golden tiny/config.json, the official hub mixin's config.json:
-    `VGGTConfig.from_reference_dict`). `where` names the file in the ConfigError raised for anything else."""
-    from httm_jax.models.vggt import VGGTConfig
-
-    if not isinstance(d, dict):
-        raise ConfigError(f"{where}: a JSON object of VGGTConfig fields was expected, got {type(d).__name__}")
-    try:
-        if any(k in d for k in _OWN_KEYS):  # written by VGGTConfig.to_dict()
-            return VGGTConfig.from_dict(d)
-        return VGGTConfig.from_reference_dict(d)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where}: not a valid VGGT config: {e}") from None
 
 
 @dataclasses.dataclass
@@ -103,10 +64,8 @@ def expected_counts(target: Mapping[str, Any]) -> tuple[int, int]:
 
 def check_checkpoint(src: str | os.PathLike | Source, config: Any = None) -> CheckReport:
     """Read only the header of `src` and map every key onto VGGT(config)'s params (default VGGT-1B)."""
-    from httm_jax.models.vggt import VGGTConfig
-
     source = src if isinstance(src, Source) else open_source(src)
-    config = VGGTConfig() if config is None else config
+    config = read_config(config, where="config=")
     target = abstract_target(config)
     error = None
     try:
@@ -159,10 +118,8 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, config
     replace: not a checkpoint of ours, ours without force, holding src, the working folder). On any
     error nothing is left at dst (an existing dst is only replaced once the new checkpoint is complete).
     """
-    from httm_jax.models.vggt import VGGTConfig
-
     t0 = time.perf_counter()
-    config = VGGTConfig() if config is None else config
+    config = read_config(config, where="config=")
     out_dtype = ckpt.resolve_dtype(dtype)
     if out_dtype is None or out_dtype.name not in ("float32", "bfloat16"):
         raise ValueError(f"dtype {dtype!r}: choose float32 or bfloat16")
@@ -226,5 +183,4 @@ def _leaves(tree: Mapping[str, Any]):
             yield v
 
 
-__all__ = ["CONVERTER_VERSION", "ConfigError", "CheckReport", "Summary", "SourceError", "load_config",
-           "config_from_dict", "check_checkpoint", "convert_checkpoint"]
+__all__ = ["CONVERTER_VERSION", "CheckReport", "Summary", "SourceError", "check_checkpoint", "convert_checkpoint"]

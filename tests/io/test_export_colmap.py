@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from httm_jax.run.pipeline import Reconstruction
+from httm_jax.run import Reconstruction
 from httm_jax.utils.geometry import unproject_depth_map_to_point_map
 from httm_jax.utils.pose_enc import extri_intri_to_pose_encoding
 
@@ -120,7 +120,7 @@ def test_colmap_subsamples_to_max_points_and_names_repeated_stems(tmp_path):
 def scene_from_files(tmp_path, sizes, mode="crop", suffixes=None, seed=0):
     """Original image files of the given (w, h) sizes, preprocessed for real (pipeline.load_frames), with
     synthetic cameras and depth on the processed frames: a Reconstruction whose every field is consistent."""
-    from httm_jax.run.pipeline import load_frames
+    from httm_jax.run import load_frames
 
     rng = np.random.default_rng(seed)
     src = tmp_path / "src"

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from httm_jax import cli
-from httm_jax.run import pipeline
+from httm_jax import run as pipeline
 from httm_jax.io import export
 from httm_jax.eval.evaluation import load_prediction
 from httm_jax.utils.predictions import ArrayInputError, read_predictions

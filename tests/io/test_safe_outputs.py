@@ -338,7 +338,7 @@ def test_checkpoint_config_and_manifest_are_verified(tiny_checkpoint, tmp_path):
     shutil.copytree(tiny_checkpoint, bad)
     cfg = json.loads((bad / "config.json").read_text())
     (bad / "config.json").write_text(json.dumps(cfg, indent=4))            # re-indented: the same config
-    ckpt.read_config(bad)
+    ckpt.stored_config(bad)
     cfg["dpt"]["features"] = cfg["dpt"]["features"] // 2 if "dpt" in cfg else 0
     (bad / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(ckpt.CheckpointError, match="config.json does not match the checksum"):

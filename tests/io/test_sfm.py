@@ -188,7 +188,7 @@ LOOSE = dict(query_frames=2, query_points=48, vis_thresh=0.0, conf_thresh=0.0, m
 @pytest.mark.slow
 def test_tiny_model_tracks_bundle_adjust_and_export(tmp_path, tiny_track_checkpoint):
     from httm_jax import load_pretrained
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
 
     model, params = load_pretrained(str(tiny_track_checkpoint), dtype=None)
     rec = _consistent_geometry(pipeline.reconstruct([_frames(tmp_path / "frames")], model, params))
@@ -223,7 +223,7 @@ def test_tiny_model_tracks_bundle_adjust_and_export(tmp_path, tiny_track_checkpo
 
 def test_tiny_model_refusals(tmp_path, tiny_checkpoint, tiny_track_checkpoint):
     from httm_jax import load_pretrained
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
 
     frames = _frames(tmp_path / "frames")
     model, params = load_pretrained(str(tiny_checkpoint), dtype=None)          # converted without the track head
@@ -246,7 +246,7 @@ def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys)
     import json
 
     from httm_jax import cli
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
 
     real_decode = pipeline.decode
     monkeypatch.setattr(pipeline, "decode", lambda *a, **k: _consistent_geometry(real_decode(*a, **k)))

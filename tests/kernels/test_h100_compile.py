@@ -126,10 +126,11 @@ def test_global_attention_compiles(method):
 @pytest.mark.parametrize("method", ["dense", "httm", "fastvggt"])
 def test_tiny_model_compiles(fixtures_dir, method):
     from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
+    from httm_jax.weights.config import read_config
     from httm_jax.ops import FastVGGTConfig, HTTMConfig
 
     merge = {"dense": None, "httm": HTTMConfig(), "fastvggt": FastVGGTConfig()}[method]
-    cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False,
+    cfg = read_config(fixtures_dir / "tiny" / "config.json", enable_track=False,
                                          dtype="bfloat16", merge=merge)
     images = jax.ShapeDtypeStruct((1, 4, 70, 98, 3), jnp.float32)
     program = _compile(VGGT(cfg).apply, abstract_params(cfg), images)

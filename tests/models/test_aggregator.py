@@ -15,6 +15,7 @@ from safetensors.numpy import load_file
 from httm_jax.models.aggregator import Aggregator, segments, special_tokens
 from httm_jax.models.rope import apply_rope_2d, grid_positions, rope_tables
 from httm_jax.models.vggt import VGGTConfig
+from httm_jax.weights.config import read_config
 from httm_jax.weights.keys import from_torch_state_dict
 
 RTOL = 1e-5
@@ -28,7 +29,7 @@ def rel_err(got, want):
 
 @pytest.fixture(scope="module")
 def tiny(fixtures_dir):
-    cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_depth=False,
+    cfg = read_config(fixtures_dir / "tiny" / "config.json", enable_depth=False,
                                          enable_point=False, enable_track=False)
     sd = load_file(str(fixtures_dir / "tiny" / "weights.safetensors"))
     sd = {k: v for k, v in sd.items() if k.startswith(("aggregator.", "camera_head."))}

@@ -13,6 +13,7 @@ from httm_jax.weights import keys as weights
 from httm_jax.models.dpt_head import DPTHead, DPTHeadConfig, uv_pos_embed
 from httm_jax.models.track_head import TrackHeadConfig
 from httm_jax.models.vggt import VGGTConfig
+from httm_jax.weights.config import read_config
 from httm_jax.models.resize import align_corners_matrix, resize_bilinear_align_corners
 
 PATCH_START = 5
@@ -27,7 +28,7 @@ def tiny(fixtures_dir):
     assert int(case["patch_start_idx"]) == PATCH_START
     images = jnp.asarray(case["images"].transpose(0, 1, 3, 4, 2))  # torch [B,S,3,H,W] -> [B,S,H,W,3]
     tokens = {i: jnp.asarray(case[f"aggregator_layer{i}"]) for i in kw["intermediate_layer_idx"]}
-    vggt = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json")  # the heads' recipes
+    vggt = read_config(fixtures_dir / "tiny" / "config.json")  # the heads' recipes
     return dict(kw=kw, vggt=vggt, case=case, images=images, tokens=tokens,
                 state=load_file(str(fixtures_dir / "tiny" / "weights.safetensors")))
 

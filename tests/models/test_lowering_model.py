@@ -15,6 +15,7 @@ import pytest
 
 from httm_jax.aot import lowering
 from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
+from httm_jax.weights.config import read_config
 from httm_jax.ops import attention
 from httm_jax.utils.backend import targets_gpu
 from httm_jax.ops.config import HTTMConfig
@@ -31,7 +32,7 @@ def _skip_unless_lowerable():
 
 
 def _tiny(fixtures_dir, **kw):
-    return VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False,
+    return read_config(fixtures_dir / "tiny" / "config.json", enable_track=False,
                                           dtype="bfloat16", **kw)
 
 

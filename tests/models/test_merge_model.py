@@ -15,6 +15,7 @@ from safetensors.numpy import load_file
 
 from httm_jax import FastVGGTConfig, HTTMConfig
 from httm_jax.models.vggt import VGGT, VGGTConfig
+from httm_jax.weights.config import read_config
 from httm_jax.weights.keys import from_torch_state_dict
 
 # small enough to compile fast, ragged enough to exercise every block class (10x13 patches, 3 frames)
@@ -28,7 +29,7 @@ def rel(a, b):
 
 @pytest.fixture(scope="module")
 def tiny(fixtures_dir):
-    cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False)
+    cfg = read_config(fixtures_dir / "tiny" / "config.json", enable_track=False)
     sd = {k: v for k, v in load_file(str(fixtures_dir / "tiny" / "weights.safetensors")).items()
           if not k.startswith("track_head")}
     params = from_torch_state_dict(sd, cfg)

@@ -17,6 +17,7 @@ import pytest
 from safetensors.numpy import load_file
 
 from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params, check_inputs
+from httm_jax.weights.config import read_config
 from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 from httm_jax.weights.keys import from_torch_state_dict
@@ -32,7 +33,7 @@ def rel_err(got, want):
 
 
 def tiny_config(fixtures_dir, **overrides):
-    return VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", **overrides)
+    return read_config(fixtures_dir / "tiny" / "config.json", **overrides)
 
 
 def tiny_params(fixtures_dir, cfg):
@@ -109,7 +110,7 @@ def test_bad_query_points():
     assert img.shape == (1, 3, 28, 28, 3) and q.shape == (1, 5, 2)
 
 
-def test_config_from_reference_json(fixtures_dir):
+def test_config_from_reference_config_json(fixtures_dir):
     cfg = tiny_config(fixtures_dir)
     raw = json.loads((fixtures_dir / "tiny" / "config.json").read_text())
     assert (cfg.embed_dim, cfg.depth, cfg.num_heads, cfg.img_size) == (64, 6, 4, 518)

@@ -94,9 +94,10 @@ def _tiny():
     from safetensors.numpy import load_file
 
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights.config import read_config
     from httm_jax.weights.keys import from_torch_state_dict
 
-    cfg = VGGTConfig.from_reference_json(FIXTURE / "config.json", enable_track=False)
+    cfg = read_config(FIXTURE / "config.json", enable_track=False)
     sd = {k: v for k, v in load_file(str(FIXTURE / "weights.safetensors")).items()
           if not k.startswith("track_head.")}
     return cfg, from_torch_state_dict(sd, cfg)

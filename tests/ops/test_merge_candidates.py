@@ -18,6 +18,7 @@ import pytest
 from httm_jax import HTTMConfig
 from httm_jax.models.aggregator import segments
 from httm_jax.models.vggt import VGGTConfig
+from httm_jax.weights.config import read_config
 from httm_jax.ops import reorder as ro
 from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import keep_fractions, with_keep_fractions
@@ -202,7 +203,7 @@ def tiny_agg(fixtures_dir):
 
     from httm_jax.weights.keys import from_torch_state_dict
 
-    cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_depth=False,
+    cfg = read_config(fixtures_dir / "tiny" / "config.json", enable_depth=False,
                                          enable_point=False, enable_track=False)
     sd = {k: v for k, v in load_file(str(fixtures_dir / "tiny" / "weights.safetensors")).items()
           if k.startswith(("aggregator.", "camera_head."))}

@@ -102,11 +102,12 @@ def test_two_processes_equal_single_device(tmp_path):
 
     from httm_jax.weights.checkpoint import save_pretrained
     from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.weights.config import read_config
     from httm_jax.weights.keys import from_torch_state_dict
 
     if not (FIXTURE / "weights.safetensors").exists():
         pytest.skip("tiny fixture weights are absent")
-    cfg = VGGTConfig.from_reference_json(FIXTURE / "config.json", **HEADS)
+    cfg = read_config(FIXTURE / "config.json", **HEADS)
     sd = {k: v for k, v in load_file(str(FIXTURE / "weights.safetensors")).items()
           if not k.startswith(("track_head.", "point_head."))}
     params = from_torch_state_dict(sd, cfg)

@@ -49,6 +49,7 @@ def _worker(out_path: str) -> None:
     from httm_jax.parallel import comm
     from httm_jax.models.aggregator import segments
     from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.weights.config import read_config
     from httm_jax.ops.attention import dense_attention
     from httm_jax.ops.config import HTTMConfig
     from httm_jax.ops.httm import httm_attention
@@ -107,7 +108,7 @@ def _worker(out_path: str) -> None:
 
     # ---------------------------------------------------------------- the tiny model
     fx = ROOT / "tests" / "fixtures" / "tiny"
-    base = VGGTConfig.from_reference_json(fx / "config.json")  # every head, the track head included
+    base = read_config(fx / "config.json")  # every head, the track head included
     params = from_torch_state_dict(load_file(str(fx / "weights.safetensors")), base)
     queries = jnp.asarray([[[10.0, 20.0], [33.0, 41.0], [60.0, 12.0]]], jnp.float32)  # [1, N, 2] pixels
 

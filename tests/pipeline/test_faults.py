@@ -206,7 +206,7 @@ _CHILD = textwrap.dedent("""
     else:
         import jax
         from httm_jax import cli
-        from httm_jax.run import pipeline
+        from httm_jax import run as pipeline
         from httm_jax.models.vggt import VGGT
         safety.install_signal_guard("httm-vggt")
         def compile_(config, params, batch):

@@ -13,7 +13,7 @@ from PIL import Image
 
 from httm_jax import safety
 from httm_jax import cli
-from httm_jax.run import pipeline
+from httm_jax import run as pipeline
 
 FIX = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "tiny"
 

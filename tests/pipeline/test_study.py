@@ -114,10 +114,11 @@ def test_study_scores_against_ground_truth(fixtures_dir, tmp_path, monkeypatch):
 
     from httm_jax.io.export import unusable_cameras, without_unusable_cameras
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights.config import read_config
     from httm_jax.utils.metrics import pose_metrics, reconstruction_metrics
     from httm_jax.weights.keys import from_torch_state_dict
 
-    cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False)
+    cfg = read_config(fixtures_dir / "tiny" / "config.json", enable_track=False)
     params = from_torch_state_dict({k: v for k, v in load_file(fixtures_dir / "tiny" / "weights.safetensors").items()
                                     if not k.startswith("track_head")}, cfg)
     cfg = dataclasses.replace(cfg, enable_point=False)       # points: depth unprojected with the cameras

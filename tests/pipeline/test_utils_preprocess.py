@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from httm_jax.run.pipeline import collect_image_paths
+from httm_jax.run import collect_image_paths
 from httm_jax.utils.preprocess import ImageLoadError, list_images, load_and_preprocess_images, target_size_hw
 
 INPUTS = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "preprocess_inputs"

@@ -24,6 +24,7 @@ from httm_jax.weights import checkpoint as ckpt
 from httm_jax.weights import safetensors_io as st
 from httm_jax.weights import keys as weights
 from httm_jax.models.vggt import VGGTConfig
+from httm_jax.weights.config import read_config
 
 N_1B_KEYS = 1797
 N_1B_PARAMS = 1_256_537_516
@@ -35,7 +36,7 @@ def tiny(fixtures_dir):
     """The tiny golden checkpoint and its config.json (reference format), as the CLI gets them."""
     src = fixtures_dir / "tiny" / "weights.safetensors"
     cfg_json = fixtures_dir / "tiny" / "config.json"
-    config = VGGTConfig.from_reference_json(cfg_json)
+    config = read_config(cfg_json)
     state = dict(st.iter_tensors(st.read_header(src)))
     return dict(src=src, cfg_json=cfg_json, config=config, state=state)
 
@@ -348,12 +349,12 @@ def test_usage_errors(tiny, tmp_path, capsys):
 
 
 def test_config_formats_are_detected(fixtures_dir, tmp_path):
-    ref = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json")
-    assert core.load_config(fixtures_dir / "tiny" / "config.json") == ref
+    ref = read_config(fixtures_dir / "tiny" / "config.json")
+    assert read_config(fixtures_dir / "tiny" / "config.json") == ref
     ours = tmp_path / "ours.json"
     ours.write_text(json.dumps(ref.to_dict()))
-    assert core.load_config(ours) == ref
-    assert core.load_config(None) == VGGTConfig()
+    assert read_config(ours) == ref
+    assert read_config(None) == VGGTConfig()
 
 
 # ---------------------------------------------------------------------------------------------- load errors
@@ -368,7 +369,7 @@ def test_load_errors_are_clear(converted, tmp_path):
     with pytest.raises(core.SourceError, match="model.safetensors"):   # a torch file is converted (httm_jax.weights.hub)
         httm_jax.load_pretrained(f)
     with pytest.raises(ckpt.CheckpointError, match="convert it first"):   # the folder loader refuses files
-        ckpt.load_pretrained(f)
+        ckpt.load_folder(f)
 
 
 def _copy(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
@@ -395,42 +396,6 @@ def test_load_detects_config_that_does_not_fit(converted, tmp_path):
     _write_config(bad, cfg)
     with pytest.raises(ckpt.CheckpointError, match=r"missing[\s\S]*camera_head/trunk_2/"):
         httm_jax.load_pretrained(bad)
-
-
-def _stacked_trunk(params: dict) -> dict:
-    """The params as checkpoints converted before the camera trunk was unstacked stored them."""
-    cam = dict(params["params"]["camera_head"])
-    blocks = [cam.pop(f"trunk_{i}") for i in range(sum(k[6:].isdigit() for k in list(cam)))]
-    cam["trunk"] = jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *blocks)
-    return {"params": dict(params["params"], camera_head=cam)}
-
-
-def test_loads_checkpoints_with_the_stacked_camera_trunk(loaded, tmp_path):
-    model, params = loaded
-    old = ckpt.save_pretrained(tmp_path / "old", _stacked_trunk(params), model.config)
-    stored = json.loads((old / ckpt.MANIFEST_FILE).read_text())["leaves"]
-    assert stored["params/camera_head/trunk/attn/qkv/kernel"][0][0] == 2 and "params/camera_head/trunk_0/attn/qkv/kernel" not in stored
-    ref = _flat(params)
-    mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("frames",))
-    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    for kwargs, cast in (({}, None), ({"dtype": "bfloat16", "sharding": rep}, ml_dtypes.bfloat16)):
-        _, got = httm_jax.load_pretrained(old, **kwargs)
-        got = _flat(got)
-        assert set(got) == set(ref)
-        for k, v in got.items():  # every block sliced out of the stack, checksummed, cast and placed
-            want = np.asarray(ref[k]) if cast is None else np.asarray(ref[k]).astype(cast)
-            np.testing.assert_array_equal(np.asarray(v), want, err_msg="/".join(k))
-            if "sharding" in kwargs:
-                assert v.sharding == rep, k
-    cfg = json.loads((old / "config.json").read_text())
-    cfg["camera_head"]["trunk_depth"] = 3                      # the stack holds 2 blocks
-    _write_config(old, cfg)
-    with pytest.raises(ckpt.CheckpointError, match=r"missing[\s\S]*camera_head/trunk_2/attn"):
-        httm_jax.load_pretrained(old)
-    cfg["camera_head"]["trunk_depth"] = 1
-    _write_config(old, cfg)
-    with pytest.raises(ckpt.CheckpointError, match=r"unexpected[\s\S]*camera_head/trunk_1/attn"):
-        httm_jax.load_pretrained(old)
 
 
 def test_load_detects_corrupt_data(converted, tmp_path):

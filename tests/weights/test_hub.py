@@ -20,7 +20,8 @@ import pytest
 from convert import cli as convert_cli
 from httm_jax.weights import convert as convert_core
 from httm_jax.weights import checkpoint as ckpt
-from httm_jax.weights import hub
+from httm_jax.weights import hub, load
+from httm_jax.weights.config import read_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 FIX = ROOT / "tests" / "fixtures" / "tiny"
@@ -83,7 +84,7 @@ def conversions(monkeypatch):
 @pytest.fixture(scope="module")
 def reference(tiny_checkpoint):
     """The tiny fixture loaded directly (converted with httm-vggt-convert): what every hub load must equal."""
-    return ckpt.load_pretrained(tiny_checkpoint)
+    return ckpt.load_folder(tiny_checkpoint)
 
 
 @pytest.fixture
@@ -151,32 +152,32 @@ def test_env_is_read_on_every_call(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------------------ configs
 def test_config_json_in_the_mixin_form_ours_or_a_clear_error(tmp_path):
-    from httm_jax.weights.convert import ConfigError
+    from httm_jax.weights.errors import ConfigError
     from httm_jax.models.vggt import VGGTConfig
 
     f = tmp_path / "config.json"
     mixin = {"img_size": 518, "patch_size": 14, "embed_dim": 1024, "enable_camera": True, "enable_point": True,
              "enable_depth": True, "enable_track": True}          # what PyTorchModelHubMixin writes for VGGT
     f.write_text(json.dumps(mixin))
-    assert hub.read_repo_config(f, "r") == VGGTConfig()
+    assert read_config(f) == VGGTConfig()
     f.write_text(json.dumps({"img_size": 252, "enable_track": False}))  # only the arguments passed (older mixins)
-    cfg = hub.read_repo_config(f, "r")
+    cfg = read_config(f)
     assert cfg == VGGTConfig(img_size=252, enable_track=False)
     small = VGGTConfig.from_reference_dict(_reference_config())
     f.write_text(json.dumps(small.to_dict()))                     # ours
-    assert hub.read_repo_config(f, "r") == small
-    assert hub.read_repo_config(None, "r") == VGGTConfig()        # no config.json: VGGT-1B
+    assert read_config(f) == small
+    assert read_config(None) == VGGTConfig()        # no config.json: VGGT-1B
     f.write_text(json.dumps({"architectures": ["Foo"], "hidden_size": 8}))
     with pytest.raises(ConfigError) as e:
-        hub.read_repo_config(f, "org/x@123")
+        read_config(f)
     msg = str(e.value)
-    assert "org/x@123: config.json" in msg and "['architectures', 'hidden_size']" in msg and "config=" in msg
+    assert str(f) in msg and "['architectures', 'hidden_size']" in msg and "config=" in msg
 
 
 # ------------------------------------------------------------------------------------------ load and cache
 def test_first_load_converts_the_next_reads_only_the_cache(repo, env, conversions, reference, monkeypatch):
     _, cache = env
-    got = hub.load_pretrained(REPO, progress=False)
+    got = load.load_pretrained(REPO, progress=False)
     _assert_same(got, reference)
     assert len(conversions) == 1
     [entry] = _entries(cache)
@@ -193,7 +194,7 @@ def test_first_load_converts_the_next_reads_only_the_cache(repo, env, conversion
         raise AssertionError("the converter ran on a cached load")
 
     monkeypatch.setattr(convert_core, "convert_checkpoint", no)
-    _assert_same(hub.load_pretrained(REPO, progress=False), reference)
+    _assert_same(load.load_pretrained(REPO, progress=False), reference)
     import httm_jax
 
     _assert_same(httm_jax.load_pretrained(REPO, progress=False, revision=C1), reference)   # the public name
@@ -201,33 +202,33 @@ def test_first_load_converts_the_next_reads_only_the_cache(repo, env, conversion
 
 def test_a_new_revision_converts_anew_and_a_pinned_one_stays(repo, env, conversions, reference, tiny_source):
     hub_cache, cache = env
-    hub.load_pretrained(REPO, progress=False)
+    load.load_pretrained(REPO, progress=False)
     add_snapshot(hub_cache, REPO, C2, {"model.safetensors": pathlib.Path(tiny_source[0]).read_bytes(),
                                        "config.json": json.dumps(_reference_config()).encode()})
-    _assert_same(hub.load_pretrained(REPO, progress=False), reference)       # main moved to C2
+    _assert_same(load.load_pretrained(REPO, progress=False), reference)       # main moved to C2
     assert len(conversions) == 2 and len(_entries(cache)) == 2
-    hub.load_pretrained(REPO, revision=C1, progress=False)                   # pinned: the cached C1
-    hub.load_pretrained(f"{REPO}@{C2}", progress=False)
+    load.load_pretrained(REPO, revision=C1, progress=False)                   # pinned: the cached C1
+    load.load_pretrained(f"{REPO}@{C2}", progress=False)
     assert len(conversions) == 2
-    hub.load_pretrained(REPO, revision=C1, dtype="bfloat16", progress=False)   # stored dtype is in the key
+    load.load_pretrained(REPO, revision=C1, dtype="bfloat16", progress=False)   # stored dtype is in the key
     assert len(conversions) == 3
     with pytest.raises(ValueError, match="give one"):
-        hub.load_pretrained(f"{REPO}@{C2}", revision=C1)
+        load.load_pretrained(f"{REPO}@{C2}", revision=C1)
 
 
 def test_a_corrupt_cache_is_detected_and_rebuilt(repo, env, conversions, reference):
     _, cache = env
-    hub.load_pretrained(REPO, progress=False)
+    load.load_pretrained(REPO, progress=False)
     [entry] = _entries(cache)
     chunk = max((f for f in (entry / "params").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
     data = bytearray(chunk.read_bytes())
     data[len(data) // 2] ^= 0xFF
     chunk.write_bytes(bytes(data))
     notes = []
-    _assert_same(hub.load_pretrained(REPO, progress=False, on_note=notes.append), reference)
+    _assert_same(load.load_pretrained(REPO, progress=False, on_note=notes.append), reference)
     assert len(conversions) == 2 and len(notes) == 1 and "damaged" in notes[0] and "checksums" in notes[0]
     assert _entries(cache) == [entry]
-    _assert_same(hub.load_pretrained(REPO, progress=False), reference)
+    _assert_same(load.load_pretrained(REPO, progress=False), reference)
     assert len(conversions) == 2
 
 
@@ -235,13 +236,13 @@ def test_concurrent_loads_convert_once_and_leave_no_partial_folder(repo, env, co
     _, cache = env
     results, errors = [], []
 
-    def load():
+    def resolve_once():
         try:
-            results.append(hub.resolve(REPO, progress=False).folder)
+            results.append(load.resolve(REPO, progress=False).folder)
         except BaseException as e:  # noqa: BLE001 - reported below
             errors.append(e)
 
-    threads = [threading.Thread(target=load) for _ in range(2)]
+    threads = [threading.Thread(target=resolve_once) for _ in range(2)]
     for t in threads:
         t.start()
     for t in threads:
@@ -249,7 +250,7 @@ def test_concurrent_loads_convert_once_and_leave_no_partial_folder(repo, env, co
     assert not errors, errors
     assert len(conversions) == 1 and len(set(results)) == 1
     assert [p.name for p in (cache / "checkpoints" / results[0].parent.name).iterdir()] == [results[0].name]
-    _assert_same(hub.load_pretrained(REPO, progress=False), reference)
+    _assert_same(load.load_pretrained(REPO, progress=False), reference)
 
 
 _CHILD = """
@@ -259,7 +260,7 @@ from httm_jax.weights import hub
 calls = []
 real = core.convert_checkpoint
 core.convert_checkpoint = lambda *a, **k: (calls.append(1), real(*a, **k))[1]
-r = hub.resolve(sys.argv[1], progress=False)
+r = load.resolve(sys.argv[1], progress=False)
 print("RESULT", r.folder, len(calls))
 """
 
@@ -282,7 +283,7 @@ def test_two_processes_converting_at_once(repo, env, reference):
     assert sorted(int(n) for _, n in results) == [0, 1]          # exactly one of them converted
     [entry] = _entries(cache)
     assert [p.name for p in entry.parent.iterdir()] == [entry.name]
-    _assert_same(ckpt.load_pretrained(entry), reference)
+    _assert_same(ckpt.load_folder(entry), reference)
 
 
 def test_disk_full_while_converting_leaves_nothing(repo, env, orbax_disk_full):
@@ -291,7 +292,7 @@ def test_disk_full_while_converting_leaves_nothing(repo, env, orbax_disk_full):
     _, cache = env
     orbax_disk_full()
     with pytest.raises(OutputWriteError) as e:
-        hub.load_pretrained(REPO, progress=False)
+        load.load_pretrained(REPO, progress=False)
     assert "no space left on device" in e.value.strerror and "HTTM_JAX_CACHE" in e.value.strerror
     left = [p for p in (cache / "checkpoints").rglob("*") if not p.is_dir() or p.name.startswith(".")]
     assert left == [] and _entries(cache) == []          # no entry, no temporary folder, no stray file
@@ -299,8 +300,8 @@ def test_disk_full_while_converting_leaves_nothing(repo, env, orbax_disk_full):
 
 def test_a_local_torch_file_is_converted_once(env, tiny_source, conversions, reference):
     src, cfg = tiny_source
-    _assert_same(hub.load_pretrained(src, config=cfg, progress=False), reference)
-    _assert_same(hub.load_pretrained(str(src), config=cfg, progress=False), reference)
+    _assert_same(load.load_pretrained(src, config=cfg, progress=False), reference)
+    _assert_same(load.load_pretrained(str(src), config=cfg, progress=False), reference)
     assert len(conversions) == 1
 
 
@@ -310,16 +311,16 @@ def test_a_snapshot_folder_uses_its_config_json(env, tiny_source, tmp_path, conv
     d.mkdir()
     (d / "model.safetensors").write_bytes(pathlib.Path(tiny_source[0]).read_bytes())
     (d / "config.json").write_text(json.dumps(_reference_config()))
-    _assert_same(hub.load_pretrained(d, progress=False), reference)
-    _assert_same(hub.load_pretrained(str(d), progress=False), reference)
+    _assert_same(load.load_pretrained(d, progress=False), reference)
+    _assert_same(load.load_pretrained(str(d), progress=False), reference)
     assert len(conversions) == 1
 
 
 def test_a_converted_folder_loads_as_it_is(tiny_checkpoint, env, conversions, reference):
-    _assert_same(hub.load_pretrained(tiny_checkpoint), reference)
+    _assert_same(load.load_pretrained(tiny_checkpoint), reference)
     assert conversions == []
     with pytest.raises(ValueError, match="hub repo ids only"):
-        hub.load_pretrained(tiny_checkpoint, revision="main")
+        load.load_pretrained(tiny_checkpoint, revision="main")
 
 
 # ------------------------------------------------------------------------------------------ .pt fallback
@@ -345,17 +346,17 @@ def test_model_pt_is_the_fallback(env, tiny_source, reference, filename):
     add_snapshot(hub_cache, REPO, C1, {filename: data, "config.json": json.dumps(_reference_config()).encode()})
     if torch is None:
         with pytest.raises(convert_core.SourceError, match="PyTorch") as e:
-            hub.load_pretrained(REPO, progress=False)
+            load.load_pretrained(REPO, progress=False)
         assert filename in str(e.value)
     else:
-        _assert_same(hub.load_pretrained(REPO, progress=False), reference)
+        _assert_same(load.load_pretrained(REPO, progress=False), reference)
 
 
 # ------------------------------------------------------------------------------------------ errors
 def test_offline_with_nothing_cached_names_the_download_line(env):
     hub_cache, cache = env
     with pytest.raises(hub.HubError) as e:
-        hub.load_pretrained("facebook/VGGT-1B", revision=C1, progress=False)
+        load.load_pretrained("facebook/VGGT-1B", revision=C1, progress=False)
     msg = str(e.value)
     assert "offline" in msg
     assert (f"hf download facebook/VGGT-1B model.safetensors config.json --revision {C1} --cache-dir {hub_cache}"
@@ -369,7 +370,7 @@ def test_weights_cached_but_config_not(env, tiny_source):
     hub_cache, _ = env
     add_snapshot(hub_cache, REPO, C1, {"model.safetensors": pathlib.Path(tiny_source[0]).read_bytes()})
     with pytest.raises(hub.HubError, match=f"hf download {REPO} config.json --revision main"):
-        hub.load_pretrained(REPO, progress=False)
+        load.load_pretrained(REPO, progress=False)
 
 
 def test_gated_repo_without_a_token(env, monkeypatch):
@@ -382,7 +383,7 @@ def test_gated_repo_without_a_token(env, monkeypatch):
     monkeypatch.setattr(huggingface_hub, "hf_hub_download", gated)
     monkeypatch.delenv("HF_HUB_OFFLINE")
     with pytest.raises(hub.HubError) as e:
-        hub.load_pretrained("facebook/VGGT-1B-Commercial", progress=False)
+        load.load_pretrained("facebook/VGGT-1B-Commercial", progress=False)
     msg = str(e.value)
     assert "gated" in msg and "no token" in msg and "HF_TOKEN" in msg and "hf auth login" in msg
     assert "https://huggingface.co/facebook/VGGT-1B-Commercial" in msg
@@ -401,7 +402,7 @@ def test_a_repo_without_known_weights_lists_what_it_has(env, monkeypatch):
     for f in hub.WEIGHTS_FILES:
         (no_exist / f).write_bytes(b"")
     with pytest.raises(hub.HubError) as e:
-        hub.load_pretrained("org/other", progress=False)
+        load.load_pretrained("org/other", progress=False)
     assert "holds no weights file we know" in str(e.value) and "README.md, weights.npz" in str(e.value)
 
     def missing(repo_id, filename, **kw):
@@ -411,7 +412,7 @@ def test_a_repo_without_known_weights_lists_what_it_has(env, monkeypatch):
     monkeypatch.setattr(huggingface_hub, "list_repo_files", lambda repo_id, **kw: ["README.md", "tf_model.h5"])
     monkeypatch.delenv("HF_HUB_OFFLINE")
     with pytest.raises(hub.HubError) as e:
-        hub.load_pretrained("org/other2", progress=False)
+        load.load_pretrained("org/other2", progress=False)
     assert "org/other2@main holds no weights file we know" in str(e.value) and "tf_model.h5" in str(e.value)
 
 
@@ -428,7 +429,7 @@ def test_arguments_reach_hf_hub_download(env, monkeypatch, repo):
 
     monkeypatch.setattr(huggingface_hub, "hf_hub_download", spy)
     monkeypatch.delenv("HF_HUB_OFFLINE")
-    hub.resolve(REPO, revision="main", token="hf_x", local_files_only=True, progress=False)
+    load.resolve(REPO, revision="main", token="hf_x", local_files_only=True, progress=False)
     hub_cache, _ = env
     assert [f for f, _ in seen] == ["model.safetensors", "config.json"]
     for _, kw in seen:
@@ -440,7 +441,7 @@ def test_arguments_reach_hf_hub_download(env, monkeypatch, repo):
 def test_convert_cli_with_a_repo_id(repo, env, tmp_path, capsys, reference):
     out = tmp_path / "converted"
     assert convert_cli.main([REPO, str(out), "-q"]) == 0, capsys.readouterr().err
-    _assert_same(ckpt.load_pretrained(out), reference)
+    _assert_same(ckpt.load_folder(out), reference)
     assert convert_cli.main(["facebook/none", str(tmp_path / "x"), "-q"]) == 1
     err = capsys.readouterr().err
     assert "hf download facebook/none model.safetensors config.json" in err and len(err.strip().splitlines()) <= 3

@@ -1,0 +1,161 @@
+"""The one compile-and-run path of VGGT's forward pass: `compile_forward` (one executable, or `StagedForward`
+when the sequence needs more than one DPT chunk: the aggregator, the camera head and each DPT chunk compiled
+as steps that report progress; the same outputs) and `run_forward`."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+
+def runs_in_steps(config, num_frames: int) -> bool:
+    """The rule for running the forward pass in steps (StagedForward): the sequence needs more than one DPT chunk,
+    so that a long run reports where it is and the first chunk gives an ETA (the outputs are the same)."""
+    return num_frames > config.dpt_frames_chunk
+
+
+def compile_forward(config, params, batch):
+    """Compile VGGT(config)'s forward pass for batch [1, S, H, W, 3] (a host array) -> forward(params, batch,
+    on_step=None) -> the outputs of `VGGT.apply(..., return_images=False)`: a StagedForward when `runs_in_steps`,
+    else one executable (on_step then sees one step, ("forward", 1, 1))."""
+    import jax
+
+    from httm_jax.models.vggt import VGGT
+
+    if runs_in_steps(config, batch.shape[1]):
+        return StagedForward(config, params, batch)
+    fn, donate = one_step_program(VGGT(config))
+    return _OneStep(jax.jit(fn, donate_argnums=donate).lower(params, batch).compile())
+
+
+def one_step_program(model) -> tuple[Callable, tuple[int, ...]]:
+    """The one-step forward pass of `compile_forward` (and of benchmarks/memory_plan.py): fn(params, batch) ->
+    outputs without the `images` echo (the caller has the frames), and the argnums to donate: the batch (host
+    data, transferred for each call), whose device copy becomes `world_points`, the one output of its shape and
+    dtype (nothing when the point head is off)."""
+    def fn(p, x):
+        return model.apply(p, x, return_images=False)
+
+    return fn, ((1,) if model.config.enable_point else ())
+
+
+def check_batch(batch) -> None:
+    """The image checks model.apply makes eagerly (NaN / Inf, [0, 1], float dtype), made on the concrete
+    batch [B, S, H, W, 3] before a compiled forward pass, where the traced model cannot make them."""
+    from httm_jax.models.vggt import _check_image_values
+
+    _check_image_values(np.asarray(batch))
+
+
+class _OneStep:
+    """A compiled whole forward pass with the on_step interface of StagedForward."""
+
+    def __init__(self, compiled):
+        self.compiled = compiled
+
+    def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
+        import jax
+
+        check_batch(batch)
+        out = jax.block_until_ready(self.compiled(params, batch))
+        if on_step is not None:
+            on_step("forward", 1, 1)
+        return out
+
+
+def run_forward(forward, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
+    """One forward pass of a `compile_forward` result, waited for (so that timings are real); both kinds of
+    result check the batch first (check_batch)."""
+    return forward(params, batch, on_step=on_step)
+
+
+class StagedForward:
+    """VGGT(config)'s forward pass run as its own steps (`VGGT.aggregate`, `VGGT.camera`, `VGGT.depth` /
+    `VGGT.points`), each compiled separately, so that a long sequence reports where it is: the aggregator, the
+    camera head, then the depth and point heads `config.dpt_frames_chunk` frames at a time. Same outputs as
+    VGGT(config).apply(..., return_images=False) (the DPT heads see every frame on its own; the ragged last chunk overlaps the previous
+    one instead of being padded, as DPTHead._chunked does).
+
+        staged = StagedForward(config, params, batch)      # compiles every step
+        out = staged(params, batch, on_step=lambda stage, done, total: ...)
+    """
+
+    def __init__(self, config, params, batch):
+        import jax
+
+        from httm_jax.models.vggt import VGGT
+
+        if config.enable_track:
+            raise ValueError("StagedForward runs the camera, depth and point heads only (enable_track=False)")
+        b, self.num_frames = batch.shape[:2]
+        if b != 1:
+            raise ValueError(f"StagedForward takes one sequence (batch 1), got batch {b}")
+        self.chunk = min(int(config.dpt_frames_chunk), self.num_frames)
+        self.config = config = dataclasses.replace(config, dpt_frames_chunk=self.chunk)
+        self.model = model = VGGT(config)
+        p = params["params"] if "params" in params else params
+
+        def step(name, method):
+            """A jitted model step that reads only its submodule's params."""
+            return jax.jit(lambda pp, *a: model.apply({"params": {name: pp}}, *a, method=method))
+
+        self._agg = step("aggregator", VGGT.aggregate).lower(p["aggregator"], batch).compile()
+        kept = jax.eval_shape(lambda pp, x: model.apply({"params": {"aggregator": pp}}, x, method=VGGT.aggregate),
+                              p["aggregator"], batch)
+        layer_shape, dtype = kept.layer_shape(), kept.dtype
+        if config.enable_camera:
+            self._cam = step("camera_head", VGGT.camera).lower(
+                p["camera_head"], jax.ShapeDtypeStruct((*layer_shape[:2], 1, layer_shape[3]), dtype)).compile()
+        chunk_tokens = {k: jax.ShapeDtypeStruct((1, self.chunk, *layer_shape[2:]), dtype) for k in kept}
+        chunk_images = jax.ShapeDtypeStruct((1, self.chunk, *batch.shape[2:]), batch.dtype)
+        self._heads = {}
+        for name, on, method, hcfg, keys in (
+                ("depth_head", config.enable_depth, VGGT.depth, config.depth_head_config(), ("depth", "depth_conf")),
+                ("point_head", config.enable_point, VGGT.points, config.point_head_config(),
+                 ("world_points", "world_points_conf"))):
+            if on:
+                layers = hcfg.intermediate_layer_idx
+                needed = {k: chunk_tokens[k] for k in layers}
+                self._heads[name] = (step(name, method).lower(p[name], needed, chunk_images).compile(), keys, layers)
+
+    def steps(self) -> int:
+        """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head."""
+        n_chunks = -(-self.num_frames // self.chunk)
+        return 1 + int(self.config.enable_camera) + n_chunks * len(self._heads)
+
+    def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
+        import jax
+        import jax.numpy as jnp
+
+        check_batch(batch)
+        p = params["params"] if "params" in params else params
+        total, done = self.steps(), 0
+
+        def step(stage):
+            nonlocal done
+            done += 1
+            if on_step is not None:
+                on_step(stage, done, total)
+
+        tokens = jax.block_until_ready(self._agg(p["aggregator"], batch))
+        step("aggregator")
+        out: dict[str, Any] = {}
+        if self.config.enable_camera:
+            poses = self._cam(p["camera_head"], self.model.camera_tokens(tokens))
+            out["pose_enc"] = jax.block_until_ready(poses[-1])
+            step("camera head")
+        s, chunk = self.num_frames, self.chunk
+        starts = [min(i * chunk, s - chunk) for i in range(-(-s // chunk))]
+        for name, (fn, keys, layers) in self._heads.items():
+            parts = []
+            for k, a in enumerate(starts):
+                tok = {i: tokens.frames(i, a, chunk)[None] for i in layers}  # batch 1: frames a .. a + chunk
+                res = jax.block_until_ready(fn(p[name], tok, batch[:, a:a + chunk]))
+                lo = 0 if k == 0 else (starts[k - 1] + chunk) - a          # skip the overlap
+                parts.append([r[:, lo:] for r in res])
+                step(f"{name.replace('_', ' ')} {k + 1}/{len(starts)}")
+            for j, key in enumerate(keys):
+                out[key] = jnp.concatenate([pt[j] for pt in parts], axis=1)
+        return out
