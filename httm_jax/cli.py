@@ -847,7 +847,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     from httm_jax.io import MissingExtraError
+    from httm_jax.run.compile_cache import enable_compile_cache
 
+    enable_compile_cache(not getattr(args, "no_compile_cache", False))   # before anything compiles
     try:
         return args.func(args)
     except (CLIError, ValueError, OSError, NotImplementedError, MissingExtraError) as e:

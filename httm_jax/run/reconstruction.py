@@ -217,7 +217,7 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
                 mode: str = "crop", fps: Optional[float] = None, max_frames: Optional[int] = None,
                 frames_chunk: Optional[int] = None, runs: int = 1,
                 on_step: Optional[Callable[[str, int, int], None]] = None,
-                on_compiled: Optional[Callable[[], None]] = None) -> Reconstruction:
+                on_compiled: Optional[Callable[[], None]] = None, compile_cache: bool = True) -> Reconstruction:
     """Frames -> Reconstruction with one forward pass of `model`.
 
     Args:
@@ -231,15 +231,24 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
         DPT chunk runs in steps (`runs_in_steps`: aggregator, camera head, each DPT chunk); a shorter one in one
         step ("forward").
       on_compiled: called once the forward pass is compiled, before the first run.
-    Raises httm_jax.parallel.device_memory.DeviceMemoryError (a ValueError) before compiling when the memory plan says
+      compile_cache: compile through JAX's persistent compilation cache (run.compile_cache: a second run of
+        the same shapes reads the executable from disk; HTTM_JAX_COMPILE_CACHE=0 turns it off).
+    Raises ValueError for no frames (an empty list or array). Raises httm_jax.parallel.device_memory.DeviceMemoryError (a ValueError) before compiling when the memory plan says
     the run does not fit the GPU's allocator, naming the fix (XLA_PYTHON_CLIENT_MEM_FRACTION, offload, frames).
     """
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.run.compile_cache import enable_compile_cache
 
     if isinstance(images, Frames):
         frames = images
     elif isinstance(images, np.ndarray):
+        if images.ndim == 0 or images.shape[0] == 0:
+            raise ValueError(f"reconstruct: no frames (an array of shape {images.shape}); pass [S, H, W, 3] "
+                             "images with S >= 1")
         frames = frames_from_array(images)
+    elif not isinstance(images, (str, pathlib.Path)) and len(images) == 0:
+        raise ValueError("reconstruct: no frames (an empty list); pass image paths, a folder or a video "
+                         "(run.sample_frames_dir() holds the bundled sample frames)")
     else:
         frames = load_frames(images, mode=mode, fps=fps, max_frames=max_frames)
     if runs < 1:
@@ -252,6 +261,7 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
     from httm_jax.parallel.device_memory import check_fits
 
     check_fits(config, params, batch.shape[1], batch.shape[2], batch.shape[3])  # before compiling
+    enable_compile_cache(compile_cache)
     forward = compile_forward(config, params, batch)
     if on_compiled is not None:
         on_compiled()
