@@ -165,7 +165,7 @@ def triton_modules(fn, *avals, device_kind: str = H100_KIND) -> list[str]:
 # --- deviceless compilation for the H100 -------------------------------------------------------------------
 
 H100_SPEC = pathlib.Path(__file__).resolve().parents[1] / "assets" / "h100_sxm.txtpb"
-INSTALL_LINE = ('python3 -m pip install "jax[cuda12-local]" (the jax CUDA plugin of the installed jax\'s version) '
+INSTALL_LINE = ('python3 -m pip install -e ".[aot]" (the jax CUDA plugin of the installed jax\'s version: jax[cuda12-local]) '
                 "and put the CUDA toolkit's ptxas on PATH")
 MAX_REGISTERS_PER_THREAD = 255  # every NVIDIA GPU since Kepler; not a GpuTargetConfigProto field
 
