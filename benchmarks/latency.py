@@ -18,7 +18,7 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout without install
 
 from httm_jax.run.bench import (METHODS, aggregator_flops, global_attention_call, keep_fractions,  # noqa: E402,F401
                             merge_of, run)
-from httm_jax import bench as _bench  # noqa: E402
+from httm_jax.run import bench as _bench  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
