@@ -32,12 +32,11 @@ import pathlib
 import platform
 import sys
 import time
-import types
 
 try:
-    from benchmarks._common import FRAMES, RESULTS, machine, print_table, setup_jax, write_result
+    from benchmarks._common import FRAMES, RESULTS, install_stand_ins, machine, print_table, setup_jax, write_result
 except ImportError:  # run as a script: benchmarks/ is on sys.path
-    from _common import FRAMES, RESULTS, machine, print_table, setup_jax, write_result
+    from _common import FRAMES, RESULTS, install_stand_ins, machine, print_table, setup_jax, write_result
 
 STAGES = ("patch_embed", "blocks", "camera_head", "depth_head", "point_head", "forward")
 
@@ -54,16 +53,7 @@ def load_official(src: str | None):
     if not (pathlib.Path(src) / "vggt" / "models" / "vggt.py").is_file():
         return None, f"VGGT_SRC={src} holds no vggt/models/vggt.py"
     sys.path.insert(0, src)
-    # The model code imports two packages it does not need for inference; stand-ins when they are absent.
-    for name, attrs in (("huggingface_hub", {"PyTorchModelHubMixin": type("PyTorchModelHubMixin", (), {})}),
-                        ("einops", {"rearrange": None, "repeat": None})):
-        try:
-            __import__(name)
-        except ImportError:
-            mod = types.ModuleType(name)
-            for k, v in attrs.items():
-                setattr(mod, k, v)
-            sys.modules[name] = mod
+    install_stand_ins()  # packages the model code imports but inference does not use, where absent
     try:
         from vggt.models.vggt import VGGT as TorchVGGT
         from vggt.utils.load_fn import load_and_preprocess_images
