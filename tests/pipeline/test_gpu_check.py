@@ -1,4 +1,4 @@
-"""The prepared GPU run (benchmarks/gpu_check.py) in its CPU smoke mode: every item that does not need a GPU
+"""The prepared GPU run (benchmarks/gpu_check/) in its CPU smoke mode: every item that does not need a GPU
 runs with the tiny config, so a renamed argument or import fails here, not on the day a GPU is lent.
 
 The torch side runs when torch and the reference sources are at hand ($HTTM_REFS); else it is skipped
@@ -18,24 +18,26 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _plan_items():
-    return [it for _, items in gpu_check.PLAN for it in items]
+    return gpu_check.plan_items()
 
 
 def test_wrapper_script_is_valid_bash():
     script = ROOT / "benchmarks" / "gpu_check.sh"
     subprocess.run(["bash", "-n", str(script)], check=True)
-    assert "gpu_check.py" in script.read_text()
+    assert "-m benchmarks.gpu_check" in script.read_text()
 
 
 def test_plan_items_have_handlers_and_estimates():
     args = gpu_check.parse_args(["/tmp/x", "--budget-s", "480"])
     assert args.budget_s == 480 and not args.smoke
-    kinds = {"env", "weights", "kernels", "httm_attention", "golden", "latency", "dense_estimate", "split",
-             "sweep", "torch", "offload"}
+    from benchmarks.gpu_check import jax_phase
+
+    kinds = {"jax": set(jax_phase.KINDS), "torch-vggt": {"torch"}, "torch-fastvggt": {"torch"}}
+    for runtime, items in gpu_check.PLAN:
+        assert {it.split(":")[0] for it in items} <= kinds[runtime], (runtime, items)
     for item in _plan_items():
-        assert item.split(":")[0] in kinds, item
         assert item in gpu_check.ESTIMATE_S, item
-    smoke = {it for _, items in gpu_check.SMOKE_PLAN for it in items}
+    smoke = set(gpu_check.plan_items(gpu_check.SMOKE_PLAN))
     assert smoke <= set(_plan_items())
     # the most valuable figures first: correctness, then the 100-frame rows and the torch side at 100
     order = _plan_items()
@@ -113,6 +115,25 @@ def test_only_runs_the_named_items(tmp_path, item):
     assert gpu_check.main([str(out), "--smoke", "--only", "weights"]) == 0
     data = json.loads((out / gpu_check.JSON_NAME).read_text())
     assert data["reruns"][0]["only"] == ["weights"] and "weights" in data["done"]
+
+
+def test_stand_ins_only_for_modules_that_do_not_import(monkeypatch):
+    # the PyTorch reference files import packages their forward does not use: absent ones get a stand-in
+    import sys
+
+    from benchmarks._common import install_stand_ins
+
+    for name in ("httm_absent_pkg", "httm_absent_pkg.sub"):  # removed again after the test
+        monkeypatch.setitem(sys.modules, name, None)
+        del sys.modules[name]
+    marker = object()
+    done = install_stand_ins({"json": {"x": marker}, "httm_absent_pkg": {"x": marker},
+                              "httm_absent_pkg.sub": {"y": marker}})
+    assert done == ["httm_absent_pkg", "httm_absent_pkg.sub"]
+    assert not hasattr(sys.modules["json"], "x")
+    import httm_absent_pkg
+
+    assert httm_absent_pkg.x is marker and httm_absent_pkg.sub.y is marker
 
 
 def test_weights_file_follows_the_checkpoint_layout(tmp_path):
