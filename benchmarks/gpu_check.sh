@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The one prepared GPU run (environment, correctness on the GPU, latency table, layer split, PyTorch side by
-# side), under 8 minutes on one H100 including compiles. JSON and log in OUT_DIR; see benchmarks/gpu_check/.
+# side) within --budget-s of wall clock (default 480). JSON and log in OUT_DIR; see benchmarks/gpu_check/.
 #   usage: bash benchmarks/gpu_check.sh OUT_DIR [--budget-s 480] [--smoke] [--refs DIR (default $HTTM_REFS)]
 set -euo pipefail
 out="${1:?usage: bash benchmarks/gpu_check.sh OUT_DIR [--budget-s 480] [--smoke] [--refs DIR]}"

@@ -116,7 +116,7 @@ class TorchPhase(Phase):
 
         from httm_jax.weights.safetensors_io import iter_tensors, read_header
 
-        with torch.device(device):  # random init on the GPU: seconds instead of a minute on the CPU
+        with torch.device(device):  # random init where the model runs: the 1B init is slow on a CPU
             model = self.build(cfg)
         header = read_header(path)
         names = [n for n in header.tensors if head_filter(cfg)(n)]

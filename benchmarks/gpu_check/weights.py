@@ -34,7 +34,7 @@ def model_config(smoke: bool):
     from httm_jax.models.vggt import VGGTConfig
 
     common = dict(enable_track=False, dtype="bfloat16")
-    if smoke:  # the tiny model with the camera head only: a few seconds of compile per row on a CPU
+    if smoke:  # the tiny model with the camera head only: the smallest compile per row on a CPU
         return VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json", enable_depth=False,
                                               enable_point=False, **common)
     return VGGTConfig(**common)
