@@ -95,11 +95,12 @@ def golden(ph, item):
     import numpy as np
 
     from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.weights.config import read_config
     from httm_jax.weights.keys import from_torch_state_dict
     from httm_jax.weights.safetensors_io import iter_tensors, read_header
 
     track = full = ph.scale.golden_track  # smoke: camera head only (compile time)
-    cfg = VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json", enable_track=track,
+    cfg = read_config(FIXTURES / "tiny" / "config.json", enable_track=track,
                                          enable_depth=full, enable_point=full)
     header = read_header(FIXTURES / "tiny" / "weights.safetensors")
     names = [n for n in header.tensors if head_filter(cfg)(n)]

@@ -58,7 +58,7 @@ class JaxPhase(Phase):
         """{"params": ...} of the base config, loaded as a user loads them: `load_pretrained` of the converted
         checkpoint with the run's overrides (no sharding: the default device), cached per phase."""
         if self._params is None:
-            from httm_jax.weights.checkpoint import load_pretrained
+            from httm_jax.weights.load import load_pretrained
 
             cfg = self.base_config()
             ckpt = converted_checkpoint(self.smoke, self.work, self.rep)

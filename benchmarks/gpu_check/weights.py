@@ -32,10 +32,11 @@ def weights_file(smoke: bool, work: pathlib.Path) -> pathlib.Path:
 def model_config(smoke: bool):
     """The architecture of the full-model rows: VGGT-1B (tiny in the smoke run), no track head, bf16."""
     from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.weights.config import read_config
 
     common = dict(enable_track=False, dtype="bfloat16")
     if smoke:  # the tiny model with the camera head only: the smallest compile per row on a CPU
-        return VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json", enable_depth=False,
+        return read_config(FIXTURES / "tiny" / "config.json", enable_depth=False,
                                               enable_point=False, **common)
     return VGGTConfig(**common)
 
@@ -103,10 +104,11 @@ def converted_checkpoint(smoke: bool, work: pathlib.Path, rep) -> pathlib.Path:
     cmd = [sys.executable, "-m", "convert.cli", str(path), str(ckpt), "-q", "--force"]
     if smoke:  # the tiny architecture, every head (the file holds them all)
         from httm_jax.models.vggt import VGGTConfig
+        from httm_jax.weights.config import read_config
 
         config = work / "tiny_config.json"
         config.parent.mkdir(parents=True, exist_ok=True)
-        config.write_text(json.dumps(VGGTConfig.from_reference_json(FIXTURES / "tiny" / "config.json").to_dict()))
+        config.write_text(json.dumps(read_config(FIXTURES / "tiny" / "config.json").to_dict()))
         cmd += ["--config", str(config)]
     t = time.time()
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
