@@ -94,7 +94,7 @@ def golden(ph, item):
     jax = ph.jax
     import numpy as np
 
-    from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.models.vggt import VGGT
     from httm_jax.weights.config import read_config
     from httm_jax.weights.keys import from_torch_state_dict
     from httm_jax.weights.safetensors_io import iter_tensors, read_header

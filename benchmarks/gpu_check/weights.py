@@ -103,7 +103,6 @@ def converted_checkpoint(smoke: bool, work: pathlib.Path, rep) -> pathlib.Path:
     path = ensure_weights_file(smoke, work, rep)
     cmd = [sys.executable, "-m", "convert.cli", str(path), str(ckpt), "-q", "--force"]
     if smoke:  # the tiny architecture, every head (the file holds them all)
-        from httm_jax.models.vggt import VGGTConfig
         from httm_jax.weights.config import read_config
 
         config = work / "tiny_config.json"
