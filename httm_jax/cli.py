@@ -257,7 +257,7 @@ def cmd_reconstruct(args) -> int:
             st.log(f"{frames.source}: {n} frame(s) sampled at {args.fps or 2.0:g} fps "
                    f"(t = {frames.times_s[0]:.2f} .. {frames.times_s[-1]:.2f} s)")
         config, params, random_weights = st.run("load model", _load_model, args, st.log)
-        merged_cfg = dataclasses.replace(config, merge=merge_config(args.merge))
+        merged_cfg = dataclasses.replace(config, merge=merge_config("dense" if args.merge == "none" else args.merge))
         if args.merge == "httm" and n < merged_cfg.merge.temporal_block:
             st.log(f"note: {n} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
                    "the block is clipped to the sequence.")

@@ -40,7 +40,6 @@ from httm_jax import safety
 from httm_jax.eval.datasets import DATASETS, Scene, SceneRef, list_scenes, load_scene
 from httm_jax.eval import protocol
 
-METHODS = ("dense", "fastvggt", "httm")
 POINTS = ("points", "depth")          # point head; depth + predicted cameras
 PROTOCOL_VERSION = "fastvggt-7andN/1"
 DATASET_TITLES = {"7scenes": "7 Scenes", "nrgbd": "NRGBD"}
@@ -57,16 +56,13 @@ class Method:
 
 
 def method(name: str, q: float = 0.2, kv: float = 0.3) -> Method:
-    """dense (VGGT), fastvggt (FastVGGTConfig() defaults) or httm (HTTMConfig() at kept fractions q / kv)."""
-    from httm_jax.ops.config import FastVGGTConfig, HTTMConfig, with_keep_fractions
+    """dense (VGGT), fastvggt (FastVGGTConfig() defaults) or httm (HTTMConfig() at kept fractions q / kv), by
+    the merge registry's names (httm_jax.ops.config.merge_config)."""
+    from httm_jax.ops.config import merge_config
 
-    if name == "dense":
-        return Method(name, None, "VGGT")
-    if name == "fastvggt":
-        return Method(name, FastVGGTConfig(), "FastVGGT")
     if name == "httm":
-        return Method(name, with_keep_fractions(HTTMConfig(), q, kv), f"HTTM (q {q:g}, kv {kv:g})")
-    raise ValueError(f"method {name!r} is unknown: choose one of {', '.join(METHODS)}")
+        return Method(name, merge_config(name, q=q, kv=kv), f"HTTM (q {q:g}, kv {kv:g})")
+    return Method(name, merge_config(name), {"dense": "VGGT", "fastvggt": "FastVGGT"}[name])
 
 
 def tokens_kept(m: Method, num_frames: int, patch_hw: tuple[int, int]) -> dict[str, float]:

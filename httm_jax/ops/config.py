@@ -160,17 +160,36 @@ def with_keep_fractions(config: HTTMConfig, q: float, kv: float) -> HTTMConfig:
                                q_outlier_ratio=out, kv_merge_ratio=min(round(1.0 - kv, 12), 1.0 - 1e-9))
 
 
-MERGE_NAMES = ("dense", "httm", "fastvggt")
+# ---------------------------------------------------------------- the merge registry: name <-> config
+
+MERGE_NAMES = ("dense", "fastvggt", "httm")
+_KINDS = {"fastvggt": FastVGGTConfig, "httm": HTTMConfig}
 
 
-def merge_config(name: str, **fields):
-    """A merge by name -> its config: "dense" (or "none") -> None, "httm" -> HTTMConfig(**fields), "fastvggt"
-    -> FastVGGTConfig(**fields)."""
-    if name in ("dense", "none"):
-        if fields:
-            raise ValueError(f"dense attention takes no merge settings, got {sorted(fields)}")
+def merge_config(name: str, *, q: float | None = None, kv: float | None = None, **fields):
+    """A merge by name -> its config, the one map from a name to a merge that every command, benchmark and
+    analysis uses: "dense" -> None (dense attention), "fastvggt" -> FastVGGTConfig(**fields), "httm" ->
+    HTTMConfig(**fields), or, given kept fractions q / kv (HTTM only), HTTMConfig.from_keep(q, kv, **fields)
+    (a missing one of the two: the paper's 0.2 / 0.3)."""
+    if name not in MERGE_NAMES:
+        raise ValueError(f"merge {name!r} is unknown: choose one of {', '.join(MERGE_NAMES)}")
+    if name == "dense":
+        if fields or q is not None or kv is not None:
+            given = sorted(fields) + [k for k, v in (("q", q), ("kv", kv)) if v is not None]
+            raise ValueError(f"dense attention takes no merge settings, got {given}")
         return None
-    kinds = {"httm": HTTMConfig, "fastvggt": FastVGGTConfig}
-    if name not in kinds:
-        raise ValueError(f"merge {name!r} is unknown: choose one of {', '.join(MERGE_NAMES)} (or none)")
-    return kinds[name](**fields)
+    if q is None and kv is None:
+        return _KINDS[name](**fields)
+    if name != "httm":
+        raise ValueError(f"kept fractions q / kv set HTTM's merge, not {name}'s (drop them or use merge 'httm')")
+    return HTTMConfig.from_keep(0.2 if q is None else q, 0.3 if kv is None else kv, **fields)
+
+
+def merge_name(merge) -> str:
+    """The inverse of `merge_config`: None -> "dense", a FastVGGTConfig -> "fastvggt", an HTTMConfig -> "httm"."""
+    if merge is None:
+        return "dense"
+    for name, kind in _KINDS.items():
+        if isinstance(merge, kind):
+            return name
+    raise ValueError(f"{type(merge).__name__} is not a merge config: pass None, an HTTMConfig or a FastVGGTConfig")

@@ -17,11 +17,9 @@ import numpy as np
 
 from httm_jax.ops import aggregate as agg
 from httm_jax.ops import httm as ht
-from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
+from httm_jax.ops.config import MERGE_NAMES, FastVGGTConfig, HTTMConfig, merge_config, merge_name
 from httm_jax.ops.fastvggt import fastvggt_plan
 from httm_jax.ops.sharded import _shard_configs, check_frames
-
-METHODS = ("dense", "httm", "fastvggt")
 
 
 def _itemsize(dtype: Any) -> int:
@@ -86,8 +84,8 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
     merged q, k, v; the protected / unmerged rows' k, v are all-gathered. `lower_bound_per_device_bytes` is
     the least any scheme moves (dst features, scores and every merged row's k, v, all-gathered once).
     """
-    if method not in METHODS:
-        raise ValueError(f"method={method!r} is unknown: choose one of {', '.join(METHODS)}")
+    if method not in MERGE_NAMES:
+        raise ValueError(f"method={method!r} is unknown: choose one of {', '.join(MERGE_NAMES)}")
     d = num_devices
     local = check_frames(frames, d)
     nh, c = config.num_heads, config.embed_dim
@@ -97,11 +95,12 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
     l_tok = frames * p_tok
     item = _itemsize(dtype if dtype is not None else config.compute_dtype)
     col: list[tuple[str, str, int]] = []
+    merge = (None if method == "dense" else config.merge if merge_name(config.merge) == method
+             else merge_config(method, num_special_tokens=special))
     if method == "dense":
         col.append(("k, v", "all-gather", 2 * batch * nh * l_tok * e * item))
         moved = l_tok
     elif method == "httm":
-        merge = config.merge if isinstance(config.merge, HTTMConfig) else HTTMConfig(num_special_tokens=special)
         lay = httm_shard_layout(merge, local, h, w, special, d, nh)
         slots = d * lay["kv_slots"]
         col.append(("merged k, v", "all-gather", 2 * batch * nh * slots * e * item))
@@ -113,8 +112,6 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
             col.append(("outlier threshold histograms", "all-reduce", batch * ((1 << 16) + (1 << 15) + 1) * 4))
         moved = slots
     else:
-        merge = config.merge if isinstance(config.merge, FastVGGTConfig) else FastVGGTConfig(
-            num_special_tokens=special)
         lay = fastvggt_layout(merge, frames, h, w)
         col.append(("dst features x", "all-gather", batch * lay["dst"] * c * item))
         col.append(("candidate best scores", "all-gather", batch * lay["candidates"] * 4))

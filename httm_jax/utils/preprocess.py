@@ -43,6 +43,14 @@ _EIGHT_BIT = ("1", "L", "P", "RGB", "RGBA", "LA", "PA", "RGBX", "RGBa", "La", "C
 _HIGH_BIT = ("I;16", "I;16L", "I;16B", "I;16N", "I", "F")
 
 
+def check_patch_multiple(name: str, value: int) -> int:
+    """`value` (an image height or width, named `name` in the error) if it is a positive multiple of the
+    patch size, else a ValueError saying so."""
+    if value < PATCH or value % PATCH:
+        raise ValueError(f"{name} {value} must be a positive multiple of {PATCH} (the patch size)")
+    return value
+
+
 class ImageLoadError(ValueError):
     """An input file could not be read as an image; the message names the file."""
 

@@ -224,7 +224,7 @@ def test_config_validation(kw, match):
 
 
 def test_kept_fractions_and_merge_names():
-    from httm_jax.ops.config import FastVGGTConfig, keep_fractions, merge_config
+    from httm_jax.ops.config import MERGE_NAMES, FastVGGTConfig, keep_fractions, merge_config, merge_name
 
     assert HTTMConfig.from_keep() == HTTMConfig() and keep_fractions(HTTMConfig()) == pytest.approx((0.2, 0.3))
     c = HTTMConfig.from_keep(0.15, 0.25, spatial_block=64)
@@ -232,11 +232,23 @@ def test_kept_fractions_and_merge_names():
     assert c.q_outlier_ratio == pytest.approx(0.075)      # the default's half-and-half split of q
     with pytest.raises(ValueError, match="kept fraction kv"):
         HTTMConfig.from_keep(0.2, 0.0)
-    assert merge_config("dense") is None and merge_config("none") is None
+    assert merge_config("dense") is None
     assert merge_config("httm", temporal_block=4) == HTTMConfig(temporal_block=4)
-    assert merge_config("fastvggt") == FastVGGTConfig()
-    with pytest.raises(ValueError, match="tome.*dense, httm, fastvggt"):
+    assert merge_config("httm", q=0.15, kv=0.25, spatial_block=64) == c
+    assert merge_config("httm", q=0.2, kv=0.3) == HTTMConfig()
+    assert merge_config("fastvggt", merge_ratio=0.5) == FastVGGTConfig(merge_ratio=0.5)
+    for name in MERGE_NAMES:                                # the registry and its inverse agree
+        assert merge_name(merge_config(name)) == name
+    with pytest.raises(ValueError, match="tome.*dense, fastvggt, httm"):
         merge_config("tome")
+    with pytest.raises(ValueError, match="'none' is unknown"):   # one spelling: dense
+        merge_config("none")
+    with pytest.raises(ValueError, match="no merge settings"):
+        merge_config("dense", q=0.2)
+    with pytest.raises(ValueError, match="HTTM's merge, not fastvggt"):
+        merge_config("fastvggt", kv=0.3)
+    with pytest.raises(ValueError, match="not a merge config"):
+        merge_name("httm")
 
 
 def test_reorder_validation():
