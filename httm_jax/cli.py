@@ -581,8 +581,9 @@ def cmd_bench(args) -> int:
         raise CLIError(f"--repeats {args.repeats} must be >= 1 (timed runs after the compiling one)")
     from httm_jax.run import bench
 
-    result = bench.run(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
-                     dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config, force=args.force)
+    result = bench.benchmark(frames, methods=[names[m] for m in methods], height=args.height, width=args.width,
+                             dtype=args.dtype, repeats=args.repeats, out=args.json, config=args.config,
+                             force=args.force)
     _print_bench_result(out_console, result)
     return EXIT_OK
 

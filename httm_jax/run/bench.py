@@ -3,29 +3,30 @@
 VGGT-1B architecture with random weights (speed does not depend on the weights' values), camera + depth +
 point heads (no tracking), at a chosen resolution and precision. Prints a table and writes JSON.
 
-Installed:       httm-vggt bench --frames 2,4,8        (this module; works from any folder)
-CPU (minutes):   python3 benchmarks/latency.py --frames 2 4 8 --height 112 --width 154   (a thin script over it)
-GPU (one H100):  bash benchmarks/gpu_latency.sh OUT_DIR   (100 / 300 / 1000 frames at 518x392, bf16)
+Installed:       httm-vggt bench --frames 2,4,8        (httm_jax.cli.bench; works from any folder)
+CPU (minutes):   python3 benchmarks/latency.py --frames 2 4 8 --height 112 --width 154
+GPU (one H100):  bash benchmarks/gpu_check.sh OUT_DIR   (100 / 300 / 1000 frames at 518x392, bf16, and more)
+
+Both commands parse their options and call `benchmark`, a plain function of keyword arguments.
 
 Each row also states the attention share of the aggregator's FLOPs for dense: it bounds what merging can
-win at that scale (Amdahl). `--estimate-dense-above N` times dense only up to N frames; above that it times
+win at that scale (Amdahl). `estimate_dense_above=N` times dense only up to N frames; above that it times
 one dense global-attention call at the full length and adds the measured rest of the model (the merged
 model's time minus its own global-attention calls), and says so in the row.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import platform
 import statistics
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from httm_jax.io.jsonfile import json_target, write_json
-
-METHODS = ("dense", "fastvggt", "httm")
+from httm_jax.ops.config import MERGE_NAMES, FastVGGTConfig, HTTMConfig, keep_fractions, merge_config
+from httm_jax.utils.preprocess import check_patch_multiple
 
 
 # ------------------------------------------------------------------ timing, tables, JSON (package-local)
@@ -66,29 +67,22 @@ def machine() -> dict:
             "python": platform.python_version(), "jax": jax.__version__}
 
 
-def print_table(rows: Sequence[dict], columns: Sequence[str], title: str = "") -> None:
-    if title:
-        print(f"\n{title}")
+def format_table(rows: Sequence[dict], columns: Sequence[str], title: str = "") -> str:
+    """Rows as a right-aligned text table (floats to 4 significant digits), under a blank line and `title`."""
     cells = [[_fmt(r.get(c, "")) for c in columns] for r in rows]
     widths = [max(len(c), *(len(x[i]) for x in cells)) if cells else len(c) for i, c in enumerate(columns)]
-    print("  ".join(c.rjust(w) for c, w in zip(columns, widths)))
-    print("  ".join("-" * w for w in widths))
-    for x in cells:
-        print("  ".join(v.rjust(w) for v, w in zip(x, widths)))
+    lines = [f"\n{title}"] if title else []
+    lines += ["  ".join(c.rjust(w) for c, w in zip(columns, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(v.rjust(w) for v, w in zip(x, widths)) for x in cells]
+    return "\n".join(lines)
+
+
+def print_table(rows: Sequence[dict], columns: Sequence[str], title: str = "") -> None:
+    print(format_table(rows, columns, title))
 
 
 def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
-
-
-def merge_of(method: str, args):
-    """The merge config a method runs with the command line's settings (kept fractions --q / --kv for HTTM)."""
-    from httm_jax.ops.config import HTTMConfig, merge_config
-
-    if method == "httm":
-        return HTTMConfig.from_keep(args.q, args.kv, spatial_block=args.spatial_block,
-                                    temporal_block=args.temporal_block)
-    return merge_config(method, **({"merge_ratio": args.fastvggt_ratio} if method == "fastvggt" else {}))
 
 
 def aggregator_flops(cfg, frames: int, h: int, w: int, q_keep: float = 1.0, kv_keep: float = 1.0) -> dict:
@@ -113,32 +107,37 @@ def aggregator_flops(cfg, frames: int, h: int, w: int, q_keep: float = 1.0, kv_k
             "attention_share": (global_attn + frame_attn) / total}
 
 
-def keep_fractions(method: str, args) -> tuple[float, float]:
-    if method == "httm":
-        return args.q, args.kv
-    if method == "fastvggt":
-        keep = 1 - args.fastvggt_ratio * (1 - 0.1)  # rough: protected and dst tokens stay
-        return max(keep, 0.34), max(keep, 0.34)
+def kept_fractions(merge) -> tuple[float, float]:
+    """(q, kv): the fractions of the global-attention query rows and keys a merge keeps (HTTM: as configured;
+    FastVGGT: rough, its protected and dst tokens stay, at least a third; dense: 1)."""
+    if isinstance(merge, HTTMConfig):
+        return keep_fractions(merge)
+    if isinstance(merge, FastVGGTConfig):
+        keep = max(1 - merge.merge_ratio * (1 - merge.protected_ratio), 0.34)
+        return keep, keep
     return 1.0, 1.0
 
 
-def build(args):
+def build(*, dtype: str, frames_chunk: Optional[int], scale_depth: Optional[int], config=None,
+          log: Callable[[str], None] = print):
+    """(VGGTConfig without a merge, random params): VGGT-1B or the architecture JSON `config`, its aggregator
+    cut to `scale_depth` layers when given (CPU smoke runs)."""
     from httm_jax.models.vggt import VGGTConfig, random_params
 
-    common = dict(enable_track=False, dtype=args.dtype, dpt_frames_chunk=args.frames_chunk)
-    base = (VGGTConfig.from_reference_json(args.config, **common) if args.config else VGGTConfig(**common))
-    if args.scale_depth:
-        base = dataclasses.replace(base, depth=args.scale_depth,
+    common = dict(enable_track=False, dtype=dtype, dpt_frames_chunk=frames_chunk)
+    base = (VGGTConfig.from_reference_json(config, **common) if config else VGGTConfig(**common))
+    if scale_depth:
+        base = dataclasses.replace(base, depth=scale_depth,
                                    dpt=dataclasses.replace(base.dpt, intermediate_layer_idx=tuple(
-                                       min(i, args.scale_depth - 1) for i in base.dpt.intermediate_layer_idx)))
+                                       min(i, scale_depth - 1) for i in base.dpt.intermediate_layer_idx)))
     t0 = time.perf_counter()
     params = random_params(base, seed=0)  # the same weights for every method
-    print(f"random params initialised in {time.perf_counter() - t0:.1f} s")
+    log(f"random params initialised in {time.perf_counter() - t0:.1f} s")
     return base, params
 
 
-def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
-    """A jitted single global-attention call at the model's length, and its inputs."""
+def global_attention_call(merge, cfg, frames: int, h: int, w: int):
+    """A jitted single global-attention call of `merge` at the model's length, with its inputs bound."""
     import jax
 
     from httm_jax.ops.merge import merge_attention
@@ -150,93 +149,76 @@ def global_attention_call(method: str, args, cfg, frames: int, h: int, w: int):
     shape = (1, heads, frames * p, e)
     q, k, v = (jax.random.normal(kk, shape, dt) for kk in keys[:3])
     x = jax.random.normal(keys[3], (1, frames * p, cfg.embed_dim), dt)
-    m = merge_of(method, args)
-    fn = jax.jit(lambda q, k, v, x: merge_attention(q, k, v, x, merge=m, num_frames=frames, patch_hw=(h, w)))
+    fn = jax.jit(lambda q, k, v, x: merge_attention(q, k, v, x, merge=merge, num_frames=frames, patch_hw=(h, w)))
     return lambda: fn(q, k, v, x)
 
 
-def run(frames_list, *, methods=METHODS, height=112, width=154, dtype="float32", repeats=2, out=None,
-        estimate_dense_above=None, config=None, force=False):
-    """Programmatic entry (`httm-vggt bench`): the same as the command line; returns the result dict."""
-    argv = ["--frames", *map(str, frames_list), "--methods", *methods, "--height", str(height),
-            "--width", str(width), "--dtype", dtype, "--repeats", str(repeats)]
-    if config:
-        argv += ["--config", str(config)]
-    if out:
-        argv += ["--out", str(out)]
-    if force:
-        argv.append("--force")
-    if estimate_dense_above:
-        argv += ["--estimate-dense-above", str(estimate_dense_above)]
-    return main(argv)
+def benchmark(frames: Sequence[int] = (2, 4, 8), *, methods: Sequence[str] = MERGE_NAMES, height: int = 112,
+              width: int = 154, dtype: str = "float32", repeats: int = 2, frames_chunk: Optional[int] = 8,
+              q: float = 0.2, kv: float = 0.3, spatial_block: int = 128, temporal_block: int = 30,
+              fastvggt_ratio: float = 0.9, estimate_dense_above: Optional[int] = None,
+              scale_depth: Optional[int] = None, config=None, out=None, force: bool = False,
+              log: Callable[[str], None] = print) -> dict:
+    """Time the whole model per frame count and method (module docstring) -> {"benchmark", "machine", "args",
+    "rows"}; one row per frame count, with each method's median seconds and compile seconds.
 
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="httm_jax.run.bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, nargs="+", default=[2, 4, 8])
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    ap.add_argument("--height", type=int, default=112)
-    ap.add_argument("--width", type=int, default=154)
-    ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
-    ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--frames-chunk", type=int, default=8)
-    ap.add_argument("--q", type=float, default=0.2, help="HTTM: kept fraction of the query rows (the paper: 0.2)")
-    ap.add_argument("--kv", type=float, default=0.3, help="HTTM: kept fraction of the keys (the paper: 0.3)")
-    ap.add_argument("--spatial-block", type=int, default=128)
-    ap.add_argument("--temporal-block", type=int, default=30)
-    ap.add_argument("--fastvggt-ratio", type=float, default=0.9)
-    ap.add_argument("--estimate-dense-above", type=int, default=None,
-                    help="above this many frames, dense = rest of model + 24 x one timed dense global attention")
-    ap.add_argument("--scale-depth", type=int, default=None, help="fewer aggregator layers (CPU smoke runs)")
-    ap.add_argument("--config", default=None, help="architecture JSON (reference format; default VGGT-1B)")
-    ap.add_argument("--out", default=None, help="JSON file or folder (default: no file)")
-    ap.add_argument("--force", action="store_true", help="replace an existing --out JSON written by bench")
-    args = ap.parse_args(argv)
-    for name, v in (("height", args.height), ("width", args.width)):
-        if v < 14 or v % 14:
-            ap.error(f"--{name}={v} must be a positive multiple of 14 (the patch size)")
-    if args.repeats < 1:
-        ap.error(f"--repeats={args.repeats} must be >= 1")
-    if not args.frames or min(args.frames) < 1:
-        ap.error(f"--frames {args.frames} must be frame counts >= 1")
-    target = json_target(args.out, "latency.json") if args.out else None
-    if target is not None:
+    methods: names of the merge registry (httm_jax.ops.config.MERGE_NAMES); q / kv: HTTM's kept fractions,
+    spatial_block / temporal_block its blocks; fastvggt_ratio: FastVGGT's merge ratio. height / width:
+    multiples of the patch size. out: a JSON file or folder (latency.json in it), written after every row, so
+    that a run cut short keeps what it measured; an existing file is replaced only with `force` and only if
+    bench wrote it. log: the progress (one table per row).
+    """
+    settings = dict(frames=list(frames), methods=list(methods), height=height, width=width, dtype=dtype,
+                    repeats=repeats, frames_chunk=frames_chunk, q=q, kv=kv, spatial_block=spatial_block,
+                    temporal_block=temporal_block, fastvggt_ratio=fastvggt_ratio,
+                    estimate_dense_above=estimate_dense_above, scale_depth=scale_depth, config=config,
+                    out=None if out is None else str(out), force=force)
+    check_patch_multiple("height", height)
+    check_patch_multiple("width", width)
+    if repeats < 1:
+        raise ValueError(f"repeats {repeats} must be >= 1 (timed runs after the compiling one)")
+    if not frames or min(frames) < 1:
+        raise ValueError(f"frames {list(frames)} must be frame counts >= 1")
+    fields = {"httm": dict(q=q, kv=kv, spatial_block=spatial_block, temporal_block=temporal_block),
+              "fastvggt": dict(merge_ratio=fastvggt_ratio)}
+    merges = {m: merge_config(m, **fields.get(m, {})) for m in methods}   # unknown names fail here
+    if out is not None:
         from httm_jax.safety import check_output_file
 
-        check_output_file(target, force=args.force, option="--json")     # before any work
+        check_output_file(json_target(out, "latency.json"), force=force, option="--json")     # before any work
 
     import jax
     import jax.numpy as jnp
 
     from httm_jax.models.vggt import VGGT
 
-    setup_jax("default" if args.dtype == "bfloat16" else "highest")
-    base, params = build(args)
-    h, w = args.height // base.patch_size, args.width // base.patch_size
+    setup_jax("default" if dtype == "bfloat16" else "highest")
+    base, params = build(dtype=dtype, frames_chunk=frames_chunk, scale_depth=scale_depth, config=config, log=log)
+    h, w = height // base.patch_size, width // base.patch_size
     rows = []
-    for s in args.frames:
-        images = jax.random.uniform(jax.random.PRNGKey(s), (1, s, args.height, args.width, 3), jnp.float32)
+
+    def result():
+        return {"benchmark": "latency", "machine": machine(), "args": settings, "rows": rows}
+
+    for s in frames:
+        images = jax.random.uniform(jax.random.PRNGKey(s), (1, s, height, width, 3), jnp.float32)
         row = {"frames": s, "tokens": s * (1 + base.num_register_tokens + h * w)}
         per_method = {}
-        for method in args.methods:
-            merge = merge_of(method, args)
-            cfg = dataclasses.replace(base, merge=merge)
-            skip_dense = method == "dense" and args.estimate_dense_above and s > args.estimate_dense_above
-            if skip_dense:
+        for method, merge in merges.items():
+            if method == "dense" and estimate_dense_above and s > estimate_dense_above:
                 continue
-            fn = jax.jit(VGGT(cfg).apply)
+            fn = jax.jit(VGGT(dataclasses.replace(base, merge=merge)).apply)
             t0 = time.perf_counter()
             jax.block_until_ready(fn(params, images))
             compile_s = time.perf_counter() - t0
-            t = time_fn(lambda: fn(params, images), repeats=args.repeats, warmup=0)
+            t = time_fn(lambda: fn(params, images), repeats=repeats, warmup=0)
             per_method[method] = t["median_s"]
             row[f"{method}_s"] = t["median_s"]
             row[f"{method}_compile_s"] = compile_s
-        if "dense" in args.methods and "dense" not in per_method:
+        if "dense" in merges and "dense" not in per_method:
             ref = "httm" if "httm" in per_method else next(iter(per_method))
-            t_ref_attn = time_fn(global_attention_call(ref, args, base, s, h, w), repeats=1)["median_s"]
-            t_dense_attn = time_fn(global_attention_call("dense", args, base, s, h, w), repeats=1,
-                                   warmup=1)["median_s"]
+            t_ref_attn = time_fn(global_attention_call(merges[ref], base, s, h, w), repeats=1)["median_s"]
+            t_dense_attn = time_fn(global_attention_call(None, base, s, h, w), repeats=1, warmup=1)["median_s"]
             rest = per_method[ref] - base.depth * t_ref_attn
             per_method["dense"] = row["dense_s"] = rest + base.depth * t_dense_attn
             row["dense_note"] = (f"estimated: {ref} model minus {base.depth} x its global attention "
@@ -247,24 +229,17 @@ def main(argv=None):
         for method in ("fastvggt", "httm"):
             if method in per_method and "dense" in per_method:
                 row[f"{method}_speedup"] = per_method["dense"] / per_method[method]
-                qk, kk = keep_fractions(method, args)
-                fm = aggregator_flops(base, s, h, w, qk, kk)
+                fm = aggregator_flops(base, s, h, w, *kept_fractions(merges[method]))
                 row[f"{method}_flop_bound"] = fl["total"] / fm["total"]
         rows.append(row)
-        print_table([row], [c for c in row if not c.endswith("note")], title=f"{s} frames")
+        log(format_table([row], [c for c in row if not c.endswith("note")], title=f"{s} frames"))
         # written after every row: a run cut short (a GPU lease, a timeout) keeps what it measured
-        if args.out:
-            write_json({"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows},
-                       args.out, "latency.json", what="bench")
-    cols = ["frames", "tokens"] + [f"{m}_s" for m in args.methods] + [
+        if out is not None:
+            write_json(result(), out, "latency.json", what="bench")
+    cols = ["frames", "tokens"] + [f"{m}_s" for m in merges] + [
         c for c in ("fastvggt_speedup", "httm_speedup", "httm_flop_bound", "dense_attention_flop_share")
         if any(c in r for r in rows)]
-    print_table(rows, cols, title=f"{args.config or 'VGGT-1B'} latency at {args.height}x{args.width}, {args.dtype}")
-    result = {"benchmark": "latency", "machine": machine(), "args": vars(args), "rows": rows}
-    if args.out:
-        print(f"\nwrote {write_json(result, args.out, 'latency.json', what='bench')}")
-    return result
-
-
-if __name__ == "__main__":
-    main()
+    log(format_table(rows, cols, title=f"{config or 'VGGT-1B'} latency at {height}x{width}, {dtype}"))
+    if out is not None:
+        log(f"\nwrote {write_json(result(), out, 'latency.json', what='bench')}")
+    return result()
