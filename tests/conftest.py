@@ -55,7 +55,7 @@ def tiny_source(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_source, tmp_path_factory):
     """The tiny golden model converted with the real converter (httm-vggt-convert; track head left out: only
-    --ba uses it): DIR/tiny in a folder of its own. One conversion for test_cli, test_pipeline and test_faults;
+    --ba uses it): DIR/tiny in a folder of its own. One conversion for cli/test_cli, test_pipeline and test_faults;
     a test that alters a checkpoint alters a copy."""
     from convert.cli import main as convert_main
 

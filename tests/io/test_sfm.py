@@ -262,7 +262,9 @@ def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys)
     assert "bundle adjustment: mean reprojection error" in " ".join(cap.out.split())      # the summary
     m = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert len(m.cameras) == 1 and m.cameras[1].model == pycolmap.CameraModelId.SIMPLE_PINHOLE
-    ba = json.loads((out / "cameras.json").read_text())["run"]["bundle_adjustment"]
+    run = json.loads((out / "cameras.json").read_text())["run"]
+    assert run["merge"] == "dense"                          # --merge none: the README's spelling of dense
+    ba = run["bundle_adjustment"]
     assert ba["tracks_kept"] == len(m.points3D) > 0
     meta = json.loads((out / "transforms.json").read_text())
     assert meta["camera_model"] == "SIMPLE_PINHOLE" and meta["w"] == 1036 and len(meta["frames"]) == 3

@@ -500,7 +500,7 @@ def test_bench_from_any_folder_without_the_checkout(tmp_path):
     code = ("import sys; sys.modules['benchmarks'] = None; from httm_jax import cli; "
             "sys.exit(cli.main(sys.argv[1:]))")
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-c", code, "bench", "--frames", "2", "--merge", "none,httm", "--height",
+    r = subprocess.run([sys.executable, "-c", code, "bench", "--frames", "2", "--merge", "dense,httm", "--height",
                         "28", "--width", "42", "--repeats", "1", "--json", "lat.json", "--config",
                         str(FIX / "config.json")], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr

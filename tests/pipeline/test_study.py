@@ -1,6 +1,6 @@
 """httm_jax.eval.study: grid and option parsing, the ratio schedule, variants, the summary, FLOPs.
 
-The end-to-end run (dense + a config on the tiny model, JSON + plot) is `test_cli.py::test_study_cli`.
+The end-to-end run (dense + a config on the tiny model, JSON + plot) is `tests/cli/test_cli.py::test_study_cli`.
 """
 
 import dataclasses

@@ -1,0 +1,62 @@
+"""`httm-vggt eval-dataset`: the HTTM paper's 7-Scenes / NRGBD table (FastVGGT's protocol), several methods,
+resumable (httm_jax.eval.runner)."""
+
+from __future__ import annotations
+
+import argparse
+
+from httm_jax.cli.common import EXIT_OK, CLIError, add_seed, consoles, doc_from
+from httm_jax.ops.config import MERGE_NAMES
+
+
+def add_parser(sub) -> None:
+    from httm_jax.eval import datasets
+
+    ed = sub.add_parser(
+        "eval-dataset", help="the paper's 7-Scenes / NRGBD table (FastVGGT's protocol): Acc, Comp, NC",
+        description="Run the model on every test scene of ROOT and score it with FastVGGT's protocol (the "
+                    "HTTM paper's table); resumable, several methods in one table. Needs httm-jax[eval].\n\n"
+                    + doc_from(datasets, "Layouts"),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    ed.add_argument("dataset", choices=datasets.DATASETS)
+    ed.add_argument("--root", required=True, metavar="DIR", help="the dataset folder (layout above)")
+    ed.add_argument("--checkpoint", required=True, metavar="NAME_OR_PATH",
+                    help="converted checkpoint (the paper: facebook/VGGT_tracker_fixed)")
+    ed.add_argument("--kf", type=int, default=10, help="keyframe stride (default 10; the appendix: 3)")
+    ed.add_argument("--method", nargs="+", choices=MERGE_NAMES, default=["httm"],
+                    help="one or more methods, each a row of the table (default httm)")
+    ed.add_argument("--q", type=float, default=0.2, help="HTTM kept query fraction (default 0.2)")
+    ed.add_argument("--kv", type=float, default=0.3, help="HTTM kept key fraction (default 0.3)")
+    ed.add_argument("--scenes", nargs="+", metavar="NAME",
+                    help="only these scenes (7-Scenes: chess or chess/seq-03; NRGBD: folder names)")
+    ed.add_argument("--out", required=True, metavar="DIR",
+                    help="results folder (new, empty, or an earlier eval-dataset folder: resumed)")
+    ed.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
+                    help="auto: bfloat16 on a GPU (as the protocol), float32 on CPU")
+    add_seed(ed, help="seed of the protocol's point subsampling (>= 0)")
+    ed.add_argument("--max-points", type=int, default=999_999, metavar="N",
+                    help="cap of each cloud, drawn with --seed (the protocol's: 999999; lower only for a quick "
+                         "look: the numbers are then not the protocol's; 0: no cap)")
+    ed.add_argument("--force", action="store_true", help="recompute scenes already in --out")
+    ed.add_argument("--quiet", action="store_true")
+    ed.set_defaults(func=run)
+
+
+def run(args) -> int:
+    out_console, err_console = consoles(args.quiet)
+    from httm_jax.eval import runner
+    from httm_jax.io import MissingExtraError
+
+    if args.max_points < 0:
+        raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: no cap)")
+
+    try:
+        res = runner.run(args.dataset, args.root, args.checkpoint, out=args.out, kf=args.kf,
+                         methods=args.method, q=args.q, kv=args.kv, scenes=args.scenes, dtype=args.dtype,
+                         seed=args.seed, force=args.force, max_points=args.max_points or None,
+                         log=err_console.print)
+    except ImportError as e:
+        raise MissingExtraError(str(e)) from None
+    out_console.print(runner.table_markdown(res["runs"]), markup=False, soft_wrap=True)
+    out_console.print(f"wrote {res['out']}/results.json and table.md")
+    return EXIT_OK
