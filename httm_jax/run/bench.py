@@ -108,10 +108,12 @@ def aggregator_flops(cfg, frames: int, h: int, w: int, q_keep: float = 1.0, kv_k
 
 
 def kept_fractions(merge) -> tuple[float, float]:
-    """(q, kv): the fractions of the global-attention query rows and keys a merge keeps (HTTM: as configured;
-    FastVGGT: rough, its protected and dst tokens stay, at least a third; dense: 1)."""
+    """(q, kv): the fractions of the global-attention query rows and keys a merge keeps (HTTM: as configured, to
+    the 12 digits with_keep_fractions rounds to, i.e. the q / kv it was built from; FastVGGT: rough, its
+    protected and dst tokens stay, at least a third; dense: 1)."""
     if isinstance(merge, HTTMConfig):
-        return keep_fractions(merge)
+        q, kv = keep_fractions(merge)
+        return round(q, 12), round(kv, 12)
     if isinstance(merge, FastVGGTConfig):
         keep = max(1 - merge.merge_ratio * (1 - merge.protected_ratio), 0.34)
         return keep, keep
