@@ -176,7 +176,7 @@ def load_model(*, checkpoint: Optional[str], config_json: Optional[str], dtype: 
             if dataclasses.replace(want, merge=None) != dataclasses.replace(config, merge=None):
                 raise CLIError(f"--config {config_json} does not match the config stored in checkpoint {checkpoint}")
         if track_head:
-            from httm_jax.run.pipeline import require_track_head
+            from httm_jax.run import require_track_head
 
             require_track_head(params)                      # before inference, not after it
         else:

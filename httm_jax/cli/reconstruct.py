@@ -86,7 +86,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     out_console, err_console = consoles(args.quiet)
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
     from httm_jax.ops.config import merge_config
     from httm_jax.io.export import check_output_dir
 
@@ -232,7 +232,7 @@ def _print_summary(console, args, merge, times, runs, info, n_frames, hw, random
         console.print(f"--compare: --merge {args.merge} is the dense baseline itself; nothing to compare.")
     console.print(f"wrote {', '.join(info['files'])} ({info['num_points']:,} points) to {args.out}")
     if info.get("bundle_adjustment"):
-        from httm_jax.run.pipeline import describe_bundle_adjustment
+        from httm_jax.run import describe_bundle_adjustment
 
         console.print(describe_bundle_adjustment(info["bundle_adjustment"]))
     if random_weights:

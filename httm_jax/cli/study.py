@@ -92,7 +92,7 @@ def run(args) -> int:
     if args.gt and args.width is not None:
         raise CLIError("--width rescales the frames, so the ground-truth pixels no longer match: leave out --width "
                        "(or --gt)")
-    from httm_jax.run import pipeline
+    from httm_jax import run as pipeline
 
     paths, _ = pipeline.collect_image_paths(args.images)
     if args.max_frames is not None:

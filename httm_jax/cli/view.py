@@ -27,7 +27,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     out_console, _ = consoles(args.quiet)
     from httm_jax.io.viewer import write_viewer
-    from httm_jax.run.pipeline import Reconstruction
+    from httm_jax.run import Reconstruction
 
     recon = pathlib.Path(args.recon)
     if not recon.exists():
