@@ -25,6 +25,7 @@ import numpy as np
 from httm_jax.models._validate import int_tuple
 from httm_jax.models.kept import KeptLayers
 from httm_jax.ops.config import check_int
+from httm_jax.ops.sharded import varying_like
 from httm_jax.models.resize import resize_bilinear_align_corners
 
 ACTIVATIONS = ("norm_exp", "norm", "exp", "relu", "inv_log", "xy_inv_log", "sigmoid", "linear")
@@ -389,20 +390,21 @@ class DPTHead(nn.Module):
         n_steps = math.ceil(n_frames / chunk)
         if kept is not None:  # the chunks are read from the buffer (the whole sequence: one chunk)
             read = lambda start, n: tuple(kept.frames(i, start, n) for i in cfg.intermediate_layer_idx)  # noqa: E731
-            in_dtype = kept.dtype
+            source = jax.tree_util.tree_leaves(kept)[0]
         else:
             read = lambda start, n: tuple(jax.lax.dynamic_slice_in_dim(t, start, n, axis=0) for t in tokens)  # noqa: E731
-            in_dtype = tokens[0].dtype
+            source = tokens[0]
         if n_steps == 1:
             outs = self._frames(tuple(t[:, patch_start_idx:] for t in read(0, n_frames)), height, width)
         else:
-            outs = self._chunked(read, in_dtype, n_frames, patch_start_idx, height, width, chunk, n_steps)
+            outs = self._chunked(read, source, n_frames, patch_start_idx, height, width, chunk, n_steps)
         outs = tuple(o.reshape(b, s, *o.shape[1:]) for o in outs)
         return outs[0] if cfg.feature_only else outs
 
-    def _chunked(self, read, in_dtype, n_frames, patch_start_idx, height, width, chunk, n_steps):
+    def _chunked(self, read, source, n_frames, patch_start_idx, height, width, chunk, n_steps):
         """Run `_frames` on `chunk` frames at a time inside a scan (one compiled body, bounded memory).
-        read(start, n) -> the 4 layers' frames start .. start + n - 1, each [n, P, dim_in] of `in_dtype`.
+        read(start, n) -> the 4 layers' frames start .. start + n - 1, each [n, P, dim_in]; source: an array
+        they are read from (its dtype is theirs; inside shard_map, the output buffers vary as it does).
 
         Step i covers frames [start, start + chunk) with start = min(i * chunk, F - chunk): the ragged last
         chunk overlaps the previous one instead of being padded, and writes identical values on the overlap,
@@ -419,14 +421,14 @@ class DPTHead(nn.Module):
             return bufs, None
 
         # Output buffers [F, h, w, ...] filled chunk by chunk (the params are fp32, so the outputs are too).
-        dtype = jnp.result_type(in_dtype, jnp.float32)
+        dtype = jnp.result_type(source.dtype, jnp.float32)
         size = self.output_size(height, width)
         cfg = self.config
         if cfg.feature_only:
             shapes = [(n_frames, *size, cfg.final_channels)]
         else:
             shapes = [(n_frames, *size, cfg.pred_channels), (n_frames, *size)]
-        bufs = tuple(jnp.zeros(sh, dtype) for sh in shapes)
+        bufs = tuple(varying_like(jnp.zeros(sh, dtype), source) for sh in shapes)
         scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False}, in_axes=0,
                        length=n_steps)
         bufs, _ = scan(self, bufs, jnp.arange(n_steps))

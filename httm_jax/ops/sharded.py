@@ -245,6 +245,26 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
 
 
 # ------------------------------------------------------------------------------- per-frame work
+def varying_like(x: Array, like: Array) -> Array:
+    """x, typed to vary over every manual mesh axis that `like` varies over (identity outside shard_map).
+
+    Inside `jax.shard_map` (with its type check on) a value built from constants (jnp.zeros) is typed as the
+    same on every device, while one computed from a frame shard varies over the frame axis; a loop carry
+    must keep one type, so a buffer that a scan fills from the shard's frames starts as `varying_like(zeros,
+    shard)`. No data moves (`jax.lax.pcast(..., to="varying")` only retypes).
+    """
+    axes = tuple(sorted(varying_axes(like) - varying_axes(x)))
+    return jax.lax.pcast(x, axes, to="varying") if axes else x
+
+
+def varying_axes(x: Array) -> frozenset:
+    """The manual mesh axes that x's type says it varies over (empty outside shard_map). jax names the field
+    of the abstract value `mat.varying` (0.10) or `vma` (earlier): both are read."""
+    aval = jax.typeof(x)
+    mat = getattr(aval, "mat", None)
+    return frozenset(mat.varying if mat is not None else getattr(aval, "vma", ()))
+
+
 @dataclasses.dataclass(frozen=True)
 class FrameSharding:
     """The frame-sharding rule of a model: frames (axis 1 of [B, S, ...]) split over mesh axis `axis` of the
