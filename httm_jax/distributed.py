@@ -117,8 +117,10 @@ def load_params(path, mesh=None, *, dtype: Any = None, overrides: Optional[dict]
 def distributed_apply(model, params, local_images, frames: int, mesh=None, *, axis: str = sh.DEFAULT_AXIS,
                       gather: str = "local") -> dict:
     """The frame-sharded VGGT forward pass over all processes; every process calls it with its own frames
-    (`local_frames`, images [B, S_local, H, W, 3]). gather: "local" -> numpy outputs of this process's
-    frames (read from its own shards; an output XLA left replicated is cut along its frame axis), "all" ->
+    (`local_frames`, images [B, S_local, H, W, 3]). params: as `load_params` restores them (replicated over
+    the global mesh), or on this process's devices (`httm_jax.load_pretrained`: every process fills its own
+    devices from them, see `httm_jax.sharding.replicate_params`). gather: "local" -> numpy outputs of this
+    process's frames (read from its own shards; an output XLA left replicated is cut along its frame axis), "all" ->
     numpy outputs of every frame on every process (one all-gather per output), "none" -> the global
     jax.Arrays, frame-sharded over all processes."""
     if gather not in GATHER:
@@ -126,6 +128,7 @@ def distributed_apply(model, params, local_images, frames: int, mesh=None, *, ax
     mesh = global_frame_mesh(axis) if mesh is None else mesh
     sh.shard_local_config(model.config.merge, frames, mesh.shape[axis])
     images = global_images(local_images, frames, mesh, axis)
+    params = sh.replicate_params(params, mesh)
     fn = sh.sharded_forward_fn(model.config, mesh, axis)
     with jax.set_mesh(mesh):
         out = fn(params, images)

@@ -12,6 +12,10 @@ What moves: `httm_jax.analysis.comm`. The rules for S, D and HTTM's temporal gro
 Use:
     mesh = frame_mesh()                                  # all devices, axis "frames"
     out = sharded_apply(model, params, images, mesh)     # outputs stay frame-sharded
+The params may be anywhere (`httm_jax.load_pretrained` puts them on one device): `sharded_apply` replicates
+them over the mesh (`replicate_params`; the last params it replicated are reused while they are alive, so a
+loop over batches copies them once). Params loaded straight onto the mesh are used as they are:
+    model, params = load_pretrained(path, sharding=NamedSharding(mesh, PartitionSpec()))
 or, with the same outputs for B = 1 (sharded_apply also runs B > 1 one batch element at a time, which keeps
 the aggregator's B*S reshapes frame-sharded):
     cfg = sharded_config(model.config)                   # frame_axis="frames"
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import weakref
 from typing import Any, Optional, Sequence
 
 import jax
@@ -35,8 +40,8 @@ from httm_jax.ops.sharded import (DEFAULT_AXIS, aligned_temporal_block, check_fr
                                   shard_local_config)
 
 Array = jax.Array
-__all__ = ["DEFAULT_AXIS", "frame_mesh", "shard_frames", "sharded_config", "sharded_forward_fn", "sharded_apply",
-           "check_frames", "shard_local_config", "aligned_temporal_block", "frame_sharded_attention"]
+__all__ = ["DEFAULT_AXIS", "frame_mesh", "shard_frames", "replicate_params", "sharded_config", "sharded_forward_fn",
+           "sharded_apply", "check_frames", "shard_local_config", "aligned_temporal_block", "frame_sharded_attention"]
 
 
 # ----------------------------------------------------------------------------------------------- mesh
@@ -61,6 +66,65 @@ def shard_frames(x: Array, mesh: Mesh, axis: str = DEFAULT_AXIS, frame_dim: int 
     spec[frame_dim] = axis
     check_frames(x.shape[frame_dim], mesh.shape[axis])
     return jax.device_put(x, NamedSharding(mesh, P(*spec)))
+
+
+def replicate_params(params: Any, mesh: Mesh) -> Any:
+    """params (any tree of arrays) with every leaf on `mesh`: a leaf already placed on the mesh (replicated,
+    or sharded over it on purpose) is kept as it is, every other one is copied to all of the mesh's devices
+    (replicated). With every leaf in place it copies nothing and returns `params` itself.
+
+    The last tree it replicated is remembered while its leaves are alive: called again with the same leaves
+    (a loop over batches with the params of `load_pretrained` on one device) it returns the same copies
+    instead of copying again. Over several processes (`httm_jax.distributed`) every process fills its own
+    devices from its own copy of the params (the processes must hold the same values, as after loading one
+    checkpoint); nothing moves between processes.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    target = NamedSharding(mesh, P())
+    move = [i for i, x in enumerate(leaves) if not _on_mesh(x, mesh, target)]
+    if not move:
+        return params
+    key = (treedef, mesh, tuple(move))
+    hit = _REPLICATED.get("last")
+    if hit is not None and hit[0] == key and all(r() is leaves[i] for r, i in zip(hit[1], move)):
+        placed = hit[2]
+    else:
+        _REPLICATED.clear()  # drop the previous copies before making new ones
+        src = [leaves[i] for i in move]
+        if target.is_fully_addressable:
+            placed = jax.device_put(src, target)
+        else:
+            placed = [_replicate_from_host(x, target) for x in src]
+        try:
+            _REPLICATED["last"] = (key, [weakref.ref(x) for x in src], placed)
+        except TypeError:  # a leaf without weak references (a Python scalar): not remembered
+            pass
+    out = list(leaves)
+    for i, x in zip(move, placed):
+        out[i] = x
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+_REPLICATED: dict = {}
+
+
+def _on_mesh(x: Any, mesh: Mesh, replicated: NamedSharding) -> bool:
+    """x is a jax.Array placed on `mesh` (any NamedSharding of it, or replicated over its devices)."""
+    if not isinstance(x, jax.Array):
+        return False
+    s = x.sharding
+    if isinstance(s, NamedSharding) and s.mesh == mesh:
+        return True
+    return s.device_set == replicated.device_set and s.is_equivalent_to(replicated, x.ndim)
+
+
+def _replicate_from_host(x: Any, target: NamedSharding) -> Array:
+    """x replicated over a mesh that spans several processes: this process's devices get its own host copy
+    (an array already spread over several processes is resharded by jax instead)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return jax.device_put(x, target)
+    host = np.asarray(x)
+    return jax.make_array_from_callback(host.shape, target, lambda index: host[index])
 
 
 # ------------------------------------------------------------------------------- sharded model
@@ -101,7 +165,8 @@ def sharded_apply(model: Any, params: Any, images: Any, mesh: Optional[Mesh] = N
     """VGGT forward pass with the frames sharded over a 1-D mesh: the outputs of
     `model.apply(params, images, query_points)` (up to float reassociation), kept frame-sharded.
 
-    model: a VGGT; params: its {"params": ...}; images [B, S, H, W, 3] or [S, H, W, 3] in [0, 1], S a multiple
+    model: a VGGT; params: its {"params": ...}, on any device (replicated over the mesh here when they are not
+    on it: `replicate_params`); images [B, S, H, W, 3] or [S, H, W, 3] in [0, 1], S a multiple
     of the mesh size; query_points [B, N, 2] or [N, 2] (track head) or None. mesh: default `frame_mesh()`;
     axis: default the mesh's only axis. The aggregator runs in the global view with global attention
     frame-sharded (`frame_sharded_attention`); the DPT heads (depth, points, the track head's feature
@@ -117,5 +182,6 @@ def sharded_apply(model: Any, params: Any, images: Any, mesh: Optional[Mesh] = N
     images, query_points = check_inputs(images, query_points, cfg.patch_size)
     shard_local_config(cfg.merge, images.shape[1], mesh.shape[axis])
     fn = sharded_forward_fn(cfg, mesh, axis)
+    params = replicate_params(params, mesh)
     with jax.set_mesh(mesh):
         return fn(params, shard_frames(images, mesh, axis), query_points)
