@@ -3,7 +3,8 @@
 The multi-device checks need several devices, which a CPU jax only fakes when XLA_FLAGS is set before jax
 starts; the test process already started jax with one device, so they run in a subprocess: this file run as
 a script (`python tests/parallel/test_sharding.py --worker OUT.json`) with 4 fake CPU devices, writing its results
-as JSON for the tests below to assert on.
+as JSON for the tests below to assert on. A second worker (`--chunks-worker OUT.json CHECKPOINT`, 2 fake devices)
+runs more frames a device than one DPT chunk, from the params `load_pretrained` returns (on one device).
 
 Tolerances (fp32, highest matmul precision): sharded and single-device runs differ only in the summation
 order of attention over keys (gathered keys come device-major) and in XLA's fusion choices, so
@@ -31,6 +32,8 @@ RTOL_TRACK = 1e-4
 ATOL_LAYER = 1e-5
 # Small shapes keep the 4 fake devices on 2 cores fast: 56x70 images -> a 4x5 patch grid, P = 25 tokens.
 HEIGHT, WIDTH = 56, 70
+# The several-chunks-a-device worker: 6 frames on 2 devices, DPT chunks of 2 frames (2 chunks a device).
+CHUNK_DEVICES, CHUNK_FRAMES, CHUNK = 2, 6, 2
 
 
 # ============================================================================================ worker side
@@ -177,6 +180,62 @@ def _worker(out_path: str) -> None:
     pathlib.Path(out_path).write_text(json.dumps(res, indent=1))
 
 
+def _chunks_worker(out_path: str, checkpoint: str) -> None:
+    """Several DPT chunks a device: 6 frames on 2 devices (3 a device) with dpt_frames_chunk 2, so every
+    device's DPT heads (depth, points, the track head's feature extractor) run 2 chunks, the last one ragged;
+    the camera head and the tracker attend over the 6 frames. Params as a user gets them: `load_pretrained`
+    of a converted checkpoint (on one device), handed to sharded_apply as they are."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
+    from _jax_env import configure_jax
+
+    jax = configure_jax(CHUNK_DEVICES)
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from httm_jax import sharding as sh
+    from httm_jax.checkpoint import load_pretrained
+    from httm_jax.models.vggt import VGGT
+    from httm_jax.ops.config import HTTMConfig
+
+    model, params = load_pretrained(checkpoint, overrides={"dpt_frames_chunk": CHUNK})
+    leaves = jax.tree_util.tree_leaves(params)
+    res: dict = {"param_devices": sorted({d.id for x in leaves for d in x.devices()}),
+                 "frames_per_device": CHUNK_FRAMES // CHUNK_DEVICES, "chunk": model.config.dpt_frames_chunk}
+    mesh = sh.frame_mesh(CHUNK_DEVICES)
+    rng = np.random.default_rng(5)
+    images = jnp.asarray(rng.uniform(size=(1, CHUNK_FRAMES, HEIGHT, WIDTH, 3)), jnp.float32)
+    queries = jnp.asarray([[[10.0, 20.0], [33.0, 41.0], [60.0, 12.0]]], jnp.float32)
+    merge = HTTMConfig(spatial_block=8, temporal_block=4)  # n_t >= 3 frames a device: one group per device
+    httm = dataclasses.replace(model.config, merge=merge, enable_point=False)
+    cases = (("dense", model.config, model.config, queries),
+             ("httm", httm, dataclasses.replace(httm, merge=sh.shard_local_config(merge, CHUNK_FRAMES,
+                                                                                   CHUNK_DEVICES)), queries))
+    for name, cfg, single, q in cases:
+        want = jax.jit(VGGT(single).apply)(params, images, q)
+        got = sh.sharded_apply(VGGT(cfg), params, images, mesh, q)
+        keys = sorted(k for k in want if k != "pose_enc_list")
+        res[name] = {
+            "rel_err": {k: float(np.max(np.abs(np.asarray(got[k]) - np.asarray(want[k])))
+                                 / np.max(np.abs(np.asarray(want[k])))) for k in keys},
+            "specs": {k: str(got[k].sharding.spec) for k in keys},
+            "shapes_match": all(got[k].shape == want[k].shape for k in keys),
+        }
+    # the dense-vs-httm gap on one device (HTTM merges at these shapes)
+    res["httm_vs_dense_depth"] = float(np.max(np.abs(
+        np.asarray(jax.jit(VGGT(cases[1][2]).apply)(params, images)["depth"])
+        - np.asarray(jax.jit(VGGT(model.config).apply)(params, images)["depth"]))))
+    # replicate_params: copies once, then reuses the copies; params on the mesh are left as they are
+    first = jax.tree_util.tree_leaves(sh.replicate_params(params, mesh))
+    again = jax.tree_util.tree_leaves(sh.replicate_params(params, mesh))
+    placed = sh.replicate_params(params, mesh)
+    res["replicated_reused"] = all(a is b for a, b in zip(first, again))
+    res["replicated_devices"] = sorted({d.id for x in first for d in x.devices()})
+    res["placed_kept"] = sh.replicate_params(placed, mesh) is placed
+    pathlib.Path(out_path).write_text(json.dumps(res, indent=1))
+
+
 def dataclasses_replace(obj, **kw):
     import dataclasses
 
@@ -186,6 +245,10 @@ def dataclasses_replace(obj, **kw):
 if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
     sys.path.insert(0, str(ROOT))
     _worker(sys.argv[2])
+    sys.exit(0)
+if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "--chunks-worker":
+    sys.path.insert(0, str(ROOT))
+    _chunks_worker(sys.argv[2], sys.argv[3])
     sys.exit(0)
 
 
@@ -217,6 +280,47 @@ def worker(tmp_path_factory):
     res = json.loads(out.read_text())
     res["wall_s"] = time.time() - t
     return res
+
+
+@pytest.fixture(scope="module")
+def chunks_worker(tmp_path_factory, tiny_track_checkpoint):
+    out = tmp_path_factory.mktemp("sharding_chunks") / "result.json"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.run([sys.executable, __file__, "--chunks-worker", str(out), str(tiny_track_checkpoint)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
+    assert proc.returncode == 0, f"sharding worker failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["dense", "httm"])
+def test_several_dpt_chunks_a_device_equal_single_device(chunks_worker, name):
+    """load_pretrained's params (on one device) as they are, 3 frames a device in chunks of 2: every head
+    equals one device (tolerances as the 4-device model cases)."""
+    r = chunks_worker
+    assert r["param_devices"] == [0]
+    assert r["frames_per_device"] > r["chunk"] == CHUNK
+    case = r[name]
+    assert case["shapes_match"]
+    want = {"pose_enc", "depth", "depth_conf", "track", "vis", "conf"}
+    if name == "dense":
+        want |= {"world_points", "world_points_conf"}
+    assert set(case["rel_err"]) >= want
+    for key, err in case["rel_err"].items():
+        assert err <= (RTOL_TRACK if key in ("track", "vis", "conf") else RTOL_MODEL), (key, err)
+    for key in ("depth", "depth_conf", "images"):
+        assert "'frames'" in case["specs"][key], case["specs"]
+    # HTTM merges here: it moves the depth far beyond the tolerance
+    assert r["httm_vs_dense_depth"] > 1e-3
+
+
+@pytest.mark.slow
+def test_replicate_params_copies_once(chunks_worker):
+    assert chunks_worker["replicated_devices"] == list(range(CHUNK_DEVICES))
+    assert chunks_worker["replicated_reused"]
+    assert chunks_worker["placed_kept"]
 
 
 @pytest.mark.slow
