@@ -2,12 +2,15 @@
 own distributed runtime (gloo collectives), equal to the single-device model on the tiny golden weights.
 
 The workers are this file run as a script (`python tests/parallel/test_distributed.py --worker PID PORT DIR`); each
-restores the orbax checkpoint with the replicated target sharding, feeds only its own frames and writes its
-outputs (its own frames, and every frame via the all-gather) to DIR/out_PID.npz.
-The same workers then run the model with HTTM on every global block (8 frames, 2 a device; spatial_block
-8 so the 4 x 5 patch grid of these small images merges; temporal_block 4 >= 2 frames a device, which
-`shard_local_config` makes one temporal group per device) and write its outputs of every frame; the test
-compares them with the single-device model under the same per-device config.
+restores the orbax checkpoint with the replicated target sharding (`load_params`), feeds only its own frames
+(8 frames, 2 a device, DPT chunks of 1 frame: 2 chunks a device) and writes its outputs (its own frames, and
+every frame via the all-gather) to DIR/out_PID.npz.
+The same workers then run the model with HTTM on every global block from the params `load_pretrained` puts on
+the process's first device (`distributed_apply` replicates them over the processes' devices): 12 frames, 3 a
+device in DPT chunks of 2 (the last one ragged); spatial_block 8 so the 4 x 5 patch grid of these small images
+merges; temporal_block 4 >= 3 frames a device, which `shard_local_config` makes one temporal group per device.
+They write its outputs of every frame; the test compares them with the single-device model under the same
+per-device config.
 Tolerance, both runs: as tests/parallel/test_sharding.py, max |sharded - single| <= 1e-5 * max |single| per output
 (fp32, highest precision; only the summation order of attention over the gathered keys and of the global
 outlier selection's inputs differs). HTTM's discrete choices (matching argmax, outlier top-k) could flip on a
@@ -27,12 +30,13 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 FIXTURE = ROOT / "tests" / "fixtures" / "tiny"
-NUM_PROCESSES, DEVICES_PER_PROCESS, FRAMES = 2, 2, 4
+NUM_PROCESSES, DEVICES_PER_PROCESS, FRAMES = 2, 2, 8
+DENSE_CHUNK, HTTM_CHUNK = 1, 2  # dpt_frames_chunk: 2 chunks a device in both runs
 HEIGHT, WIDTH = 56, 70
 RTOL = 1e-5
 KEYS = ("pose_enc", "depth", "depth_conf")
 HEADS = {"enable_track": False, "enable_point": False}  # the point head is the depth head's twin: skipped
-HTTM_FRAMES = 8  # 2 frames a device
+HTTM_FRAMES = 12  # 3 frames a device
 
 
 def _httm_merge():
@@ -54,7 +58,8 @@ def _worker(pid: int, port: int, folder: str) -> None:
     dist.initialize(f"127.0.0.1:{port}", NUM_PROCESSES, pid, heartbeat_timeout_seconds=900)
     mesh = dist.global_frame_mesh()
     images = np.load(os.path.join(folder, "images.npy"))
-    model, params = dist.load_params(os.path.join(folder, "ckpt"), mesh, overrides=HEADS)
+    model, params = dist.load_params(os.path.join(folder, "ckpt"), mesh,
+                                     overrides=dict(HEADS, dpt_frames_chunk=DENSE_CHUNK))
     mine = dist.local_frames(FRAMES, mesh)
     out = dist.distributed_apply(model, params, images[:, mine], FRAMES, mesh, gather="none")
     local = dist.gather_outputs(out, FRAMES, mesh, gather="local")
@@ -69,17 +74,17 @@ def _worker(pid: int, port: int, folder: str) -> None:
     for k in KEYS:
         res["local_" + k] = local[k]
         res["all_" + k] = full[k]
-    # HTTM across the processes: the same params, the merge config swapped in
-    import dataclasses
+    # HTTM across the processes, from the params load_pretrained puts on this process's first device
+    from httm_jax.checkpoint import load_pretrained
 
-    from httm_jax.models.vggt import VGGT
-
-    httm = VGGT(dataclasses.replace(model.config, merge=_httm_merge()))
-    images8 = np.load(os.path.join(folder, "images8.npy"))
-    mine8 = dist.local_frames(HTTM_FRAMES, mesh)
-    out8 = dist.distributed_apply(httm, params, images8[:, mine8], HTTM_FRAMES, mesh, gather="all")
+    httm, own = load_pretrained(os.path.join(folder, "ckpt"),
+                                overrides=dict(HEADS, merge=_httm_merge(), dpt_frames_chunk=HTTM_CHUNK))
+    res["own_param_devices"] = len({d for x in jax.tree_util.tree_leaves(own) for d in x.devices()})
+    images_h = np.load(os.path.join(folder, "images_httm.npy"))
+    mine_h = dist.local_frames(HTTM_FRAMES, mesh)
+    out_h = dist.distributed_apply(httm, own, images_h[:, mine_h], HTTM_FRAMES, mesh, gather="all")
     for k in KEYS:
-        res["httm_" + k] = out8[k]
+        res["httm_" + k] = out_h[k]
     np.savez(os.path.join(folder, f"out_{pid}.npz"), **res)
     jax.distributed.shutdown()
 
@@ -113,9 +118,9 @@ def test_two_processes_equal_single_device(tmp_path):
     save_pretrained(tmp_path / "ckpt", params, cfg)
     images = np.asarray(jax.random.uniform(jax.random.PRNGKey(3), (1, FRAMES, HEIGHT, WIDTH, 3)), np.float32)
     np.save(tmp_path / "images.npy", images)
-    images8 = np.asarray(jax.random.uniform(jax.random.PRNGKey(4), (1, HTTM_FRAMES, HEIGHT, WIDTH, 3)),
-                         np.float32)
-    np.save(tmp_path / "images8.npy", images8)
+    images_h = np.asarray(jax.random.uniform(jax.random.PRNGKey(4), (1, HTTM_FRAMES, HEIGHT, WIDTH, 3)),
+                          np.float32)
+    np.save(tmp_path / "images_httm.npy", images_h)
 
     port = _free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -134,7 +139,9 @@ def test_two_processes_equal_single_device(tmp_path):
     for p, log in zip(procs, logs):
         assert p.returncode == 0, log[-3000:]
 
-    ref = jax.jit(VGGT(cfg).apply)(params, images)
+    import dataclasses
+
+    ref = jax.jit(VGGT(dataclasses.replace(cfg, dpt_frames_chunk=DENSE_CHUNK)).apply)(params, images)
     per = FRAMES // NUM_PROCESSES
     for pid in range(NUM_PROCESSES):
         got = np.load(tmp_path / f"out_{pid}.npz")
@@ -142,6 +149,7 @@ def test_two_processes_equal_single_device(tmp_path):
         assert int(got["local_devices"]) == DEVICES_PER_PROCESS
         assert (int(got["start"]), int(got["stop"])) == (pid * per, (pid + 1) * per)
         assert "cannot be split evenly over 2 processes" in str(got["error"])
+        assert int(got["own_param_devices"]) == 1  # load_pretrained's params: one device of the process
         for k in KEYS:
             want = np.asarray(ref[k])
             scale = np.abs(want).max()
@@ -152,24 +160,24 @@ def test_two_processes_equal_single_device(tmp_path):
             np.testing.assert_array_equal(local, full[:, pid * per:(pid + 1) * per])
 
     # HTTM: every process gathered every frame; the single-device model with the per-device config
-    import dataclasses
-
     from httm_jax.ops.sharded import shard_local_config
 
     devices = NUM_PROCESSES * DEVICES_PER_PROCESS
-    single = dataclasses.replace(cfg, merge=shard_local_config(_httm_merge(), HTTM_FRAMES, devices))
-    ref8 = jax.jit(VGGT(single).apply)(params, images8)
-    dense8 = jax.jit(VGGT(cfg).apply)(params, images8)
+    assert HTTM_FRAMES // devices > HTTM_CHUNK and FRAMES // devices > DENSE_CHUNK  # several chunks a device
+    single = dataclasses.replace(cfg, merge=shard_local_config(_httm_merge(), HTTM_FRAMES, devices),
+                                 dpt_frames_chunk=HTTM_CHUNK)
+    ref_h = jax.jit(VGGT(single).apply)(params, images_h)
+    dense_h = jax.jit(VGGT(cfg).apply)(params, images_h)
     for pid in range(NUM_PROCESSES):
         got = np.load(tmp_path / f"out_{pid}.npz")
         for k in KEYS:
-            want = np.asarray(ref8[k])
+            want = np.asarray(ref_h[k])
             scale = np.abs(want).max()
             assert got["httm_" + k].shape == want.shape, (k, got["httm_" + k].shape)
             assert np.abs(got["httm_" + k] - want).max() <= RTOL * scale, k
     # HTTM merges here: it moves the outputs far beyond the bound (depth: the densest output)
-    depth = np.asarray(ref8["depth"])
-    assert np.abs(depth - np.asarray(dense8["depth"])).max() > 100 * RTOL * np.abs(depth).max()
+    depth = np.asarray(ref_h["depth"])
+    assert np.abs(depth - np.asarray(dense_h["depth"])).max() > 100 * RTOL * np.abs(depth).max()
 
 
 def test_bad_process_arguments():
