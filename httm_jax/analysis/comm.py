@@ -34,14 +34,21 @@ _BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, 
           "s64": 8, "u64": 8, "f64": 8}
 
 
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s*\(.*\{\s*$")
+
+
 def hlo_collectives(hlo_text: str) -> list[dict]:
-    """Collective ops of an (optimised) HLO module text: [{kind, bytes (result size), shape, op_name}].
+    """Collective ops of an (optimised) HLO module text: [{kind, bytes (result size), shape, op_name,
+    computation (the HLO computation holding the op: a while body is one loop iteration's)}].
 
     Async pairs count once (the `-done` result); `-start` ops are skipped. An op inside a loop body is
     listed once (multiply by the trip count yourself).
     """
-    out = []
+    out, computation = [], ""
     for line in hlo_text.splitlines():
+        if line[:1] not in (" ", "") and (c := _COMPUTATION.match(line)) is not None:
+            computation = c.group(1)
+            continue
         m = re.search(r"=\s*(.+?)\s+(" + "|".join(_COLLECTIVES) + r")(-done)?\(", line)
         if not m or "-start(" in line:
             continue
@@ -49,8 +56,21 @@ def hlo_collectives(hlo_text: str) -> list[dict]:
         nbytes = sum(_BYTES[t] * math.prod(int(d) for d in dims.split(",") if d) for t, dims in shapes)
         name = re.search(r'op_name="([^"]*)"', line)
         out.append({"kind": m.group(2), "bytes": nbytes, "shape": m.group(1).strip(),
-                    "op_name": name.group(1) if name else ""})
+                    "op_name": name.group(1) if name else "", "computation": computation})
     return out
+
+
+def layer_collectives(hlo_text: str, scope: str = "aggregator.blocks/while/body/") -> list[list[dict]]:
+    """The collectives of each scanned layer body of a compiled frame-sharded VGGT: one list per HLO
+    computation whose collectives come from `scope` exactly one loop deep (the aggregator's depth loop runs
+    one frame block + global block per iteration, so each list is what one layer moves). Collectives of
+    loops nested inside the layer (they run several times a layer) are not in these lists."""
+    groups: dict[str, list[dict]] = {}
+    for c in hlo_collectives(hlo_text):
+        name = c["op_name"]
+        if scope in name and name.count("while/body/") == 1:
+            groups.setdefault(c["computation"], []).append(c)
+    return list(groups.values())
 
 
 def received_bytes(collectives: Sequence[Mapping[str, Any]], num_devices: int) -> int:

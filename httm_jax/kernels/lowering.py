@@ -4,8 +4,10 @@ Compile (`compile_for_h100`): XLA's whole GPU pipeline and ptxas for sm_90a, wit
 plugin (`python3 -m pip install "jax[cuda12-local]"`, the plugin of the installed jax's version) gives
 `jax.experimental.topologies.get_topology_desc(platform="cuda", target_config=TEXT, topology="1x1x1")`, TEXT
 the H100 SXM's `GpuTargetConfigProto` (the package asset `assets/h100_sxm.txtpb`): a compile-only
-"NVIDIA H100 80GB HBM3" device. Abstract arguments placed on a mesh of it lower and compile as for the card
-("deviceless compilation"; the CUDA toolkit's ptxas on PATH assembles the kernels). From the compiled program:
+"NVIDIA H100 80GB HBM3" device; topology="1x1x8" gives 8 of them in one host, "2x1x8" two hosts of 8 (16).
+Abstract arguments placed on a mesh of them lower and compile as for the cards ("deviceless compilation"; the
+CUDA toolkit's ptxas on PATH assembles the kernels), collectives over the mesh included. From the compiled
+program (per device, for several):
 `memory` (XLA's GPU buffer assignment: argument / output / temp bytes), and with `kernels=True` every kernel
 launch (grid, threads, dynamic shared memory, from the thunk sequence XLA dumps) with its registers and spills
 (ptxas -v on the dumped PTX), checked against the card's limits (`H100Limits`, from the same asset).
@@ -39,12 +41,14 @@ import tempfile
 import types
 
 import jax
+import numpy as np
 
 __all__ = ["H100_KIND", "TRITON_CALL_TARGETS", "CUDNN_CALL_PREFIX", "CUDNN_VERSION_FOR_LOWERING",
            "gpu_abstract_mesh", "lower_for_gpu", "triton_call_count", "cudnn_call_count", "triton_modules",
            "lowering_compiles_triton", "assumed_cudnn_version", "cudnn_lowering_supported",
            "INSTALL_LINE", "H100_SPEC", "H100Limits", "KernelLaunch", "H100Program", "deviceless_compile_missing",
-           "h100_target_config", "h100_limits", "h100_mesh", "h100_sharding", "compile_for_h100", "kernel_table"]
+           "h100_target_config", "h100_limits", "topology_devices", "h100_mesh", "h100_sharding",
+           "compile_for_h100", "kernel_table"]
 
 H100_KIND = "NVIDIA H100 80GB HBM3"
 # Custom-call targets of a Pallas Triton kernel: jaxlib <= 0.10.2, then newer jaxlib.
@@ -216,24 +220,48 @@ def h100_limits() -> H100Limits:
                       device_memory=_spec_int("device_memory_size"))
 
 
+SINGLE = "1x1x1"
+TOPOLOGY_EXAMPLES = {"1x1x1": "one H100", "1x1x8": "8 H100s in one host", "2x1x8": "two hosts of 8 (16 devices)",
+                     "1x8x1": "8 hosts of one"}
+
+
+def topology_devices(topology: str) -> int:
+    """Number of devices of a topology string "SLICESxHOSTSxDEVICES" ("1x1x8": 8, "2x1x8": 16); ValueError
+    naming the form when `topology` is not one."""
+    parts = topology.split("x") if isinstance(topology, str) else []
+    if len(parts) != 3 or not all(p.isdigit() and int(p) > 0 for p in parts):
+        examples = ", ".join(f"{k!r} ({v})" for k, v in TOPOLOGY_EXAMPLES.items())
+        raise ValueError(f"topology={topology!r} is not of the form 'SLICESxHOSTSxDEVICES' with positive counts: "
+                         f"use one of {examples}")
+    return int(parts[0]) * int(parts[1]) * int(parts[2])
+
+
 @functools.cache
-def _h100_topology():
+def _h100_topology(topology: str = SINGLE):
+    topology_devices(topology)
     missing = deviceless_compile_missing()
     if missing is not None:
         raise RuntimeError(f"cannot compile for an H100 without a GPU: {missing}")
     from jax.experimental import topologies  # noqa: PLC0415
 
-    return topologies.get_topology_desc(platform="cuda", target_config=h100_target_config(), topology="1x1x1")
+    return topologies.get_topology_desc(platform="cuda", target_config=h100_target_config(), topology=topology)
 
 
-def h100_mesh() -> jax.sharding.Mesh:
-    """A one-device mesh ("x") of the compile-only H100."""
-    return jax.sharding.Mesh(_h100_topology().devices, ("x",))
+def h100_mesh(topology: str = SINGLE, axis: str = "x") -> jax.sharding.Mesh:
+    """A 1-D mesh named `axis` of the compile-only H100s of `topology` ("1x1x1": one card; "1x1x8": 8 in one
+    host; "2x1x8": two hosts of 8, 16 devices), device-id order (host-major). The axis is Auto, as
+    `httm_jax.sharding.frame_mesh`'s."""
+    devices = _h100_topology(topology).devices
+    return jax.sharding.Mesh(np.asarray(devices), (axis,), axis_types=(jax.sharding.AxisType.Auto,))
 
 
-def h100_sharding(memory_kind: str | None = None) -> jax.sharding.NamedSharding:
-    """Replicated placement on the compile-only H100 (memory_kind "pinned_host": its host memory)."""
-    return jax.sharding.NamedSharding(h100_mesh(), jax.sharding.PartitionSpec(), memory_kind=memory_kind)
+def h100_sharding(memory_kind: str | None = None, spec: jax.sharding.PartitionSpec | None = None,
+                  mesh: jax.sharding.Mesh | None = None) -> jax.sharding.NamedSharding:
+    """Placement on the compile-only H100s of `mesh` (default: the one-device mesh): `spec` (default
+    replicated) in `memory_kind` (None: device memory; "pinned_host": the host's)."""
+    return jax.sharding.NamedSharding(h100_mesh() if mesh is None else mesh,
+                                      jax.sharding.PartitionSpec() if spec is None else spec,
+                                      memory_kind=memory_kind)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,12 +306,19 @@ class KernelLaunch:
 
 @dataclasses.dataclass(frozen=True)
 class H100Program:
-    """A program compiled for the H100: the jax Compiled, XLA's GPU buffer assignment in bytes (arguments,
-    outputs, temp, alias and their host_* twins) and, when asked for, its kernel launches."""
+    """A program compiled for H100s: the jax Compiled, XLA's GPU buffer assignment in bytes of one device
+    (arguments, outputs, temp, alias and their host_* twins), when asked for its kernel launches, and the
+    topology it was compiled for."""
 
     compiled: object
     memory: dict
     kernels: tuple[KernelLaunch, ...] = ()
+    topology: str = SINGLE
+
+    @property
+    def num_devices(self) -> int:
+        """Devices the program runs on (its memory is each one's)."""
+        return topology_devices(self.topology)
 
     @property
     def device_bytes(self) -> int:
@@ -347,12 +382,38 @@ def _registers(dump: pathlib.Path) -> dict[str, tuple[int, int]]:
 
 
 def _place(aval, sharding):
+    """aval as a ShapeDtypeStruct placed by `sharding`; a leaf already on a NamedSharding keeps its memory kind
+    (pinned_host: the host memory of the same devices, same spec)."""
     if isinstance(aval, jax.ShapeDtypeStruct) and isinstance(getattr(aval, "sharding", None),
                                                              jax.sharding.NamedSharding):
         kind = aval.sharding.memory_kind
-        return jax.ShapeDtypeStruct(aval.shape, aval.dtype,
-                                    sharding=sharding if kind in (None, "device") else h100_sharding(kind))
+        if kind not in (None, "device"):
+            sharding = jax.sharding.NamedSharding(sharding.mesh, sharding.spec, memory_kind=kind)
     return jax.ShapeDtypeStruct(aval.shape, aval.dtype, sharding=sharding)
+
+
+def _is_spec(x) -> bool:
+    return x is None or isinstance(x, jax.sharding.PartitionSpec)
+
+
+def _placed_args(avals: tuple, in_specs, mesh: jax.sharding.Mesh) -> tuple:
+    """Every leaf of `avals` placed on `mesh` by its entry of `in_specs` (one per positional argument, each a
+    PartitionSpec, None for replicated, or a pytree prefix of them); in_specs None: all replicated."""
+    if in_specs is None:
+        in_specs = (None,) * len(avals)
+    in_specs = tuple(in_specs)
+    if len(in_specs) != len(avals):
+        raise ValueError(f"in_specs has {len(in_specs)} entries for {len(avals)} positional arguments: give one "
+                         "PartitionSpec (or None for replicated, or a pytree prefix of them) per argument")
+
+    def place_arg(spec_tree, arg):
+        def place_subtree(spec, subtree):
+            sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec() if spec is None else spec)
+            return jax.tree_util.tree_map(lambda a: _place(a, sharding), subtree)
+
+        return jax.tree_util.tree_map(place_subtree, spec_tree, arg, is_leaf=_is_spec)
+
+    return tuple(place_arg(spec, arg) for spec, arg in zip(in_specs, avals))
 
 
 def _memory(compiled) -> dict:
@@ -370,19 +431,25 @@ MEMORY_ONLY_OPTIONS = {"xla_llvm_disable_expensive_passes": True, "xla_gpu_disab
 
 
 def compile_for_h100(fn, *avals, kernels: bool = False, dump_dir: str | os.PathLike | None = None,
-                     donate_argnums=(), memory_only: bool = False) -> H100Program:
-    """Compile jax.jit(fn) for an H100 SXM on this machine (no GPU: see the module docstring).
+                     donate_argnums=(), memory_only: bool = False, topology: str = SINGLE, axis: str = "x",
+                     in_specs=None) -> H100Program:
+    """Compile jax.jit(fn) for H100 SXMs on this machine (no GPU: see the module docstring).
 
     avals: pytrees of jax.ShapeDtypeStruct (or arrays) of the positional arguments; each leaf is placed on the
-    compile-only H100 (a leaf already on a "pinned_host" NamedSharding stays in host memory). kernels=True also
-    reports every kernel launch with its registers (XLA dumps the program into `dump_dir`, a temporary folder
-    when None); dump_dir alone keeps XLA's dump (buffer assignment, HLO, PTX) there. memory_only: skip the
-    expensive LLVM and ptxas optimisations (same buffer assignment; the kernels are not the production ones).
-    The persistent compilation cache is bypassed: a cached program would dump nothing.
+    compile-only H100s (a leaf already on a "pinned_host" NamedSharding stays in host memory). topology: the
+    devices ("1x1x1" one card, "1x1x8" 8 in one host, "2x1x8" two hosts of 8), a 1-D mesh named `axis`
+    (`h100_mesh`) that is the context mesh while tracing and compiling (`jax.sharding.set_mesh`: shard_map and
+    collectives over `axis` compile for those devices). in_specs: one PartitionSpec per positional argument
+    (None: replicated; or a pytree prefix of specs), default all replicated. The program's memory is per
+    device (an SPMD program: XLA's buffer assignment of one device).
+    kernels=True also reports every kernel launch with its registers (XLA dumps the program into `dump_dir`, a
+    temporary folder when None); dump_dir alone keeps XLA's dump (buffer assignment, HLO, PTX) there.
+    memory_only: skip the expensive LLVM and ptxas optimisations (same buffer assignment; the kernels are not
+    the production ones). The persistent compilation cache is bypassed: a cached program would dump nothing.
     """
-    sharding = h100_sharding()
-    placed = jax.tree_util.tree_map(lambda a: _place(a, sharding), avals)
-    with jax.sharding.set_mesh(h100_mesh()), assumed_cudnn_version():
+    mesh = h100_mesh(topology, axis)
+    placed = _placed_args(avals, in_specs, mesh)
+    with jax.sharding.set_mesh(mesh), assumed_cudnn_version():
         lowered = jax.jit(fn, donate_argnums=donate_argnums).lower(*placed)
     with contextlib.ExitStack() as stack:
         dump = None
@@ -405,7 +472,7 @@ def compile_for_h100(fn, *avals, kernels: bool = False, dump_dir: str | os.PathL
             regs = _registers(dump)
             launches = tuple(KernelLaunch(name, grid, threads, smem, *regs.get(name, (None, None)))
                              for name, grid, threads, smem in _launches(dump))
-    return H100Program(compiled=compiled, memory=_memory(compiled), kernels=launches)
+    return H100Program(compiled=compiled, memory=_memory(compiled), kernels=launches, topology=topology)
 
 
 def kernel_table(kernels, names=None) -> str:
