@@ -47,9 +47,64 @@ from benchmarks import _common as C
 from httm_jax.ops.config import merge_config
 
 
+def frame_sharded_config(cfg, frames: int, num_devices: int, axis: str = "frames"):
+    """cfg with global attention frame-sharded over `axis` and, under HTTM, the temporal block nearest below
+    its own that keeps the groups inside the shards (`aligned_temporal_block`: 30 -> 25 at 500 frames a
+    device), the rule the sharded model enforces."""
+    from httm_jax.ops.config import HTTMConfig
+    from httm_jax.ops.sharded import aligned_temporal_block, check_frames
+
+    check_frames(frames, num_devices)
+    merge = cfg.merge
+    if isinstance(merge, HTTMConfig):
+        merge = dataclasses.replace(merge, temporal_block=aligned_temporal_block(merge.temporal_block, frames,
+                                                                                 num_devices))
+    return dataclasses.replace(cfg, merge=merge, frame_axis=axis)
+
+
+def collective_summary(hlo_text: str, cfg, frames: int, height: int, width: int, method: str,
+                       num_devices: int) -> dict:
+    """What one global-attention layer moves, read from the compiled program beside the analytic figure.
+
+    hlo: the collectives of each scanned layer body (`comm.layer_collectives`: kind, result bytes on one
+    device, shape), the distinct bodies only; hlo_layer_bytes: their result bytes by kind (one body, the
+    largest); analytic: `comm.communication_bytes` (result bytes by kind, and what one device receives);
+    other: the collectives outside the layer bodies (the camera head, XLA's resharding), counted once each,
+    largest first."""
+    from httm_jax.analysis import comm
+
+    groups = comm.layer_collectives(hlo_text)
+    bodies, seen = [], set()
+    for group in groups:
+        key = tuple((c["kind"], c["bytes"]) for c in group)
+        if key not in seen:
+            seen.add(key)
+            bodies.append([{"kind": c["kind"], "bytes": c["bytes"], "shape": c["shape"]} for c in group])
+    largest = max(bodies, key=lambda b: sum(c["bytes"] for c in b)) if bodies else []
+    by_kind: dict[str, int] = {}
+    for c in largest:
+        by_kind[c["kind"]] = by_kind.get(c["kind"], 0) + c["bytes"]
+    in_layers = {(c["computation"], c["op_name"], c["shape"]) for g in groups for c in g}
+    other = [c for c in comm.hlo_collectives(hlo_text)
+             if (c["computation"], c["op_name"], c["shape"]) not in in_layers]
+    ana = comm.communication_bytes(cfg, frames, height // cfg.patch_size, width // cfg.patch_size, method,
+                                   num_devices)
+    return {"hlo_layer_bodies": bodies, "hlo_layer_bytes": by_kind,
+            "hlo_layer_received_bytes": comm.received_bytes(largest, num_devices),
+            "analytic": {"collectives": [list(c) for c in ana["collectives"]],
+                         "all_gather_bytes": ana["all_gather_bytes"], "all_reduce_bytes": ana["all_reduce_bytes"],
+                         "per_device_bytes": ana["per_device_bytes"],
+                         **({"lower_bound_per_device_bytes": ana["lower_bound_per_device_bytes"]}
+                            if "lower_bound_per_device_bytes" in ana else {})},
+            "other": {"count": len(other), "bytes": sum(c["bytes"] for c in other),
+                      "ops": [{"kind": c["kind"], "bytes": c["bytes"], "shape": c["shape"][:120],
+                               "op_name": c["op_name"][-160:]}
+                              for c in sorted(other, key=lambda c: -c["bytes"])]}}
+
+
 def model_memory(frames: int, method: str, dtype: str, height: int, width: int, target: str = "cpu",
                  params_dtype: str | None = None, dump_dir: str | None = None, echo: bool = False,
-                 **overrides) -> dict:
+                 topology: str | None = None, **overrides) -> dict:
     """Bytes of one whole-model forward pass (camera + depth + points heads) at `frames` frames.
 
     The program is httm_jax.pipeline's one-step forward: `model.apply(params, images, return_images=False)` with
@@ -58,14 +113,25 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     what aliases (the donated images). target "cpu": compiled for the local backend; "h100": for the
     compile-only H100 (XLA's GPU buffer assignment, httm_jax.kernels.lowering.compile_for_h100). params_dtype:
     the weights' storage (None: fp32, as `load_pretrained` gives them unless told a dtype). dump_dir: keep
-    XLA's dump there (buffer assignment)."""
+    XLA's dump there (buffer assignment). topology (target h100 only): compile for several H100s ("1x1x8",
+    "2x1x8") with the frames sharded over them (`frame_sharded_config`; weights replicated): every byte figure
+    is then one device's, and `collectives` says what a global-attention layer moves (`collective_summary`)."""
     import jax
     import jax.numpy as jnp
+    from jax.sharding import PartitionSpec as P
 
     from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
 
     cfg = VGGTConfig(merge=merge_config(method), dtype=dtype, enable_track=False, **overrides)
-    params = abstract_params(cfg)
+    params = abstract_params(cfg)  # the unsharded config: the params do not depend on the frame sharding
+    devices, axis = 1, "x"
+    if topology is not None:
+        from httm_jax.kernels.lowering import topology_devices
+
+        if target != "h100":
+            raise ValueError(f"topology={topology!r} needs target='h100' (the compile-only H100s)")
+        devices, axis = topology_devices(topology), "frames"
+        cfg = frame_sharded_config(cfg, frames, devices, axis)
     if params_dtype is not None:
         params = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.dtype(params_dtype)), params)
     images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
@@ -77,34 +143,42 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
 
         fn, donate = one_step_program(model)
     t0 = time.perf_counter()
-    host = {}
+    host, extra = {}, {}
     if target == "h100":
         from httm_jax.kernels.lowering import compile_for_h100
 
-        program = compile_for_h100(fn, params, images, dump_dir=dump_dir, memory_only=True, donate_argnums=donate)
+        sharded = {} if topology is None else {"topology": topology, "axis": axis, "in_specs": (None, P(None, axis))}
+        program = compile_for_h100(fn, params, images, dump_dir=dump_dir, memory_only=True, donate_argnums=donate,
+                                   **sharded)
         mem = program.memory
         arguments, outputs, temp, alias = mem["arguments"], mem["outputs"], mem["temp"], mem["alias"]
         host = {k: v for k, v in mem.items() if k.startswith("host_")}
+        if topology is not None:
+            extra = {"topology": topology, "devices": devices, "frames_per_device": frames // devices,
+                     "temporal_block": getattr(cfg.merge, "temporal_block", None),
+                     "collectives": collective_summary(program.text(), cfg, frames, height, width, method, devices)}
     elif target == "cpu":
         m = jax.jit(fn, donate_argnums=donate).lower(params, images).compile().memory_analysis()
         arguments, outputs, temp = m.argument_size_in_bytes, m.output_size_in_bytes, m.temp_size_in_bytes
         alias = m.alias_size_in_bytes
     else:
         raise ValueError(f"target={target!r}: choose cpu or h100")
+    compile_s = time.perf_counter() - t0
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))
     p_tok = 1 + cfg.num_register_tokens + (height // cfg.patch_size) * (width // cfg.patch_size)
     kept_dtype = jnp.dtype(getattr(cfg, "kept_layers_dtype", "float32"))
-    kept = len(set(cfg.output_layers())) * frames * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
+    local = frames // devices
+    kept = len(set(cfg.output_layers())) * local * p_tok * 2 * cfg.embed_dim * kept_dtype.itemsize
     kept_on_device = 0 if cfg.offload_kept_layers and target == "h100" else kept
     total = arguments + outputs + temp - alias
     return {
         "frames": frames, "method": method, "dtype": dtype, "target": target, "params_dtype": params_dtype or "float32",
         "program": "model.apply (images echo)" if echo else "return_images=False, images donated",
         "overrides": {k: str(v) for k, v in overrides.items()},
-        "weights": weights, "images": frames * height * width * 3 * 4, "arguments": arguments,
+        "weights": weights, "images": local * height * width * 3 * 4, "arguments": arguments,
         "outputs": outputs, "temp": temp, "alias": alias, "kept_layers": kept,
         "kept_layers_on_device": kept_on_device, **host, "temp_other": temp - kept_on_device, "total": total,
-        "compile_s": time.perf_counter() - t0,
+        **extra, "compile_s": compile_s,
     }
 
 
@@ -340,9 +414,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--echo", action="store_true",
                     help="measure jax.jit(model.apply) as is (images echo, nothing donated) instead of the "
                          "pipeline's program")
-    ap.add_argument("--out", default=None, help="JSON path (default: results/memory_plan_{target}.json)")
+    ap.add_argument("--topology", default=None,
+                    help="with --target h100: compile for several H100s with the frames sharded over them "
+                         "('1x1x8': 8 in one host, '2x1x8': two hosts of 8); every figure is per device")
+    ap.add_argument("--out", default=None,
+                    help="JSON path (default: results/memory_plan_{target}[_{topology}].json)")
     args = ap.parse_args(argv)
-    args.out = args.out or str(C.RESULTS / f"memory_plan_{args.target}.json")
+    if args.topology is not None and args.target != "h100":
+        ap.error("--topology needs --target h100 (the compile-only H100s)")
+    suffix = f"_{args.topology}" if args.topology else ""
+    args.out = args.out or str(C.RESULTS / f"memory_plan_{args.target}{suffix}.json")
     C.setup_jax(cache=False)
     if args.remat_check:
         res = {"remat": [remat_check(s, m, d, args.height, args.width) for s in args.frames for m in args.methods
@@ -372,7 +453,14 @@ def main(argv=None) -> dict:
               "width": args.width, "budget_gb": args.budget_gb, "model": [], "attention": [], "plan": []}
     result["target"] = args.target
     if args.target == "h100":
-        result["machine"] = ("compile-only NVIDIA H100 80GB HBM3 (jax CUDA plugin, deviceless XLA GPU compile on "
+        cards = "NVIDIA H100 80GB HBM3"
+        if args.topology:
+            from httm_jax.kernels.lowering import topology_devices
+
+            cards = (f"{topology_devices(args.topology)} {cards} (topology {args.topology}, frames sharded, "
+                     "figures per device)")
+            result["topology"] = args.topology
+        result["machine"] = (f"compile-only {cards} (jax CUDA plugin, deviceless XLA GPU compile on "
                              f"{result['machine'] or 'this CPU machine'}); no autotuning, cuDNN workspace not included")
     for chunk in chunks:
         for off in offloads:
@@ -392,12 +480,15 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
             rows = []
             for s in ([] if args.attention_only else args.frames):
                 r = model_memory(s, method, dtype, args.height, args.width, target=args.target,
-                                 params_dtype=args.params_dtype, echo=args.echo, **overrides)
+                                 params_dtype=args.params_dtype, echo=args.echo, topology=args.topology,
+                                 **overrides)
                 rows.append(r)
                 result["model"].append(r)
                 print(f"{method:8s} {dtype:8s} S={s:4d} total {r['total'] / gb:7.2f} GB  weights "
                       f"{r['weights'] / gb:5.2f}  kept {r['kept_layers'] / gb:6.2f}  temp {r['temp'] / gb:7.2f}  "
                       f"(compile {r['compile_s']:.0f} s)", flush=True)
+                if "collectives" in r:
+                    _print_collectives(r)
             if rows:
                 icpt, slope = fit(rows)
                 n = max_frames(icpt, slope, args.budget_gb * gb)
@@ -413,6 +504,21 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                       f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB; compile {a['compile_s']:.0f} s)",
                       flush=True)
             _write(result, args.out)  # after every (method, dtype): a long run keeps what it measured
+
+
+def _print_collectives(row: dict) -> None:
+    """The per-device line of a sharded row: arguments / outputs / temp, and a layer's collectives (compiled
+    HLO beside the analytic figure)."""
+    gb, c = 1e9, row["collectives"]
+    print(f"  per device ({row['devices']} devices, {row['frames_per_device']} frames each): arguments "
+          f"{row['arguments'] / gb:.2f} GB  outputs {row['outputs'] / gb:.2f} GB  temp {row['temp'] / gb:.2f} GB",
+          flush=True)
+    hlo = ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sorted(c["hlo_layer_bytes"].items())) or "none"
+    ana = c["analytic"]
+    print(f"  one layer's collectives (result bytes a device): HLO {hlo}; analytic all-gather "
+          f"{ana['all_gather_bytes'] / 1e6:.2f} MB, all-reduce {ana['all_reduce_bytes'] / 1e6:.2f} MB; received "
+          f"{c['hlo_layer_received_bytes'] / 1e6:.2f} MB (HLO) / {ana['per_device_bytes'] / 1e6:.2f} MB (analytic)",
+          flush=True)
 
 
 def _write(result: dict, path: str) -> None:
