@@ -71,7 +71,7 @@ def collective_summary(hlo_text: str, cfg, frames: int, height: int, width: int,
     largest); analytic: `comm.communication_bytes` (result bytes by kind, and what one device receives);
     other: the collectives outside the layer bodies (the camera head, XLA's resharding), counted once each,
     largest first."""
-    from httm_jax.analysis import comm
+    from httm_jax.parallel import comm
 
     groups = comm.layer_collectives(hlo_text)
     bodies, seen = [], set()
@@ -126,7 +126,7 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
     params = abstract_params(cfg)  # the unsharded config: the params do not depend on the frame sharding
     devices, axis = 1, "x"
     if topology is not None:
-        from httm_jax.kernels.lowering import topology_devices
+        from httm_jax.aot.lowering import topology_devices
 
         if target != "h100":
             raise ValueError(f"topology={topology!r} needs target='h100' (the compile-only H100s)")
@@ -455,7 +455,7 @@ def main(argv=None) -> dict:
     if args.target == "h100":
         cards = "NVIDIA H100 80GB HBM3"
         if args.topology:
-            from httm_jax.kernels.lowering import topology_devices
+            from httm_jax.aot.lowering import topology_devices
 
             cards = (f"{topology_devices(args.topology)} {cards} (topology {args.topology}, frames sharded, "
                      "figures per device)")

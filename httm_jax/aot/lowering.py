@@ -250,7 +250,7 @@ def _h100_topology(topology: str = SINGLE):
 def h100_mesh(topology: str = SINGLE, axis: str = "x") -> jax.sharding.Mesh:
     """A 1-D mesh named `axis` of the compile-only H100s of `topology` ("1x1x1": one card; "1x1x8": 8 in one
     host; "2x1x8": two hosts of 8, 16 devices), device-id order (host-major). The axis is Auto, as
-    `httm_jax.sharding.frame_mesh`'s."""
+    `httm_jax.parallel.sharding.frame_mesh`'s."""
     devices = _h100_topology(topology).devices
     return jax.sharding.Mesh(np.asarray(devices), (axis,), axis_types=(jax.sharding.AxisType.Auto,))
 

@@ -120,7 +120,7 @@ def distributed_apply(model, params, local_images, frames: int, mesh=None, *, ax
     """The frame-sharded VGGT forward pass over all processes; every process calls it with its own frames
     (`local_frames`, images [B, S_local, H, W, 3]). params: as `load_params` restores them (replicated over
     the global mesh), or on this process's devices (`httm_jax.load_pretrained`: every process fills its own
-    devices from them, see `httm_jax.sharding.replicate_params`). gather: "local" -> numpy outputs of this
+    devices from them, see `httm_jax.parallel.sharding.replicate_params`). gather: "local" -> numpy outputs of this
     process's frames (read from its own shards; an output XLA left replicated is cut along its frame axis), "all" ->
     numpy outputs of every frame on every process (one all-gather per output), "none" -> the global
     jax.Arrays, frame-sharded over all processes."""

@@ -75,7 +75,7 @@ def replicate_params(params: Any, mesh: Mesh) -> Any:
 
     The last tree it replicated is remembered while its leaves are alive: called again with the same leaves
     (a loop over batches with the params of `load_pretrained` on one device) it returns the same copies
-    instead of copying again. Over several processes (`httm_jax.distributed`) every process fills its own
+    instead of copying again. Over several processes (`httm_jax.parallel.distributed`) every process fills its own
     devices from its own copy of the params (the processes must hold the same values, as after loading one
     checkpoint); nothing moves between processes.
     """

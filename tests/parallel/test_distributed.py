@@ -75,7 +75,7 @@ def _worker(pid: int, port: int, folder: str) -> None:
         res["local_" + k] = local[k]
         res["all_" + k] = full[k]
     # HTTM across the processes, from the params load_pretrained puts on this process's first device
-    from httm_jax.checkpoint import load_pretrained
+    from httm_jax.weights.load import load_pretrained
 
     httm, own = load_pretrained(os.path.join(folder, "ckpt"),
                                 overrides=dict(HEADS, merge=_httm_merge(), dpt_frames_chunk=HTTM_CHUNK))

@@ -4,7 +4,7 @@
 ("1x1x8": 8 in one host, "2x1x8": two hosts of 8): the frames are split over a 1-D mesh of them, the weights
 replicated, and XLA's GPU pipeline turns the frame-sharded global attention's all-gathers into NCCL
 collectives. The buffer assignment (`H100Program.memory`) is one device's. Each test checks what the layer
-bodies move against `httm_jax.analysis.comm`'s analytic figure, and that one device holds its share: the
+bodies move against `httm_jax.parallel.comm`'s analytic figure, and that one device holds its share: the
 replicated weights, its frames of the images and of the outputs.
 
 FRAMES_PER_DEVICE stays within the tiny model's `dpt_frames_chunk` (8): the DPT heads' chunk loop over
@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import pytest
 from jax.sharding import PartitionSpec as P
 
-from httm_jax.analysis import comm
-from httm_jax.kernels import lowering
+from httm_jax.parallel import comm
+from httm_jax.aot import lowering
 
 _missing = lowering.deviceless_compile_missing()
 needs_plugin = pytest.mark.skipif(_missing is not None, reason=f"no H100 compile here: {_missing}")
@@ -81,11 +81,13 @@ def _shard_bytes(info) -> int:
 def test_tiny_model_compiles_frame_sharded(fixtures_dir, topology, method):
     from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
     from httm_jax.ops import HTTMConfig
-    from httm_jax.sharding import sharded_config
+    from httm_jax.parallel.sharding import sharded_config
 
     devices = lowering.topology_devices(topology)
     frames = FRAMES_PER_DEVICE * devices
-    cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False,
+    from httm_jax.weights.config import read_config
+
+    cfg = read_config(fixtures_dir / "tiny" / "config.json", enable_track=False,
                                          dtype="bfloat16", merge=None if method == "dense" else HTTMConfig())
     params = abstract_params(cfg)
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))

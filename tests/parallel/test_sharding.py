@@ -195,8 +195,8 @@ def _chunks_worker(out_path: str, checkpoint: str) -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from httm_jax import sharding as sh
-    from httm_jax.checkpoint import load_pretrained
+    from httm_jax.parallel import sharding as sh
+    from httm_jax.weights.load import load_pretrained
     from httm_jax.models.vggt import VGGT
     from httm_jax.ops.config import HTTMConfig
 
