@@ -260,8 +260,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from httm_jax import sharding as sh  # noqa: E402
-from httm_jax.analysis import comm  # noqa: E402
+from httm_jax.parallel import sharding as sh  # noqa: E402
+from httm_jax.parallel import comm  # noqa: E402
 from httm_jax.models.vggt import VGGTConfig  # noqa: E402
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig  # noqa: E402
 
