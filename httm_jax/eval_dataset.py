@@ -1,28 +1,42 @@
-"""`httm-vggt eval-dataset {7scenes,nrgbd}`: the HTTM paper's reconstruction table (FastVGGT's protocol) for
-one or more methods, scene by scene, resumable.
+"""`httm-vggt eval-dataset {7scenes,nrgbd,scannet}`: the HTTM paper's reconstruction tables (FastVGGT's
+protocols) and camera-pose metrics for one or more methods, scene by scene, resumable.
 
     from httm_jax.eval_dataset import run
     res = run("nrgbd", "data/neural_rgbd_data", "ckpt/vggt_tracker_fixed", kf=10,
               methods=["dense", "fastvggt", "httm"], out="eval/nrgbd")
+    res = run("scannet", "data/scannet", "ckpt/vggt_tracker_fixed", gt_mesh="data/scannet/scans", frames=1000,
+              num_scenes=15, methods=["dense", "httm"], out="eval/scannet")
 
-For every scene of `httm_jax.datasets.list_scenes` (read lazily, one at a time) and every method, the
-keyframes go through one forward pass (`httm_jax.pipeline`: compile_forward, run_forward, decode), and two
-rows are scored with `httm_jax.utils.protocol.protocol_metrics` against the scene's ground truth: "points"
-(the point head's world points, the paper's table) and "depth" (depth unprojected with the predicted
-cameras). Each row also records the frames, the fraction of global-attention tokens kept, the forward
-pass's seconds (compile excluded), the device's peak memory where the backend reports one, and XLA's
-memory plan of the compiled forward pass.
+For every scene (7-Scenes / NRGBD: `httm_jax.datasets.list_scenes`; ScanNet: `httm_jax.eval.scannet`, read
+lazily, one at a time) and every method, the keyframes go through one forward pass (`httm_jax.pipeline`: the
+device-memory fit check, compile_forward, run_forward, decode). Every scene's row holds:
+- "points" (the point head's world points, the paper's table) and "depth" (depth unprojected with the
+  predicted cameras), scored with `httm_jax.utils.protocol.protocol_metrics` against the scene's depth maps
+  (ScanNet: its own depth maps on the model's grid, `httm_jax.eval.scannet.gt_in_first_camera`);
+- "poses" (`httm_jax.eval.poses.pose_row`): ATE / ARE / RPE through evo, FastVGGT's variant and the corrected
+  one, and AUC@30 over all frame pairs; a trajectory.png beside the row;
+- ScanNet only, "chamfer" (`httm_jax.eval.scannet.chamfer_rows`): FastVGGT's Chamfer distance to the mesh
+  (depth with confidence >= depth_conf), FastVGGT's reference pose and the corrected one;
+- the frames, the fraction of global-attention tokens kept, the forward pass's seconds (compile excluded),
+  the device's peak memory where the backend reports one, and XLA's memory plan of the compiled forward pass.
+A row that cannot be computed records why ("<row>_not_scored") instead of a number.
 
 OUT holds:
     OUT/.httm-jax-output.json                 our marker (kind "evaluation")
     OUT/runs/<dataset>-<method>-<key>/<scene>/row.json    one finished scene, written atomically
+                                              (+ trajectory.png, the pose plot)
     OUT/results.json                          every run in OUT: per-scene rows and their means (strict JSON)
-    OUT/table.md                              the paper's layout: methods x (7 Scenes, NRGBD) x
-                                              (Acc, Acc med, Comp, Comp med, NC, NC med)
-A scene whose row.json exists with the same configuration (dataset, kf, method and merge settings,
-checkpoint, dtype, seed, point cap, protocol) is not recomputed; --force recomputes it. The key in the run
-folder's name is a hash of that configuration. The device's peak memory is the process's peak so far (JAX
-keeps no per-call peak): the table shows its largest value over a run's scenes.
+    OUT/table.md                              the paper's layout: methods x datasets x (Acc, Acc med, Comp,
+                                              Comp med, NC, NC med), then the camera poses, then ScanNet's
+                                              Chamfer table
+A scene whose row.json exists with the same configuration (dataset, kf or frames, method and merge settings,
+checkpoint, dtype, seed, point cap, depth confidence, protocol) is not recomputed; --force recomputes it.
+The key in the run folder's name is a hash of that configuration. The device's peak memory is the process's
+peak so far (JAX keeps no per-call peak): the table shows its largest value over a run's scenes.
+
+Means: over the scenes whose row was scored (the count is beside them; a mean over no scene is null). ScanNet's
+"fastvggt" means, FastVGGT's average_metrics (chamfer_distance, ate, are, rpe_rot, rpe_trans,
+inference_time_ms), are over the scenes FastVGGT's script would keep: those with a Chamfer row.
 """
 
 from __future__ import annotations
@@ -37,13 +51,17 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from httm_jax import safety
-from httm_jax.datasets import DATASETS, Scene, SceneRef, list_scenes, load_scene
+from httm_jax.datasets import DATASETS as VIEW_DATASETS, list_scenes, load_scene
+from httm_jax.eval import poses, scannet
 from httm_jax.utils import protocol
 
 METHODS = ("dense", "fastvggt", "httm")
 POINTS = ("points", "depth")          # point head; depth + predicted cameras
-PROTOCOL_VERSION = "fastvggt-7andN/1"
-DATASET_TITLES = {"7scenes": "7 Scenes", "nrgbd": "NRGBD"}
+PROTOCOL_VERSION = "fastvggt-7andN/2"
+SCANNET_PROTOCOL = "fastvggt-scannet/1"
+DATASETS = (*VIEW_DATASETS, scannet.DATASET)
+DATASET_TITLES = {"7scenes": "7 Scenes", "nrgbd": "NRGBD", "scannet": "ScanNet"}
+SCANNET_MEANS = ("chamfer_distance", "ate", "are", "rpe_rot", "rpe_trans", "inference_time_ms")
 KIND = "evaluation"
 
 
@@ -102,10 +120,20 @@ def checkpoint_id(checkpoint: str) -> str:
 
 
 def run_config(dataset: str, kf: int, m: Method, checkpoint: str, dtype: str, seed: int,
-               max_points: Optional[int] = protocol.MAX_POINTS) -> dict:
-    return {"protocol": PROTOCOL_VERSION, "dataset": dataset, "kf": kf, "method": m.name, "label": m.label,
-            "merge": _config_dict(m.merge), "checkpoint": checkpoint_id(checkpoint), "dtype": dtype, "seed": seed,
-            "max_points": max_points}
+               max_points: Optional[int] = protocol.MAX_POINTS, *, frames: int = scannet.DEFAULT_FRAMES,
+               depth_conf: float = scannet.DEPTH_CONF) -> dict:
+    """What a row depends on (its resume key): ScanNet's frames and depth confidence in place of the keyframe
+    stride."""
+    cfg = {"protocol": PROTOCOL_VERSION, "dataset": dataset, "kf": kf}
+    if dataset == scannet.DATASET:
+        cfg = {"protocol": SCANNET_PROTOCOL, "dataset": dataset, "frames": frames, "depth_conf": float(depth_conf)}
+    return {**cfg, "method": m.name, "label": m.label, "merge": _config_dict(m.merge),
+            "checkpoint": checkpoint_id(checkpoint), "dtype": dtype, "seed": seed, "max_points": max_points}
+
+
+def setting_label(cfg: dict) -> str:
+    """How a run's sampling reads in the tables: "kf 10" or "1000 frames"."""
+    return f"{cfg['frames']} frames" if "frames" in cfg else f"kf {cfg['kf']}"
 
 
 def run_key(cfg: dict) -> str:
@@ -157,15 +185,26 @@ def read_row(out: pathlib.Path, key: str, scene: str, cfg: dict) -> Optional[dic
     return row if row.get("config") == cfg and row.get("scene") == scene else None
 
 
-def write_row(out: pathlib.Path, key: str, row: dict) -> None:
+def write_row(out: pathlib.Path, key: str, row: dict, trajectories: Optional[dict] = None) -> None:
+    """row.json (and trajectory.png of `trajectories`, poses.plot_trajectories) into the scene's folder."""
     dst = out / "runs" / key / _slug(row["scene"])
     with safety.atomic_dir(dst, kind=KIND, force=True, marker=True) as tmp:
         (tmp / "row.json").write_text(safety.dumps_strict(row, indent=1) + "\n")
+        if trajectories:
+            poses.plot_trajectories(tmp / "trajectory.png", trajectories,
+                                    f"{row['scene']} · {row['config']['label']} · {row['frames']} frames")
+
+
+def _means(rows: list[dict]) -> tuple[dict, int]:
+    """(protocol.mean_row of rows, how many), {} / 0 for none."""
+    return protocol.mean_row(rows), len(rows)
 
 
 def collect(out: pathlib.Path) -> list[dict]:
     """Every run stored in OUT: [{"key", "config", "num_scenes", "scenes": [rows], "mean": {points: row,
-    depth: row, seconds, frames}, "peak_memory_bytes": the largest over the scenes or None}]."""
+    depth: row, poses: {fastvggt, corrected, pairs}, seconds, frames, tokens_kept, and for ScanNet chamfer:
+    {fastvggt, corrected} and fastvggt_scannet: FastVGGT's averages}, "scored": {row: scenes it is the mean
+    of}, "peak_memory_bytes": the largest over the scenes or None}]."""
     runs = []
     base = out / "runs"
     for d in sorted(base.iterdir()) if base.is_dir() else []:
@@ -179,26 +218,38 @@ def collect(out: pathlib.Path) -> list[dict]:
             continue
         cfg = rows[0]["config"]
         rows = [r for r in rows if r.get("config") == cfg]
-        entry = {"key": d.name, "config": cfg, "num_scenes": len(rows), "scenes": [], "mean": {}}
+        entry = {"key": d.name, "config": cfg, "num_scenes": len(rows), "scenes": [], "mean": {}, "scored": {}}
         for r in rows:
             entry["scenes"].append({k: v for k, v in r.items() if k != "config"})
-        entry["scored"] = {}
         for kind in POINTS:
-            metric_rows = [dict(r[kind], frames=r["frames"], seconds=r["seconds"]) for r in rows if kind in r]
-            entry["mean"][kind] = protocol.mean_row(metric_rows)
-            entry["scored"][kind] = len(metric_rows)        # scenes whose `kind` row was scored
+            entry["mean"][kind], entry["scored"][kind] = _means(
+                [dict(r[kind], frames=r["frames"], seconds=r["seconds"]) for r in rows if kind in r])
+        posed = [r for r in rows if "poses" in r]
+        entry["mean"]["poses"] = {v: _means([r["poses"][v] for r in posed])[0] for v in (*poses.VARIANTS, "pairs")}
+        entry["scored"]["poses"] = len(posed)
+        if cfg["dataset"] == scannet.DATASET:
+            scored = [r for r in rows if "chamfer" in r]
+            entry["mean"]["chamfer"] = {v: _means([r["chamfer"][v] for r in scored])[0] for v in poses.VARIANTS}
+            entry["scored"]["chamfer"] = len(scored)
+            # FastVGGT's average_metrics: its script keeps only the scenes with a Chamfer row
+            kept = [dict(chamfer_distance=r["chamfer"]["fastvggt"]["chamfer_distance"], **r["poses"]["fastvggt"],
+                         inference_time_ms=1000.0 * r["seconds"]) for r in scored if "poses" in r]
+            entry["mean"]["fastvggt_scannet"] = {k: v for k, v in _means(kept)[0].items() if k in SCANNET_MEANS}
+            entry["scored"]["fastvggt_scannet"] = len(kept)
         for k in ("seconds", "frames"):
             entry["mean"][k] = float(np.mean([r[k] for r in rows]))
+        entry["mean"]["tokens_kept"] = {k: float(np.mean([r["tokens_kept"][k] for r in rows])) for k in ("q", "kv")}
         peaks = [r["peak_memory_bytes"] for r in rows if isinstance(r.get("peak_memory_bytes"), int)]
         entry["peak_memory_bytes"] = max(peaks) if peaks else None
         runs.append(entry)
     return runs
 
 
-def table_markdown(runs: list[dict]) -> str:
-    """The paper's layout: one row per (method, points), the datasets side by side, each with Acc / Acc med /
-    Comp / Comp med / NC / NC med (means over the scenes done), then per dataset the scenes done, the mean
-    seconds of a forward pass and the peak device memory."""
+def _num(v, fmt: str = ".3f") -> str:
+    return format(v, fmt) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
+
+
+def _reconstruction_table(runs: list[dict]) -> list[str]:
     datasets = [d for d in DATASETS if any(r["config"]["dataset"] == d for r in runs)]
     groups: dict[str, dict] = {}
     for r in runs:
@@ -207,21 +258,76 @@ def table_markdown(runs: list[dict]) -> str:
             if not r["mean"].get(kind):
                 continue
             label = f"{c['label']} · {'point head' if kind == 'points' else 'depth + cameras'}"
-            label += f" · kf {c['kf']} · {c['dtype']}"
+            label += f" · {setting_label(c)} · {c['dtype']}"
             groups.setdefault(label, {})[c["dataset"]] = (r["mean"][kind], r["scored"][kind], r)
     head = "| Method | " + " | ".join(f"{DATASET_TITLES[d]} {protocol.ROW_LABELS[k]}" for d in datasets
-                                     for k in protocol.ROW_KEYS) + " | scenes | s / scene | peak GB |"
-    lines = [head, "|" + "---|" * (2 + len(datasets) * len(protocol.ROW_KEYS) + 2)]
+                                     for k in protocol.ROW_KEYS) + " | scenes | s / scene | kept q / kv | peak GB |"
+    lines = [head, "|" + "---|" * (2 + len(datasets) * len(protocol.ROW_KEYS) + 3)]
     for label, per in groups.items():
         cells = []
         for d in datasets:
             vals = per.get(d, ({}, 0, {}))[0]
-            cells += [f"{vals[k]:.3f}" if isinstance(vals.get(k), float) else "-" for k in protocol.ROW_KEYS]
+            cells += [_num(vals.get(k)) for k in protocol.ROW_KEYS]
         scenes = " / ".join(str(per[d][1]) if d in per else "-" for d in datasets)
         secs = " / ".join(f"{per[d][2]['mean']['seconds']:.2f}" if d in per else "-" for d in datasets)
+        kept = " / ".join("{q:.2f} / {kv:.2f}".format(**per[d][2]["mean"]["tokens_kept"]) if d in per else "-"
+                          for d in datasets)
         mem = " / ".join(f"{per[d][2]['peak_memory_bytes'] / 1e9:.1f}"
                          if d in per and per[d][2].get("peak_memory_bytes") else "-" for d in datasets)
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {scenes} | {secs} | {mem} |")
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {scenes} | {secs} | {kept} | {mem} |")
+    return lines
+
+
+def _pose_table(runs: list[dict]) -> list[str]:
+    lines = ["| Method | Dataset | Variant | " + " | ".join(poses.FIGURE_LABELS[k] for k in poses.FIGURES)
+             + " | AUC@30 | scenes |", "|" + "---|" * (3 + len(poses.FIGURES) + 2)]
+    for r in runs:
+        c, m = r["config"], r["mean"].get("poses", {})
+        if not r["scored"].get("poses"):
+            continue
+        for v in poses.VARIANTS:
+            auc = _num(m["pairs"].get("AUC@30")) if v == "corrected" else "(same)"
+            lines.append(f"| {c['label']} · {setting_label(c)} · {c['dtype']} | {DATASET_TITLES[c['dataset']]} | "
+                         f"{poses.VARIANT_LABELS[v]} | " + " | ".join(_num(m[v].get(k)) for k in poses.FIGURES)
+                         + f" | {auc} | {r['scored']['poses']} |")
+    return lines
+
+
+def _scannet_table(runs: list[dict]) -> list[str]:
+    lines = ["| Method | Frames | Variant | CD | Acc | Comp | ATE | ARE (deg) | RPE rot | RPE trans | ms / scene "
+             "| kept q / kv | scenes |", "|" + "---|" * 13]
+    for r in runs:
+        c = r["config"]
+        if c["dataset"] != scannet.DATASET:
+            continue
+        m = r["mean"]
+        for v in poses.VARIANTS:
+            ch = m["chamfer"][v]
+            ps = m["fastvggt_scannet"] if v == "fastvggt" else m["poses"][v]
+            sc = r["scored"]
+            n = sc["fastvggt_scannet"] if v == "fastvggt" else f"{sc['chamfer']} / {sc['poses']}"
+            ms = m["fastvggt_scannet"].get("inference_time_ms") if v == "fastvggt" else 1000.0 * m["seconds"]
+            lines.append(f"| {c['label']} · {c['dtype']} | {c['frames']} | {poses.VARIANT_LABELS[v]} | "
+                         + " | ".join(_num(ch.get(k)) for k in ("chamfer_distance", "acc", "comp"))
+                         + " | " + " | ".join(_num(ps.get(k)) for k in poses.FIGURES)
+                         + f" | {_num(ms, '.0f')} | " + "{q:.2f} / {kv:.2f}".format(**m["tokens_kept"]) + f" | {n} |")
+    return lines
+
+
+def table_markdown(runs: list[dict]) -> str:
+    """The paper's layout: one row per (method, points), the datasets side by side, each with Acc / Acc med /
+    Comp / Comp med / NC / NC med (means over the scenes done), then per dataset the scenes done, the mean
+    seconds of a forward pass, the tokens kept and the peak device memory. Then the camera poses (both
+    variants, AUC@30) and, with ScanNet runs, FastVGGT's ScanNet table (Chamfer distance to the mesh, its
+    pose figures, ms per scene)."""
+    lines = _reconstruction_table(runs)
+    pose_lines = _pose_table(runs)
+    if len(pose_lines) > 2:
+        lines += ["", "Camera poses (ATE / ARE / RPE: RMSE after evo's Sim(3) alignment; AUC@30 over all frame "
+                  "pairs, no alignment):", "", *pose_lines]
+    if any(r["config"]["dataset"] == scannet.DATASET for r in runs):
+        lines += ["", "ScanNet, FastVGGT's protocol (CD = Acc + Comp to the mesh, clipped at 0.5, 5 cm voxels; "
+                  "scenes: FastVGGT's set, or chamfer / poses scored):", "", *_scannet_table(runs)]
     return "\n".join(lines) + "\n"
 
 
@@ -253,14 +359,17 @@ def _plan_bytes(compiled) -> Optional[int]:
         return None
 
 
-def evaluate_scene(scene: Scene, config, params, m: Method, *, seed: int = 0,
-                   max_points: Optional[int] = protocol.MAX_POINTS) -> dict:
-    """One forward pass of `config` (merge set to m.merge) on the scene's keyframes and both rows."""
+def forward(frames, config, params, m: Method) -> tuple[Any, dict]:
+    """One forward pass of `config` (merge set to m.merge) on httm_jax.pipeline.Frames -> (Reconstruction,
+    {tokens_kept, seconds, compile_seconds, peak_memory_bytes, memory_plan_bytes}). The device-memory fit
+    check runs first (httm_jax.device_memory.check_fits: a DeviceMemoryError naming the fix when the frames
+    do not fit one device)."""
     from httm_jax import pipeline
+    from httm_jax.device_memory import check_fits
 
     config = dataclasses.replace(config, merge=m.merge, enable_track=False)
-    frames = pipeline.frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in scene.frame_ids])
     batch = frames.images[None]
+    check_fits(config, params, batch.shape[1], batch.shape[2], batch.shape[3])
     t0 = time.perf_counter()
     compiled = pipeline.compile_forward(config, params, batch)
     compile_s = time.perf_counter() - t0
@@ -269,30 +378,98 @@ def evaluate_scene(scene: Scene, config, params, m: Method, *, seed: int = 0,
     seconds = time.perf_counter() - t0
     rec = pipeline.decode(outputs, frames)
     del outputs
-    valid = scene.depth > 0
-    row: dict[str, Any] = {
-        "scene": scene.ref.name, "frames": scene.num_frames, "frames_in_sequence": scene.ref.num_files,
-        "stride": scene.ref.stride, "skipped_frames": list(scene.skipped),
-        "tokens_kept": tokens_kept(m, scene.num_frames, (batch.shape[2] // config.patch_size,
-                                                         batch.shape[3] // config.patch_size)),
-        "seconds": seconds, "compile_seconds": compile_s,
-        "peak_memory_bytes": _device_peak_bytes(), "memory_plan_bytes": _plan_bytes(compiled),
-    }
+    patch_hw = (batch.shape[2] // config.patch_size, batch.shape[3] // config.patch_size)
+    return rec, {"tokens_kept": tokens_kept(m, batch.shape[1], patch_hw), "seconds": seconds,
+                 "compile_seconds": compile_s, "peak_memory_bytes": _device_peak_bytes(),
+                 "memory_plan_bytes": _plan_bytes(compiled)}
+
+
+def score_points(row: dict, rec, gt: np.ndarray, valid: np.ndarray, frame_ids: Sequence, *, seed: int,
+                 max_points: Optional[int]) -> None:
+    """The "points" and "depth" rows (httm_jax.utils.protocol) into `row`, or "<kind>_not_scored" with the
+    reason. gt: [S, H, W, 3] in the first frame's camera, valid [S, H, W]."""
     for kind, pts in (("points", rec.world_points), ("depth", rec.world_points_from_depth)):
         if not np.all(np.isfinite(pts[valid])):
             # e.g. depth + cameras of a frame whose predicted camera is unusable (pipeline.decode leaves its
             # depth points NaN): that row is not scored, and says why, rather than scored on part of the frames
-            bad = [int(scene.frame_ids[i]) for i in range(pts.shape[0])
-                   if not np.all(np.isfinite(pts[i][valid[i]]))]
+            bad = [frame_ids[i] for i in range(pts.shape[0]) if not np.all(np.isfinite(pts[i][valid[i]]))]
             row[f"{kind}_not_scored"] = (f"non-finite {kind} points at valid pixels of frame(s) {bad[:8]}"
                                          + (" (their predicted cameras are unusable)" if kind == "depth" else ""))
             continue
-        row[kind] = protocol.view_metrics(pts, scene.depth, scene.intrinsics, scene.cam_to_world, seed=seed,
-                                          max_points=max_points)
+        try:
+            row[kind] = protocol.protocol_metrics(pts, gt, valid, seed=seed, max_points=max_points)
+        except ValueError as e:
+            row[f"{kind}_not_scored"] = str(e)
+
+
+def score_poses(row: dict, rec, cam_to_world: np.ndarray, frame_ids: Sequence, reference_c2w=None
+                ) -> Optional[dict]:
+    """The "poses" row (httm_jax.eval.poses.pose_row) into `row` -> the trajectories for the plot, or None
+    with "poses_not_scored" and the reason."""
+    try:
+        row["poses"], traj = poses.pose_row(rec.extrinsics, cam_to_world, reference_c2w,
+                                            [int(i) for i in frame_ids])
+    except ValueError as e:
+        row["poses_not_scored"] = str(e)
+        return None
+    return traj
+
+
+def evaluate_scene(scene, config, params, m: Method, *, seed: int = 0,
+                   max_points: Optional[int] = protocol.MAX_POINTS,
+                   depth_conf: float = scannet.DEPTH_CONF) -> tuple[dict, Optional[dict]]:
+    """One forward pass on the scene's keyframes (a datasets.Scene or a scannet.Scene) and its rows (module
+    docstring) -> (row, the trajectories for the plot or None)."""
+    from httm_jax import pipeline
+
+    if isinstance(scene, scannet.Scene):
+        frames, ids = scene.frames, list(scene.frame_ids)
+    else:
+        ids = list(scene.frame_ids)
+        frames = pipeline.frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in ids])
+    rec, info = forward(frames, config, params, m)
+    row: dict[str, Any] = {"scene": scene.ref.name, "frames": scene.num_frames}
+    if isinstance(scene, scannet.Scene):
+        row.update(frames_in_sequence=scene.counts["usable"], images=scene.counts["images"],
+                   step=scene.counts["step"], invalid_poses=scene.counts["invalid_poses"],
+                   first_frame_id=ids[0], reference_id=scene.reference_id, **info)
+        try:
+            gt, valid = scannet.gt_in_first_camera(scene)
+        except scannet.NotScored as e:
+            for kind in POINTS:
+                row[f"{kind}_not_scored"] = str(e)
+        else:
+            score_points(row, rec, gt, valid, ids, seed=seed, max_points=max_points)
+            del gt, valid
+        traj = score_poses(row, rec, scene.cam_to_world, ids, scene.reference_c2w)
+        try:
+            row["chamfer"] = scannet.chamfer_rows(scene, rec.world_points_from_depth, rec.depth_conf, depth_conf)
+        except scannet.NotScored as e:
+            row["chamfer_not_scored"] = str(e)
+        if not any(k in row for k in (*POINTS, "poses", "chamfer")):
+            raise ValueError(f"{scene.ref.name}: nothing of the {m.label} prediction could be scored: "
+                             f"{row.get('chamfer_not_scored')}; {row.get('poses_not_scored')}")
+        return row, traj
+    row.update(frames_in_sequence=scene.ref.num_files, stride=scene.ref.stride, skipped_frames=list(scene.skipped),
+               **info)
+    gt, valid = protocol.points_in_first_camera(scene.depth, scene.intrinsics, scene.cam_to_world)
+    score_points(row, rec, gt, valid, [int(i) for i in ids], seed=seed, max_points=max_points)
     if not any(kind in row for kind in POINTS):
         raise ValueError(f"{scene.ref.name}: the {m.label} prediction holds non-finite points at valid pixels "
                          f"in both rows ({row['points_not_scored']}); nothing is reported")
-    return row
+    traj = score_poses(row, rec, scene.cam_to_world, ids)
+    return row, traj
+
+
+def _scene_log(row: dict, label: str) -> str:
+    scored = [f"{'point head' if k == 'points' else 'depth + cameras'} Acc {row[k]['acc']:.4f} Comp "
+              f"{row[k]['comp']:.4f} NC {row[k]['nc']:.3f}" for k in POINTS if k in row]
+    if "poses" in row:
+        c = row["poses"]["corrected"]
+        scored.append(f"ATE {c['ate']:.4f} ARE {c['are']:.2f} AUC@30 {row['poses']['pairs']['AUC@30']:.3f}")
+    if "chamfer" in row:
+        scored.append(f"CD {row['chamfer']['fastvggt']['chamfer_distance']:.4f}")
+    return f"{row['scene']} [{label}]: {row['frames']} frames, {row['seconds']:.2f} s; " + "; ".join(scored)
 
 
 # ---------------------------------------------------------------- the command
@@ -320,26 +497,42 @@ def load_model(checkpoint: str, dtype: str):
 def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequence[str] = ("httm",),
         q: float = 0.2, kv: float = 0.3, scenes: Optional[Sequence[str]] = None, dtype: str = "auto",
         seed: int = 0, force: bool = False, max_points: Optional[int] = protocol.MAX_POINTS,
+        gt_mesh=None, frames: int = scannet.DEFAULT_FRAMES, num_scenes: int = scannet.DEFAULT_NUM_SCENES,
+        min_scene_frames: Optional[int] = None, depth_conf: float = scannet.DEPTH_CONF,
         log: Callable[[str], None] = print, model=None) -> dict:
     """Evaluate every selected scene with every method (module docstring) -> the summary of OUT.
 
+    kf: the keyframe stride (7-Scenes, NRGBD). ScanNet (httm_jax.eval.scannet): gt_mesh (the scans folder),
+    frames per scene, num_scenes sampled (scenes: names instead), min_scene_frames, depth_conf (its Chamfer).
     model: (config, params) already loaded (tests; None: load `checkpoint`).
     """
     protocol.require_libraries()
+    poses.require_evo()
     if dataset not in DATASETS:
         raise ValueError(f"dataset {dataset!r} is unknown: choose one of {', '.join(DATASETS)}")
     ms = [method(name, q, kv) for name in dict.fromkeys(methods)]
-    refs: list[SceneRef] = list_scenes(dataset, root, kf, scenes)
+    is_scannet = dataset == scannet.DATASET
+    if is_scannet:
+        scannet.select_frames([], [], frames)                  # frames >= 2, before any file is read
+        if not np.isfinite(depth_conf):
+            raise ValueError(f"--depth-conf {depth_conf} must be a finite number")
+        refs = scannet.list_scenes(root, gt_mesh, num_scenes, scenes, min_scene_frames)
+    else:
+        refs = list_scenes(dataset, root, kf, scenes)
     if not refs:
         raise ValueError(f"no {dataset} test scenes found in {root}")
-    out_real, root_real = pathlib.Path(out).resolve(), pathlib.Path(root).resolve()
-    if out_real == root_real or root_real in out_real.parents:
-        raise safety.UnsafeOutputError(f"--out {out} lies inside --root {root}, where every folder is read as a "
-                                       "scene: choose a folder outside the dataset")
+    out_real = pathlib.Path(out).resolve()
+    for flag, folder in (("--root", root), ("--gt-mesh", gt_mesh if is_scannet else None)):
+        real = pathlib.Path(folder).resolve() if folder is not None else None
+        if real is not None and (out_real == real or real in out_real.parents):
+            raise safety.UnsafeOutputError(f"--out {out} lies inside {flag} {folder}, where every folder is read as "
+                                           "a scene: choose a folder outside the dataset")
     out = pathlib.Path(out)
-    resumed = check_out(out, inputs=[root, *([checkpoint] if pathlib.Path(checkpoint).exists() else [])])
+    inputs = [root, *([gt_mesh] if is_scannet else []), *([checkpoint] if pathlib.Path(checkpoint).exists() else [])]
+    resumed = check_out(out, inputs=inputs)
     dtype = resolve_dtype(dtype)
-    cfgs = [(m, run_config(dataset, kf, m, checkpoint, dtype, seed, max_points)) for m in ms]
+    cfgs = [(m, run_config(dataset, kf, m, checkpoint, dtype, seed, max_points, frames=frames, depth_conf=depth_conf))
+            for m in ms]
     todo = {(m.name, r.name) for m, c in cfgs for r in refs
             if force or not resumed or read_row(out, run_key(c), r.name, c) is None}
     log(f"{dataset}: {len(refs)} scene(s) x {len(ms)} method(s), {len(todo)} to run "
@@ -348,22 +541,29 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         model = load_model(checkpoint, dtype)
     if not resumed:
         create_out(out)
+    warn = lambda msg: log(f"warning: {msg}")  # noqa: E731
     try:
         for ref in refs:
             pending = [(m, c) for m, c in cfgs if (m.name, ref.name) in todo]
             if not pending:
                 continue
-            scene = load_scene(ref, warn=lambda msg: log(f"warning: {msg}"))
+            if is_scannet:
+                try:
+                    scene = scannet.load_scene(ref, frames, warn=warn)
+                except scannet.SceneSkipped as e:
+                    warn(f"{e}: scene skipped")
+                    continue
+            else:
+                scene = load_scene(ref, warn=warn)
             for m, c in pending:
-                row = evaluate_scene(scene, model[0], model[1], m, seed=seed, max_points=max_points)
+                row, traj = evaluate_scene(scene, model[0], model[1], m, seed=seed, max_points=max_points,
+                                           depth_conf=depth_conf)
                 row["config"] = c
-                write_row(out, run_key(c), row)
-                scored = [f"{'point head' if k == 'points' else 'depth + cameras'} Acc {row[k]['acc']:.4f} Comp "
-                          f"{row[k]['comp']:.4f} NC {row[k]['nc']:.3f}" for k in POINTS if k in row]
-                log(f"{ref.name} [{m.label}]: {row['frames']} frames, {row['seconds']:.2f} s; " + "; ".join(scored))
-                for k in POINTS:
+                write_row(out, run_key(c), row, traj)
+                log(_scene_log(row, m.label))
+                for k in (*POINTS, "poses", "chamfer"):
                     if f"{k}_not_scored" in row:
-                        log(f"warning: {ref.name} [{m.label}]: {k} row not scored: {row[f'{k}_not_scored']}")
+                        warn(f"{ref.name} [{m.label}]: {k} row not scored: {row[f'{k}_not_scored']}")
             del scene
             write_summary(out)
     except BaseException:

@@ -1,0 +1,1 @@
+"""Evaluation of reconstructions against public datasets: loaders, protocols and their metrics."""
