@@ -24,11 +24,12 @@ def rot_y(a: float) -> np.ndarray:
 
 
 def pose(i: int) -> np.ndarray:
-    """Camera-to-world (OpenCV axes) of frame i: inside the room, turning and moving a little."""
+    """Camera-to-world (OpenCV axes) of frame i: inside the room, turning and moving a little (the centres
+    not on one line, which the Sim(3) fit of the pose metrics needs)."""
     m = np.eye(4)
     m[:3, :3] = rot_y(0.04 * i) @ np.array([[1, 0, 0], [0, np.cos(0.05), -np.sin(0.05)],
                                              [0, np.sin(0.05), np.cos(0.05)]])
-    m[:3, 3] = [0.08 * i - 0.3, 0.1, -0.4 + 0.03 * i]
+    m[:3, 3] = [0.08 * i - 0.3, 0.1 + 0.02 * (i % 3), -0.4 + 0.03 * i]
     return m
 
 
@@ -299,9 +300,15 @@ def test_eval_dataset_end_to_end_resumes(nrgbd, seven, tiny_checkpoint, tmp_path
         assert all(np.isfinite(row["depth"][k]) for k in protocol.ROW_KEYS)
     else:
         assert "cameras are unusable" in row["depth_not_scored"]
-        assert runs["httm"]["scored"] == {"points": 1, "depth": 0}
+        assert runs["httm"]["scored"] == {"points": 1, "depth": 0, "poses": 1}
+    # camera poses through evo, both variants, and the trajectory plot beside the row
+    assert set(row["poses"]) == {"fastvggt", "corrected", "pairs"}
+    assert all(np.isfinite(row["poses"]["corrected"][k]) for k in ("ate", "are", "rpe_rot", "rpe_trans"))
+    assert 0.0 <= row["poses"]["pairs"]["AUC@30"] <= 1.0 and runs["httm"]["scored"]["poses"] == 1
+    assert len(list(out.glob("runs/nrgbd-httm-*/kitchen/trajectory.png"))) == 1
     table = (out / "table.md").read_text()
     assert "| HTTM (q 0.2, kv 0.3) · point head" in table and "NRGBD Acc med" in table
+    assert "Camera poses" in table and "corrected (camera-to-world)" in table
     printed = capsys.readouterr().out
     assert "VGGT · point head" in printed
 
