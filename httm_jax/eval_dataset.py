@@ -455,8 +455,9 @@ def evaluate_scene(scene, config, params, m: Method, *, seed: int = 0,
     gt, valid = protocol.points_in_first_camera(scene.depth, scene.intrinsics, scene.cam_to_world)
     score_points(row, rec, gt, valid, [int(i) for i in ids], seed=seed, max_points=max_points)
     if not any(kind in row for kind in POINTS):
-        raise ValueError(f"{scene.ref.name}: the {m.label} prediction holds non-finite points at valid pixels "
-                         f"in both rows ({row['points_not_scored']}); nothing is reported")
+        raise ValueError(f"{scene.ref.name}: neither row of the {m.label} prediction can be scored (point head: "
+                         f"{row['points_not_scored']}; depth + cameras: {row['depth_not_scored']}); nothing is "
+                         "reported")
     traj = score_poses(row, rec, scene.cam_to_world, ids)
     return row, traj
 
