@@ -6,6 +6,7 @@
     httm-vggt view DIR
     httm-vggt eval PRED GT [--protocol sim3|fastvggt]
     httm-vggt eval-dataset {7scenes,nrgbd} --root DIR --checkpoint CKPT --out DIR [--method dense fastvggt httm]
+    httm-vggt eval-dataset scannet --root DIR --gt-mesh SCANS --frames 500|1000 --checkpoint CKPT --out DIR
     httm-vggt bench [--frames 8,16,32]
     httm-vggt study FRAMES_DIR [--checkpoint CKPT] --grid q=0.1,0.15,0.2 kv=0.2,0.25,0.3 [--options ...]
 
