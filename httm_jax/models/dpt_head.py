@@ -14,7 +14,6 @@ Submodules are named after the checkpoint keys (`norm`, `projects_N`, `resize_la
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Mapping
 
 import flax.linen as nn
@@ -27,6 +26,7 @@ from httm_jax.models.kept import KeptLayers
 from httm_jax.ops.config import check_int
 from httm_jax.ops.sharded import varying_like
 from httm_jax.models.resize import resize_bilinear_align_corners
+from httm_jax.utils.chunks import chunk_start, num_chunks
 
 ACTIVATIONS = ("norm_exp", "norm", "exp", "relu", "inv_log", "xy_inv_log", "sigmoid", "linear")
 CONF_ACTIVATIONS = ("expp1", "expp0", "sigmoid")
@@ -387,7 +387,7 @@ class DPTHead(nn.Module):
             frames_chunk = n_frames
         _check_pos_int_arg("frames_chunk", frames_chunk)
         chunk = min(int(frames_chunk), n_frames)
-        n_steps = math.ceil(n_frames / chunk)
+        n_steps = num_chunks(n_frames, chunk)
         if kept is not None:  # the chunks are read from the buffer (the whole sequence: one chunk)
             read = lambda start, n: tuple(kept.frames(i, start, n) for i in cfg.intermediate_layer_idx)  # noqa: E731
             source = jax.tree_util.tree_leaves(kept)[0]
@@ -406,14 +406,14 @@ class DPTHead(nn.Module):
         read(start, n) -> the 4 layers' frames start .. start + n - 1, each [n, P, dim_in]; source: an array
         they are read from (its dtype is theirs; inside shard_map, the output buffers vary as it does).
 
-        Step i covers frames [start, start + chunk) with start = min(i * chunk, F - chunk): the ragged last
-        chunk overlaps the previous one instead of being padded, and writes identical values on the overlap,
-        so neither the inputs are padded nor the outputs sliced (no copies of the full-resolution result).
+        Chunks follow utils.chunks' rule: the ragged last chunk overlaps the previous one instead of being
+        padded and writes identical values on the overlap, so neither the inputs are padded nor the outputs
+        sliced (no copies of the full-resolution result).
         """
         psi = patch_start_idx
 
         def body(mdl, bufs, step):
-            start = jnp.minimum(step * chunk, n_frames - chunk)
+            start = chunk_start(step, n_frames, chunk)
             part = tuple(t[:, psi:] for t in read(start, chunk))
             outs = mdl._frames(part, height, width)
             bufs = tuple(jax.lax.dynamic_update_slice_in_dim(buf, o.astype(buf.dtype), start, axis=0)

@@ -18,6 +18,7 @@ import flax.linen as nn
 
 from httm_jax.models.rope import apply_rope_2d, rope_tables
 from httm_jax.ops.attention import dense_attention
+from httm_jax.utils.chunks import chunk_start, num_chunks
 
 Array = jax.Array
 
@@ -166,18 +167,18 @@ def token_chunked(module: nn.Module, x: Array, chunk: Optional[int], out_feature
     """module(x) for a per-token module (an Mlp), `chunk` tokens at a time. x [..., T, C] -> [..., T,
     out_features] in `dtype` (the module's output channels and dtype).
 
-    The tokens of all leading dims are flattened; step i covers [start, start + chunk) with start =
-    min(i * chunk, N - chunk), so the ragged last step overlaps the previous one (identical values: the module
-    is per token) and nothing is padded or sliced. Only one chunk's hidden activations are live ([chunk, 4C]
+    The tokens of all leading dims are flattened and run in chunks by utils.chunks' rule (the ragged last step
+    overlaps the previous one: identical values, the module is per token; nothing is padded or sliced). Only one chunk's hidden activations are live ([chunk, 4C]
     for the MLP instead of [N, 4C]: 17 MB a frame in fp32 at 518x392). chunk None or >= N: one call."""
     lead, c = x.shape[:-1], x.shape[-1]
     n = math.prod(lead)
     if chunk is None or chunk >= n:
         return module(x)
     flat = x.reshape(n, c)
-    steps = -(-n // chunk)
+    steps = num_chunks(n, chunk)
+
     def body(mdl, out, i):
-        start = jnp.minimum(i * chunk, n - chunk)
+        start = chunk_start(i, n, chunk)
         part = mdl(jax.lax.dynamic_slice_in_dim(flat, start, chunk, axis=0))
         return jax.lax.dynamic_update_slice_in_dim(out, part.astype(out.dtype), start, axis=0), None
 

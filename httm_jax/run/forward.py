@@ -9,6 +9,8 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from httm_jax.utils.chunks import chunk_starts, num_chunks
+
 
 def runs_in_steps(config, num_frames: int) -> bool:
     """The rule for running the forward pass in steps (StagedForward): the sequence needs more than one DPT chunk,
@@ -75,8 +77,8 @@ class StagedForward:
     """VGGT(config)'s forward pass run as its own steps (`VGGT.aggregate`, `VGGT.camera`, `VGGT.depth` /
     `VGGT.points`), each compiled separately, so that a long sequence reports where it is: the aggregator, the
     camera head, then the depth and point heads `config.dpt_frames_chunk` frames at a time. Same outputs as
-    VGGT(config).apply(..., return_images=False) (the DPT heads see every frame on its own; the ragged last chunk overlaps the previous
-    one instead of being padded, as DPTHead._chunked does).
+    VGGT(config).apply(..., return_images=False): the DPT heads see every frame on its own, and the chunks
+    follow utils.chunks as DPTHead._chunked's do (the ragged last one overlaps the previous one).
 
         staged = StagedForward(config, params, batch)      # compiles every step
         out = staged(params, batch, on_step=lambda stage, done, total: ...)
@@ -122,7 +124,7 @@ class StagedForward:
 
     def steps(self) -> int:
         """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head."""
-        n_chunks = -(-self.num_frames // self.chunk)
+        n_chunks = num_chunks(self.num_frames, self.chunk)
         return 1 + int(self.config.enable_camera) + n_chunks * len(self._heads)
 
     def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
@@ -147,7 +149,7 @@ class StagedForward:
             out["pose_enc"] = jax.block_until_ready(poses[-1])
             step("camera head")
         s, chunk = self.num_frames, self.chunk
-        starts = [min(i * chunk, s - chunk) for i in range(-(-s // chunk))]
+        starts = chunk_starts(s, chunk)
         for name, (fn, keys, layers) in self._heads.items():
             parts = []
             for k, a in enumerate(starts):
