@@ -22,7 +22,7 @@ and needs the reference sources: --refs DIR (default $HTTM_REFS) holding
 vggt/ (facebookresearch/vggt), FastVGGT/ (mystorm16/FastVGGT) and optionally stubs/ (a torchvision stand-in).
 
 `--smoke` runs every item that does not need a GPU on CPU with the tiny config (tests/fixtures/tiny) and tiny
-shapes, the Pallas kernels in interpret mode: tests/pipeline/test_gpu_check.py runs it, so a renamed argument or
+shapes, the Pallas kernels in interpret mode: tests/benchmarks/test_gpu_check.py runs it, so a renamed argument or
 import fails the test suite, not the GPU run.
 
 OUT_DIR/gpu_check.json, by field:

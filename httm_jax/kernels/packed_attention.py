@@ -72,7 +72,7 @@ def _kernel(heads_ref, used_ref, q_ref, k_ref, v_ref, bias_ref, o_ref, *, num_he
 
 # (num_warps, num_stages) per query dtype: an fp32 tile at 4 warps needs more than the 255 registers a thread
 # of an H100 (its fp32 dots are IEEE FMAs at precision HIGHEST) and spills; 8 warps in one stage hold it in
-# ~212 (tests/kernels/test_h100_compile.py compiles both for sm_90a).
+# ~212 (tests/aot/test_h100_compile.py compiles both for sm_90a).
 _LAUNCH = {jnp.dtype(jnp.float32): (8, 1)}
 _DEFAULT_LAUNCH = (4, 2)
 

@@ -1,6 +1,6 @@
 """`httm-vggt` end to end with the tiny model (tests/fixtures/tiny) on the bundled sample frames, every bad
 input, eval on a reconstruction's own geometry, and the bench argument checks (failure behaviour:
-tests/pipeline/test_faults.py; the parser and the shared options: tests/cli/test_parser.py).
+tests/run/test_faults.py; the parser and the shared options: tests/cli/test_parser.py).
 
 Cost control: the model runs use a checkpoint converted (httm-vggt-convert) from the tiny golden weights, so
 nothing compiles an init; one small run uses random weights (hidden --config) to check the warning. Frames of
@@ -220,7 +220,7 @@ def test_checkpoint_whose_config_does_not_match(ckpt, tmp_path, capsys):
 
 
 def test_bench_argument_errors(capsys):
-    # the benchmark itself runs in tests/pipeline/test_faults.py::test_bench_from_any_folder_without_the_checkout
+    # the benchmark itself runs in tests/run/test_faults.py::test_bench_from_any_folder_without_the_checkout
     assert cli.main(["bench", "--frames", "two"]) == 1
     assert cli.main(["bench", "--merge", "tome"]) == 1
     assert cli.main(["bench", "--merge", "none"]) == 1          # the registry's one spelling: dense

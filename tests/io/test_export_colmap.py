@@ -1,6 +1,6 @@
 """COLMAP export (`--colmap`) read back by its real consumer, pycolmap: cameras, poses and points against
 predictions.npz, and every point projecting onto the pixel it came from. Synthetic cameras and depth (no
-model), so the check is exact; tests/pipeline/test_pipeline.py runs the same export through the CLI."""
+model), so the check is exact; tests/run/test_pipeline.py runs the same export through the CLI."""
 import pathlib
 
 import numpy as np
