@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import pathlib
 
 from httm_jax.cli.common import (DTYPES, EXIT_OK, CLIError, Stages, StepProgress, add_seed, checkpoint_is_local,
                                  consoles, detail_progress, load_model, resolve_checkpoint)
@@ -102,15 +101,14 @@ def run(args) -> int:
 
         require("trimesh", "glb", "--glb")                 # a missing extra fails before any work
     ba_config = _ba_config(args, pipeline)
-    if args.images and any(pathlib.Path(p).suffix.lower() in _video_extensions() for p in args.images):
+    # bad inputs fail before the progress bar; the frames are then read from what was collected here
+    source = pipeline.collect_inputs(args.images, fps=args.fps, max_frames=args.max_frames)
+    if source.video is not None:
         from httm_jax.io import require
 
         require("av", "video", "video input")
-        paths = [pathlib.Path(p) for p in args.images]
-    else:
-        paths, _ = pipeline.collect_image_paths(args.images)  # bad inputs fail before the progress bar
     local_ckpt = args.checkpoint and checkpoint_is_local(args.checkpoint)
-    inputs = [*args.images, *paths, *([args.checkpoint] if local_ckpt else [])]
+    inputs = [*args.images, *source.paths, *([args.checkpoint] if local_ckpt else [])]
     check_output_dir(args.out, force=args.force, inputs=inputs)     # before any work: see httm_jax.safety
     # download / convert before the stage bar starts
     resolved = resolve_checkpoint(args.checkpoint, quiet=args.quiet) if args.checkpoint else None
@@ -121,8 +119,8 @@ def run(args) -> int:
         stages += ["compile (dense)", "inference (dense)"]
     stages += ["bundle adjustment"] * (ba_config is not None) + ["export"]
     with Stages(stages, err_console) as st:
-        frames = st.run("preprocess", pipeline.load_frames, args.images, mode=args.mode, fps=args.fps,
-                        max_frames=args.max_frames, warn=lambda m: st.warn(f"[yellow]warning:[/] {m}"))
+        frames = st.run("preprocess", pipeline.load_frames, source, mode=args.mode,
+                        warn=lambda m: st.warn(f"[yellow]warning:[/] {m}"))
         n = len(frames.names)
         if frames.bundled:
             st.log(f"No images given: using the {n} bundled sample frames in {pipeline.sample_frames_dir()} "
@@ -205,12 +203,6 @@ def _ba_config(args, pipeline):
             camera_model=args.camera_model, shared_camera=args.shared_camera)
     except ValueError as e:
         raise CLIError(f"--ba: {e}") from None
-
-
-def _video_extensions():
-    from httm_jax.io.video import VIDEO_EXTENSIONS
-
-    return VIDEO_EXTENSIONS
 
 
 def _print_summary(console, args, merge, times, runs, info, n_frames, hw, random_weights) -> None:

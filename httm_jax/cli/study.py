@@ -73,10 +73,7 @@ def _rescaled(images, width: int):
 
 def run(args) -> int:
     out_console, err_console = consoles(args.quiet)
-    import numpy as np
-
     from httm_jax.eval import study
-    from httm_jax.utils.preprocess import load_and_preprocess_images
 
     grid = study.parse_grid(args.grid)
     option_sets = [study.parse_options(o) for o in args.options]
@@ -94,10 +91,11 @@ def run(args) -> int:
                        "(or --gt)")
     from httm_jax import run as pipeline
 
-    paths, _ = pipeline.collect_image_paths(args.images)
+    source = pipeline.collect_inputs(args.images)
     if args.max_frames is not None:
-        paths = paths[:args.max_frames]
-    images = load_and_preprocess_images(paths, mode=args.mode)
+        source = dataclasses.replace(source, paths=source.paths[:args.max_frames])
+    frames = pipeline.load_frames(source, mode=args.mode)
+    images = frames.images
     if args.width is not None:
         images = _rescaled(images, args.width)
     config, params, random_weights = load_model(checkpoint=args.checkpoint, config_json=args.config,
@@ -106,19 +104,14 @@ def run(args) -> int:
     if args.no_point_head:
         config = dataclasses.replace(config, enable_point=False)
     variants = study.grid_variants(config, grid, option_sets)
-    err_console.print(f"study: {len(paths)} frames {images.shape[1]}x{images.shape[2]}, dense + {len(variants)} "
+    n = len(frames.names)
+    err_console.print(f"study: {n} frames {images.shape[1]}x{images.shape[2]}, dense + {len(variants)} "
                       "configs (each compiles once)")
-    original_wh = []
-    from PIL import Image
-
-    for p in paths:
-        with Image.open(p) as im:
-            original_wh.append(im.size)
-    res = study.run_study(config, params, images[None], variants, gt=args.gt, frame_names=[p.name for p in paths],
-                          repeats=args.repeats, log=err_console.print,
-                          original_size_wh=np.asarray(original_wh, np.int64), mode=args.mode,
+    res = study.run_study(config, params, images[None], variants, gt=args.gt, frame_names=frames.names,
+                          repeats=args.repeats, log=err_console.print, original_size_wh=frames.original_size_wh,
+                          mode=args.mode,
                           eval_kwargs={"depth_scale": args.depth_scale, "pose_convention": args.pose_convention})
-    res.update(title=f"{pathlib.Path(args.images[0]).name if args.images else 'samples'} ({len(paths)} frames)",
+    res.update(title=f"{pathlib.Path(args.images[0]).name if args.images else 'samples'} ({n} frames)",
                random_weights=random_weights, checkpoint=args.checkpoint)
     from httm_jax.io.jsonfile import write_json
 

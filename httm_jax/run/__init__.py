@@ -17,12 +17,13 @@ benchmark of `httm-vggt bench`).
 
 from httm_jax.run.forward import (StagedForward, check_batch, compile_forward, one_step_program, run_forward,
                                   runs_in_steps)
-from httm_jax.run.frames import Frames, collect_image_paths, frames_from_array, load_frames, sample_frames_dir
+from httm_jax.run.frames import (Frames, Inputs, collect_image_paths, collect_inputs, frames_from_array, load_frames,
+                                 sample_frames_dir)
 from httm_jax.run.reconstruction import Reconstruction, decode, reconstruct
 from httm_jax.run.tracks import (BundleAdjustConfig, bundle_adjust, describe_bundle_adjustment, predict_tracks,
                                  require_track_head)
 
-__all__ = ["BundleAdjustConfig", "Frames", "Reconstruction", "StagedForward", "bundle_adjust", "check_batch",
+__all__ = ["BundleAdjustConfig", "Frames", "Inputs", "collect_inputs", "Reconstruction", "StagedForward", "bundle_adjust", "check_batch",
            "collect_image_paths", "compile_forward", "decode", "describe_bundle_adjustment", "frames_from_array",
            "load_frames", "one_step_program", "predict_tracks", "reconstruct", "require_track_head",
            "run_forward", "runs_in_steps", "sample_frames_dir"]

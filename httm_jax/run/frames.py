@@ -81,15 +81,21 @@ def _folder_hint(p: pathlib.Path) -> str:
     return " (it is empty)"
 
 
-def load_frames(inputs: Sequence[PathLike] = (), mode: str = "crop", fps: Optional[float] = None,
-                max_frames: Optional[int] = None,
-                warn: Optional[Callable[[str], None]] = None) -> Frames:
-    """Image files / folders (read in name order) or one video file -> Frames.
+@dataclasses.dataclass(frozen=True)
+class Inputs:
+    """What `load_frames` reads, checked by `collect_inputs`: image files in name order (bundled: the
+    package's sample frames), or one video (paths: [it]) sampled at fps (None: 2), at most max_frames."""
+    paths: list
+    bundled: bool = False
+    video: Optional[str] = None
+    fps: Optional[float] = None
+    max_frames: Optional[int] = None
 
-    A video is sampled at `fps` (default 2) frames per second, keeping at most `max_frames`; fps and
-    max_frames are refused for image inputs (nothing is dropped silently). `warn` receives preprocessing
-    warnings (mixed sizes); default: they are re-issued as Python warnings.
-    """
+
+def collect_inputs(inputs: Union[Sequence[PathLike], PathLike] = (), fps: Optional[float] = None,
+                   max_frames: Optional[int] = None) -> Inputs:
+    """Image files / folders or one video file -> Inputs; every bad input (missing, unreadable, a folder
+    without images, a video among other inputs, fps / max_frames for images) refused before any frame is read."""
     inputs = [inputs] if isinstance(inputs, (str, pathlib.Path)) else list(inputs)
     videos = [p for p in inputs if is_video(p)]
     if videos:
@@ -97,14 +103,36 @@ def load_frames(inputs: Sequence[PathLike] = (), mode: str = "crop", fps: Option
             raise ValueError(f"a video input must be the only input; got {len(inputs)} inputs including "
                              f"{videos[0]}")
         check_readable_file(videos[0], "video")
-        vid = read_video_frames(videos[0], fps=2.0 if fps is None else fps, max_frames=max_frames)
-        images = np.stack([preprocess_image(im, mode) for im in vid.images])
-        sizes = np.asarray([vid.size_wh] * len(vid.names), np.int64)
-        return Frames(images, list(vid.names), sizes, list(vid.times_s), str(videos[0]),
-                      transforms=_transforms(sizes, mode, images.shape[1:3]), originals=list(vid.images))
+        return Inputs([pathlib.Path(videos[0])], video=str(videos[0]), fps=fps, max_frames=max_frames)
     if fps is not None or max_frames is not None:
         raise ValueError("--fps and --max-frames apply to a video input only (pass an .mp4/.mov/... file)")
     paths, bundled = collect_image_paths(inputs)
+    return Inputs(paths, bundled)
+
+
+def load_frames(inputs: Union[Sequence[PathLike], PathLike, Inputs] = (), mode: str = "crop",
+                fps: Optional[float] = None, max_frames: Optional[int] = None,
+                warn: Optional[Callable[[str], None]] = None) -> Frames:
+    """Image files / folders (read in name order) or one video file, or their `collect_inputs` -> Frames.
+
+    A video is sampled at `fps` (default 2) frames per second, keeping at most `max_frames`; fps and
+    max_frames are refused for image inputs (nothing is dropped silently), and belong to collect_inputs when
+    `inputs` is its result. `warn` receives preprocessing warnings (mixed sizes); default: they are re-issued
+    as Python warnings.
+    """
+    if isinstance(inputs, Inputs):
+        if fps is not None or max_frames is not None:
+            raise ValueError("fps / max_frames of collected inputs are collect_inputs' arguments")
+        src = inputs
+    else:
+        src = collect_inputs(inputs, fps, max_frames)
+    if src.video is not None:
+        vid = read_video_frames(src.video, fps=2.0 if src.fps is None else src.fps, max_frames=src.max_frames)
+        images = np.stack([preprocess_image(im, mode) for im in vid.images])
+        sizes = np.asarray([vid.size_wh] * len(vid.names), np.int64)
+        return Frames(images, list(vid.names), sizes, list(vid.times_s), src.video,
+                      transforms=_transforms(sizes, mode, images.shape[1:3]), originals=list(vid.images))
+    paths = src.paths
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         images = load_and_preprocess_images(paths, mode=mode)
@@ -117,7 +145,7 @@ def load_frames(inputs: Sequence[PathLike] = (), mode: str = "crop", fps: Option
         with Image.open(p) as im:
             sizes.append(im.size)
     sizes = np.asarray(sizes, np.int64)
-    return Frames(images, [p.name for p in paths], sizes, bundled=bundled,
+    return Frames(images, [p.name for p in paths], sizes, bundled=src.bundled,
                   transforms=_transforms(sizes, mode, images.shape[1:3]), paths=[str(p) for p in paths])
 
 
