@@ -259,14 +259,14 @@ def time_attention(config, qkv, frames: int, patch_hw, repeats: int = 2) -> dict
 
 
 def _forward(config, params, images):
+    """One forward pass through the run package's compile-and-run path (with the merge's statistics)."""
     import jax
 
-    from httm_jax.models.vggt import VGGT
+    from httm_jax.run.forward import compile_forward, run_forward
 
-    model = VGGT(config)
-    stats = config.merge is not None
-    out = jax.jit(lambda p, x: model.apply(p, x, return_stats=stats))(params, images)
-    return jax.tree_util.tree_map(np.asarray, out)
+    images = np.asarray(images)
+    forward = compile_forward(config, params, images, return_stats=config.merge is not None)
+    return jax.tree_util.tree_map(np.asarray, run_forward(forward, params, images))
 
 
 def _points(out, hw):

@@ -24,8 +24,11 @@ import statistics
 import time
 from typing import Any, Callable, Optional, Sequence
 
+import numpy as np
+
 from httm_jax.io.jsonfile import json_target, write_json
 from httm_jax.ops.config import MERGE_NAMES, FastVGGTConfig, HTTMConfig, keep_fractions, merge_config
+from httm_jax.run.forward import compile_forward, run_forward
 from httm_jax.utils.preprocess import check_patch_multiple
 
 
@@ -194,7 +197,6 @@ def benchmark(frames: Sequence[int] = (2, 4, 8), *, methods: Sequence[str] = MER
     import jax
     import jax.numpy as jnp
 
-    from httm_jax.models.vggt import VGGT
 
     setup_jax("default" if dtype == "bfloat16" else "highest")
     base, params = build(dtype=dtype, frames_chunk=frames_chunk, scale_depth=scale_depth, config=config, log=log)
@@ -205,17 +207,16 @@ def benchmark(frames: Sequence[int] = (2, 4, 8), *, methods: Sequence[str] = MER
         return {"benchmark": "latency", "machine": machine(), "args": settings, "rows": rows}
 
     for s in frames:
-        images = jax.random.uniform(jax.random.PRNGKey(s), (1, s, height, width, 3), jnp.float32)
+        images = np.asarray(jax.random.uniform(jax.random.PRNGKey(s), (1, s, height, width, 3), jnp.float32))
         row = {"frames": s, "tokens": s * (1 + base.num_register_tokens + h * w)}
         per_method = {}
         for method, merge in merges.items():
             if method == "dense" and estimate_dense_above and s > estimate_dense_above:
                 continue
-            fn = jax.jit(VGGT(dataclasses.replace(base, merge=merge)).apply)
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(params, images))
+            t0 = time.perf_counter()               # the forward pass as every command runs it (run.forward)
+            forward = compile_forward(dataclasses.replace(base, merge=merge), params, images)
             compile_s = time.perf_counter() - t0
-            t = time_fn(lambda: fn(params, images), repeats=repeats, warmup=0)
+            t = time_fn(lambda: run_forward(forward, params, images), repeats=repeats, warmup=1)
             per_method[method] = t["median_s"]
             row[f"{method}_s"] = t["median_s"]
             row[f"{method}_compile_s"] = compile_s

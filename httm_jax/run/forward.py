@@ -18,27 +18,28 @@ def runs_in_steps(config, num_frames: int) -> bool:
     return num_frames > config.dpt_frames_chunk
 
 
-def compile_forward(config, params, batch):
+def compile_forward(config, params, batch, *, return_stats: bool = False):
     """Compile VGGT(config)'s forward pass for batch [1, S, H, W, 3] (a host array) -> forward(params, batch,
     on_step=None) -> the outputs of `VGGT.apply(..., return_images=False)`: a StagedForward when `runs_in_steps`,
-    else one executable (on_step then sees one step, ("forward", 1, 1))."""
+    else one executable (on_step then sees one step, ("forward", 1, 1)). return_stats: the outputs carry the
+    merge's statistics too (`merge_stats`; one executable, whatever the length)."""
     import jax
 
     from httm_jax.models.vggt import VGGT
 
-    if runs_in_steps(config, batch.shape[1]):
+    if runs_in_steps(config, batch.shape[1]) and not return_stats:
         return StagedForward(config, params, batch)
-    fn, donate = one_step_program(VGGT(config))
+    fn, donate = one_step_program(VGGT(config), return_stats=return_stats)
     return _OneStep(jax.jit(fn, donate_argnums=donate).lower(params, batch).compile())
 
 
-def one_step_program(model) -> tuple[Callable, tuple[int, ...]]:
+def one_step_program(model, *, return_stats: bool = False) -> tuple[Callable, tuple[int, ...]]:
     """The one-step forward pass of `compile_forward` (and of benchmarks/memory_plan.py): fn(params, batch) ->
     outputs without the `images` echo (the caller has the frames), and the argnums to donate: the batch (host
     data, transferred for each call), whose device copy becomes `world_points`, the one output of its shape and
     dtype (nothing when the point head is off)."""
     def fn(p, x):
-        return model.apply(p, x, return_images=False)
+        return model.apply(p, x, return_images=False, return_stats=return_stats)
 
     return fn, ((1,) if model.config.enable_point else ())
 
