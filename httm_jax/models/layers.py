@@ -153,7 +153,7 @@ class Block(nn.Module):
         x = x + self._scale("ls1", y)
         y = layer_norm("norm2", self.norm_eps)(x)
         y = token_chunked(Mlp(int(c * self.mlp_ratio), dtype=self.dtype, name="mlp"), y, self.mlp_chunk_tokens,
-                          c, self.dtype)
+                          c, self.dtype, frames=num_frames)
         return x + self._scale("ls2", y)
 
     def _scale(self, name: str, y: Array) -> Array:
@@ -162,28 +162,38 @@ class Block(nn.Module):
         return y.astype(jnp.float32)
 
 
-def token_chunked(module: nn.Module, x: Array, chunk: Optional[int], out_features: int, dtype: Any) -> Array:
-    """module(x) for a per-token module (an Mlp), `chunk` tokens at a time. x [..., T, C] -> [..., T,
+def token_chunked(module: nn.Module, x: Array, chunk: Optional[int], out_features: int, dtype: Any,
+                  frames: int = 1) -> Array:
+    """module(x) for a per-token module (an Mlp), about `chunk` tokens at a time. x [..., T, C] -> [..., T,
     out_features] in `dtype` (the module's output channels and dtype).
 
-    The tokens of all leading dims are flattened; step i covers [start, start + chunk) with start =
-    min(i * chunk, N - chunk), so the ragged last step overlaps the previous one (identical values: the module
-    is per token) and nothing is padded or sliced. Only one chunk's hidden activations are live ([chunk, 4C]
-    for the MLP instead of [N, 4C]: 17 MB a frame in fp32 at 518x392). chunk None or >= N: one call."""
-    lead, c = x.shape[:-1], x.shape[-1]
-    n = math.prod(lead)
-    if chunk is None or chunk >= n:
+    The tokens are viewed as R rows of T' tokens, [R, T', C]: R = the leading dims' product times `frames`
+    (the token axis holds `frames` frames of T' = T / frames tokens each, as a global block's [B, S * P, C]).
+    Step i takes the same w = max(1, chunk // R) columns of every row, [start, start + w) with start =
+    min(i * w, T' - w), so the ragged last step overlaps the previous one (identical values: the module is
+    per token) and nothing is padded. The rows (frames) are never sliced: frames sharded over devices stay
+    where they are, each device running its own rows of the chunk. Only one chunk's hidden activations are
+    live ([R, w, 4C] for the MLP instead of [R * T', 4C]: 17 MB a frame in fp32 at 518x392), at least one
+    token of every row. chunk None or >= R * T': one call."""
+    *lead, t, c = x.shape
+    if chunk is None or chunk >= math.prod(lead) * t:
         return module(x)
-    flat = x.reshape(n, c)
-    steps = -(-n // chunk)
+    if t % frames:
+        raise ValueError(f"token_chunked got {t} tokens for frames={frames}: the token axis must hold whole "
+                         "frames of equal length")
+    rows, cols = math.prod(lead) * frames, t // frames
+    grid = x.reshape(rows, cols, c)
+    width = max(1, min(cols, chunk // rows))
+    steps = -(-cols // width)
+
     def body(mdl, out, i):
-        start = jnp.minimum(i * chunk, n - chunk)
-        part = mdl(jax.lax.dynamic_slice_in_dim(flat, start, chunk, axis=0))
-        return jax.lax.dynamic_update_slice_in_dim(out, part.astype(out.dtype), start, axis=0), None
+        start = jnp.minimum(i * width, cols - width)
+        part = mdl(jax.lax.dynamic_slice_in_dim(grid, start, width, axis=1))
+        return jax.lax.dynamic_update_slice_in_dim(out, part.astype(out.dtype), start, axis=1), None
 
     scan = nn.scan(body, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, length=steps)
-    out, _ = scan(module, jnp.zeros((n, out_features), dtype), jnp.arange(steps))
-    return out.reshape(*lead, out_features)
+    out, _ = scan(module, jnp.zeros((rows, cols, out_features), dtype), jnp.arange(steps))
+    return out.reshape(*lead, t, out_features)
 
 
 def stacked_param(module: nn.Module, name: str, block: nn.Module, depth: int, *example_args) -> Any:

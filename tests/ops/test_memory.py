@@ -126,11 +126,42 @@ def test_kept_layers_bf16_option():
         dataclasses.replace(cfg, kept_layers_dtype="float16")
 
 
+def test_token_chunked_takes_columns_of_whole_frames():
+    """token_chunked on [B, S * P, C] with frames=S steps over the tokens of every frame together (w = chunk //
+    S of each, the last step overlapping), equal to the whole call; the frame axis is never sliced (so a
+    frame-sharded input stays sharded; tests/parallel/test_multi_gpu_compile.py compiles it for 8 H100s)."""
+    import flax.linen as nn
+
+    from httm_jax.models.layers import token_chunked
+
+    class Chunked(nn.Module):
+        chunk: int | None
+        frames: int = 1
+
+        @nn.compact
+        def __call__(self, x):
+            return token_chunked(nn.Dense(6, name="mlp"), x, self.chunk, 6, jnp.float32, frames=self.frames)
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (1, 3 * 5, 4))       # 3 frames of 5 tokens
+    params = Chunked(None).init(jax.random.PRNGKey(1), x)
+    whole = Chunked(None).apply(params, x)
+    for chunk in (7, 3, 14):                                         # 2 columns a step (ragged), 1, 4
+        for frames in (1, 3):
+            got = Chunked(chunk, frames).apply(params, x)
+            np.testing.assert_allclose(np.asarray(got), np.asarray(whole), rtol=1e-6, atol=1e-6,
+                                       err_msg=f"chunk={chunk} frames={frames}")
+    text = jax.jit(lambda p, x: Chunked(7, 3).apply(p, x)).lower(params, x).as_text()
+    assert "tensor<3x2x6xf32>" in text and "tensor<7x6xf32>" not in text  # [frames, 2 tokens, out]
+    with pytest.raises(ValueError, match="whole frames"):
+        Chunked(7, 4).apply(params, x)
+
+
 @pytest.mark.slow
 def test_mlp_chunk_tokens_option_same_outputs():
-    """VGGTConfig(mlp_chunk_tokens=N): the aggregator blocks' MLPs on N tokens at a time (37: ragged, the last
-    chunk overlapping) give the model's outputs exactly (per-token MLP, same products), with one scan per
-    block MLP in the program; bad values are refused."""
+    """VGGTConfig(mlp_chunk_tokens=N): the aggregator blocks' MLPs on about N tokens at a time (37 over 3
+    frames: 12 tokens of every frame a step, ragged, the last step overlapping) give the model's outputs
+    exactly (per-token MLP, same products), with one scan per block MLP in the program; bad values are
+    refused."""
     from httm_jax.models.vggt import VGGT
 
     cfg, params = _tiny()
@@ -144,7 +175,7 @@ def test_mlp_chunk_tokens_option_same_outputs():
                           .apply(p, x)).lower(params, images)
         text = lowered.as_text()
         assert (whole in text) == (chunk is None), chunk
-        assert (f"tensor<37x{hidden}x" in text) == (chunk == 37)   # one chunk's hidden only
+        assert (f"tensor<3x12x{hidden}x" in text) == (chunk == 37)  # one chunk's hidden only: 12 tokens x 3 frames
         assert (f"tensor<3x40x{hidden}x" in text) == (chunk is None)  # DINOv2's blocks chunk too
         outs[chunk] = lowered.compile()(params, images)
     for key in ("depth", "world_points", "pose_enc"):

@@ -4,8 +4,9 @@
 ("1x1x8": 8 in one host, "2x1x8": two hosts of 8): the frames are split over a 1-D mesh of them, the weights
 replicated, and XLA's GPU pipeline turns the frame-sharded global attention's all-gathers into NCCL
 collectives. The buffer assignment (`H100Program.memory`) is one device's. Each test checks what the layer
-bodies move against `httm_jax.analysis.comm`'s analytic figure, and that one device holds its share: the
-replicated weights, its frames of the images and of the outputs.
+bodies move against `httm_jax.analysis.comm`'s analytic figure, that nothing else of the aggregator moves
+(the MLP chunk loops included), and that one device holds its share: the replicated weights, its frames of
+the images and of the outputs.
 
 FRAMES_PER_DEVICE stays within the tiny model's `dpt_frames_chunk` (8): the DPT heads' chunk loop over
 more frames a device does not trace inside shard_map yet; raising it is the whole change once it does.
@@ -85,8 +86,10 @@ def test_tiny_model_compiles_frame_sharded(fixtures_dir, topology, method):
 
     devices = lowering.topology_devices(topology)
     frames = FRAMES_PER_DEVICE * devices
+    # MLP chunks of 64 tokens: a few tokens of every frame a step (models.layers.token_chunked)
     cfg = VGGTConfig.from_reference_json(fixtures_dir / "tiny" / "config.json", enable_track=False,
-                                         dtype="bfloat16", merge=None if method == "dense" else HTTMConfig())
+                                         dtype="bfloat16", merge=None if method == "dense" else HTTMConfig(),
+                                         mlp_chunk_tokens=64)
     params = abstract_params(cfg)
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))
     images = jax.ShapeDtypeStruct((1, frames, HEIGHT, WIDTH, 3), jnp.float32)
@@ -106,6 +109,9 @@ def test_tiny_model_compiles_frame_sharded(fixtures_dir, topology, method):
     for body in layers:
         assert {c["kind"] for c in body} == {"all-gather"}
         assert sum(c["bytes"] for c in body) == ana["all_gather_bytes"], (body, ana)
+
+    mlp = [c for c in comm.hlo_collectives(text) if "mlp" in c["op_name"]]
+    assert not mlp, mlp  # the MLP chunk loops run on each device's own frames
 
     # one device's memory: the replicated weights and its frames of the images, its shard of the outputs
     mem = program.memory
