@@ -60,15 +60,17 @@ def hlo_collectives(hlo_text: str) -> list[dict]:
     return out
 
 
-def layer_collectives(hlo_text: str, scope: str = "aggregator.blocks/while/body/") -> list[list[dict]]:
+def layer_collectives(hlo_text: str, scope: str = "aggregator.blocks/while/body/",
+                      loop_depth: int = 1) -> list[list[dict]]:
     """The collectives of each scanned layer body of a compiled frame-sharded VGGT: one list per HLO
     computation whose collectives come from `scope` exactly one loop deep (the aggregator's depth loop runs
-    one frame block + global block per iteration, so each list is what one layer moves). Collectives of
-    loops nested inside the layer (they run several times a layer) are not in these lists."""
+    one frame block + global block per iteration, so each list is what one layer moves). loop_depth 2: those
+    of the loops inside a layer instead (the ring exchange's steps: one list per loop body, each running
+    several times a layer)."""
     groups: dict[str, list[dict]] = {}
     for c in hlo_collectives(hlo_text):
         name = c["op_name"]
-        if scope in name and name.count("while/body/") == 1:
+        if scope in name and name.count("while/body/") == loop_depth:
             groups.setdefault(c["computation"], []).append(c)
     return list(groups.values())
 
@@ -84,7 +86,7 @@ def received_bytes(collectives: Sequence[Mapping[str, Any]], num_devices: int) -
 
 
 def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, num_devices: int, *,
-                        batch: int = 1, dtype: Any = None) -> dict:
+                        batch: int = 1, dtype: Any = None, exchange: str = "all_gather") -> dict:
     """Analytic bytes moved by ONE frame-sharded global-attention layer.
 
     config: a VGGTConfig (or anything with num_heads, embed_dim, num_register_tokens, compute_dtype, merge);
@@ -105,6 +107,10 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
     partial sums of q, k, v (f32, as the op accumulates) are all-reduced, after which every device holds every
     merged q, k, v; the protected / unmerged rows' k, v are all-gathered. `lower_bound_per_device_bytes` is
     the least any scheme moves (dst features, scores and every merged row's k, v, all-gathered once).
+    exchange "ring" (dense and httm): the k, v blocks (merged under httm, with their per-key bias when
+    the softmax needs one) travel around the devices instead of being all-gathered: one collective-permute
+    of a device's block per step, `ring_steps` = D - 1 steps, so a device receives (D - 1) blocks, as many
+    bytes as the all-gather's (D - 1) / D of the gathered array.
     """
     if method not in METHODS:
         raise ValueError(f"method={method!r} is unknown: choose one of {', '.join(METHODS)}")
@@ -116,17 +122,30 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
     p_tok = special + h * w
     l_tok = frames * p_tok
     item = _itemsize(dtype if dtype is not None else config.compute_dtype)
+    if exchange not in ("all_gather", "ring"):
+        raise ValueError(f"exchange={exchange!r} is unknown: choose all_gather or ring")
+    if exchange == "ring" and method == "fastvggt":
+        raise ValueError("exchange='ring' is for dense and httm; FastVGGT's global matching is left to XLA")
+    ring_steps = d - 1 if exchange == "ring" else 0
     col: list[tuple[str, str, int]] = []
     if method == "dense":
-        col.append(("k, v", "all-gather", 2 * batch * nh * l_tok * e * item))
+        if ring_steps:
+            col.append(("k, v block", "collective-permute", 2 * batch * nh * (l_tok // d) * e * item))
+        else:
+            col.append(("k, v", "all-gather", 2 * batch * nh * l_tok * e * item))
         moved = l_tok
     elif method == "httm":
         merge = config.merge if isinstance(config.merge, HTTMConfig) else HTTMConfig(num_special_tokens=special)
         lay = httm_shard_layout(merge, local, h, w, special, d, nh)
         slots = d * lay["kv_slots"]
-        col.append(("merged k, v", "all-gather", 2 * batch * nh * slots * e * item))
-        if merge.proportional_attention:
-            col.append(("log cluster sizes", "all-gather", batch * nh * slots * 4))
+        if ring_steps:
+            col.append(("merged k, v block", "collective-permute", 2 * batch * nh * lay["kv_slots"] * e * item))
+            if merge.proportional_attention or lay["ragged"]:
+                col.append(("key bias block", "collective-permute", batch * nh * lay["kv_slots"] * 4))
+        else:
+            col.append(("merged k, v", "all-gather", 2 * batch * nh * slots * e * item))
+            if merge.proportional_attention:
+                col.append(("log cluster sizes", "all-gather", batch * nh * slots * 4))
         if lay["tau_candidates"]:
             col.append(("outlier threshold candidates", "all-gather", batch * d * lay["tau_candidates"] * 4))
         if lay["budget"] > 0 and merge.quantile == "histogram":  # radix digits (16, 15) + the count
@@ -141,17 +160,18 @@ def communication_bytes(config: Any, frames: int, h: int, w: int, method: str, n
         col.append(("dst-cluster sums of q, k, v and sizes", "all-reduce", batch * lay["dst"] * (3 * c + 1) * 4))
         col.append(("unmerged rows k, v", "all-gather", 2 * batch * lay["own_rows"] * c * item))
         moved = lay["dst"] + lay["own_rows"]
-    ring = {"all-gather": (d - 1) / d, "all-reduce": 2 * (d - 1) / d}
+    ring = {"all-gather": (d - 1) / d, "all-reduce": 2 * (d - 1) / d, "collective-permute": ring_steps}
     received = sum(ring[kind] * nbytes for _, kind, nbytes in col)
     extra = {}
     if method == "fastvggt":
         # the least any scheme moves: the dst features, the scores, and every merged row's k, v
         least = batch * (lay["dst"] * c * item + lay["candidates"] * 4 + 2 * lay["rows"] * c * item)
         extra["lower_bound_per_device_bytes"] = int(round(ring["all-gather"] * least))
-    return {"method": method, "frames": frames, "num_devices": d, "tokens": l_tok, "tokens_moved": int(moved),
-            **extra, "collectives": col, "itemsize": item,
+    return {"method": method, "frames": frames, "num_devices": d, "exchange": exchange, "ring_steps": ring_steps,
+            "tokens": l_tok, "tokens_moved": int(moved), **extra, "collectives": col, "itemsize": item,
             "all_gather_bytes": int(sum(b for _, k, b in col if k == "all-gather")),
             "all_reduce_bytes": int(sum(b for _, k, b in col if k == "all-reduce")),
+            "permute_bytes": int(sum(b for _, k, b in col if k == "collective-permute")),
             "per_device_bytes": int(round(received)), "total_bytes": int(round(received * d))}
 
 
@@ -178,7 +198,7 @@ def httm_shard_layout(merge: HTTMConfig, local_frames: int, h: int, w: int, spec
     local_budget = min(budget, heads * m)
     shared = ns + max(pl.num_q_clusters for pl in plans)
     tile = ht.attention_tile(shared + -(-local_budget // heads), num_devices * (ns + kk))
-    return {"kv_slots": ns + kk,
+    return {"kv_slots": ns + kk, "ragged": anchored and plans[0].num_k_clusters != plans[1].num_k_clusters,
             "kv_real": num_devices * ns + plans[0].num_k_clusters + (num_devices - 1) * plans[1].num_k_clusters,
             "q_rows": ht.num_tiles(heads, shared, local_budget, tile) * tile,
             "tau_candidates": local_budget if budget > 0 and merge.quantile == "exact" else 0,

@@ -60,7 +60,9 @@ class VGGTConfig:
     per-layer (q, kv) kept fractions of an HTTM merge (`layer_merge`; None: `merge` everywhere). frame_axis:
     None, or the name of the context-mesh axis the frames are sharded over: global attention then runs
     frame-sharded and the DPT heads per shard (`frame_sharding()`; see httm_jax.ops.sharded and
-    httm_jax.sharding.sharded_apply).
+    httm_jax.sharding.sharded_apply). frame_exchange: how frame-sharded global attention reaches every key,
+    "all_gather" (each device gathers all (merged) keys / values) or "ring" (blocks passed between the devices
+    with an online softmax: two blocks live, not all; dense and HTTM; httm_jax.ops.sharded).
     """
 
     img_size: int = 518
@@ -90,6 +92,7 @@ class VGGTConfig:
     merge_layers: Optional[tuple[int, ...]] = None
     frame_axis: Optional[str] = None
     merge_schedule: Optional[tuple[tuple[float, float], ...]] = None
+    frame_exchange: str = "all_gather"
 
     def __post_init__(self):
         for name, lo in (("img_size", 1), ("patch_size", 1), ("embed_dim", 1), ("depth", 1), ("num_heads", 1),
@@ -189,7 +192,7 @@ class VGGTConfig:
 
     def global_attention(self) -> GlobalAttention:
         """The attention strategy of the merging global blocks (merge, on one device or frame-sharded)."""
-        return GlobalAttention(self.merge, self.frame_axis)
+        return GlobalAttention(self.merge, self.frame_axis, self.frame_exchange)
 
     def frame_sharding(self) -> Optional[FrameSharding]:
         """The frame-sharding rule (None on one device)."""

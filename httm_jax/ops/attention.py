@@ -51,13 +51,12 @@ def _fold_scale(q):
     return q, scale
 
 
-def attend(q, k, v, bias=None):
-    """Plain softmax attention, scale 1/sqrt(E), f32 logits/softmax/accumulation.
-
-    q [..., Lq, E], k/v [..., Lk, E], bias broadcastable to [..., Lq, Lk] -> [..., Lq, E] in q's dtype.
-    Passes over the [Lq, Lk] logits: the QK product, the row max, exp (+ the row sum), the PV product; the
-    scale rides on q and a bias is added only when one is given (XLA CPU runs each as its own pass).
-    """
+def attend_partial(q, k, v, bias=None):
+    """Softmax attention of q on one block of keys, left unnormalised so that blocks combine (`combine_partial`,
+    the online softmax): (acc [..., Lq, E], m [..., Lq, 1], l [..., Lq, 1]), all f32, with acc / l the attention
+    on this block alone, m the row max of the logits (0 where a row has no finite logit: every key masked)
+    and l the row sum of exp(logits - m). Scale 1/sqrt(E); q [..., Lq, E], k/v [..., Lk, E], bias
+    broadcastable to [..., Lq, Lk]."""
     qf, logit_scale = _fold_scale(q)
     s = jnp.einsum("...qe,...ke->...qk", qf, k, preferred_element_type=jnp.float32)
     if logit_scale != 1.0:
@@ -69,8 +68,32 @@ def attend(q, k, v, bias=None):
     p = jnp.exp(s - m)
     denom = jnp.sum(p, axis=-1, keepdims=True)
     pv = p if v.dtype == jnp.float32 else p.astype(v.dtype)
-    o = jnp.einsum("...qk,...ke->...qe", pv, v, preferred_element_type=jnp.float32)
-    return (o / jnp.maximum(denom, 1e-30)).astype(q.dtype)
+    return jnp.einsum("...qk,...ke->...qe", pv, v, preferred_element_type=jnp.float32), m, denom
+
+
+def combine_partial(a, b):
+    """The partial (acc, m, l) of two key blocks together from each one's (`attend_partial`): both rescaled
+    to the larger row max."""
+    (acc_a, m_a, l_a), (acc_b, m_b, l_b) = a, b
+    m = jnp.maximum(m_a, m_b)
+    sa, sb = jnp.exp(m_a - m), jnp.exp(m_b - m)
+    return acc_a * sa + acc_b * sb, m, l_a * sa + l_b * sb
+
+
+def finish_partial(partial, dtype):
+    """The attention output acc / l of a partial (`attend_partial`, `combine_partial`) in `dtype`."""
+    acc, _, denom = partial
+    return (acc / jnp.maximum(denom, 1e-30)).astype(dtype)
+
+
+def attend(q, k, v, bias=None):
+    """Plain softmax attention, scale 1/sqrt(E), f32 logits/softmax/accumulation.
+
+    q [..., Lq, E], k/v [..., Lk, E], bias broadcastable to [..., Lq, Lk] -> [..., Lq, E] in q's dtype.
+    Passes over the [Lq, Lk] logits: the QK product, the row max, exp (+ the row sum), the PV product; the
+    scale rides on q and a bias is added only when one is given (XLA CPU runs each as its own pass).
+    """
+    return finish_partial(attend_partial(q, k, v, bias), q.dtype)
 
 
 def _cudnn(q, k, v, bias):
@@ -186,6 +209,35 @@ def _per_head(q, k, v, bias, chunk):
     return out.reshape(b, h, n * chunk, e)[:, :, :lq]
 
 
+def dense_partial(q, k, v, *, bias=None):
+    """`attend_partial` of q [B, H, Lq, E] on one key block k, v [B, H, Lk, E] (bias: per key, broadcastable
+    to [B, H, 1, Lk]) at dense attention's memory: small problems in one step, larger ones one (batch, head)
+    at a time in query chunks of <= 16 MiB of f32 logits. Returns (acc [B, H, Lq, E], m, l [B, H, Lq, 1])."""
+    if bias is not None:
+        bias = jnp.asarray(bias)
+        if bias.ndim == 3:
+            bias = bias[:, :, None, :]
+    b, h, lq, e = q.shape
+    lk = k.shape[2]
+    if b * h * lq * lk * 4 <= SMALL_LOGITS_BYTES:
+        return attend_partial(q, k, v, bias)
+    chunk = auto_chunk(1, lk, RAGGED_LOGITS_BYTES)
+    n = -(-lq // chunk)
+    if n * chunk != lq:
+        q = jnp.pad(q, ((0, 0), (0, 0), (0, n * chunk - lq), (0, 0)))
+    if bias is not None:
+        bias = jnp.broadcast_to(bias, (b, h, 1, lk)).reshape(b * h, 1, lk)
+    read = head_reader(b * h)
+
+    def per_head(i):
+        qh, kh, vh = read(q, i), read(k, i), read(v, i)
+        bh = None if bias is None else bias[i]
+        return jax.lax.map(lambda qi: attend_partial(qi, kh, vh, bh), qh.reshape(n, chunk, e))
+
+    parts = jax.lax.map(per_head, jnp.arange(b * h, dtype=jnp.int32))      # each [B*H, n, chunk, .]
+    return tuple(t.reshape(b, h, n * chunk, t.shape[-1])[:, :, :lq] for t in parts)
+
+
 def head_reader(steps: int):
     """read(x, i) -> head i of x [B, H, L, E] (i indexes the B*H heads, batch-major) as [L, E], read in step
     i of a `steps`-step loop over the heads (`backend.step_read`: on CPU a half-precision slice of a loop-
@@ -262,5 +314,31 @@ def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None):
             return jax.lax.dynamic_update_slice_in_dim(out, o, t * tile, axis=0)
 
         return jax.lax.fori_loop(0, n, step, jnp.zeros((r, e), q.dtype))
+
+    return jax.lax.map(per_batch, (q, tile_head, used_tiles, k, v, bias))
+
+
+def packed_partial(q, tile_head, used_tiles, k, v, *, bias=None):
+    """`packed_attention` on one key block, unnormalised (`attend_partial`): q [B, R, E] packed tiles,
+    tile_head [B, tiles], used_tiles [B], k, v [B, H, Lk, E], bias [B, H, Lk] or None -> (acc [B, R, E],
+    m [B, R, 1], l [B, R, 1]) f32; rows of unused tiles hold acc 0, m 0, l 1 (they finish to 0)."""
+    b, r, e = q.shape
+    tiles = tile_head.shape[1]
+    if tile_head.shape[0] != b or r % tiles or k.shape != v.shape or k.shape[0] != b or k.shape[3] != e:
+        raise ValueError(f"packed_partial needs q [B, tiles * T, E], tile_head [B, tiles], k, v [B, H, Lk, E];"
+                         f" got {q.shape}, {tile_head.shape}, {k.shape}, {v.shape}")
+    tile = r // tiles
+
+    def per_batch(args):
+        qb, heads, n, kb, vb, bb = args
+
+        def step(t, out):
+            head = heads[t]
+            qi = jax.lax.dynamic_slice_in_dim(qb, t * tile, tile, axis=0)
+            part = attend_partial(qi, kb[head], vb[head], None if bb is None else bb[head][None, :])
+            return tuple(jax.lax.dynamic_update_slice_in_dim(o, p, t * tile, axis=0) for o, p in zip(out, part))
+
+        init = (jnp.zeros((r, e), jnp.float32), jnp.zeros((r, 1), jnp.float32), jnp.ones((r, 1), jnp.float32))
+        return jax.lax.fori_loop(0, n, step, init)
 
     return jax.lax.map(per_batch, (q, tile_head, used_tiles, k, v, bias))

@@ -442,8 +442,14 @@ def httm_attend(merged: Merged, *, num_frames: int, config: HTTMConfig, impl: st
                              bias=merged.bias)
     else:
         raise ValueError(f"impl={impl!r} is unknown: choose xla or pallas")
-    b, h, length = merged.row.shape
-    o = jnp.take_along_axis(o, merged.row.reshape(b, h * length)[..., None], axis=1)
+    return unmerge(o, merged.row)
+
+
+def unmerge(o, row):
+    """Step 6: every token takes its row of the packed attention output. o [B, R, E], row [B, H, L] int32
+    (the packed row of each head's token) -> [B, H, L, E]."""
+    b, h, length = row.shape
+    o = jnp.take_along_axis(o, row.reshape(b, h * length)[..., None], axis=1)
     return o.reshape(b, h, length, o.shape[-1])
 
 

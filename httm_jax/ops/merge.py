@@ -14,7 +14,7 @@ from httm_jax.ops.attention import dense_attention
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 from httm_jax.ops.fastvggt import fastvggt_attention
 from httm_jax.ops.httm import httm_attention
-from httm_jax.ops.sharded import FrameSharding, frame_sharded_attention
+from httm_jax.ops.sharded import FrameSharding, check_exchange, frame_sharded_attention
 
 MergeConfig = Union[HTTMConfig, FastVGGTConfig, None]
 
@@ -52,12 +52,14 @@ class GlobalAttention:
 
     merge: MergeConfig = None
     frame_axis: Optional[str] = None
+    frame_exchange: str = "all_gather"  # frame-sharded: "all_gather" or "ring" (httm_jax.ops.sharded)
 
     def __post_init__(self):
         if self.merge is not None and not isinstance(self.merge, (HTTMConfig, FastVGGTConfig)):
             raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(self.merge).__name__}")
         if self.frame_axis is not None:
             FrameSharding(self.frame_axis)  # validates the axis name
+        check_exchange(self.frame_exchange, self.merge)
 
     def without_merge(self) -> "GlobalAttention":
         """Dense attention with the same placement (the global blocks that do not merge)."""
@@ -71,4 +73,4 @@ class GlobalAttention:
             raise ValueError("merge stats (return_stats=True) are not collected under frame sharding: "
                              "run the single-device model for stats, or drop return_stats")
         return frame_sharded_attention(q, k, v, x, merge=self.merge, num_frames=num_frames, patch_hw=patch_hw,
-                                       axis=self.frame_axis)
+                                       axis=self.frame_axis, exchange=self.frame_exchange)

@@ -19,6 +19,14 @@ shard. Global attention, whose keys span the whole sequence, moves data inside `
 The bytes each moves: `httm_jax.analysis.comm.communication_bytes` (checked against the compiled HLO by
 tests/parallel/test_sharding.py).
 
+exchange "ring" (dense and HTTM) never holds every device's keys and values at once: each device attends
+its queries to its own (merged) key / value block, then passes the block to the next device on the ring
+(`jax.lax.ppermute`) and attends to the one it receives, D steps in all, combining the blocks' partial
+softmaxes online (`ring_exchange`). Two blocks are live instead of the D of the all-gather; the bytes each
+device receives are the same. Every block runs the XLA attention with its softmax left open
+(`attention.dense_partial`, `attention.packed_partial`), on GPU too (cuDNN and the Pallas packed kernel do
+not return the softmax statistics the combination needs).
+
 Frame 0 (the reference frame: its own camera/register tokens, first-frame anchoring) lives on device 0.
 The special tokens are chosen in the global view before attention, so frame 0 keeps its own tokens.
 Other shards see frame 0 only through the gathered keys/values: under HTTM with anchoring, every frame-0
@@ -52,12 +60,24 @@ from jax.sharding import PartitionSpec as P
 
 from httm_jax.ops import aggregate as agg
 from httm_jax.ops import httm as ht
-from httm_jax.ops.attention import dense_attention
+from httm_jax.ops.attention import (combine_partial, dense_attention, dense_partial, finish_partial,
+                                    packed_partial)
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 from httm_jax.ops.fastvggt import fastvggt_attention
 
 Array = jax.Array
 DEFAULT_AXIS = "frames"
+EXCHANGES = ("all_gather", "ring")  # how frame-sharded global attention brings every key to every query
+
+
+def check_exchange(exchange: str, merge: Any = None) -> str:
+    """`exchange` when it is one of EXCHANGES and fits `merge`, else a ValueError naming the choices."""
+    if exchange not in EXCHANGES:
+        raise ValueError(f"frame_exchange={exchange!r} is unknown: choose one of {', '.join(EXCHANGES)}")
+    if exchange == "ring" and isinstance(merge, FastVGGTConfig):
+        raise ValueError("frame_exchange='ring' runs dense and HTTM global attention; FastVGGT's matching is "
+                         "global and is partitioned by XLA: use frame_exchange='all_gather' with FastVGGT")
+    return exchange
 
 
 def check_frames(frames: int, num_devices: int) -> int:
@@ -125,13 +145,16 @@ def _spec(axis: str) -> P:
 
 
 def frame_sharded_attention(q: Array, k: Array, v: Array, x: Array, *, merge: Any, num_frames: int,
-                            patch_hw: Optional[tuple[int, int]], axis: str) -> Array:
+                            patch_hw: Optional[tuple[int, int]], axis: str, exchange: str = "all_gather") -> Array:
     """Global attention with the frames sharded over mesh axis `axis` of the context mesh.
 
     q, k, v [B, H, L, E] (L = S * P, frame-major, so contiguous L shards are frame shards); x [B, L, C] the
     block's normalised input. Returns [B, H, L, E] sharded like q. Run by `httm_jax.ops.merge.GlobalAttention` when its
-    `frame_axis` is set; must run under a mesh context (`jax.set_mesh`) that has `axis`.
+    `frame_axis` is set; must run under a mesh context (`jax.set_mesh`) that has `axis`. exchange: "all_gather"
+    (every device gathers the (merged) keys / values of all) or "ring" (blocks passed around the devices with
+    an online softmax; dense and HTTM), see the module docstring.
     """
+    check_exchange(exchange, merge)
     d = _mesh_axis_size(axis)
     b, h, l, e = q.shape
     check_frames(num_frames, d)
@@ -143,20 +166,49 @@ def frame_sharded_attention(q: Array, k: Array, v: Array, x: Array, *, merge: An
     # check_vma=False: the attention ops (lax.cond inside packed / chunked attention) are not typed for
     # varying manual axes; every collective here is explicit, so nothing relies on that typing.
     if merge is None:
-        local = functools.partial(_dense_local, axis=axis)
+        local = functools.partial(_dense_local, axis=axis, exchange=exchange, num_devices=d)
         return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
                              axis_names=frozenset({axis}), check_vma=False)(q, k, v)
     if isinstance(merge, HTTMConfig):
         shard_local_config(merge, num_frames, d)  # validates the group alignment
         local = functools.partial(_httm_local, axis=axis, merge=merge, frames=num_frames // d,
-                                  patch_hw=patch_hw, num_devices=d)
+                                  patch_hw=patch_hw, num_devices=d, exchange=exchange)
         return jax.shard_map(local, in_specs=(_spec(axis),) * 3, out_specs=_spec(axis),
                              axis_names=frozenset({axis}), check_vma=False)(q, k, v)
     raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(merge).__name__}")
 
 
-def _dense_local(q: Array, k: Array, v: Array, *, axis: str) -> Array:
-    """Per device: local q [B, H, L/D, E] against the all-gathered k, v [B, H, L, E]."""
+def ring_exchange(partial_fn: Callable[[Any], tuple], block: Any, *, axis: str, num_devices: int,
+                  dtype: Any) -> Array:
+    """Attention of this device's queries on the key / value blocks of all `num_devices` devices of `axis`,
+    one block at a time (inside shard_map).
+
+    partial_fn(block) -> (acc, m, l): the unnormalised attention on one block (`attention.attend_partial`'s
+    form); block: this device's pytree of arrays (k, v, and a per-key bias if any), passed to the next device
+    (`ppermute`, i -> i + 1) D - 1 times. Step t attends the block that is there while the next one is in
+    flight (both read the same block), so two blocks are live at a time; the partials combine with the online
+    softmax (`combine_partial`). Returns acc / l in `dtype`."""
+    perm = [(i, (i + 1) % num_devices) for i in range(num_devices)]
+    shapes = jax.eval_shape(partial_fn, block)
+    acc, m, l = (jnp.zeros(t.shape, t.dtype) for t in shapes)
+    empty = (acc, jnp.full(m.shape, -jnp.inf, m.dtype), l)  # combines with any partial to that partial
+
+    def step(carry, _):
+        part, blk = carry
+        nxt = jax.tree_util.tree_map(lambda t: jax.lax.ppermute(t, axis, perm), blk)
+        return (combine_partial(part, partial_fn(blk)), nxt), None
+
+    (part, last), _ = jax.lax.scan(step, (empty, block), None, length=num_devices - 1)
+    return finish_partial(combine_partial(part, partial_fn(last)), dtype)
+
+
+def _dense_local(q: Array, k: Array, v: Array, *, axis: str, exchange: str = "all_gather",
+                 num_devices: int = 1) -> Array:
+    """Per device: local q [B, H, L/D, E] against the all-gathered k, v [B, H, L, E], or (ring) against each
+    device's k, v [B, H, L/D, E] in turn."""
+    if exchange == "ring":
+        return ring_exchange(lambda kv: dense_partial(q, *kv), (k, v), axis=axis, num_devices=num_devices,
+                             dtype=q.dtype)
     k = jax.lax.all_gather(k, axis, axis=2, tiled=True)
     v = jax.lax.all_gather(v, axis, axis=2, tiled=True)
     return dense_attention(q, k, v)
@@ -177,7 +229,7 @@ def _pad_axis(x: Array, size: int, axis: int, value: float = 0.0) -> Array:
 
 
 def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, frames: int,
-                patch_hw: Any, num_devices: int) -> Array:
+                patch_hw: Any, num_devices: int, exchange: str = "all_gather") -> Array:
     """Per device (inside shard_map): HTTM on this shard's `frames` frames, q, k, v [B, H, L/D, E].
 
     1. match (reorder + head-wise block matching) locally, with anchoring only on device 0 (lax.cond);
@@ -186,6 +238,7 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
        the extra frame-0 anchors) and the padded keys are masked with a -inf bias;
     4. all-gather of the merged k, v (and of the log cluster sizes with proportional attention);
     5. attention of this device's query set on every merged key, unmerge locally.
+    exchange "ring": 4-5 become `ring_exchange` over the merged k, v (and the padded bias) of each device.
     """
     d = num_devices
     b, h, l_loc, e = q.shape
@@ -228,6 +281,13 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
                 _pad_axis(mg.v_set, ns + kk, 2), bias, mg.row, _pad_axis(mg.tile_head, tiles, 1), mg.used_tiles)
 
     q_set, q_count, k_set, v_set, bias, row, tile_head, used_tiles = branch(aggregate)
+    if exchange == "ring":
+        def partial(blk):
+            return packed_partial(q_set, tile_head, used_tiles, blk[0], blk[1], bias=blk[2] if need_bias else None)
+
+        block = (k_set, v_set, bias) if need_bias else (k_set, v_set)
+        o = ring_exchange(partial, block, axis=axis, num_devices=d, dtype=q_set.dtype)
+        return ht.unmerge(o, row)
     k_all = jax.lax.all_gather(k_set, axis, axis=2, tiled=True)               # [B, H, D * (Ns + Kk), E]
     v_all = jax.lax.all_gather(v_set, axis, axis=2, tiled=True)
     bias_all = None

@@ -1,0 +1,242 @@
+"""The ring exchange of frame-sharded global attention (`frame_exchange="ring"`, httm_jax.ops.sharded).
+
+Each device attends its queries to one key / value block at a time and passes the block on with
+`lax.ppermute`; the blocks' partial softmaxes combine online. It must equal the all-gather exchange (and
+the single device) up to fp32 summation order, and move the same bytes as collective-permutes.
+
+The multi-device checks run in a subprocess with 4 fake CPU devices (this file run as a script,
+`python tests/parallel/test_ring.py --worker OUT.json`, writing JSON for the tests to assert on), as in
+test_sharding.py. Tolerances (fp32, highest precision): one layer on identical inputs <= 1e-5 absolute (the
+ring and the gather differ only in the order keys are summed: observed <= 1e-6); the whole tiny model <=
+1e-5 x max |output| per output.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+NUM_DEVICES = 4
+ATOL_LAYER = 1e-5
+RTOL_MODEL = 1e-5
+HEIGHT, WIDTH = 56, 70  # a 4 x 5 patch grid: P = 25 tokens a frame
+
+
+# ============================================================================================ worker side
+def _worker(out_path: str) -> None:
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
+    from _jax_env import configure_jax
+
+    jax = configure_jax(NUM_DEVICES)
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+    from safetensors.numpy import load_file
+
+    from httm_jax import sharding as sh
+    from httm_jax.analysis import comm
+    from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.ops.attention import dense_attention
+    from httm_jax.ops.config import HTTMConfig
+    from httm_jax.weights import from_torch_state_dict
+
+    res: dict = {}
+    mesh = sh.frame_mesh(NUM_DEVICES)
+    rng = np.random.default_rng(0)
+    gh, gw = HEIGHT // 14, WIDTH // 14
+    p_tok = 5 + gh * gw
+
+    def layer(name, frames, merge):
+        q, k, v = (jnp.asarray(rng.normal(size=(1, 4, frames * p_tok, 16)), jnp.float32) for _ in range(3))
+        x = jnp.zeros((1, frames * p_tok, 64), jnp.float32)
+        outs, cols = {}, {}
+        for exchange in ("all_gather", "ring"):
+            fn = jax.jit(lambda q, k, v, x, ex=exchange: sh.frame_sharded_attention(
+                q, k, v, x, merge=merge, num_frames=frames, patch_hw=(gh, gw), axis="frames", exchange=ex))
+            with jax.set_mesh(mesh):
+                args = [jax.device_put(t, NamedSharding(mesh, P(None, None, "frames"))) for t in (q, k, v)] + [x]
+                outs[exchange] = fn(*args)
+                cols[exchange] = comm.hlo_collectives(fn.lower(*args).compile().as_text())
+        cfg = type("Cfg", (), dict(num_heads=4, embed_dim=64, num_register_tokens=4, compute_dtype=jnp.float32,
+                                   merge=merge))()
+        ana = comm.communication_bytes(cfg, frames, gh, gw, "dense" if merge is None else "httm", NUM_DEVICES,
+                                       exchange="ring")
+        ring = cols["ring"]
+        res[name] = {
+            "ring_vs_gather": float(jnp.max(jnp.abs(outs["ring"] - outs["all_gather"]))),
+            "ring_vs_single": (float(jnp.max(jnp.abs(outs["ring"] - jax.jit(dense_attention)(q, k, v))))
+                               if merge is None else None),
+            "out_spec": str(outs["ring"].sharding.spec),
+            "hlo_permute_bytes": sum(c["bytes"] for c in ring if c["kind"] == "collective-permute"),
+            "hlo_all_gather_bytes": sum(c["bytes"] for c in ring if c["kind"] == "all-gather"),
+            "hlo_kinds": sorted({c["kind"] for c in ring}),
+            "analytic_permute_bytes": ana["permute_bytes"], "analytic_all_gather_bytes": ana["all_gather_bytes"],
+            "ring_steps": ana["ring_steps"],
+            "gather_all_gather_bytes": sum(c["bytes"] for c in cols["all_gather"] if c["kind"] == "all-gather"),
+        }
+
+    layer("layer_dense", 8, None)
+    # anchoring on device 0: ragged merged key sets, the padding masked by a bias that travels with the block
+    layer("layer_httm_anchored", 16, HTTMConfig(spatial_block=8, temporal_block=2))
+    # proportional attention (log cluster sizes as the bias), exact quantile, one group per shard
+    layer("layer_httm_proportional", 8, HTTMConfig(spatial_block=7, temporal_block=30, proportional_attention=True))
+
+    fx = ROOT / "tests" / "fixtures" / "tiny"
+    base = VGGTConfig.from_reference_json(fx / "config.json", enable_track=False, merge=HTTMConfig())
+    full = from_torch_state_dict(load_file(str(fx / "weights.safetensors")),
+                                 VGGTConfig.from_reference_json(fx / "config.json"))
+    params = {"params": {k: v for k, v in full["params"].items() if k != "track_head"}}
+    params = jax.device_put(params, NamedSharding(mesh, P()))
+    images = jnp.asarray(rng.uniform(size=(1, 8, HEIGHT, WIDTH, 3)), jnp.float32)
+    outs = {ex: sh.sharded_apply(VGGT(dataclasses.replace(base, frame_exchange=ex)), params, images, mesh)
+            for ex in ("all_gather", "ring")}
+    # the single-device model with the shards' temporal groups (n_t 30 >= 2 frames a device: one group each)
+    local = dataclasses.replace(base, merge=sh.shard_local_config(base.merge, 8, NUM_DEVICES))
+    single = jax.jit(VGGT(local).apply)(jax.device_get(params), images)
+    keys = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+    res["model_httm"] = {
+        "ring_vs_gather": {k: float(jnp.max(jnp.abs(outs["ring"][k] - outs["all_gather"][k])) /
+                                    jnp.max(jnp.abs(outs["all_gather"][k]))) for k in keys},
+        "ring_vs_single": {k: float(jnp.max(jnp.abs(outs["ring"][k] - single[k])) / jnp.max(jnp.abs(single[k])))
+                           for k in keys},
+        "depth_spec": str(outs["ring"]["depth"].sharding.spec),
+    }
+    pathlib.Path(out_path).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
+    sys.path.insert(0, str(ROOT))
+    _worker(sys.argv[2])
+    sys.exit(0)
+
+
+# ============================================================================================ pytest side
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from httm_jax.analysis import comm  # noqa: E402
+from httm_jax.models.vggt import VGGTConfig  # noqa: E402
+from httm_jax.ops import attention as at  # noqa: E402
+from httm_jax.ops.config import FastVGGTConfig, HTTMConfig  # noqa: E402
+from httm_jax.ops.merge import GlobalAttention  # noqa: E402
+
+WORKER_TIMEOUT_S = 900
+
+
+@pytest.fixture(scope="module")
+def worker(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ring") / "result.json"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.run([sys.executable, __file__, "--worker", str(out)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
+    assert proc.returncode == 0, f"ring worker failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["layer_dense", "layer_httm_anchored", "layer_httm_proportional"])
+def test_ring_layer_equals_all_gather(worker, name):
+    r = worker[name]
+    assert r["ring_vs_gather"] <= ATOL_LAYER, r
+    if r["ring_vs_single"] is not None:
+        assert r["ring_vs_single"] <= ATOL_LAYER, r
+    assert r["out_spec"].endswith("(None, None, 'frames')"), r
+    # the keys / values move as collective-permutes of one block a step (the step loop lists each once),
+    # as the analytic model says; only the outlier threshold's candidates are still all-gathered
+    assert "collective-permute" in r["hlo_kinds"], r
+    assert r["hlo_permute_bytes"] == r["analytic_permute_bytes"] > 0, r
+    assert r["hlo_all_gather_bytes"] == r["analytic_all_gather_bytes"], r
+    assert r["hlo_all_gather_bytes"] < r["gather_all_gather_bytes"], r
+    assert r["ring_steps"] == NUM_DEVICES - 1
+
+
+@pytest.mark.slow
+def test_ring_tiny_model_equals_all_gather_and_single_device(worker):
+    r = worker["model_httm"]
+    for key, err in r["ring_vs_gather"].items():
+        assert err <= RTOL_MODEL, (key, err)
+    for key, err in r["ring_vs_single"].items():
+        assert err <= RTOL_MODEL, (key, err)
+    assert "'frames'" in r["depth_spec"]
+
+
+# ------------------------------------------------------------------------ single-process checks (1 device)
+def test_partials_combine_to_attention():
+    """attend_partial on two key blocks, combined (in either order, and with the empty partial), equals
+    attend on all keys; a block whose keys are all masked contributes nothing."""
+    r = np.random.default_rng(2)
+    q, k, v = (jnp.asarray(r.normal(size=(2, 3, n, 8)), jnp.float32) for n in (5, 9, 9))
+    bias = jnp.asarray(np.where(r.uniform(size=(2, 3, 1, 9)) < 0.3, -np.inf, r.normal(size=(2, 3, 1, 9))),
+                       jnp.float32)
+    want = at.attend(q, k, v, bias)
+    a = at.attend_partial(q, k[..., :4, :], v[..., :4, :], bias[..., :4])
+    b = at.attend_partial(q, k[..., 4:, :], v[..., 4:, :], bias[..., 4:])
+    for part in (at.combine_partial(a, b), at.combine_partial(b, a)):
+        np.testing.assert_allclose(np.asarray(at.finish_partial(part, q.dtype)), np.asarray(want),
+                                   rtol=1e-6, atol=1e-6)
+    empty = (jnp.zeros_like(a[0]), jnp.full_like(a[1], -jnp.inf), jnp.zeros_like(a[2]))
+    np.testing.assert_array_equal(np.asarray(at.combine_partial(empty, a)[0]), np.asarray(a[0]))
+    masked = at.attend_partial(q, k[..., :4, :], v[..., :4, :], jnp.full((2, 3, 1, 4), -jnp.inf))
+    np.testing.assert_allclose(np.asarray(at.finish_partial(at.combine_partial(masked, b), q.dtype)),
+                               np.asarray(at.attend(q, k[..., 4:, :], v[..., 4:, :], bias[..., 4:])),
+                               rtol=1e-6, atol=1e-6)
+
+
+def test_dense_and_packed_partials_equal_their_attention():
+    r = np.random.default_rng(3)
+    q, k, v = (jnp.asarray(r.normal(size=(1, 2, n, 8)), jnp.float32) for n in (300, 700, 700))
+    bias = jnp.asarray(r.normal(size=(1, 2, 700)), jnp.float32)
+    for small in (True, False):  # one step, and the per-head query chunks (logits over the small bound)
+        old = at.SMALL_LOGITS_BYTES
+        at.SMALL_LOGITS_BYTES = old if small else 1
+        try:
+            got = at.finish_partial(at.dense_partial(q, k, v, bias=bias), q.dtype)
+        finally:
+            at.SMALL_LOGITS_BYTES = old
+        np.testing.assert_allclose(np.asarray(got), np.asarray(at.attend(q, k, v, bias[:, :, None, :])),
+                                   rtol=1e-5, atol=1e-6)
+    tiles, tile = 4, 16
+    qp = jnp.asarray(r.normal(size=(1, tiles * tile, 8)), jnp.float32)
+    heads, used = jnp.asarray([[0, 1, 1, 0]], jnp.int32), jnp.asarray([3], jnp.int32)
+    want = at.packed_attention(qp, heads, used, k, v, bias=bias)
+    got = at.finish_partial(at.packed_partial(qp, heads, used, k, v, bias=bias), qp.dtype)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert not np.asarray(got[:, 3 * tile:]).any()  # the unused tile stays 0
+
+
+def test_frame_exchange_is_validated():
+    assert VGGTConfig(frame_axis="frames", frame_exchange="ring").global_attention().frame_exchange == "ring"
+    assert VGGTConfig().frame_exchange == "all_gather"
+    with pytest.raises(ValueError, match="frame_exchange='rings' is unknown"):
+        VGGTConfig(frame_exchange="rings")
+    with pytest.raises(ValueError, match="FastVGGT"):
+        GlobalAttention(FastVGGTConfig(), "frames", "ring")
+    cfg = VGGTConfig(frame_axis="frames", frame_exchange="ring", merge=HTTMConfig())
+    assert VGGTConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_ring_bytes_equal_all_gather_received_bytes():
+    """The ring receives what the all-gather receives (D - 1 blocks of the gathered array), except the key
+    bias block that the ragged (anchored) HTTM shards carry along instead of a static mask."""
+    cfg = VGGTConfig(embed_dim=1024, num_heads=16, dtype="bfloat16")
+    for method, merge in (("dense", None), ("httm", HTTMConfig(first_frame_anchor=False))):
+        c = VGGTConfig(embed_dim=1024, num_heads=16, dtype="bfloat16", merge=merge)
+        gather = comm.communication_bytes(c, 160, 28, 37, method, 16)
+        ring = comm.communication_bytes(c, 160, 28, 37, method, 16, exchange="ring")
+        assert ring["ring_steps"] == 15 and ring["per_device_bytes"] == gather["per_device_bytes"], (gather, ring)
+    with pytest.raises(ValueError, match="exchange="):
+        comm.communication_bytes(cfg, 16, 28, 37, "dense", 4, exchange="tree")
+    with pytest.raises(ValueError, match="dense and httm"):
+        comm.communication_bytes(cfg, 16, 28, 37, "fastvggt", 4, exchange="ring")
