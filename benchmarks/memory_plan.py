@@ -87,13 +87,25 @@ def collective_summary(hlo_text: str, cfg, frames: int, height: int, width: int,
     in_layers = {(c["computation"], c["op_name"], c["shape"]) for g in groups for c in g}
     other = [c for c in comm.hlo_collectives(hlo_text)
              if (c["computation"], c["op_name"], c["shape"]) not in in_layers]
+    exchange = getattr(cfg, "frame_exchange", "all_gather")
     ana = comm.communication_bytes(cfg, frames, height // cfg.patch_size, width // cfg.patch_size, method,
-                                   num_devices)
-    return {"hlo_layer_bodies": bodies, "hlo_layer_bytes": by_kind,
-            "hlo_layer_received_bytes": comm.received_bytes(largest, num_devices),
+                                   num_devices, exchange=exchange)
+    received = comm.received_bytes(largest, num_devices)
+    ring = {}
+    if exchange == "ring":  # the permutes sit in the ring's step loop, which runs D - 1 times a layer
+        steps = [g for g in comm.layer_collectives(hlo_text, loop_depth=2)
+                 if all(c["kind"] == "collective-permute" for c in g)]
+        step = max((sum(c["bytes"] for c in g) for g in steps), default=0)
+        ring = {"hlo_ring_step_bytes": step, "ring_steps": ana["ring_steps"]}
+        by_kind["collective-permute"] = step
+        received += step * ana["ring_steps"]
+        in_layers |= {(c["computation"], c["op_name"], c["shape"]) for g in steps for c in g}
+        other = [c for c in other if (c["computation"], c["op_name"], c["shape"]) not in in_layers]
+    return {"hlo_layer_bodies": bodies, "hlo_layer_bytes": by_kind, **ring,
+            "hlo_layer_received_bytes": received,
             "analytic": {"collectives": [list(c) for c in ana["collectives"]],
                          "all_gather_bytes": ana["all_gather_bytes"], "all_reduce_bytes": ana["all_reduce_bytes"],
-                         "per_device_bytes": ana["per_device_bytes"],
+                         "permute_bytes": ana["permute_bytes"], "per_device_bytes": ana["per_device_bytes"],
                          **({"lower_bound_per_device_bytes": ana["lower_bound_per_device_bytes"]}
                             if "lower_bound_per_device_bytes" in ana else {})},
             "other": {"count": len(other), "bytes": sum(c["bytes"] for c in other),
@@ -417,6 +429,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--topology", default=None,
                     help="with --target h100: compile for several H100s with the frames sharded over them "
                          "('1x1x8': 8 in one host, '2x1x8': two hosts of 8); every figure is per device")
+    ap.add_argument("--frame-exchange", choices=("all_gather", "ring"), default=None,
+                    help="with --topology: VGGTConfig.frame_exchange (how global attention reaches every key)")
+    ap.add_argument("--heads", choices=("all", "camera"), default="all",
+                    help="camera: the depth and point heads off (the aggregator and the camera head only)")
     ap.add_argument("--out", default=None,
                     help="JSON path (default: results/memory_plan_{target}[_{topology}].json)")
     args = ap.parse_args(argv)
@@ -445,6 +461,12 @@ def main(argv=None) -> dict:
         base["dpt_frames_chunk"] = args.dpt_frames_chunk
     if args.mlp_chunk_tokens:
         base["mlp_chunk_tokens"] = args.mlp_chunk_tokens
+    if args.frame_exchange:
+        if args.topology is None:
+            ap.error("--frame-exchange needs --topology (it is how frame-sharded attention exchanges keys)")
+        base["frame_exchange"] = args.frame_exchange
+    if args.heads == "camera":
+        base.update(enable_depth=False, enable_point=False)
     chunks = [int(c) for c in args.dpt_chunks.split(",")] if args.dpt_chunks else [None]
     offloads = {"no": [False], "yes": [True], "both": [False, True]}[args.offload]
     gb = 1e9
@@ -515,8 +537,9 @@ def _print_collectives(row: dict) -> None:
           flush=True)
     hlo = ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sorted(c["hlo_layer_bytes"].items())) or "none"
     ana = c["analytic"]
+    permute = f", collective-permute {ana['permute_bytes'] / 1e6:.2f} MB a step" if ana["permute_bytes"] else ""
     print(f"  one layer's collectives (result bytes a device): HLO {hlo}; analytic all-gather "
-          f"{ana['all_gather_bytes'] / 1e6:.2f} MB, all-reduce {ana['all_reduce_bytes'] / 1e6:.2f} MB; received "
+          f"{ana['all_gather_bytes'] / 1e6:.2f} MB, all-reduce {ana['all_reduce_bytes'] / 1e6:.2f} MB{permute}; received "
           f"{c['hlo_layer_received_bytes'] / 1e6:.2f} MB (HLO) / {ana['per_device_bytes'] / 1e6:.2f} MB (analytic)",
           flush=True)
 
