@@ -24,6 +24,17 @@ scratch (a fallback sort is planned), the CUDA context. ~1-4 min of compile and 
     python -m benchmarks.memory_plan --target h100 --dtypes bfloat16 --params-dtype bfloat16 \
         --kept-layers-dtype bfloat16 --mlp-chunk-tokens 32768 --frames 100 1000 --offload both
 
+Several H100s (`--topology 1x1x8`: 8 in one host, `2x1x8`: two hosts of 8): the frames sharded over the
+compile-only cards (`VGGTConfig.frame_axis`, the weights replicated, HTTM's temporal block aligned to the
+shards); every byte figure is one device's, and each row says what a global-attention layer moves, read
+from the compiled HLO beside `httm_jax.analysis.comm`'s analytic bytes. Written to
+results/memory_plan_h100_{topology}.json. `--frame-exchange ring` passes key / value blocks between the
+devices instead of all-gathering them; `--heads camera` leaves out the depth and point heads.
+
+    python -m benchmarks.memory_plan --target h100 --topology 1x1x8 --methods dense fastvggt httm \
+        --dtypes bfloat16 --params-dtype bfloat16 --kept-layers-dtype bfloat16 --mlp-chunk-tokens 32768 \
+        --frames 4000 8000 12000 16000
+
 Other options:
     --attention-only --with-projection --methods none dense httm
                               one attention call with the block's qkv projection in the program (where
