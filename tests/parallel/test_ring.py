@@ -42,11 +42,11 @@ def _worker(out_path: str) -> None:
 
     from httm_jax.parallel import sharding as sh
     from httm_jax.parallel import comm
-    from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.models.vggt import VGGT
     from httm_jax.weights.config import read_config
     from httm_jax.ops.attention import dense_attention
     from httm_jax.ops.config import HTTMConfig
-    from httm_jax.weights import from_torch_state_dict
+    from httm_jax.weights.keys import from_torch_state_dict
 
     res: dict = {}
     mesh = sh.frame_mesh(NUM_DEVICES)
