@@ -17,6 +17,20 @@ class CLIError(Exception):
     """A user-facing error: printed as one message, exit code 1."""
 
 
+def refuse_unused_options(args, options: dict, needs: str, present: bool) -> None:
+    """The one rule for options that only shape another: CLIError naming them when an option of `options`
+    ({"--flag": its default}) is set (differs from its default) while `needs` (the option(s) it shapes, e.g.
+    "--ba" or "--colmap / --nerfstudio") is absent (`present` False)."""
+    if present:
+        return
+    given = [flag for flag, default in options.items()
+             if getattr(args, flag.lstrip("-").replace("-", "_")) != default]
+    if given:
+        many = "/" in needs
+        raise CLIError(f"{' / '.join(given)} only {'apply' if len(given) > 1 else 'applies'} with {needs}: "
+                       f"add {'one of them' if many else needs}, or drop {' / '.join(given)}")
+
+
 # ---------------------------------------------------------------- consoles and progress
 
 def consoles(quiet: bool):

@@ -8,11 +8,17 @@ import dataclasses
 import pathlib
 
 from httm_jax.cli.common import (DTYPES, EXIT_OK, CLIError, Stages, StepProgress, add_seed, checkpoint_is_local,
-                                 consoles, detail_progress, load_model, resolve_checkpoint)
+                                 consoles, detail_progress, load_model, refuse_unused_options,
+                                 resolve_checkpoint)
 
 # the merge registry's names (httm_jax.ops.config.MERGE_NAMES), and "none": the spelling of dense the README
 # documents for this command
 MERGE_CHOICES = ("httm", "fastvggt", "dense", "none")
+# the --ba settings and their defaults (run.BundleAdjustConfig's): set without --ba they are refused
+BA_OPTIONS = {"--ba-query-frames": 3, "--ba-query-points": 1024, "--ba-query-method": "grid",
+              "--ba-vis-thresh": 0.2, "--ba-conf-thresh": 0.2, "--ba-max-error": 8.0, "--ba-refine-focal": False}
+# the options shaping the --colmap / --nerfstudio cameras, and their defaults
+EXPORT_CAMERA_OPTIONS = {"--camera-model": "PINHOLE", "--shared-camera": False}
 
 
 def add_parser(sub) -> None:
@@ -54,23 +60,25 @@ def add_parser(sub) -> None:
                    help="also write scene.glb: coloured points + camera frustums (needs httm-jax[glb])")
     r.add_argument("--nerfstudio", action="store_true",
                    help="also write transforms.json + sparse_pc.ply + images/ (nerfstudio / splatfacto)")
-    r.add_argument("--camera-model", choices=("PINHOLE", "SIMPLE_PINHOLE"), default="PINHOLE",
+    r.add_argument("--camera-model", choices=("PINHOLE", "SIMPLE_PINHOLE"),
+                   default=EXPORT_CAMERA_OPTIONS["--camera-model"],
                    help="camera model of --colmap / --nerfstudio (SIMPLE_PINHOLE: one focal length)")
     r.add_argument("--shared-camera", action="store_true",
                    help="--colmap / --nerfstudio: one camera for all frames (the mean; frames of one size)")
     r.add_argument("--ba", action="store_true",
                    help="bundle-adjust the --colmap / --nerfstudio cameras with the model's own tracks "
                         "(needs the checkpoint's track head and httm-jax[colmap])")
-    r.add_argument("--ba-query-frames", type=int, default=3, metavar="N",
+    r.add_argument("--ba-query-frames", type=int, default=BA_OPTIONS["--ba-query-frames"], metavar="N",
                    help="--ba: frames whose pixels are tracked (one aggregator + track-head pass each)")
-    r.add_argument("--ba-query-points", type=int, default=1024, metavar="N", help="--ba: pixels per query frame")
-    r.add_argument("--ba-query-method", choices=("grid", "keypoints"), default="grid",
+    r.add_argument("--ba-query-points", type=int, default=BA_OPTIONS["--ba-query-points"], metavar="N",
+                   help="--ba: pixels per query frame")
+    r.add_argument("--ba-query-method", choices=("grid", "keypoints"), default=BA_OPTIONS["--ba-query-method"],
                    help="--ba: query pixels on a grid or at image corners")
-    r.add_argument("--ba-vis-thresh", type=float, default=0.2, metavar="V",
+    r.add_argument("--ba-vis-thresh", type=float, default=BA_OPTIONS["--ba-vis-thresh"], metavar="V",
                    help="--ba: the track head's visibility an observation needs")
-    r.add_argument("--ba-conf-thresh", type=float, default=0.2, metavar="C",
+    r.add_argument("--ba-conf-thresh", type=float, default=BA_OPTIONS["--ba-conf-thresh"], metavar="C",
                    help="--ba: the track head's confidence an observation needs")
-    r.add_argument("--ba-max-error", type=float, default=8.0, metavar="PX",
+    r.add_argument("--ba-max-error", type=float, default=BA_OPTIONS["--ba-max-error"], metavar="PX",
                    help="--ba: drop observations reprojecting farther than PX original pixels")
     r.add_argument("--ba-refine-focal", action="store_true",
                    help="--ba: refine the focal lengths too (weakly constrained on short baselines)")
@@ -109,6 +117,7 @@ def run(args) -> int:
         paths = [pathlib.Path(p) for p in args.images]
     else:
         paths, _ = pipeline.collect_image_paths(args.images)  # bad inputs fail before the progress bar
+        _check_frames(args, ba_config, paths)
     local_ckpt = args.checkpoint and checkpoint_is_local(args.checkpoint)
     inputs = [*args.images, *paths, *([args.checkpoint] if local_ckpt else [])]
     check_output_dir(args.out, force=args.force, inputs=inputs)     # before any work: see httm_jax.safety
@@ -185,11 +194,9 @@ def run(args) -> int:
 
 def _ba_config(args, pipeline):
     """--ba and its settings -> pipeline.BundleAdjustConfig (None without --ba); checked before any work."""
-    if (args.shared_camera or args.camera_model != "PINHOLE") and not (args.colmap or args.nerfstudio):
-        raise CLIError("--camera-model / --shared-camera shape the --colmap / --nerfstudio cameras: add one of them")
+    refuse_unused_options(args, EXPORT_CAMERA_OPTIONS, "--colmap / --nerfstudio", args.colmap or args.nerfstudio)
+    refuse_unused_options(args, BA_OPTIONS, "--ba", args.ba)
     if not args.ba:
-        if args.ba_refine_focal:
-            raise CLIError("--ba-refine-focal needs --ba")
         return None
     if not (args.colmap or args.nerfstudio):
         raise CLIError("--ba refines the cameras of the COLMAP / nerfstudio export: add --colmap and/or "
@@ -205,6 +212,31 @@ def _ba_config(args, pipeline):
             camera_model=args.camera_model, shared_camera=args.shared_camera)
     except ValueError as e:
         raise CLIError(f"--ba: {e}") from None
+
+
+def _check_frames(args, ba_config, paths) -> None:
+    """What the image files decide, before the model loads: --ba's query frames against the frame count and
+    --shared-camera's one image size (read from the files' headers)."""
+    n = len(paths)
+    if ba_config is not None:
+        if n < 2:
+            raise CLIError(f"--ba needs at least two frames; {n} given")
+        if ba_config.query_frames > n:
+            raise CLIError(f"--ba-query-frames {ba_config.query_frames} is more than the {n} frames given: "
+                           f"pass at most {n}")
+    if args.shared_camera:
+        from PIL import Image
+
+        from httm_jax.io.colmap import check_one_size
+
+        sizes = []
+        for p in paths:
+            with Image.open(p) as im:
+                sizes.append(im.size)
+        try:
+            check_one_size(sizes, [pathlib.Path(p).name for p in paths])
+        except ValueError as e:
+            raise CLIError(str(e)) from None
 
 
 def _video_extensions():

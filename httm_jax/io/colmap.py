@@ -150,12 +150,24 @@ def camera_params(intrinsics: np.ndarray, size_wh: np.ndarray, camera_model: str
     s = k.shape[0]
     if not shared:
         return params, size, np.arange(s)
+    check_one_size(size)
+    return params.mean(0, keepdims=True), size[:1], np.zeros(s, np.int64)
+
+
+def check_one_size(size_wh: np.ndarray, names: Optional[Sequence[str]] = None) -> None:
+    """ValueError unless the [S, 2] image sizes are all one (what --shared-camera needs), naming a frame of
+    each size when `names` are given."""
+    size = np.asarray(size_wh, np.int64).reshape(-1, 2)
     sizes = sorted({tuple(int(v) for v in x) for x in size})
     if len(sizes) > 1:
+        first = {}
+        for i, x in enumerate(size):
+            first.setdefault(tuple(int(v) for v in x), i)
+        shown = ", ".join(f"{w}x{h}" + (f" ({names[first[(w, h)]]})" if names is not None else "")
+                          for w, h in sizes[:4])
         raise ValueError(f"--shared-camera needs frames of one size; these have {len(sizes)} sizes "
-                         f"({', '.join(f'{w}x{h}' for w, h in sizes[:4])}{', ...' if len(sizes) > 4 else ''}): "
-                         "drop --shared-camera (one camera per frame)")
-    return params.mean(0, keepdims=True), size[:1], np.zeros(s, np.int64)
+                         f"({shown}{', ...' if len(sizes) > 4 else ''}): drop --shared-camera (one camera per "
+                         "frame)")
 
 
 def pixel_model(extrinsics: np.ndarray, intrinsics: np.ndarray, transforms: np.ndarray, world_points: np.ndarray,
@@ -403,23 +415,44 @@ def scene_writer(*, colmap: bool, nerfstudio: bool, transforms: np.ndarray, fram
         from httm_jax.io.export import write_ply
         from httm_jax.io.nerfstudio import transforms_dict
 
+        from httm_jax.io.export import shown, unusable_camera_reasons, unusable_cameras
+
         folder = pathlib.Path(folder)
+        # a camera that cannot place a point (non-finite / non-positive focal length or pose) is left out of
+        # the COLMAP model and transforms.json (their formats hold no inf / nan), its image with it
+        keep = np.nonzero(~unusable_cameras(arrays["extrinsics"], arrays["intrinsics"]))[0]
+        left_out = unusable_camera_reasons(arrays["extrinsics"], arrays["intrinsics"], list(frame_names))
+        if sparse is None and keep.size == 0:
+            raise ValueError(f"every predicted camera is unusable ({shown(left_out)}): there is no COLMAP / "
+                             "nerfstudio export of them; nothing was written (run without --colmap / --nerfstudio)")
+        kept_names = [names[i] for i in keep]
         model = sparse if sparse is not None else pixel_model(
-            arrays["extrinsics"], arrays["intrinsics"], t, arrays["world_points_from_depth"], arrays["images"],
-            mask, names, camera_model, shared, max_points)
-        write_images(folder / "images", names, plan, arrays["images"], on_step)
+            arrays["extrinsics"][keep], arrays["intrinsics"][keep], t[keep],
+            arrays["world_points_from_depth"][keep], arrays["images"][keep], np.asarray(mask)[keep], kept_names,
+            camera_model, shared, max_points)
+        if sparse is None:
+            write_images(folder / "images", kept_names, [plan[i] for i in keep], arrays["images"][keep], on_step)
+        else:
+            write_images(folder / "images", names, plan, arrays["images"], on_step)
         files = ["images/"]
+        notes = []
+        what = (f"{len(left_out)} frame(s) with unusable cameras ({shown(left_out)}) are left out of "
+                if sparse is None and left_out else None)
         if colmap:
             write_sparse_model(folder / "sparse" / "0", model)
             files.append("sparse/0/")
             if on_step is not None:
                 on_step("COLMAP model", 1, 1)
+            if what:
+                notes.append(what + "the COLMAP model (sparse/0: cameras.bin, images.bin) and images/")
         if nerfstudio:
             write_ply(folder / "sparse_pc.ply", model.points, model.colors)
             (folder / "transforms.json").write_text(safety.dumps_strict(transforms_dict(model), indent=1))
             files += ["transforms.json", "sparse_pc.ply"]
             if on_step is not None:
                 on_step("transforms.json", 1, 1)
-        return files
+            if what:
+                notes.append(what + "transforms.json and images/")
+        return files, notes
 
     return write

@@ -100,6 +100,34 @@ def unusable_cameras(extrinsics: np.ndarray, intrinsics: np.ndarray) -> np.ndarr
     return ~(finite & focal)
 
 
+def unusable_camera_reasons(extrinsics: np.ndarray, intrinsics: np.ndarray, frame_names: Sequence[str]) -> list[str]:
+    """"NAME (fy = inf)" for each frame of unusable_cameras: the value that makes its camera unusable (the
+    first non-finite or non-positive focal length, else the first non-finite intrinsic or pose entry)."""
+    ext = np.asarray(extrinsics, np.float64)
+    k = np.asarray(intrinsics, np.float64)
+    out = []
+    for i in np.nonzero(unusable_cameras(ext, k))[0]:
+        fx, fy = k[i, 0, 0], k[i, 1, 1]
+        if not (np.isfinite(fx) and fx > 0):
+            why = f"fx = {fx:.4g}"
+        elif not (np.isfinite(fy) and fy > 0):
+            why = f"fy = {fy:.4g}"
+        elif not np.all(np.isfinite(k[i])):
+            r, c = np.argwhere(~np.isfinite(k[i]))[0]
+            why = f"intrinsics[{r}, {c}] = {k[i, r, c]:.4g}"
+        else:
+            r, c = np.argwhere(~np.isfinite(ext[i]))[0]
+            why = f"extrinsics[{r}, {c}] = {ext[i, r, c]:.4g}"
+        out.append(f"{frame_names[i]} ({why})")
+    return out
+
+
+def shown(items: Sequence[str], limit: int = 5) -> str:
+    """The first `limit` items joined, and how many more."""
+    items = list(items)
+    return ", ".join(items[:limit]) + (f" and {len(items) - limit} more" if len(items) > limit else "")
+
+
 def without_unusable_cameras(points: np.ndarray, extrinsics: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     """[S, H, W, 3] depth points with the frames of unusable_cameras set to NaN (a copy)."""
     pts = np.array(points, np.float32, copy=True)
@@ -115,11 +143,10 @@ def drop_unusable_cameras(arrays: dict, frame_names: Sequence[str]) -> list[str]
         return []
     arrays["world_points_from_depth"] = without_unusable_cameras(arrays["world_points_from_depth"],
                                                                  arrays["extrinsics"], arrays["intrinsics"])
-    names = [str(frame_names[i]) for i in np.nonzero(bad)[0]]
-    shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
-    return [f"{len(names)} frame(s) have unusable cameras (non-finite or non-positive focal length / pose: {shown}): "
-            "their depth points are left out (NaN in world_points_from_depth, none in the COLMAP model); "
-            "points.ply takes their points from the point head (world_points)"]
+    names = unusable_camera_reasons(arrays["extrinsics"], arrays["intrinsics"], [str(n) for n in frame_names])
+    return [f"{len(names)} frame(s) have unusable cameras (non-finite or non-positive focal length / pose: "
+            f"{shown(names)}): their depth points are left out (NaN in world_points_from_depth); points.ply "
+            "takes their points from the point head (world_points)"]
 
 
 # ---------------------------------------------------------------- point cloud
@@ -327,8 +354,9 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
         world_points_conf) for points.ply.
       meta: extra JSON-able fields stored in cameras.json under "run" (strict JSON: non-finite -> null).
       frame_times: [S] seconds into the source video (video input), stored per frame in cameras.json.
-      extra_writers: callables `writer(folder, arrays, points, colors, mask) -> [file names]` run inside the
-        temporary folder after the four files (COLMAP, GLB, ...): arrays as stored in predictions.npz,
+      extra_writers: callables `writer(folder, arrays, points, colors, mask) -> [file names]` (or ([file
+        names], [warnings])) run inside the temporary folder after the four files (COLMAP, GLB, ...): arrays as
+        stored in predictions.npz,
         points [N, 3] / colors [N, 3] the points of points.ply and mask [S, H, W] the confidence mask.
       inputs: paths that must survive (out_dir may not be or hold any of them).
     Returns:
@@ -388,7 +416,7 @@ def write_reconstruction(out_dir: str | os.PathLike, recon: Mapping[str, np.ndar
         if isinstance(e, safety.OutputWriteError):
             raise
         raise safety.write_error(e, out_dir) from None
-    info.update(num_points=int(pts.shape[0]), warnings=notes)
+    info.update(num_points=int(pts.shape[0]), warnings=notes + info.pop("warnings"))
     return info
 
 
@@ -406,6 +434,10 @@ def _write_all(out_dir, arrays, pts, rgb, mask, hw, frame_names, meta, preview, 
         if preview:
             write_preview(tmp / "preview.png", arrays["depth"], arrays["extrinsics"], arrays["images"])
             files.append("preview.png")
+        notes = []
         for writer in extra_writers:
-            files.extend(writer(tmp, arrays, pts, rgb, mask))
-    return {"files": files}
+            out = writer(tmp, arrays, pts, rgb, mask)
+            written, said = out if isinstance(out, tuple) else (out, [])
+            files.extend(written)
+            notes.extend(said)
+    return {"files": files, "warnings": notes}

@@ -130,13 +130,15 @@ def bundle_adjust(recon: Reconstruction, model, params, cfg: BundleAdjustConfig 
     require("pycolmap", "colmap", "bundle adjustment (--ba)")              # before the track head runs
     if recon.num_frames < 2:
         raise ValueError("bundle adjustment needs at least two frames")
-    k = np.asarray(recon.intrinsics, np.float64)
-    bad = [i for i in range(recon.num_frames) if not (np.all(np.isfinite(k[i])) and k[i, 0, 0] > 0 and k[i, 1, 1] > 0
-                                                      and np.all(np.isfinite(recon.extrinsics[i])))]
+    if tracks is None and cfg.query_frames > recon.num_frames:
+        raise ValueError(f"--ba-query-frames {cfg.query_frames} is more than the {recon.num_frames} frames: pass at "
+                         f"most {recon.num_frames}")
+    from httm_jax.io.export import shown, unusable_camera_reasons
+
+    bad = unusable_camera_reasons(recon.extrinsics, recon.intrinsics, recon.frame_names)
     if bad:
-        raise ValueError(f"bundle adjustment cannot start from the predicted cameras: frame(s) {bad[:5]} have a "
-                         f"non-finite or non-positive focal length or pose (e.g. fx={k[bad[0], 0, 0]:.4g}); "
-                         "run without --ba")
+        raise ValueError(f"bundle adjustment cannot start from the predicted cameras: {len(bad)} frame(s) have a "
+                         f"non-finite or non-positive focal length or pose: {shown(bad)}; run without --ba")
     if tracks is None:
         tracks = predict_tracks(recon, model, params, cfg, on_step=on_step)
     sparse, stats = tracks_model(tracks, recon.extrinsics, recon.intrinsics, recon.preprocess,

@@ -65,3 +65,43 @@ def test_nerfstudio_alone_writes_images_but_no_colmap_model(tmp_path):
     assert meta["camera_model"] == "SIMPLE_PINHOLE"
     assert all(fr["fl_x"] == fr["fl_y"] for fr in meta["frames"])
     assert sorted(p.name for p in (tmp_path / "r" / "images").iterdir()) == ["im0.png", "im1.png"]
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_unusable_camera_left_out_of_every_export(tmp_path, shared):
+    """A frame whose predicted fy is inf: no inf in cameras.bin, no null in transforms.json, its image out of
+    both, and a warning for each format naming the frame and the value."""
+    import dataclasses
+
+    pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap")
+    rec = scene_from_files(tmp_path, [(1036, 84)] * 3)
+    intr = rec.intrinsics.copy()
+    intr[1, 1, 1] = np.inf
+    rec = dataclasses.replace(rec, intrinsics=intr)
+    out = tmp_path / "rec"
+    info = rec.save(out, colmap=True, nerfstudio=True, shared_camera=shared, max_points=400, preview=False)
+    text = (out / "transforms.json").read_text()
+    assert "null" not in text and "Infinity" not in text
+    meta = json.loads(text)
+    assert [fr["file_path"] for fr in meta["frames"]] == ["images/im0.png", "images/im2.png"]
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert sorted(im.name for im in model.images.values()) == ["im0.png", "im2.png"]
+    for cam in model.cameras.values():
+        assert np.all(np.isfinite(cam.params)), cam.params
+    assert sorted(p.name for p in (out / "images").iterdir()) == ["im0.png", "im2.png"]
+    colmap = [w for w in info["warnings"] if "COLMAP model" in w]
+    nerf = [w for w in info["warnings"] if "transforms.json" in w]
+    assert len(colmap) == len(nerf) == 1, info["warnings"]
+    assert "im1.png (fy = inf)" in colmap[0] and "im1.png (fy = inf)" in nerf[0]
+
+
+def test_every_camera_unusable_refuses_the_export(tmp_path):
+    import dataclasses
+
+    rec = scene_from_files(tmp_path, [(1036, 84)] * 2)
+    intr = rec.intrinsics.copy()
+    intr[:, 0, 0] = np.nan
+    rec = dataclasses.replace(rec, intrinsics=intr)
+    with pytest.raises(ValueError, match=r"every predicted camera is unusable \(im0.png \(fx = nan\)"):
+        rec.save(tmp_path / "r", nerfstudio=True, max_points=100, preview=False)
+    assert not (tmp_path / "r").exists()

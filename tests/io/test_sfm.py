@@ -304,3 +304,21 @@ def test_cli_ba_with_a_checkpoint_without_the_track_head(tmp_path, tiny_checkpoi
     err = " ".join(capsys.readouterr().err.split())
     assert rc == 1 and "needs the track head's weights" in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_ba_names_the_unusable_value_and_checks_query_frames_first(tmp_path):
+    """fy infinite, fx finite: the message quotes fy; more query frames than frames: refused before tracking."""
+    import dataclasses
+
+    from test_export_colmap import synthetic_recon
+
+    from httm_jax import run as pipeline
+
+    pytest.importorskip("pycolmap", reason="pip install pycolmap")
+    rec = synthetic_recon(s=2)
+    with pytest.raises(ValueError, match=r"--ba-query-frames 5 is more than the 2 frames: pass at most 2"):
+        pipeline.bundle_adjust(rec, None, None, pipeline.BundleAdjustConfig(query_frames=5))
+    intr = rec.intrinsics.copy()
+    intr[1, 1, 1] = np.inf
+    with pytest.raises(ValueError, match=r"view_1.jpg \(fy = inf\); run without --ba"):
+        pipeline.bundle_adjust(dataclasses.replace(rec, intrinsics=intr), None, None, tracks=[])
