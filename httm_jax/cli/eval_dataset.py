@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import argparse
 
-from httm_jax.cli.common import EXIT_OK, CLIError, add_seed, consoles, doc_from
+from httm_jax.cli.common import EXIT_OK, CLIError, add_seed, consoles, doc_from, refuse_unused_options
 from httm_jax.ops.config import MERGE_NAMES
+
+HTTM_OPTIONS = {"--q": 0.2, "--kv": 0.3}          # HTTM's kept fractions (and their defaults): httm rows only
 
 
 def add_parser(sub) -> None:
@@ -26,8 +28,8 @@ def add_parser(sub) -> None:
     ed.add_argument("--kf", type=int, default=10, help="keyframe stride (default 10; the appendix: 3)")
     ed.add_argument("--method", nargs="+", choices=MERGE_NAMES, default=["httm"],
                     help="one or more methods, each a row of the table (default httm)")
-    ed.add_argument("--q", type=float, default=0.2, help="HTTM kept query fraction (default 0.2)")
-    ed.add_argument("--kv", type=float, default=0.3, help="HTTM kept key fraction (default 0.3)")
+    ed.add_argument("--q", type=float, default=HTTM_OPTIONS["--q"], help="HTTM kept query fraction (default 0.2)")
+    ed.add_argument("--kv", type=float, default=HTTM_OPTIONS["--kv"], help="HTTM kept key fraction (default 0.3)")
     ed.add_argument("--scenes", nargs="+", metavar="NAME",
                     help="only these scenes (7-Scenes: chess or chess/seq-03; NRGBD, ScanNet: folder names)")
     ed.add_argument("--out", required=True, metavar="DIR",
@@ -51,6 +53,7 @@ def run(args) -> int:
 
     if args.max_points < 0:
         raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: no cap)")
+    refuse_unused_options(args, HTTM_OPTIONS, "--method httm", "httm" in args.method)
 
     try:
         res = runner.run(args.dataset, args.root, args.checkpoint, out=args.out, kf=args.kf,

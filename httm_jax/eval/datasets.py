@@ -164,6 +164,7 @@ def read_depth_mm(path: pathlib.Path, invalid: Optional[int] = None) -> np.ndarr
 
     try:
         with Image.open(path) as im:
+            check_depth_mode(path, im.mode)
             raw = np.asarray(im)
     except OSError as e:
         raise DatasetLayoutError(f"cannot read depth map {path}: {e}") from None
@@ -175,6 +176,20 @@ def read_depth_mm(path: pathlib.Path, invalid: Optional[int] = None) -> np.ndarr
     d = raw.astype(np.float32) / np.float32(1000.0)
     lo, hi = (np.float32(v) for v in DEPTH_RANGE)
     return np.where((d >= lo) & (d <= hi), d, np.float32(0.0))
+
+
+DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I")       # PIL's modes of a 16-bit single-channel PNG
+
+
+def check_depth_mode(path: pathlib.Path, mode: str) -> None:
+    """DatasetLayoutError unless PIL's `mode` of the depth map is 16-bit single-channel (the protocol's depth
+    is uint16 millimetres: an 8-bit map would be read as 0 .. 0.255 m)."""
+    if mode not in DEPTH_MODES:
+        what = {"L": "an 8-bit single-channel", "P": "a palette", "1": "a 1-bit", "RGB": "an 8-bit RGB",
+                "RGBA": "an 8-bit RGBA", "LA": "an 8-bit grey + alpha"}.get(mode, f"a {mode}")
+        raise DatasetLayoutError(f"depth map {path} is {what} image (PIL mode {mode}): the protocol's depth is a "
+                                 "single-channel 16-bit PNG in millimetres; convert the dataset's original depth "
+                                 "maps, not a preview of them")
 
 
 def read_rgb(path: pathlib.Path) -> np.ndarray:
@@ -195,7 +210,18 @@ def read_pose(path: pathlib.Path) -> np.ndarray:
         raise DatasetLayoutError(f"cannot parse the pose in {path}: {e}") from None
     if m.size != 16:
         raise DatasetLayoutError(f"{path} holds {m.size} numbers: expected a 4x4 camera-to-world matrix")
-    return m.reshape(4, 4)
+    m = m.reshape(4, 4)
+    check_invertible(m, str(path))
+    return m
+
+
+def check_invertible(c2w: np.ndarray, where: str) -> None:
+    """DatasetLayoutError when a finite 4x4 pose cannot be a camera-to-world matrix (all zeros, or a rotation
+    block that is not invertible); a non-finite pose is the protocol's "invalid frame", skipped elsewhere."""
+    if np.all(np.isfinite(c2w)) and not abs(np.linalg.det(c2w[:3, :3])) > 1e-6:
+        kind = "all zeros" if not np.any(c2w) else "not invertible (its 3x3 rotation block is singular)"
+        raise DatasetLayoutError(f"the pose in {where} is {kind}: expected a 4x4 camera-to-world matrix (a frame "
+                                 "without a pose is written as nan, which the protocol skips)")
 
 
 def read_nrgbd_poses(path: pathlib.Path) -> np.ndarray:
@@ -203,13 +229,20 @@ def read_nrgbd_poses(path: pathlib.Path) -> np.ndarray:
     lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
     if len(lines) % 4:
         raise DatasetLayoutError(f"{path} has {len(lines)} non-empty lines: expected 4 per 4x4 pose")
-    try:
-        m = np.array([[float(x) for x in ln.split()] for ln in lines], np.float64)
-    except ValueError as e:
-        raise DatasetLayoutError(f"cannot parse {path}: {e}") from None
-    if m.ndim != 2 or m.shape[1] != 4:
-        raise DatasetLayoutError(f"{path}: every line must hold 4 numbers")
-    return m.reshape(-1, 4, 4) @ _GL_TO_CV
+    rows = []
+    for n, ln in enumerate(lines, 1):
+        try:
+            row = [float(x) for x in ln.split()]
+        except ValueError as e:
+            raise DatasetLayoutError(f"cannot parse {path}, non-empty line {n} ({ln.strip()[:60]!r}): {e}") from None
+        if len(row) != 4:
+            raise DatasetLayoutError(f"{path}, non-empty line {n} holds {len(row)} numbers ({ln.strip()[:60]!r}): "
+                                     "every line holds 4, one row of a 4x4 camera-to-world pose")
+        rows.append(row)
+    m = np.array(rows, np.float64).reshape(-1, 4, 4)
+    for i, c2w in enumerate(m):
+        check_invertible(c2w, f"{path} (pose {i}, non-empty lines {4 * i + 1}-{4 * i + 4})")
+    return m @ _GL_TO_CV
 
 
 # ---------------------------------------------------------------- scenes
@@ -270,6 +303,11 @@ def _seven_scenes(root: pathlib.Path, folders: list[pathlib.Path], kf: int) -> l
                 raise DatasetLayoutError(f"{split} lists {line.strip()!r} but {seq} is not a folder")
             n = sum(1 for f in seq.iterdir() if "color" in f.name)
             ids = tuple(f"{i:06d}" for i in range(n))[::kf]
+            if len(ids) < MIN_FRAMES:
+                fix = (f"pass --kf {max(n - 1, 1)} or less" if n >= MIN_FRAMES
+                       else "the sequence holds too few colour images")
+                raise DatasetLayoutError(f"--kf {kf} over the {n} frame(s) of {seq} leaves {len(ids)} keyframe(s); "
+                                         f"the protocol needs at least {MIN_FRAMES}: {fix}")
             refs.append(SceneRef("7scenes", f"{scene.name}/{seq.name}", seq, ids, n, kf))
     return refs
 
@@ -311,6 +349,32 @@ def _view_paths(ref: SceneRef, i: str) -> tuple[pathlib.Path, pathlib.Path, Opti
     return color, depth, None
 
 
+def check_scene(ref: SceneRef) -> None:
+    """What can be checked of a scene without decoding a frame, so that a bad file of any scene is found
+    before the first scene runs: every keyframe's colour image, depth map (16-bit: from its header) and pose (read: finite poses must be invertible). Raises DatasetLayoutError."""
+    from PIL import Image
+
+    if ref.dataset == "nrgbd":
+        _nrgbd_poses(ref)
+    for i in ref.frame_ids:
+        color, depth, pose = _view_paths(ref, i)
+        if pose is not None:
+            read_pose(pose)
+        try:
+            with Image.open(depth) as d:
+                check_depth_mode(depth, d.mode)
+        except OSError as e:
+            raise DatasetLayoutError(f"cannot read depth map {depth}: {e}") from None
+
+
+def _nrgbd_poses(ref: SceneRef) -> np.ndarray:
+    poses_all = read_nrgbd_poses(ref.path / "poses.txt")
+    if poses_all.shape[0] < ref.num_files:
+        raise DatasetLayoutError(f"{ref.path / 'poses.txt'} holds {poses_all.shape[0]} poses for "
+                                 f"{ref.num_files} images")
+    return poses_all
+
+
 def load_scene(ref: SceneRef, size_wh: tuple[int, int] = SIZE_WH, warn=None) -> Scene:
     """Read and crop every keyframe of `ref` (module docstring). warn(msg): skipped frames (default: a
     Python warning). Raises DatasetLayoutError (a missing file, named) or ValueError when fewer than
@@ -319,10 +383,7 @@ def load_scene(ref: SceneRef, size_wh: tuple[int, int] = SIZE_WH, warn=None) -> 
     k0 = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     poses_all = None
     if ref.dataset == "nrgbd":
-        poses_all = read_nrgbd_poses(ref.path / "poses.txt")
-        if poses_all.shape[0] < ref.num_files:
-            raise DatasetLayoutError(f"{ref.path / 'poses.txt'} holds {poses_all.shape[0]} poses for "
-                                     f"{ref.num_files} images")
+        poses_all = _nrgbd_poses(ref)
     images, depths, intrs, poses, kept, skipped = [], [], [], [], [], []
     usable = 0
     for i in ref.frame_ids:
@@ -332,7 +393,15 @@ def load_scene(ref: SceneRef, size_wh: tuple[int, int] = SIZE_WH, warn=None) -> 
             skipped.append(i)
             continue
         depth = read_depth_mm(depth_path, invalid=65535 if ref.dataset == "7scenes" else None)
-        img, dep, k = crop_resize(read_rgb(color), depth, k0, size_wh)
+        rgb = read_rgb(color)
+        try:
+            img, dep, k = crop_resize(rgb, depth, k0, size_wh)
+        except ValueError as e:
+            sizes = (f" (the colour image is {rgb.shape[1]}x{rgb.shape[0]}, resized to its depth map's "
+                     f"{depth.shape[1]}x{depth.shape[0]}: is {depth_path.name} the depth of this frame?)"
+                     if rgb.shape[:2] != depth.shape else "")
+            raise DatasetLayoutError(f"frame {i} of {ref.dataset} {ref.name} ({color}, {depth_path}): {e}{sizes}"
+                                     ) from None
         usable += bool(np.any(dep > 0))
         images.append(img)
         depths.append(dep)

@@ -30,7 +30,9 @@ OUT holds:
                                               Comp med, NC, NC med), then the camera poses, then ScanNet's
                                               Chamfer table
 A scene whose row.json exists with the same configuration (dataset, kf or frames, method and merge settings,
-checkpoint, dtype, seed, point cap, depth confidence, protocol) is not recomputed; --force recomputes it.
+checkpoint, dtype, seed, point cap, depth confidence, protocol) and the same scene files (their sizes and
+modification times: `scene_inputs`) is not recomputed; a changed scene is, with a warning; --force recomputes
+every scene.
 The key in the run folder's name is a hash of that configuration. The device's peak memory is the process's
 peak so far (JAX keeps no per-call peak): the table shows its largest value over a run's scenes.
 
@@ -51,7 +53,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from httm_jax import safety
-from httm_jax.eval.datasets import DATASETS as VIEW_DATASETS, list_scenes, load_scene
+from httm_jax.eval.datasets import DATASETS as VIEW_DATASETS, check_scene, list_scenes, load_scene
 from httm_jax.eval import poses, scannet
 from httm_jax.eval import protocol
 
@@ -162,13 +164,36 @@ def create_out(out: pathlib.Path) -> None:
 
 
 def remove_if_empty(out: pathlib.Path) -> None:
-    """Take back a folder this run created when nothing but our marker is in it (the run failed early)."""
+    """Take back a folder this run created when nothing but our marker and empty folders (runs/<key>/, left
+    by a row that was never finished) is in it: the run failed or was stopped before its first row."""
     try:
+        for d in sorted((p for p in out.rglob("*") if p.is_dir() and not p.is_symlink()),
+                        key=lambda p: len(p.parts), reverse=True):
+            if not any(d.iterdir()):
+                d.rmdir()
         if {p.name for p in out.iterdir()} <= {safety.MARKER}:
             (out / safety.MARKER).unlink(missing_ok=True)
             out.rmdir()
     except OSError:
         pass
+
+
+def scene_inputs(ref) -> str:
+    """What a row was computed from, for resuming: a hash of the relative path, size and modification time
+    of every file of the scene's folder (and ScanNet's mesh), so a changed scene is recomputed."""
+    items = []
+    for base in (ref.path, getattr(ref, "mesh", None)):
+        if base is None:
+            continue
+        base = pathlib.Path(base)
+        for f in sorted([base] if base.is_file() else base.rglob("*")):
+            try:
+                st = f.stat()
+            except OSError:
+                continue
+            if f.is_file():
+                items.append(f"{f.relative_to(base.parent)}\0{st.st_size}\0{st.st_mtime_ns}")
+    return "sha256:" + hashlib.sha256("\n".join(items).encode()).hexdigest()[:16]
 
 
 def read_row(out: pathlib.Path, key: str, scene: str, cfg: dict) -> Optional[dict]:
@@ -184,11 +209,16 @@ def read_row(out: pathlib.Path, key: str, scene: str, cfg: dict) -> Optional[dic
 def write_row(out: pathlib.Path, key: str, row: dict, trajectories: Optional[dict] = None) -> None:
     """row.json (and trajectory.png of `trajectories`, poses.plot_trajectories) into the scene's folder."""
     dst = out / "runs" / key / _slug(row["scene"])
-    with safety.atomic_dir(dst, kind=KIND, force=True, marker=True) as tmp:
-        (tmp / "row.json").write_text(safety.dumps_strict(row, indent=1) + "\n")
-        if trajectories:
-            poses.plot_trajectories(tmp / "trajectory.png", trajectories,
-                                    f"{row['scene']} · {row['config']['label']} · {row['frames']} frames")
+    try:
+        with safety.atomic_dir(dst, kind=KIND, force=True, marker=True) as tmp:
+            (tmp / "row.json").write_text(safety.dumps_strict(row, indent=1) + "\n")
+            if trajectories:
+                poses.plot_trajectories(tmp / "trajectory.png", trajectories,
+                                        f"{row['scene']} · {row['config']['label']} · {row['frames']} frames")
+    except OSError as e:
+        if isinstance(e, safety.OutputWriteError):
+            raise
+        raise safety.write_error(e, dst / "row.json") from None
 
 
 def _means(rows: list[dict]) -> tuple[dict, int]:
@@ -517,6 +547,8 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         refs = scannet.list_scenes(root, gt_mesh, num_scenes, scenes, min_scene_frames)
     else:
         refs = list_scenes(dataset, root, kf, scenes)
+        for ref in refs:                       # a bad file of any scene is found before the first scene runs
+            check_scene(ref)
     if not refs:
         raise ValueError(f"no {dataset} test scenes found in {root}")
     out_real = pathlib.Path(out).resolve()
@@ -531,8 +563,17 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
     dtype = resolve_dtype(dtype)
     cfgs = [(m, run_config(dataset, kf, m, checkpoint, dtype, seed, max_points, frames=frames, depth_conf=depth_conf))
             for m in ms]
-    todo = {(m.name, r.name) for m, c in cfgs for r in refs
-            if force or not resumed or read_row(out, run_key(c), r.name, c) is None}
+    fingerprints = {r.name: scene_inputs(r) for r in refs}
+    todo = set()
+    for m, c in cfgs:
+        for r in refs:
+            row = None if force or not resumed else read_row(out, run_key(c), r.name, c)
+            if row is not None and row.get("inputs") != fingerprints[r.name]:
+                log(f"warning: {r.name} [{m.label}]: the scene's files changed since its row in {out} was "
+                    "computed (sizes or modification times): recomputed")
+                row = None
+            if row is None:
+                todo.add((m.name, r.name))
     log(f"{dataset}: {len(refs)} scene(s) x {len(ms)} method(s), {len(todo)} to run "
         f"({len(refs) * len(ms) - len(todo)} already in {out}), dtype {dtype}")
     if todo and model is None:
@@ -556,7 +597,7 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
             for m, c in pending:
                 row, traj = evaluate_scene(scene, model[0], model[1], m, seed=seed, max_points=max_points,
                                            depth_conf=depth_conf)
-                row["config"] = c
+                row["config"], row["inputs"] = c, fingerprints[ref.name]
                 write_row(out, run_key(c), row, traj)
                 log(_scene_log(row, m.label))
                 for k in (*POINTS, "poses", "chamfer"):
