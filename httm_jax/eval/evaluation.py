@@ -110,7 +110,21 @@ def check_extrinsics(src: Any, e: np.ndarray) -> np.ndarray:
     if e.shape[1] not in (3, 4) or e.shape[0] == 0:
         raise ArrayInputError(f"{src}: `extrinsics` has shape {list(e.shape)}; expected [S, 3, 4] or [S, 4, 4] with "
                              "S >= 1")
-    return e[:, :3, :].astype(np.float64)
+    e = e[:, :3, :].astype(np.float64)
+    bad = singular_poses(e)
+    if bad:
+        raise ArrayInputError(f"{src}: `extrinsics` of frame(s) {bad[:5]} are {_singular_kind(e[bad[0]])}: expected "
+                             "camera-from-world [R|t] with a rotation R (leave frames without a pose out)")
+    return e
+
+
+def singular_poses(poses: np.ndarray) -> list[int]:
+    """Indices of the [S, 3|4, 4] poses whose 3x3 rotation block is not invertible (all zeros, ...)."""
+    return [int(i) for i in np.nonzero(~(np.abs(np.linalg.det(np.asarray(poses)[:, :3, :3])) > 1e-6))[0]]
+
+
+def _singular_kind(pose: np.ndarray) -> str:
+    return "all zeros" if not np.any(pose) else "not invertible (a singular rotation block)"
 
 
 def check_frames(src: Any, f: Optional[np.ndarray], s: int) -> list[str]:
@@ -248,6 +262,11 @@ def load_ground_truth(path: str | os.PathLike, depth_scale: float = 1000.0,
     if not np.all(np.isfinite(c2w)):
         bad = [names[i] for i in np.where(~np.all(np.isfinite(c2w), axis=(1, 2)))[0]]
         raise ValueError(f"ground-truth poses of frames {bad[:10]} are not finite (invalid frames): leave them out")
+    bad = singular_poses(c2w)
+    if bad:
+        raise ValueError(f"ground-truth poses of frames {[names[i] for i in bad[:10]]} are "
+                         f"{_singular_kind(c2w[bad[0]])}: expected 4x4 camera-to-world matrices (leave frames without "
+                         "a pose out)")
     if pose_convention == "opengl":
         c2w = c2w @ _GL_TO_CV
     ext = np.linalg.inv(c2w)[:, :3, :]
@@ -415,6 +434,13 @@ def evaluate(pred_path: str | os.PathLike, gt_path: str | os.PathLike, *, align:
     if np.count_nonzero(usable) < 3:
         raise ValueError(too_few_points_reason(g_valid, confident, p_pts, g_pts, conf_threshold, depth_scale,
                                                gt.depth is not None))
+    dropped = [pred.frames[i] for i in range(usable.shape[0]) if mask[i].any() and not usable[i].any()]
+    if dropped:
+        why = (" (depth + cameras: their predicted cameras are unusable, a non-finite or non-positive focal length "
+               "or pose; --points pointmap scores the point head)" if points == "depth" else "")
+        shown = ", ".join(dropped[:5]) + (f" and {len(dropped) - 5} more" if len(dropped) > 5 else "")
+        warnings.warn(f"{len(dropped)} of {len(index)} frames are left out of the reconstruction metrics: no finite "
+                      f"predicted point at their valid pixels ({shown}){why}", stacklevel=2)
     if protocol == "fastvggt":
         from httm_jax.eval.protocol import protocol_metrics
 
