@@ -88,7 +88,7 @@ def run(args) -> int:
 
     study_inputs = [*args.images, *([args.gt] if args.gt else []), *([args.checkpoint] if args.checkpoint else [])]
     for target in [out] + ([] if args.no_plot else [out.with_suffix(".png")]):
-        check_output_file(target, force=args.force, inputs=study_inputs, option="--out")
+        check_output_file(target, force=args.force, inputs=study_inputs, option="--out", frame_folders=args.images)
     if args.gt and args.width is not None:
         raise CLIError("--width rescales the frames, so the ground-truth pixels no longer match: leave out --width "
                        "(or --gt)")

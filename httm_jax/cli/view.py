@@ -32,6 +32,9 @@ def run(args) -> int:
     recon = pathlib.Path(args.recon)
     if not recon.exists():
         raise CLIError(f"no reconstruction at {args.recon}: pass a folder written by `httm-vggt reconstruct`")
+    if not recon.is_dir():
+        raise CLIError(f"{recon} is a file: view takes the reconstruction folder written by `httm-vggt reconstruct` "
+                       f"(the one holding predictions.npz): httm-vggt view {recon.parent}")
     out = pathlib.Path(args.out) if args.out else recon / "viewer.html"
     if args.max_points < 1:
         raise CLIError(f"--max-points {args.max_points} must be >= 1")

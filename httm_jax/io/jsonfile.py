@@ -17,6 +17,9 @@ def json_target(path: PathLike, default_name: Optional[str] = None) -> pathlib.P
     if p.suffix != ".json":
         if default_name is None:
             raise ValueError(f"{p} must name a .json file")
+        if p.suffix and not p.is_dir() or p.is_file():
+            raise ValueError(f"--json {p} names a {p.suffix or 'plain'} file: give a .json file, or a folder to hold "
+                             f"{default_name}")
         p = p / default_name
     return p
 

@@ -71,16 +71,20 @@ def viewer_payload(rec, max_points: int = 300_000, seed: int = 0, title: str = "
 
     ext = np.asarray(rec.extrinsics, np.float64)
     centres = -np.einsum("sji,sj->si", ext[:, :, :3], ext[:, :, 3])
-    confident = pts[pct >= 50.0] if np.any(pct >= 50.0) else pts
+    # the view's statistics in float64: finite float32 points near its limit (3e38) overflow a float32 mean
+    confident = (pts[pct >= 50.0] if np.any(pct >= 50.0) else pts).astype(np.float64)
+    fallback = centres[0] + ext[0, 2, :3]
     if confident.shape[0]:
-        target = np.median(confident, axis=0).astype(np.float64)
+        target = np.median(confident, axis=0)
         lo, hi = np.percentile(confident, [2, 98], axis=0)
         extent = float(np.max(hi - lo))
     else:
-        target, extent = centres[0] + ext[0, 2, :3], 1.0
+        target, extent = fallback, 1.0
     extent = extent if np.isfinite(extent) and extent > 0 else 1.0
     forward, up = ext[0, 2, :3], -ext[0, 1, :3]
     distance = max(float(np.linalg.norm(target - centres[0])) * 1.6, 0.8 * extent)
+    if not (np.all(np.isfinite(target)) and np.isfinite(distance) and distance > 0):
+        target, distance = fallback, 1.6
     segs = frustum_segments(ext, rec.intrinsics, (h, w), 0.06 * extent)
     cameras = []
     for i in range(s):

@@ -83,14 +83,23 @@ def _resolved(p: PathLike) -> pathlib.Path:
 
 
 def check_output_file(dst: PathLike, *, force: bool = False, inputs: Iterable[PathLike] = (),
-                      flag: str = "--force", option: str = "", probe: bool = True) -> pathlib.Path:
+                      flag: str = "--force", option: str = "", probe: bool = True,
+                      frame_folders: Iterable[PathLike] = ()) -> pathlib.Path:
     """Refuse, before any work, a file destination we must not write (see the module docstring).
 
-    option: the command-line option that named dst (e.g. "--json"), used in the messages. Returns dst.
-    Raises UnsafeOutputError or OutputWriteError (the folder cannot be written).
+    option: the command-line option that named dst (e.g. "--json"), used in the messages; frame_folders:
+    folders the command reads frames from (every file in them is read as a frame by the next run, so no
+    output goes there). Returns dst. Raises UnsafeOutputError or OutputWriteError (the folder cannot be
+    written).
     """
     out = pathlib.Path(dst)
     name = f"{option} {out}" if option else str(out)
+    for folder in frame_folders:
+        folder = pathlib.Path(folder)
+        if folder.is_dir() and _resolved(out).parent == _resolved(folder):
+            raise UnsafeOutputError(f"{name} lies in {folder}, the folder this command reads frames from (the next "
+                                    f"run would read what it writes there as a frame): choose {option or 'a path'} "
+                                    "outside it")
     if out.is_symlink():
         raise UnsafeOutputError(f"{name} is a symbolic link: refusing to replace it; give a real file path")
     if out.is_dir():

@@ -55,3 +55,13 @@ def test_shared_camera_with_mixed_sizes(tmp_path, capsys):
     err = _run(tmp_path, capsys, str(_frames(tmp_path / "f", [(56, 28), (56, 28), (70, 28)])), "--colmap",
                "--shared-camera")
     assert "--shared-camera needs frames of one size; these have 2 sizes (56x28 (f0.png), 70x28 (f2.png))" in err
+
+
+def test_study_refuses_an_output_in_its_frames_folder(tmp_path, capsys):
+    frames = _frames(tmp_path / "f", [(56, 28)] * 2)
+    for out in (frames / "study.json", tmp_path / "f" / "." / "s.json"):
+        rc = cli.main(["study", str(frames), "--out", str(out), "--quiet", "--checkpoint", str(tmp_path / "none")])
+        err = _strip(capsys.readouterr().err)
+        assert rc == 1 and f"--out {out} lies in {frames}, the folder this command reads frames from" in err, err
+        assert "choose --out outside it" in err
+    assert sorted(p.name for p in frames.iterdir()) == ["f0.png", "f1.png"]
