@@ -28,12 +28,22 @@ _WEIGHT_ALIASES = ("kernel", "scale", "weight")
 class CheckpointMismatchError(ValueError):
     """Raised when a state dict does not fit the model: lists every missing, unexpected, mis-shaped key."""
 
-    def __init__(self, missing=(), unexpected=(), misshaped=(), duplicated=()):
+    def __init__(self, missing=(), unexpected=(), misshaped=(), duplicated=(), prefix: str | None = None,
+                 fits_without_prefix: bool = False):
         self.missing = sorted(missing)
         self.unexpected = sorted(unexpected)
         self.misshaped = sorted(misshaped)
         self.duplicated = sorted(duplicated)
+        self.prefix = prefix
         lines = ["the checkpoint does not match the model config:"]
+        if prefix is not None:
+            fits = ("without it the keys fit the model" if fits_without_prefix
+                    else "without it the keys still do not all fit the model (see below)")
+            lines = [f"every key of the checkpoint carries the prefix {prefix!r} (a state dict saved from a wrapper: "
+                     f"DataParallel / DistributedDataParallel, Lightning, an EMA copy); {fits}.",
+                     f"  fix: save the state dict without the prefix and convert that file, e.g. in Python: "
+                     f"torch.save({{k.removeprefix({prefix!r}): v for k, v in state_dict.items()}}, 'model.pt')",
+                     "the keys as they are:"]
         for title, items in (
             ("missing (the model needs them, the checkpoint lacks them)", self.missing),
             ("unexpected (in the checkpoint, unknown to the model)", self.unexpected),
@@ -43,9 +53,22 @@ class CheckpointMismatchError(ValueError):
             if items:
                 lines.append(f"  {len(items)} {title}:")
                 lines.extend(f"    {k}" for k in items)
-        lines.append("  fix: convert with the config the checkpoint was trained with (--config), "
-                     "or pass the matching checkpoint")
+        if prefix is None:
+            lines.append("  fix: convert with the config the checkpoint was trained with (--config), "
+                         "or pass the matching checkpoint")
+        else:
+            del lines[lines.index("the keys as they are:") + 1:]       # every key listed would only repeat it
+            lines[-1] = f"the keys as they are: {len(self.unexpected)} unexpected, {len(self.missing)} missing"
         super().__init__("\n".join(lines))
+
+
+def common_key_prefix(keys) -> str | None:
+    """"module." when every key starts with that one dotted component (and has more after it), else None."""
+    keys = list(keys)
+    heads = {k.split(".", 1)[0] for k in keys}
+    if len(heads) != 1 or not all("." in k for k in keys):
+        return None
+    return heads.pop() + "."
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,6 +209,15 @@ def key_mapping(target: Mapping[str, Any], shapes: Mapping[str, tuple[int, ...]]
         elif (path, None) not in filled:
             missing.append(name)
     if missing or unexpected or misshaped or duplicated:
+        prefix = common_key_prefix(shapes) if len(unexpected) == len(shapes) else None
+        if prefix is not None:
+            try:
+                key_mapping(target, {k[len(prefix):]: v for k, v in shapes.items()})
+                fits = True
+            except CheckpointMismatchError:
+                fits = False
+            raise CheckpointMismatchError(missing, unexpected, misshaped, duplicated, prefix=prefix,
+                                          fits_without_prefix=fits)
         raise CheckpointMismatchError(missing, unexpected, misshaped, duplicated)
     return result
 

@@ -22,8 +22,8 @@ from httm_jax.weights import cache
 from httm_jax.weights.checkpoint import load_folder
 from httm_jax.weights.config import CONFIG_FILE, read_config
 from httm_jax.weights.errors import CheckpointError, CorruptCheckpointError
-from httm_jax.weights.hub import (HUB_PREFIX, KNOWN_REPOS, WEIGHTS_FILES, _TORCH_SUFFIXES, HubError, parse_name,
-                                  resolve_hub)
+from httm_jax.weights.hub import (HUB_PREFIX, KNOWN_REPOS, WEIGHTS_FILES, _TORCH_SUFFIXES, HubError, is_repo_id,
+                                  parse_name, resolve_hub)
 from httm_jax.weights.manifest import MANIFEST_FILE
 
 
@@ -54,6 +54,9 @@ def resolve(name_or_path: str | os.PathLike, *, revision: str | None = None, tok
     repo's / snapshot folder's config.json, else VGGT-1B. dtype: the dtype to be loaded (bfloat16 is stored
     as bfloat16, everything else as float32).
     """
+    if isinstance(name_or_path, str) and not name_or_path.strip():
+        raise ValueError("the checkpoint name is empty: pass a hub repo id (ORG/NAME, e.g. "
+                         f"{KNOWN_REPOS[0]}), a converted checkpoint folder or a .safetensors / .pt file")
     name = parse_name(name_or_path)
     label = str(name_or_path)
     want = None if config is None else read_config(config, where="config=")
@@ -84,6 +87,12 @@ def resolve(name_or_path: str | os.PathLike, *, revision: str | None = None, tok
             raise FileNotFoundError(f"no checkpoint at {path}: no such file or folder{hint}; or convert a torch "
                                     f"checkpoint there with `httm-vggt-convert SRC {path}`")
         source, cfg_file = _local_source(path)
+        if source is None and path.is_dir() and not (path / MANIFEST_FILE).is_file() and isinstance(
+                name_or_path, str) and is_repo_id(name_or_path.partition("@")[0]):
+            raise CheckpointError(f"{label} is a local folder, which wins over the hub repo of that name, but it holds "
+                                  f"neither a converted checkpoint ({MANIFEST_FILE}, {CONFIG_FILE}) nor "
+                                  f"{' / '.join(WEIGHTS_FILES)}: for the hub repo write hf://{label}; for a "
+                                  f"local checkpoint convert one there (httm-vggt-convert SRC {label})")
         if source is None:
             if want is not None:
                 raise ValueError(f"{label} is a converted checkpoint with its own config: config= applies to torch "
