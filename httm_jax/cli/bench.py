@@ -52,13 +52,28 @@ def run(args) -> int:
 
 
 def _print_rows(console, rows) -> None:
-    """The benchmark's rows as one table: a column per key any row has."""
+    """The benchmark's rows as one table: a column per key any row has, or, when that is wider than the
+    console, turned (a row per key, a column per frame count), so that no cell is cut short."""
     from rich.table import Table
 
     cols = list(dict.fromkeys(k for r in rows for k in r))
+    cells = [[_cell(r.get(c)) for c in cols] for r in rows]
+    widths = [max([len(str(c))] + [len(row[j]) for row in cells]) for j, c in enumerate(cols)]
     table = Table(title="httm-vggt bench")
-    for c in cols:
-        table.add_column(str(c), justify="right")
-    for r in rows:
-        table.add_row(*[(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, ""))) for c in cols])
+    if sum(widths) + 3 * len(cols) + 1 <= console.width:
+        for c in cols:
+            table.add_column(str(c), justify="right", no_wrap=True)
+        for row in cells:
+            table.add_row(*row)
+    else:
+        table.add_column("frames", no_wrap=True)
+        for r in rows:
+            table.add_column(str(r.get("frames", "")), justify="right", no_wrap=True)
+        for j, c in enumerate(cols):
+            if c != "frames":
+                table.add_row(str(c), *[row[j] for row in cells])
     console.print(table)
+
+
+def _cell(v) -> str:
+    return "" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
