@@ -145,9 +145,10 @@ def preprocess_image(img, mode: str = "crop", name: str | None = None) -> np.nda
     w, h = img.size
     new_h, new_w = target_size_hw(w, h, mode)
     if new_h < PATCH or new_w < PATCH:
+        limit = TARGET_SIZE * 2 // PATCH       # the longest side over the shortest that still rounds to a patch
         raise ValueError(
-            f"image of {w}x{h} pixels is too elongated: it would be resized to {new_w}x{new_h}, "
-            f"below one {PATCH}-pixel patch"
+            f"{name or 'an image'} ({w}x{h} pixels) is too elongated: it would be resized to {new_w}x{new_h}, "
+            f"below one {PATCH}-pixel patch; crop it to at most about {limit}:1 (or leave it out)"
         )
     scale = max(new_w / w, new_h / h)
     if scale > UPSCALE_WARN:

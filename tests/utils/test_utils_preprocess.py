@@ -166,3 +166,14 @@ def test_projection_of_a_known_point_at_both_resolutions():
         p0 = (k0 @ (x / x[:, 2:]).T).T[:, :2]
         np.testing.assert_allclose(p0, to_original(p, t), atol=1e-9)
         np.testing.assert_allclose([k0[0, 0] / k[0, 0], k0[1, 1] / k[1, 1]], [t[0] / t[2], t[1] / t[3]])
+
+
+def test_an_image_too_elongated_names_its_file(tmp_path):
+    from PIL import Image
+
+    from httm_jax.utils.preprocess import load_and_preprocess_images
+
+    Image.fromarray(np.zeros((10, 1000, 3), np.uint8)).save(tmp_path / "strip.png")
+    with pytest.raises(ValueError, match=r"strip\.png \(1000x10 pixels\) is too elongated: .* crop it to at most "
+                                         r"about 74:1"):
+        load_and_preprocess_images([tmp_path / "strip.png"])
