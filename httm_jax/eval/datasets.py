@@ -351,7 +351,8 @@ def _view_paths(ref: SceneRef, i: str) -> tuple[pathlib.Path, pathlib.Path, Opti
 
 def check_scene(ref: SceneRef) -> None:
     """What can be checked of a scene without decoding a frame, so that a bad file of any scene is found
-    before the first scene runs: every keyframe's colour image, depth map (16-bit: from its header) and pose (read: finite poses must be invertible). Raises DatasetLayoutError."""
+    before the first scene runs: every keyframe's colour image, depth map (16-bit: from its header) and pose
+    (read: finite poses must be invertible). Raises DatasetLayoutError."""
     from PIL import Image
 
     if ref.dataset == "nrgbd":

@@ -580,6 +580,7 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         model = load_model(checkpoint, dtype)
     if not resumed:
         create_out(out)
+        safety.on_stop(out, lambda: remove_if_empty(out))     # a signal before the first row: no folder left
     warn = lambda msg: log(f"warning: {msg}")  # noqa: E731
     try:
         for ref in refs:
@@ -609,6 +610,8 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         if not resumed:
             remove_if_empty(out)
         raise
+    finally:
+        safety.off_stop(out)
     res = write_summary(out)
     res["out"] = str(out)
     return res

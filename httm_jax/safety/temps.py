@@ -23,6 +23,7 @@ TMP_TAG, OLD_TAG, TRASH_TAG = "httm-tmp", "httm-old", "httm-trash"
 _LOCK = threading.RLock()
 _LIVE_TEMPS: dict[pathlib.Path, None] = {}
 _BACKUPS: dict[pathlib.Path, pathlib.Path] = {}       # backup -> the destination it must return to
+_ON_STOP: dict[object, object] = {}                     # key -> what the signal guard calls after the cleanup
 
 _STALE = re.compile(r"^\.(?P<name>.+)\.(?P<tag>httm-tmp|httm-old|httm-trash|tmp|old|partial)-(?:(?P<pid>\d+)-)?"
                     r"[0-9A-Za-z_]+$")
@@ -71,6 +72,18 @@ def register(p: pathlib.Path) -> None:
 def unregister(p: pathlib.Path) -> None:
     with _LOCK:
         _LIVE_TEMPS.pop(p, None)
+
+
+def on_stop(key: object, fn) -> None:
+    """Have the signal guard call fn() after it removed the live temporaries (e.g. take back a new output
+    folder that holds nothing yet); `off_stop(key)` when that is no longer wanted."""
+    with _LOCK:
+        _ON_STOP[key] = fn
+
+
+def off_stop(key: object) -> None:
+    with _LOCK:
+        _ON_STOP.pop(key, None)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -160,7 +173,8 @@ def wait_threads(before: set[int], timeout: float = 10.0) -> None:
 
 
 def cleanup_live() -> list[pathlib.Path]:
-    """Restore every destination whose swap was cut short and remove every live temporary; returns them."""
+    """Restore every destination whose swap was cut short, remove every live temporary (returned), then run
+    what on_stop registered."""
     with _LOCK:
         for old, dst in list(_BACKUPS.items()):
             if not (dst.exists() or dst.is_symlink()):
@@ -171,4 +185,8 @@ def cleanup_live() -> list[pathlib.Path]:
         for p in gone:
             remove_tree(p, settle=0.2, timeout=5.0)
             _LIVE_TEMPS.pop(p, None)
+        for key, fn in list(_ON_STOP.items()):
+            with contextlib.suppress(Exception):
+                fn()
+            _ON_STOP.pop(key, None)
     return gone

@@ -74,7 +74,8 @@ def test_a_depth_map_of_another_size_names_the_files(tmp_path):
 def test_a_stride_longer_than_the_scene_is_refused_by_name(tmp_path):
     root = make_seven_scenes(tmp_path / "s", frames=4)
     with pytest.raises(datasets.DatasetLayoutError, match=r"--kf 10 over the 4 frame\(s\) of .*seq-01 leaves 1 "
-                                                          r"keyframe\(s\); the protocol needs at least 2: pass --kf 3 or less"):
+                                                          r"keyframe\(s\); the protocol needs at least 2: "
+                                                          r"pass --kf 3 or less"):
         datasets.list_scenes("7scenes", root, kf=10)
 
 
@@ -152,3 +153,22 @@ def test_httm_fractions_without_an_httm_row_are_refused(tmp_path, capsys, option
     err = _strip(capsys.readouterr().err)
     assert rc == 1 and f"{option[0]} only applies with --method httm" in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_signal_guard_takes_back_a_new_out_before_its_first_row(tmp_path, monkeypatch):
+    """What the guard does on SIGINT / SIGTERM (safety.cleanup_live, then the process exits without unwinding):
+    the new --out, holding only the marker and the row's emptied runs/ folder, is removed."""
+    root = make_nrgbd(tmp_path / "n", frames=4, nan_frames=())
+    _fake_scene_rows(monkeypatch)
+    out = tmp_path / "o"
+    seen = {}
+
+    def plot(path, *a, **k):
+        safety.cleanup_live()
+        seen["out_left"] = out.exists()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner.poses, "plot_trajectories", plot)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run("nrgbd", root, "ckpt", out=out, kf=1, model=(None, None), log=lambda m: None)
+    assert seen == {"out_left": False}
