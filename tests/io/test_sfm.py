@@ -248,8 +248,10 @@ def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys)
     from httm_jax import cli
     from httm_jax import run as pipeline
 
-    real_decode = pipeline.decode
-    monkeypatch.setattr(pipeline, "decode", lambda *a, **k: _consistent_geometry(real_decode(*a, **k)))
+    from httm_jax.run import reconstruction
+
+    real_decode = reconstruction.decode              # the name run.reconstruct calls
+    monkeypatch.setattr(reconstruction, "decode", lambda *a, **k: _consistent_geometry(real_decode(*a, **k)))
     out = tmp_path / "out"
     frames = _frames(tmp_path / "frames")
     argv = ["reconstruct", str(frames), "--out", str(out), "--checkpoint", str(tiny_track_checkpoint),
