@@ -246,8 +246,6 @@ def test_cli_ba_end_to_end(tmp_path, tiny_track_checkpoint, monkeypatch, capsys)
     import json
 
     from httm_jax import cli
-    from httm_jax import run as pipeline
-
     from httm_jax.run import reconstruction
 
     real_decode = reconstruction.decode              # the name run.reconstruct calls
