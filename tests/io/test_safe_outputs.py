@@ -381,7 +381,7 @@ _WRITER = textwrap.dedent("""
 
 
 def test_sigint_while_writing_files_leaves_nothing(tmp_path):
-    from tests.pipeline.test_faults import _deadline, _wait_ready
+    from tests.run.test_faults import _deadline, _wait_ready
 
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
     p = subprocess.Popen([sys.executable, "-c", _WRITER, str(tmp_path / "s.json"), str(tmp_path / "s.png")],
