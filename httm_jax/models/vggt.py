@@ -31,6 +31,9 @@ from httm_jax.models.track_head import TrackHead, TrackHeadConfig
 Array = jax.Array
 MergeConfig = Union[HTTMConfig, FastVGGTConfig, None]
 _DTYPES = ("float32", "bfloat16")
+# tokens a block's MLP runs on at a time by default: no output changes (the MLP is per token), and the
+# [tokens, 4C] hidden of a long sequence is never whole (32768 tokens: 31 frames of 518x392)
+MLP_CHUNK_TOKENS = 32768
 _MERGE_TYPES = {"HTTMConfig": HTTMConfig, "FastVGGTConfig": FastVGGTConfig}
 _NESTED = {"dino": DinoConfig, "camera_head": CameraHeadConfig, "dpt": DPTHeadConfig,
            "track_head": TrackHeadConfig}
@@ -52,8 +55,9 @@ class VGGTConfig:
     in fp32 from the rounded tokens; see benchmarks/memory_plan.py). offload_kept_layers: keep that buffer in
     host memory (`jax.memory.Space.Host`, pinned host on GPU); the heads copy what they read to the device
     (the camera tokens, the DPT heads one chunk of frames a step; the CPU backend ignores the placement: same
-    program). mlp_chunk_tokens: the aggregator blocks' MLPs run on that many tokens at a time (None: all at
-    once; the [tokens, 4C] hidden is a large per-frame temporary of long sequences). merge: None (dense), HTTMConfig or
+    program). mlp_chunk_tokens: the aggregator blocks' MLPs (DINOv2's too) run on that many tokens at a time
+    (default MLP_CHUNK_TOKENS, 32768; None: all at once). The outputs are the same bits either way (the MLP is
+    per token); the whole [tokens, 4C] hidden would be a large per-frame temporary of long sequences. merge: None (dense), HTTMConfig or
     FastVGGTConfig, applied to the global blocks listed in merge_layers (None: all of them); merge_schedule:
     per-layer (q, kv) kept fractions of an HTTM merge (`layer_merge`; None: `merge` everywhere). frame_axis:
     None, or the name of the context-mesh axis the frames are sharded over: global attention then runs
@@ -83,7 +87,7 @@ class VGGTConfig:
     dpt_frames_chunk: int = 8
     kept_layers_dtype: str = "float32"
     offload_kept_layers: bool = False
-    mlp_chunk_tokens: Optional[int] = None
+    mlp_chunk_tokens: Optional[int] = MLP_CHUNK_TOKENS
     merge: MergeConfig = None
     merge_layers: Optional[tuple[int, ...]] = None
     frame_axis: Optional[str] = None

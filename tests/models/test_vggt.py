@@ -198,3 +198,34 @@ def test_merge_routing(tiny, fixtures_dir, monkeypatch):
     # the fake merge is dense attention, so the golden (dense) poses must come out
     assert rel_err(out["pose_enc"], case["pose_enc"]) < RTOL_POSE
     assert jax.tree_util.tree_structure(abstract_params(merged)) == jax.tree_util.tree_structure(sub)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("merge", [None, HTTMConfig()], ids=["dense", "httm"])
+def test_default_mlp_chunks_change_no_output_bit(tiny, merge):
+    """VGGTConfig's default mlp_chunk_tokens (MLP_CHUNK_TOKENS) gives every output bit of mlp_chunk_tokens=None
+    (the MLP is per token: each chunk computes the same products). The sequence is longer than one chunk
+    (607 frames of 54 tokens: 32778 tokens), so the chunked MLP does run (its [chunk, 4C] hidden is in the
+    program and the whole [tokens, 4C] one is not)."""
+    from httm_jax.models.vggt import MLP_CHUNK_TOKENS
+
+    cfg, params, _ = tiny
+    assert VGGTConfig().mlp_chunk_tokens == cfg.mlp_chunk_tokens == MLP_CHUNK_TOKENS == 32768
+    cfg = dataclasses.replace(cfg, enable_track=False, merge=merge)
+    p = {"params": {k: v for k, v in params["params"].items() if k != "track_head"}}
+    frames = 607                                                   # 98x98: 7 x 7 patches + 5 special tokens
+    assert frames * (5 + 7 * 7) > MLP_CHUNK_TOKENS
+    images = jax.random.uniform(jax.random.PRNGKey(5), (1, frames, 98, 98, 3))
+    hidden = int(cfg.embed_dim * cfg.mlp_ratio)
+    outs = {}
+    for chunk in (MLP_CHUNK_TOKENS, None):
+        run = jax.jit(VGGT(dataclasses.replace(cfg, mlp_chunk_tokens=chunk)).apply).lower(p, images)
+        text = run.as_text()
+        assert (f"tensor<{MLP_CHUNK_TOKENS}x{hidden}x" in text) == (chunk is not None)
+        assert (f"tensor<1x{frames * 54}x{hidden}x" in text) == (chunk is None)   # a global block's whole hidden
+        outs[chunk] = jax.tree_util.tree_map(np.asarray, run.compile()(p, images))
+    got, want = outs[MLP_CHUNK_TOKENS], outs[None]
+    assert sorted(got) == sorted(want) and {"depth", "world_points", "pose_enc"} <= set(got)
+    for key in want:
+        for a, b in zip(jax.tree_util.tree_leaves(got[key]), jax.tree_util.tree_leaves(want[key])):
+            assert np.array_equal(a, b), key

@@ -132,10 +132,10 @@ def test_mlp_chunk_tokens_option_same_outputs():
     """VGGTConfig(mlp_chunk_tokens=N): the aggregator blocks' MLPs on N tokens at a time (37: ragged, the last
     chunk overlapping) give the model's outputs exactly (per-token MLP, same products), with one scan per
     block MLP in the program; bad values are refused."""
-    from httm_jax.models.vggt import VGGT
+    from httm_jax.models.vggt import MLP_CHUNK_TOKENS, VGGT
 
     cfg, params = _tiny()
-    assert cfg.mlp_chunk_tokens is None
+    assert cfg.mlp_chunk_tokens == MLP_CHUNK_TOKENS      # the default: more than these 120 tokens, one call
     images = jax.random.uniform(jax.random.PRNGKey(3), (1, 3, 70, 98, 3))
     hidden = int(cfg.embed_dim * cfg.mlp_ratio)
     whole = f"tensor<1x120x{hidden}x"  # a global block's hidden over its 3 x 40 tokens

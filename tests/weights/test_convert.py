@@ -357,6 +357,41 @@ def test_config_formats_are_detected(fixtures_dir, tmp_path):
     assert read_config(None) == VGGTConfig()
 
 
+def _as_an_older_writer_left_it(folder: pathlib.Path, mlp_chunk_tokens) -> None:
+    """Rewrite a converted folder's config.json as a writer without today's default wrote it: mlp_chunk_tokens
+    absent ("absent") or null, the manifest signed again (what that writer's manifest held)."""
+    from httm_jax.weights.manifest import MANIFEST_FILE, dump_manifest, json_checksum, manifest_checksum
+
+    cfg = json.loads((folder / "config.json").read_text())
+    del cfg["mlp_chunk_tokens"]
+    if mlp_chunk_tokens != "absent":
+        cfg["mlp_chunk_tokens"] = mlp_chunk_tokens
+    (folder / "config.json").write_text(json.dumps(cfg, indent=1) + "\n")
+    m = json.loads((folder / MANIFEST_FILE).read_text())
+    m["config_checksum"] = json_checksum(cfg)
+    m["manifest_checksum"] = manifest_checksum(m)
+    (folder / MANIFEST_FILE).write_text(dump_manifest(m))
+
+
+@pytest.mark.parametrize("stored, want", [("absent", 32768), (None, None)], ids=["absent", "null"])
+def test_a_stored_config_without_mlp_chunk_tokens_loads(converted, tiny, tmp_path, stored, want):
+    """A config.json written before mlp_chunk_tokens defaulted to 32768 loads: without the field the default
+    applies, null keeps the whole MLP (what the file says); read_config reads both the same way, and nothing
+    else of the config changes."""
+    assert json.loads((converted / "config.json").read_text())["mlp_chunk_tokens"] == 32768
+    folder = _copy(converted, tmp_path / "older")
+    _as_an_older_writer_left_it(folder, stored)
+    assert ("mlp_chunk_tokens" in json.loads((folder / "config.json").read_text())) == (stored != "absent")
+    model, params = httm_jax.load_pretrained(folder)
+    assert model.config == dataclasses.replace(tiny["config"], mlp_chunk_tokens=want)
+    assert ckpt.stored_config(folder) == model.config
+    assert read_config(folder / "config.json") == model.config
+    chunked, _ = httm_jax.load_pretrained(folder, overrides={"mlp_chunk_tokens": 32768})   # the run-time switch
+    assert chunked.config == dataclasses.replace(model.config, mlp_chunk_tokens=32768)
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(
+        httm_jax.load_pretrained(converted)[1])
+
+
 # ---------------------------------------------------------------------------------------------- load errors
 def test_load_errors_are_clear(converted, tmp_path):
     with pytest.raises(FileNotFoundError, match="httm-vggt-convert"):
