@@ -237,3 +237,23 @@ def doc_from(module, marker: str) -> str:
     """The part of `module`'s docstring from `marker` on (a command's epilog: layouts, ground truths)."""
     doc = module.__doc__ or ""
     return doc[doc.index(marker):] if marker in doc else doc
+
+
+def _devices(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a device count (an integer >= 1; 1: one device)")
+    return n
+
+
+def add_devices(parser) -> None:
+    """--devices N: the local devices to split the frames over (an integer >= 1, refused by argparse otherwise);
+    absent: httm_jax.parallel.device_memory.plan_devices chooses (one device, or every local accelerator when
+    several are present and one device's plan does not fit)."""
+    parser.add_argument("--devices", type=_devices, default=None, metavar="N",
+                        help="split the frames over N local devices (1: one device; the frame count must be a "
+                             "multiple of N); default: one device, or all local GPUs when one GPU's memory plan "
+                             "does not fit the frames")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from httm_jax.cli.common import EXIT_OK, CLIError, add_seed, consoles, doc_from
+from httm_jax.cli.common import EXIT_OK, CLIError, add_devices, add_seed, consoles, doc_from
 from httm_jax.ops.config import MERGE_NAMES
 
 
@@ -38,6 +38,7 @@ def add_parser(sub) -> None:
     ed.add_argument("--max-points", type=int, default=999_999, metavar="N",
                     help="cap of each cloud, drawn with --seed (the protocol's: 999999; lower only for a quick "
                          "look: the numbers are then not the protocol's; 0: no cap)")
+    add_devices(ed)
     ed.add_argument("--force", action="store_true", help="recompute scenes already in --out")
     ed.add_argument("--quiet", action="store_true")
     _add_scannet_arguments(ed)
@@ -56,7 +57,7 @@ def run(args) -> int:
         res = runner.run(args.dataset, args.root, args.checkpoint, out=args.out, kf=args.kf,
                          methods=args.method, q=args.q, kv=args.kv, scenes=args.scenes, dtype=args.dtype,
                          seed=args.seed, force=args.force, max_points=args.max_points or None,
-                         log=err_console.print, **_scannet_kwargs(args))
+                         log=err_console.print, devices=args.devices, **_scannet_kwargs(args))
     except ImportError as e:
         raise MissingExtraError(str(e)) from None
     out_console.print(runner.table_markdown(res["runs"]), markup=False, soft_wrap=True)

@@ -7,8 +7,8 @@ import argparse
 import dataclasses
 import pathlib
 
-from httm_jax.cli.common import (DTYPES, EXIT_OK, CLIError, Stages, StepProgress, add_seed, checkpoint_is_local,
-                                 consoles, detail_progress, load_model, resolve_checkpoint)
+from httm_jax.cli.common import (DTYPES, EXIT_OK, CLIError, Stages, StepProgress, add_devices, add_seed,
+                                 checkpoint_is_local, consoles, detail_progress, load_model, resolve_checkpoint)
 
 # the merge registry's names (httm_jax.ops.config.MERGE_NAMES), and "none": the spelling of dense the README
 # documents for this command
@@ -78,6 +78,7 @@ def add_parser(sub) -> None:
                    help="video input: frames sampled per second (default 2; needs httm-jax[video])")
     r.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="video input: keep at most N sampled frames")
+    add_devices(r)
     add_seed(r)
     r.add_argument("--quiet", action="store_true", help="no progress bar (the summary is still printed)")
     r.add_argument("--config", help=argparse.SUPPRESS)      # tests: architecture JSON (reference format)
@@ -89,6 +90,7 @@ def run(args) -> int:
     from httm_jax import run as pipeline
     from httm_jax.ops.config import merge_config
     from httm_jax.io.export import check_output_dir
+    from httm_jax.parallel.device_memory import plan_devices
 
     merge = "dense" if args.merge == "none" else args.merge
     if not 0.0 <= args.conf_threshold < 100.0:
@@ -138,6 +140,10 @@ def run(args) -> int:
         if merge == "httm" and n < merged_cfg.merge.temporal_block:
             st.log(f"note: {n} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
                    "the block is clipped to the sequence.")
+        devices = plan_devices(merged_cfg, params, n, *frames.images.shape[1:3], args.devices)
+        if devices > 1:
+            merged_cfg = _merge_within_shards(merged_cfg, n, devices, st.log)
+            st.log(f"{n} frames split over {devices} devices ({n // devices} a device)")
         runs: dict[str, list[float]] = {"merged": [], "dense": []}
 
         def _reconstruct(cfg, key, n_runs):
@@ -146,7 +152,7 @@ def run(args) -> int:
             suffix = "" if key == "merged" else " (dense)"
             progress = StepProgress(st, "compile" + suffix, "inference" + suffix, runs[key])
             rec = pipeline.reconstruct(frames, cfg, params, mode=args.mode, runs=n_runs, on_step=progress,
-                                       on_compiled=progress.compiled)
+                                       on_compiled=progress.compiled, devices=devices)
             progress.finish()
             return rec
 
@@ -158,7 +164,7 @@ def run(args) -> int:
         meta = {
             "merge": merge, "merge_config": merged_cfg.to_dict()["merge"], "dtype": args.dtype,
             "mode": args.mode, "checkpoint": args.checkpoint, "random_weights": random_weights,
-            "num_frames": n, "image_size_hw": list(frames.images.shape[1:3]),
+            "num_frames": n, "devices": devices, "image_size_hw": list(frames.images.shape[1:3]),
             "conf_threshold_percentile": args.conf_threshold,
             "timings_s": dict(st.times), "inference_runs_s": runs,
         }
@@ -181,6 +187,26 @@ def run(args) -> int:
 
     _print_summary(out_console, args, merge, st.times, runs, info, n, frames.images.shape[1:3], random_weights)
     return EXIT_OK
+
+
+def _merge_within_shards(config, frames: int, devices: int, log):
+    """config with an HTTM temporal_block that keeps every temporal group inside one device's frames
+    (ops.sharded.aligned_temporal_block: the nearest block below that divides the frames a device holds); the
+    change is logged. Any other merge, or a block that already fits, is returned as it is."""
+    import dataclasses
+
+    from httm_jax.ops.config import HTTMConfig
+    from httm_jax.ops.sharded import aligned_temporal_block
+
+    merge = config.merge
+    if not isinstance(merge, HTTMConfig):
+        return config
+    block = aligned_temporal_block(merge.temporal_block, frames, devices)
+    if block == min(merge.temporal_block, frames // devices):      # already inside the shards
+        return config
+    log(f"note: HTTM temporal block {merge.temporal_block} -> {block}, so that every temporal group lies within "
+        f"the {frames // devices} frames of one device")
+    return dataclasses.replace(config, merge=dataclasses.replace(merge, temporal_block=block))
 
 
 def _ba_config(args, pipeline):

@@ -355,19 +355,24 @@ def _plan_bytes(compiled) -> Optional[int]:
         return None
 
 
-def forward(frames, config, params, m: Method) -> tuple[Any, dict]:
+def forward(frames, config, params, m: Method, devices: Optional[int] = None) -> tuple[Any, dict]:
     """One forward pass of `config` (merge set to m.merge) on httm_jax.run.Frames -> (Reconstruction,
-    {tokens_kept, seconds, compile_seconds, peak_memory_bytes, memory_plan_bytes}). The device-memory fit
-    check runs first (httm_jax.parallel.device_memory.check_fits: a DeviceMemoryError naming the fix when the frames
-    do not fit one device)."""
+    {tokens_kept, seconds, compile_seconds, peak_memory_bytes, memory_plan_bytes, devices}). The device count
+    and the device-memory fit check come first (httm_jax.parallel.device_memory.plan_devices: `devices`, or
+    None: one device unless several accelerators are present and one does not hold the frames; a
+    DeviceMemoryError naming the fix when the frames do not fit)."""
+    import jax
+
     from httm_jax import run as pipeline
-    from httm_jax.parallel.device_memory import check_fits
+    from httm_jax.parallel.device_memory import plan_devices
+    from httm_jax.parallel.sharding import frame_mesh
 
     config = dataclasses.replace(config, merge=m.merge, enable_track=False)
     batch = frames.images[None]
-    check_fits(config, params, batch.shape[1], batch.shape[2], batch.shape[3])
+    n = plan_devices(config, params, batch.shape[1], batch.shape[2], batch.shape[3], devices)
     t0 = time.perf_counter()
-    compiled = pipeline.compile_forward(config, params, batch)
+    compiled = pipeline.compile_forward(config, params, batch,
+                                        mesh=frame_mesh(n, devices=jax.local_devices()) if n > 1 else None)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     outputs = pipeline.run_forward(compiled, params, batch)
@@ -377,7 +382,7 @@ def forward(frames, config, params, m: Method) -> tuple[Any, dict]:
     patch_hw = (batch.shape[2] // config.patch_size, batch.shape[3] // config.patch_size)
     return rec, {"tokens_kept": tokens_kept(m, batch.shape[1], patch_hw), "seconds": seconds,
                  "compile_seconds": compile_s, "peak_memory_bytes": _device_peak_bytes(),
-                 "memory_plan_bytes": _plan_bytes(compiled)}
+                 "memory_plan_bytes": _plan_bytes(compiled), "devices": n}
 
 
 def score_points(row: dict, rec, gt: np.ndarray, valid: np.ndarray, frame_ids: Sequence, *, seed: int,
@@ -413,9 +418,10 @@ def score_poses(row: dict, rec, cam_to_world: np.ndarray, frame_ids: Sequence, r
 
 def evaluate_scene(scene, config, params, m: Method, *, seed: int = 0,
                    max_points: Optional[int] = protocol.MAX_POINTS,
-                   depth_conf: float = scannet.DEPTH_CONF) -> tuple[dict, Optional[dict]]:
+                   depth_conf: float = scannet.DEPTH_CONF, devices: Optional[int] = None
+                   ) -> tuple[dict, Optional[dict]]:
     """One forward pass on the scene's keyframes (a datasets.Scene or a scannet.Scene) and its rows (module
-    docstring) -> (row, the trajectories for the plot or None)."""
+    docstring) -> (row, the trajectories for the plot or None). devices: as `forward`."""
     from httm_jax import run as pipeline
 
     if isinstance(scene, scannet.Scene):
@@ -423,7 +429,7 @@ def evaluate_scene(scene, config, params, m: Method, *, seed: int = 0,
     else:
         ids = list(scene.frame_ids)
         frames = pipeline.frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in ids])
-    rec, info = forward(frames, config, params, m)
+    rec, info = forward(frames, config, params, m, devices)
     row: dict[str, Any] = {"scene": scene.ref.name, "frames": scene.num_frames}
     if isinstance(scene, scannet.Scene):
         row.update(frames_in_sequence=scene.counts["usable"], images=scene.counts["images"],
@@ -497,12 +503,13 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         seed: int = 0, force: bool = False, max_points: Optional[int] = protocol.MAX_POINTS,
         gt_mesh=None, frames: int = scannet.DEFAULT_FRAMES, num_scenes: int = scannet.DEFAULT_NUM_SCENES,
         min_scene_frames: Optional[int] = None, depth_conf: float = scannet.DEPTH_CONF,
-        log: Callable[[str], None] = print, model=None) -> dict:
+        log: Callable[[str], None] = print, model=None, devices: Optional[int] = None) -> dict:
     """Evaluate every selected scene with every method (module docstring) -> the summary of OUT.
 
     kf: the keyframe stride (7-Scenes, NRGBD). ScanNet (httm_jax.eval.scannet): gt_mesh (the scans folder),
     frames per scene, num_scenes sampled (scenes: names instead), min_scene_frames, depth_conf (its Chamfer).
-    model: (config, params) already loaded (tests; None: load `checkpoint`).
+    model: (config, params) already loaded (tests; None: load `checkpoint`). devices: local devices to split
+    each scene's frames over (`forward`; None: one, unless one accelerator does not hold them).
     """
     protocol.require_libraries()
     poses.require_evo()
@@ -555,7 +562,7 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
                 scene = load_scene(ref, warn=warn)
             for m, c in pending:
                 row, traj = evaluate_scene(scene, model[0], model[1], m, seed=seed, max_points=max_points,
-                                           depth_conf=depth_conf)
+                                           depth_conf=depth_conf, devices=devices)
                 row["config"] = c
                 write_row(out, run_key(c), row, traj)
                 log(_scene_log(row, m.label))

@@ -1,6 +1,7 @@
 """The one compile-and-run path of VGGT's forward pass: `compile_forward` (one executable, or `StagedForward`
 when the sequence needs more than one DPT chunk: the aggregator, the camera head and each DPT chunk compiled
-as steps that report progress; the same outputs) and `run_forward`."""
+as steps that report progress; the same outputs; or, given a frame mesh, `ShardedForward`: the frames split
+over its devices) and `run_forward`."""
 
 from __future__ import annotations
 
@@ -18,14 +19,18 @@ def runs_in_steps(config, num_frames: int) -> bool:
     return num_frames > config.dpt_frames_chunk
 
 
-def compile_forward(config, params, batch):
+def compile_forward(config, params, batch, *, mesh=None):
     """Compile VGGT(config)'s forward pass for batch [1, S, H, W, 3] (a host array) -> forward(params, batch,
     on_step=None) -> the outputs of `VGGT.apply(..., return_images=False)`: a StagedForward when `runs_in_steps`,
-    else one executable (on_step then sees one step, ("forward", 1, 1))."""
+    else one executable (on_step then sees one step, ("forward", 1, 1)). mesh: a 1-D frame mesh
+    (`httm_jax.parallel.sharding.frame_mesh`) of more than one device: a ShardedForward, the frames split over
+    it (S a multiple of its size)."""
     import jax
 
     from httm_jax.models.vggt import VGGT
 
+    if mesh is not None and mesh.size > 1:
+        return ShardedForward(config, params, batch, mesh)
     if runs_in_steps(config, batch.shape[1]):
         return StagedForward(config, params, batch)
     fn, donate = one_step_program(VGGT(config))
@@ -62,6 +67,60 @@ class _OneStep:
 
         check_batch(batch)
         out = jax.block_until_ready(self.compiled(params, batch))
+        if on_step is not None:
+            on_step("forward", 1, 1)
+        return out
+
+
+class ShardedForward:
+    """VGGT(config)'s forward pass with the frames split over a 1-D mesh: `parallel.sharding.sharded_apply`'s
+    program for one sequence (`sharded_config`: global attention frame-sharded, the DPT heads per shard in
+    their chunks), without the images echo and with the batch donated as `one_step_program` does, compiled
+    once. The params are replicated over the mesh (`replicate_params`: copied once, reused while alive); the
+    outputs come back frame-sharded (np.asarray gathers them). The same outputs as one device up to float
+    reassociation, and HTTM's temporal groups formed per shard (`shard_local_config` says when a
+    temporal_block straddles shards). One step: on_step sees ("forward", 1, 1).
+
+        forward = ShardedForward(config, params, batch, frame_mesh(2))
+        out = forward(params, batch)
+    """
+
+    def __init__(self, config, params, batch, mesh):
+        import jax
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as P
+
+        from httm_jax.models.vggt import VGGT
+        from httm_jax.parallel.sharding import replicate_params, sharded_config
+        from httm_jax.ops.sharded import check_frames, shard_local_config
+
+        if len(mesh.axis_names) != 1:
+            raise ValueError(f"ShardedForward takes a 1-D frame mesh (parallel.sharding.frame_mesh); got axes "
+                             f"{mesh.axis_names}")
+        b, frames = batch.shape[:2]
+        if b != 1:
+            raise ValueError(f"ShardedForward takes one sequence (batch 1), got batch {b}")
+        if config.enable_track:
+            raise ValueError("ShardedForward runs the camera, depth and point heads only (enable_track=False)")
+        self.mesh, self.axis = mesh, mesh.axis_names[0]
+        check_frames(frames, mesh.size)
+        shard_local_config(config.merge, frames, mesh.size)   # HTTM's groups inside the shards, or its error
+        self.config = sharded_config(config, self.axis)
+        fn, donate = one_step_program(VGGT(self.config))
+        self.frames_sharding = NamedSharding(mesh, P(None, self.axis))
+        images = jax.ShapeDtypeStruct(batch.shape, batch.dtype, sharding=self.frames_sharding)
+        with jax.set_mesh(mesh):
+            self.compiled = jax.jit(fn, donate_argnums=donate).lower(replicate_params(params, mesh), images).compile()
+
+    def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
+        import jax
+
+        from httm_jax.parallel.sharding import replicate_params
+
+        check_batch(batch)
+        params = replicate_params(params, self.mesh)
+        with jax.set_mesh(self.mesh):
+            out = jax.block_until_ready(self.compiled(params, jax.device_put(batch, self.frames_sharding)))
         if on_step is not None:
             on_step("forward", 1, 1)
         return out

@@ -217,7 +217,8 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
                 mode: str = "crop", fps: Optional[float] = None, max_frames: Optional[int] = None,
                 frames_chunk: Optional[int] = None, runs: int = 1,
                 on_step: Optional[Callable[[str, int, int], None]] = None,
-                on_compiled: Optional[Callable[[], None]] = None, compile_cache: bool = True) -> Reconstruction:
+                on_compiled: Optional[Callable[[], None]] = None, compile_cache: bool = True,
+                devices: Optional[int] = None) -> Reconstruction:
     """Frames -> Reconstruction with one forward pass of `model`.
 
     Args:
@@ -233,8 +234,14 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
       on_compiled: called once the forward pass is compiled, before the first run.
       compile_cache: compile through JAX's persistent compilation cache (run.compile_cache: a second run of
         the same shapes reads the executable from disk; HTTM_JAX_COMPILE_CACHE=0 turns it off).
-    Raises ValueError for no frames (an empty list or array). Raises httm_jax.parallel.device_memory.DeviceMemoryError (a ValueError) before compiling when the memory plan says
-    the run does not fit the GPU's allocator, naming the fix (XLA_PYTHON_CLIENT_MEM_FRACTION, offload, frames).
+      devices: local devices to split the frames over (parallel.device_memory.plan_devices: None is one device
+        unless several accelerators are present and one device's plan does not fit, then all of them; 1 forces
+        one device; S must be a multiple of the count). Sharded, the forward pass is one step
+        (run.forward.ShardedForward).
+    Raises ValueError for no frames (an empty list or array), or for S not a multiple of the devices. Raises
+    httm_jax.parallel.device_memory.DeviceMemoryError (a ValueError) before compiling when the memory plan says
+    the run does not fit the GPU's allocator (per device when sharded), naming the fix
+    (XLA_PYTHON_CLIENT_MEM_FRACTION, offload, frames).
     """
     from httm_jax.models.vggt import VGGTConfig
     from httm_jax.run.compile_cache import enable_compile_cache
@@ -258,11 +265,15 @@ def reconstruct(images: Union[Sequence[PathLike], PathLike, np.ndarray, Frames],
     if frames_chunk is not None:
         config = dataclasses.replace(config, dpt_frames_chunk=frames_chunk)
     batch = frames.images[None]
-    from httm_jax.parallel.device_memory import check_fits
+    import jax
 
-    check_fits(config, params, batch.shape[1], batch.shape[2], batch.shape[3])  # before compiling
+    from httm_jax.parallel.device_memory import plan_devices
+    from httm_jax.parallel.sharding import frame_mesh
+
+    n = plan_devices(config, params, *batch.shape[1:4], devices)       # the fit check, before compiling
+    mesh = frame_mesh(n, devices=jax.local_devices()) if n > 1 else None
     enable_compile_cache(compile_cache)
-    forward = compile_forward(config, params, batch)
+    forward = compile_forward(config, params, batch, mesh=mesh)
     if on_compiled is not None:
         on_compiled()
     out = run_forward(forward, params, batch, on_step)
