@@ -28,6 +28,16 @@ ARRAYS = ("depth", "depth_conf", "world_points", "world_points_conf", "world_poi
           "intrinsics", "pose_enc")
 
 
+def _rel_err(got, want) -> float:
+    """max |got - want| / max |want| over the entries finite in want (0 when there are none)."""
+    import numpy as np
+
+    ok = np.isfinite(want)
+    if not ok.any():
+        return 0.0
+    return float(np.max(np.abs(got[ok] - want[ok])) / max(float(np.max(np.abs(want[ok]))), 1e-30))
+
+
 def _worker(out_path: str, checkpoint: str, workdir: str) -> None:
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
     from _jax_env import configure_jax
@@ -56,9 +66,9 @@ def _worker(out_path: str, checkpoint: str, workdir: str) -> None:
             recs[n] = run.reconstruct(images, cfg, params, frames_chunk=CHUNK, devices=n,
                                       on_step=lambda stage, done, total, seen=seen: seen.append(stage))
             steps[f"{name}_{n}"] = seen
-        # NaN where a frame's random-weights camera is unusable (run.decode): the same entries on both
-        res[name] = {k: float(np.nanmax(np.abs(getattr(recs[DEVICES], k) - getattr(recs[1], k)))
-                              / np.nanmax(np.abs(getattr(recs[1], k)))) for k in ARRAYS}
+        # NaN where a frame's random-weights camera is unusable (run.decode): the same entries on both (nan_match),
+        # the rest compared
+        res[name] = {k: _rel_err(getattr(recs[DEVICES], k), getattr(recs[1], k)) for k in ARRAYS}
         res[name]["shapes_match"] = all(getattr(recs[DEVICES], k).shape == getattr(recs[1], k).shape for k in ARRAYS)
         res[name]["nan_match"] = all(np.array_equal(np.isnan(getattr(recs[DEVICES], k)), np.isnan(getattr(recs[1], k)))
                                      for k in ARRAYS)
