@@ -57,8 +57,8 @@ class VGGTConfig:
     (the camera tokens, the DPT heads one chunk of frames a step; the CPU backend ignores the placement: same
     program). mlp_chunk_tokens: the aggregator blocks' MLPs (DINOv2's too) run on that many tokens at a time
     (default MLP_CHUNK_TOKENS, 32768; None: all at once). The outputs are the same bits either way (the MLP is
-    per token); the whole [tokens, 4C] hidden would be a large per-frame temporary of long sequences. merge: None (dense), HTTMConfig or
-    FastVGGTConfig, applied to the global blocks listed in merge_layers (None: all of them); merge_schedule:
+    per token); the whole [tokens, 4C] hidden would be a large per-frame temporary of long sequences. merge:
+    None (dense), HTTMConfig or FastVGGTConfig, applied to the global blocks listed in merge_layers (None: all of them); merge_schedule:
     per-layer (q, kv) kept fractions of an HTTM merge (`layer_merge`; None: `merge` everywhere). frame_axis:
     None, or the name of the context-mesh axis the frames are sharded over: global attention then runs
     frame-sharded and the DPT heads per shard (`frame_sharding()`; see httm_jax.ops.sharded and

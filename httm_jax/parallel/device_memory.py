@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["MEM_FRACTION", "PLAN_TOKENS", "PER_FRAME_BYTES", "GPU_PLATFORMS", "DeviceMemoryError", "estimate_bytes",
-           "gathered_bytes", "default_mem_fraction", "check_fits", "local_accelerators", "plan_devices"]
+__all__ = ["MEM_FRACTION", "PLAN_TOKENS", "PER_FRAME_BYTES", "GPU_PLATFORMS", "DeviceMemoryError",
+           "estimate_bytes", "gathered_bytes", "default_mem_fraction", "check_fits", "local_accelerators",
+           "plan_devices"]
 
 MEM_FRACTION = "0.92"   # of the card for JAX's allocator: leaves room for the CUDA context and cuDNN workspaces
 PLAN_TOKENS = 1041      # tokens a frame at 518x392 (5 special + 28 x 37 patches): the plan's frames

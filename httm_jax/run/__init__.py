@@ -10,19 +10,19 @@
     rec.save("out_ba/", colmap=True, nerfstudio=True, sparse=sparse)
 
 Modules: frames.py (`load_frames`, `frames_from_array`, `Frames`), forward.py (`compile_forward`, `run_forward`,
-`StagedForward`: the one compile-and-run path, whole or in steps), reconstruction.py (`decode`,
-`Reconstruction`, `reconstruct`), tracks.py (`predict_tracks`, `bundle_adjust`), bench.py (the latency
+`StagedForward`, `ShardedForward`: the one compile-and-run path, whole, in steps, or the frames split over
+devices), reconstruction.py (`decode`, `Reconstruction`, `reconstruct`), tracks.py (`predict_tracks`, `bundle_adjust`), bench.py (the latency
 benchmark of `httm-vggt bench`).
 """
 
-from httm_jax.run.forward import (StagedForward, check_batch, compile_forward, one_step_program, run_forward,
-                                  runs_in_steps)
+from httm_jax.run.forward import (ShardedForward, StagedForward, check_batch, compile_forward, one_step_program,
+                                  run_forward, runs_in_steps)
 from httm_jax.run.frames import Frames, collect_image_paths, frames_from_array, load_frames, sample_frames_dir
 from httm_jax.run.reconstruction import Reconstruction, decode, reconstruct
 from httm_jax.run.tracks import (BundleAdjustConfig, bundle_adjust, describe_bundle_adjustment, predict_tracks,
                                  require_track_head)
 
-__all__ = ["BundleAdjustConfig", "Frames", "Reconstruction", "StagedForward", "bundle_adjust", "check_batch",
-           "collect_image_paths", "compile_forward", "decode", "describe_bundle_adjustment", "frames_from_array",
+__all__ = ["BundleAdjustConfig", "Frames", "Reconstruction", "ShardedForward", "StagedForward", "bundle_adjust",
+           "check_batch", "collect_image_paths", "compile_forward", "decode", "describe_bundle_adjustment", "frames_from_array",
            "load_frames", "one_step_program", "predict_tracks", "reconstruct", "require_track_head",
            "run_forward", "runs_in_steps", "sample_frames_dir"]
