@@ -11,8 +11,8 @@
 
 Modules: frames.py (`load_frames`, `frames_from_array`, `Frames`), forward.py (`compile_forward`, `run_forward`,
 `StagedForward`, `ShardedForward`: the one compile-and-run path, whole, in steps, or the frames split over
-devices), reconstruction.py (`decode`, `Reconstruction`, `reconstruct`), tracks.py (`predict_tracks`, `bundle_adjust`), bench.py (the latency
-benchmark of `httm-vggt bench`).
+devices), reconstruction.py (`decode`, `Reconstruction`, `reconstruct`), tracks.py (`predict_tracks`,
+`bundle_adjust`), bench.py (the latency benchmark of `httm-vggt bench`).
 """
 
 from httm_jax.run.forward import (ShardedForward, StagedForward, check_batch, compile_forward, one_step_program,
