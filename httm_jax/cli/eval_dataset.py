@@ -12,7 +12,7 @@ HTTM_OPTIONS = {"--q": 0.2, "--kv": 0.3}          # HTTM's kept fractions (and t
 
 
 def add_parser(sub) -> None:
-    from httm_jax.eval import datasets, runner, scannet
+    from httm_jax.eval import datasets, results, scannet
 
     ed = sub.add_parser(
         "eval-dataset", help="the paper's 7-Scenes / NRGBD / ScanNet tables (FastVGGT's protocols): Acc, Comp, "
@@ -21,7 +21,7 @@ def add_parser(sub) -> None:
                     "HTTM paper's table); resumable, several methods in one table. Needs httm-jax[eval].\n\n"
                     + doc_from(datasets, "Layouts") + "\nScanNet " + doc_from(scannet, "Layout (").split("Scenes (")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    ed.add_argument("dataset", choices=runner.DATASETS)
+    ed.add_argument("dataset", choices=results.DATASETS)
     ed.add_argument("--root", required=True, metavar="DIR", help="the dataset folder (layout above)")
     ed.add_argument("--checkpoint", required=True, metavar="NAME_OR_PATH",
                     help="converted checkpoint (the paper: facebook/VGGT_tracker_fixed)")
@@ -49,7 +49,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     out_console, err_console = consoles(args.quiet)
-    from httm_jax.eval import runner
+    from httm_jax.eval import results, runner
     from httm_jax.io import MissingExtraError
 
     if args.max_points < 0:
@@ -63,7 +63,7 @@ def run(args) -> int:
                          log=err_console.print, devices=args.devices, **_scannet_kwargs(args))
     except ImportError as e:
         raise MissingExtraError(str(e)) from None
-    out_console.print(runner.table_markdown(res["runs"]), markup=False, soft_wrap=True)
+    out_console.print(results.table_markdown(res["runs"]), markup=False, soft_wrap=True)
     out_console.print(f"wrote {res['out']}/results.json and table.md")
     return EXIT_OK
 

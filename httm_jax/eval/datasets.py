@@ -158,8 +158,10 @@ def _require(path: pathlib.Path, what: str, hint: str = "") -> pathlib.Path:
     return path
 
 
-def read_depth_mm(path: pathlib.Path, invalid: Optional[int] = None) -> np.ndarray:
-    """A 16-bit depth PNG in millimetres -> [h, w] float32 metres, 0 where invalid (module docstring)."""
+def read_depth_png(path: pathlib.Path, scale: float, dtype=np.float32, invalid: Optional[int] = None) -> np.ndarray:
+    """The one reader of 16-bit depth PNGs: [h, w] metres in `dtype` (raw / scale, the division in `dtype`), 0
+    where the raw value is 0, 65535 (the sensors' no-return value) or `invalid`. Anything but a single-channel
+    16-bit image is a DatasetLayoutError naming the file."""
     from PIL import Image
 
     try:
@@ -170,10 +172,15 @@ def read_depth_mm(path: pathlib.Path, invalid: Optional[int] = None) -> np.ndarr
         raise DatasetLayoutError(f"cannot read depth map {path}: {e}") from None
     if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.integer):
         raise DatasetLayoutError(f"depth map {path} is {raw.dtype} of shape {raw.shape}: expected a single-channel "
-                                 "16-bit PNG in millimetres")
-    if invalid is not None:
-        raw = np.where(raw == invalid, 0, raw)
-    d = raw.astype(np.float32) / np.float32(1000.0)
+                                 "16-bit PNG")
+    bad = (raw == 0) | (raw == 65535) | ((raw == invalid) if invalid is not None else False)
+    d = raw.astype(dtype) / dtype(scale)
+    return np.where(bad, dtype(0.0), d)
+
+
+def read_depth_mm(path: pathlib.Path, invalid: Optional[int] = None) -> np.ndarray:
+    """A 16-bit depth PNG in millimetres -> [h, w] float32 metres, 0 where invalid (module docstring)."""
+    d = read_depth_png(path, 1000.0, np.float32, invalid)
     lo, hi = (np.float32(v) for v in DEPTH_RANGE)
     return np.where((d >= lo) & (d <= hi), d, np.float32(0.0))
 

@@ -183,17 +183,9 @@ def _read_depth(path: pathlib.Path, depth_scale: float) -> np.ndarray:
             d = d[..., 0]
         d = check_field(path, "depth", d, "[h, w] float metres", ndim=(2,)).astype(np.float64)
         return np.where(np.isfinite(d) & (d > 0), d, 0.0)
-    from PIL import Image
+    from httm_jax.eval.datasets import read_depth_png
 
-    try:
-        with Image.open(path) as im:
-            raw = np.asarray(im)
-    except OSError as e:
-        raise ValueError(f"cannot read depth map {path}: {e}") from None
-    if raw.ndim != 2:
-        raise ValueError(f"depth map {path} has shape {raw.shape}: expected a single-channel (16-bit) image")
-    raw = raw.astype(np.float64)
-    return np.where((raw > 0) & (raw < 65535), raw / depth_scale, 0.0)
+    return read_depth_png(path, depth_scale, np.float64)
 
 
 def _frame_key(name: str) -> str:

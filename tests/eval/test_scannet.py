@@ -250,6 +250,7 @@ def test_min_scene_frames_filters_before_the_sampling(data):
 
 @pytest.mark.slow
 def test_eval_dataset_scannet_end_to_end_resumes(data, tiny_checkpoint, tmp_path):
+    from httm_jax.eval import results
     from httm_jax.eval import runner as eval_dataset
 
     root, meshes = data
@@ -261,7 +262,7 @@ def test_eval_dataset_scannet_end_to_end_resumes(data, tiny_checkpoint, tmp_path
     res = json.loads((out / "results.json").read_text(),
                      parse_constant=lambda c: pytest.fail(f"non-strict JSON token {c}"))
     (run,) = res["runs"]
-    assert run["config"]["protocol"] == eval_dataset.SCANNET_PROTOCOL and run["config"]["frames"] == 4
+    assert run["config"]["protocol"] == results.SCANNET_PROTOCOL and run["config"]["frames"] == 4
     (row,) = run["scenes"]
     assert row["scene"] == "scene0000_00" and row["frames"] == 4 and row["step"] == 2
     assert row["first_frame_id"] == 0 and row["reference_id"] == 0 and row["invalid_poses"] == 2
@@ -275,7 +276,7 @@ def test_eval_dataset_scannet_end_to_end_resumes(data, tiny_checkpoint, tmp_path
     if "chamfer" in row:
         assert np.isfinite(row["chamfer"]["fastvggt"]["chamfer_distance"])
         assert run["scored"]["fastvggt_scannet"] == 1
-        assert set(run["mean"]["fastvggt_scannet"]) <= set(eval_dataset.SCANNET_MEANS)
+        assert set(run["mean"]["fastvggt_scannet"]) <= set(results.SCANNET_MEANS)
     assert row["tokens_kept"] == {"q": 1.0, "kv": 1.0}
     table = (out / "table.md").read_text()
     assert "ScanNet Acc" in table and "· 4 frames ·" in table and "ScanNet, FastVGGT's protocol" in table
