@@ -221,7 +221,8 @@ def test_default_mlp_chunks_change_no_output_bit(tiny, merge):
     for chunk in (MLP_CHUNK_TOKENS, None):
         run = jax.jit(VGGT(dataclasses.replace(cfg, mlp_chunk_tokens=chunk)).apply).lower(p, images)
         text = run.as_text()
-        assert (f"tensor<{MLP_CHUNK_TOKENS}x{hidden}x" in text) == (chunk is not None)
+        width = MLP_CHUNK_TOKENS // frames         # models.layers.token_chunked: columns of every frame a step
+        assert (f"tensor<{frames}x{width}x{hidden}x" in text) == (chunk is not None)
         assert (f"tensor<1x{frames * 54}x{hidden}x" in text) == (chunk is None)   # a global block's whole hidden
         outs[chunk] = jax.tree_util.tree_map(np.asarray, run.compile()(p, images))
     got, want = outs[MLP_CHUNK_TOKENS], outs[None]

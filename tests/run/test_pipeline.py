@@ -60,13 +60,18 @@ def test_cli_writes_colmap_and_glb_that_their_consumers_read(cli_recon, frames_d
     s, h, w = pred["depth"].shape[:3]
     assert (s, h, w) == (3, 42, 518)
     pycolmap = pytest.importorskip("pycolmap", reason="pip install pycolmap")
+    from httm_jax.io.export import unusable_cameras
+
     model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    assert len(model.images) == s
+    usable = [i for i in range(s) if not unusable_cameras(pred["extrinsics"], pred["intrinsics"])[i]]
+    assert usable and len(model.images) == len(usable)            # unusable predicted cameras are left out
     # the COLMAP model describes the input images (original size), images/ holds the inputs themselves
     k0 = intrinsics_to_original(pred["intrinsics"], pred["preprocess"])
-    for i in range(s):
-        cam, img = model.cameras[i + 1], model.images[i + 1]
-        assert (cam.width, cam.height) == tuple(pred["original_size_wh"][i]) and img.name == f"f{i}.png"
+    by_name = {img.name: img for img in model.images.values()}
+    for i in usable:
+        img = by_name[f"f{i}.png"]
+        cam = model.cameras[img.camera_id]
+        assert (cam.width, cam.height) == tuple(pred["original_size_wh"][i])
         k = k0[i]
         np.testing.assert_allclose(cam.params, [k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5], rtol=1e-6)
         pose = img.cam_from_world() if callable(img.cam_from_world) else img.cam_from_world
@@ -175,7 +180,10 @@ def test_video_input_samples_frames_and_records_their_times(ckpt, tmp_path):
     assert cams["run"]["video"]["fps"] == 2.0 and cams["run"]["video"]["path"] == str(clip)
     pred = np.load(out / "predictions.npz")
     np.testing.assert_array_equal(pred["frame_times"], [0.0, 0.5, 1.0])
-    assert sorted(p.name for p in (out / "images").iterdir()) == ["clip_00000.png", "clip_00001.png", "clip_00002.png"]
+    from httm_jax.io.export import unusable_cameras
+
+    bad = unusable_cameras(pred["extrinsics"], pred["intrinsics"])     # left out of the COLMAP export
+    assert sorted(p.name for p in (out / "images").iterdir()) == [f"clip_{i:05d}.png" for i in range(3) if not bad[i]]
 
 
 def test_bad_video_arguments(tmp_path, capsys, frames_dir):

@@ -24,7 +24,8 @@ def _worker(ckpt: str, out: str) -> None:
     jax = configure_jax(num_devices=2)
     import jax.numpy as jnp
 
-    from httm_jax.weights.checkpoint import default_device, load_pretrained
+    from httm_jax.weights.checkpoint import default_device
+    from httm_jax.weights.load import load_pretrained
 
     def devices(tree):
         return sorted({d.id for leaf in jax.tree_util.tree_leaves(tree) for d in leaf.devices()})

@@ -256,7 +256,7 @@ def test_concurrent_loads_convert_once_and_leave_no_partial_folder(repo, env, co
 _CHILD = """
 import sys
 from httm_jax.weights import convert as core
-from httm_jax.weights import hub
+from httm_jax.weights import load
 calls = []
 real = core.convert_checkpoint
 core.convert_checkpoint = lambda *a, **k: (calls.append(1), real(*a, **k))[1]
