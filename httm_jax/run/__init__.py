@@ -15,8 +15,8 @@ devices), reconstruction.py (`decode`, `Reconstruction`, `reconstruct`), tracks.
 `bundle_adjust`), bench.py (the latency benchmark of `httm-vggt bench`).
 """
 
-from httm_jax.run.forward import (ShardedForward, StagedForward, check_batch, compile_forward, one_step_program,
-                                  run_forward, runs_in_steps)
+from httm_jax.run.forward import (ShardedForward, StagedForward, check_batch, compile_forward, compile_tracks,
+                                  one_step_program, run_forward, runs_in_steps)
 from httm_jax.run.frames import (Frames, Inputs, collect_image_paths, collect_inputs, frames_from_array, load_frames,
                                  sample_frames_dir)
 from httm_jax.run.reconstruction import Reconstruction, decode, reconstruct
@@ -24,7 +24,7 @@ from httm_jax.run.tracks import (BundleAdjustConfig, bundle_adjust, describe_bun
                                  require_track_head)
 
 __all__ = ["BundleAdjustConfig", "Frames", "Inputs", "Reconstruction", "ShardedForward", "StagedForward",
-           "bundle_adjust", "check_batch", "collect_image_paths", "collect_inputs", "compile_forward", "decode",
+           "bundle_adjust", "check_batch", "collect_image_paths", "collect_inputs", "compile_forward", "compile_tracks", "decode",
            "describe_bundle_adjustment", "frames_from_array",
            "load_frames", "one_step_program", "predict_tracks", "reconstruct", "require_track_head",
            "run_forward", "runs_in_steps", "sample_frames_dir"]

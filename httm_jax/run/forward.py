@@ -40,6 +40,29 @@ def compile_forward(config, params, batch, *, mesh=None, return_stats: bool = Fa
     return _OneStep(jax.jit(fn, donate_argnums=donate).lower(params, batch).compile())
 
 
+def compile_tracks(config, params, batch, query_points):
+    """Compile VGGT(config)'s forward pass with the track head for batch [1, S, H, W, 3] and query points
+    [1, N, 2] (host arrays) -> track(params, batch, query_points) -> the outputs of
+    `VGGT.apply(params, batch, query_points, return_images=False)` (track, vis, conf and the heads the config
+    enables), waited for. One executable serves every call of these shapes."""
+    import jax
+
+    from httm_jax.models.vggt import VGGT
+
+    model = VGGT(config)
+
+    def fn(p, x, q):
+        return model.apply(p, x, q, return_images=False)
+
+    compiled = jax.jit(fn).lower(params, batch, query_points).compile()
+
+    def track(p, x, q):
+        check_batch(x)
+        return jax.block_until_ready(compiled(p, x, q))
+
+    return track
+
+
 def one_step_program(model, *, return_stats: bool = False) -> tuple[Callable, tuple[int, ...]]:
     """The one-step forward pass of `compile_forward` (and of benchmarks/memory_plan.py): fn(params, batch) ->
     outputs without the `images` echo (the caller has the frames), and the argnums to donate: the batch (host

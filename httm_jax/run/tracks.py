@@ -73,7 +73,8 @@ def predict_tracks(recon: Reconstruction, model, params, cfg: BundleAdjustConfig
     import jax
 
     from httm_jax.io.sfm import grid_query_points, keypoint_query_points, query_frame_indices
-    from httm_jax.models.vggt import VGGT, VGGTConfig
+    from httm_jax.models.vggt import VGGTConfig
+    from httm_jax.run.forward import compile_tracks
     from httm_jax.utils.metrics import confidence_mask
 
     require_track_head(params)
@@ -96,12 +97,12 @@ def predict_tracks(recon: Reconstruction, model, params, cfg: BundleAdjustConfig
         raise ValueError("no pixel of the query frames is confident enough to track: nothing to adjust")
     n = max(len(p) for _, p in queries)
     images = recon.images.astype(np.float32) / np.float32(255.0)
-    apply = jax.jit(VGGT(config).apply)
+    track = compile_tracks(config, params, images[None], np.zeros((1, n, 2), np.float32))
     out = []
     for k, (q, pts) in enumerate(queries):
         order = np.array([q] + [i for i in range(s) if i != q])
         padded = np.concatenate([pts, np.repeat(pts[:1], n - len(pts), 0)]).astype(np.float32)
-        res = jax.device_get(apply(params, images[order][None], padded[None]))
+        res = jax.device_get(track(params, images[order][None], padded[None]))
         back = np.argsort(order)                                      # reordered frame j -> frame order[j]
         conf = res.get("conf")
         out.append({"frame": q, "queries": pts,
