@@ -206,21 +206,24 @@ _CHILD = textwrap.dedent("""
     else:
         import jax
         from httm_jax import cli
-        from httm_jax import run as pipeline
+        from httm_jax.run import reconstruction
         from httm_jax.models.vggt import VGGT
         safety.install_signal_guard("httm-vggt")
-        def compile_(config, params, batch):
+        def compile_(config, params, batch, **kwargs):
             lowered = jax.jit(VGGT(config).apply).lower(params, batch)
             print("READY", flush=True)              # XLA compilation starts now
             lowered.compile()
             threading.Event().wait()                # a signal that lands after compilation still ends the run
-        pipeline.compile_forward = compile_
+        reconstruction.compile_forward = compile_     # where run.reconstruct looks it up
         sys.exit(cli.main(sys.argv[3:]))
 """)
 
 
-def _child(args, tmp_path):
+def _child(args, tmp_path, compile_cache=True):
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    if not compile_cache:            # the child must really compile (a cached executable skips XLA entirely)
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        env["HTTM_JAX_COMPILE_CACHE"] = "0"
     return subprocess.Popen([sys.executable, "-c", _CHILD, *args], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -276,7 +279,7 @@ def test_signal_during_the_checkpoint_write(tiny_src, tmp_path, sig, when):
 def test_sigint_during_compile_no_crash_and_nothing_left(tmp_path, tiny_ckpt):
     _frame(tmp_path / "a.png")
     p = _child(["recon", "-", "reconstruct", str(tmp_path / "a.png"), "--out", str(tmp_path / "rec"),
-                "--checkpoint", str(tiny_ckpt), "--quiet"], tmp_path)
+                "--checkpoint", str(tiny_ckpt), "--quiet"], tmp_path, compile_cache=False)
     _wait_ready(p)                                # now inside XLA compilation
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=_deadline(120))
