@@ -557,11 +557,10 @@ def _print_collectives(row: dict) -> None:
 
 
 def _write(result: dict, path: str) -> None:
-    import pathlib
+    """The results as signed strict JSON (io.jsonfile.write_json: ours to replace on the next run)."""
+    from httm_jax.io.jsonfile import write_json
 
-    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(result, f, indent=1)
+    write_json(result, path, what="benchmarks/memory_plan")
 
 
 if __name__ == "__main__":
