@@ -104,7 +104,7 @@ def detail_progress(st: Stages, label: str) -> Callable[[str, int, int], None]:
 
 
 class StepProgress:
-    """on_step / on_compiled of pipeline.reconstruct: ends the compile stage and starts the inference one, shows
+    """on_step / on_compiled of run.reconstruct: ends the compile stage and starts the inference one, shows
     each step in the bar, logs once an ETA after the first DPT chunk (its time times the chunks left), and
     records each run's wall time (a run ends at its last step) in `runs`."""
 

@@ -95,7 +95,8 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     out_console, err_console = consoles(args.quiet)
-    from httm_jax import run as pipeline
+    from httm_jax.run import (bundle_adjust, collect_inputs, describe_bundle_adjustment, load_frames, reconstruct,
+                              sample_frames_dir)
     from httm_jax.ops.config import merge_config
     from httm_jax.io.export import check_output_dir
     from httm_jax.parallel.device_memory import plan_devices
@@ -111,9 +112,9 @@ def run(args) -> int:
         from httm_jax.io import require
 
         require("trimesh", "glb", "--glb")                 # a missing extra fails before any work
-    ba_config = _ba_config(args, pipeline)
+    ba_config = _ba_config(args)
     # bad inputs fail before the progress bar; the frames are then read from what was collected here
-    source = pipeline.collect_inputs(args.images, fps=args.fps, max_frames=args.max_frames)
+    source = collect_inputs(args.images, fps=args.fps, max_frames=args.max_frames)
     if source.video is not None:
         from httm_jax.io import require
 
@@ -132,11 +133,11 @@ def run(args) -> int:
         stages += ["compile (dense)", "inference (dense)"]
     stages += ["bundle adjustment"] * (ba_config is not None) + ["export"]
     with Stages(stages, err_console) as st:
-        frames = st.run("preprocess", pipeline.load_frames, source, mode=args.mode,
+        frames = st.run("preprocess", load_frames, source, mode=args.mode,
                         warn=lambda m: st.warn(f"[yellow]warning:[/] {m}"))
         n = len(frames.names)
         if frames.bundled:
-            st.log(f"No images given: using the {n} bundled sample frames in {pipeline.sample_frames_dir()} "
+            st.log(f"No images given: using the {n} bundled sample frames in {sample_frames_dir()} "
                    "(kitchen scene, Mip-NeRF 360).")
         if frames.source:
             st.log(f"{frames.source}: {n} frame(s) sampled at {args.fps or 2.0:g} fps "
@@ -156,12 +157,12 @@ def run(args) -> int:
         runs: dict[str, list[float]] = {"merged": [], "dense": []}
 
         def _reconstruct(cfg, key, n_runs):
-            """pipeline.reconstruct with the bar: a sequence longer than one DPT chunk runs in steps, so that the
-            bar says where inference is and the first chunk gives an ETA (pipeline.runs_in_steps)."""
+            """reconstruct with the bar: a sequence longer than one DPT chunk runs in steps, so that the
+            bar says where inference is and the first chunk gives an ETA (run.runs_in_steps)."""
             suffix = "" if key == "merged" else " (dense)"
             progress = StepProgress(st, "compile" + suffix, "inference" + suffix, runs[key])
-            rec = pipeline.reconstruct(frames, cfg, params, mode=args.mode, runs=n_runs, on_step=progress,
-                                       on_compiled=progress.compiled, devices=devices)
+            rec = reconstruct(frames, cfg, params, mode=args.mode, runs=n_runs, on_step=progress,
+                                on_compiled=progress.compiled, devices=devices)
             progress.finish()
             return rec
 
@@ -181,10 +182,10 @@ def run(args) -> int:
             meta["video"] = {"path": frames.source, "fps": args.fps or 2.0, "max_frames": args.max_frames}
         sparse = None
         if ba_config is not None:
-            sparse, meta["bundle_adjustment"] = st.run("bundle adjustment", pipeline.bundle_adjust, recon,
+            sparse, meta["bundle_adjustment"] = st.run("bundle adjustment", bundle_adjust, recon,
                                                        merged_cfg, params, ba_config,
                                                        on_step=detail_progress(st, "bundle adjustment"))
-            st.log(pipeline.describe_bundle_adjustment(meta["bundle_adjustment"]))
+            st.log(describe_bundle_adjustment(meta["bundle_adjustment"]))
         info = st.run("export", recon.save, args.out, conf_threshold=args.conf_threshold,
                       max_points=args.max_points, force=args.force, preview=not args.no_preview,
                       colmap=args.colmap, glb=args.glb, nerfstudio=args.nerfstudio, camera_model=args.camera_model,
@@ -218,8 +219,8 @@ def _merge_within_shards(config, frames: int, devices: int, log):
     return dataclasses.replace(config, merge=dataclasses.replace(merge, temporal_block=block))
 
 
-def _ba_config(args, pipeline):
-    """--ba and its settings -> pipeline.BundleAdjustConfig (None without --ba); checked before any work."""
+def _ba_config(args):
+    """--ba and its settings -> run.BundleAdjustConfig (None without --ba); checked before any work."""
     refuse_unused_options(args, EXPORT_CAMERA_OPTIONS, "--colmap / --nerfstudio", args.colmap or args.nerfstudio)
     refuse_unused_options(args, BA_OPTIONS, "--ba", args.ba)
     if not args.ba:
@@ -230,8 +231,10 @@ def _ba_config(args, pipeline):
     from httm_jax.io import require
 
     require("pycolmap", "colmap", "--ba")
+    from httm_jax.run import BundleAdjustConfig
+
     try:
-        return pipeline.BundleAdjustConfig(
+        return BundleAdjustConfig(
             query_frames=args.ba_query_frames, query_points=args.ba_query_points,
             query_method=args.ba_query_method, vis_thresh=args.ba_vis_thresh, conf_thresh=args.ba_conf_thresh,
             max_reproj_error=args.ba_max_error, refine_focal_length=args.ba_refine_focal,

@@ -89,12 +89,12 @@ def run(args) -> int:
     if args.gt and args.width is not None:
         raise CLIError("--width rescales the frames, so the ground-truth pixels no longer match: leave out --width "
                        "(or --gt)")
-    from httm_jax import run as pipeline
+    from httm_jax.run import collect_inputs, load_frames
 
-    source = pipeline.collect_inputs(args.images)
+    source = collect_inputs(args.images)
     if args.max_frames is not None:
         source = dataclasses.replace(source, paths=source.paths[:args.max_frames])
-    frames = pipeline.load_frames(source, mode=args.mode)
+    frames = load_frames(source, mode=args.mode)
     images = frames.images
     if args.width is not None:
         images = _rescaled(images, args.width)
