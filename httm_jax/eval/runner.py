@@ -173,21 +173,21 @@ def forward(frames, config, params, m: Method, devices: Optional[int] = None) ->
     DeviceMemoryError naming the fix when the frames do not fit)."""
     import jax
 
-    from httm_jax import run as pipeline
     from httm_jax.parallel.device_memory import plan_devices
     from httm_jax.parallel.sharding import frame_mesh
+    from httm_jax.run import compile_forward, decode, run_forward
 
     config = dataclasses.replace(config, merge=m.merge, enable_track=False)
     batch = frames.images[None]
     n = plan_devices(config, params, batch.shape[1], batch.shape[2], batch.shape[3], devices)
     t0 = time.perf_counter()
-    compiled = pipeline.compile_forward(config, params, batch,
-                                        mesh=frame_mesh(n, devices=jax.local_devices()) if n > 1 else None)
+    compiled = compile_forward(config, params, batch,
+                               mesh=frame_mesh(n, devices=jax.local_devices()) if n > 1 else None)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    outputs = pipeline.run_forward(compiled, params, batch)
+    outputs = run_forward(compiled, params, batch)
     seconds = time.perf_counter() - t0
-    rec = pipeline.decode(outputs, frames)
+    rec = decode(outputs, frames)
     del outputs
     patch_hw = (batch.shape[2] // config.patch_size, batch.shape[3] // config.patch_size)
     return rec, {"tokens_kept": tokens_kept(m, batch.shape[1], patch_hw), "seconds": seconds,
@@ -201,7 +201,7 @@ def score_points(row: dict, rec, gt: np.ndarray, valid: np.ndarray, frame_ids: S
     reason. gt: [S, H, W, 3] in the first frame's camera, valid [S, H, W]."""
     for kind, pts in (("points", rec.world_points), ("depth", rec.world_points_from_depth)):
         if not np.all(np.isfinite(pts[valid])):
-            # e.g. depth + cameras of a frame whose predicted camera is unusable (pipeline.decode leaves its
+            # e.g. depth + cameras of a frame whose predicted camera is unusable (httm_jax.run.decode leaves its
             # depth points NaN): that row is not scored, and says why, rather than scored on part of the frames
             bad = [frame_ids[i] for i in range(pts.shape[0]) if not np.all(np.isfinite(pts[i][valid[i]]))]
             row[f"{kind}_not_scored"] = (f"non-finite {kind} points at valid pixels of frame(s) {bad[:8]}"
@@ -232,13 +232,13 @@ def evaluate_scene(scene, config, params, m: Method, *, seed: int = 0,
                    ) -> tuple[dict, Optional[dict]]:
     """One forward pass on the scene's keyframes (a datasets.Scene or a scannet.Scene) and its rows (module
     docstring) -> (row, the trajectories for the plot or None). devices: as `forward`."""
-    from httm_jax import run as pipeline
+    from httm_jax.run import frames_from_array
 
     if isinstance(scene, scannet.Scene):
         frames, ids = scene.frames, list(scene.frame_ids)
     else:
         ids = list(scene.frame_ids)
-        frames = pipeline.frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in ids])
+        frames = frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in ids])
     rec, info = forward(frames, config, params, m, devices)
     row: dict[str, Any] = {"scene": scene.ref.name, "frames": scene.num_frames}
     if isinstance(scene, scannet.Scene):

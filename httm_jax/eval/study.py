@@ -296,15 +296,15 @@ def _cameras(out, hw):
 
 def _gt_metrics(out, images, frame_names, gt, folder: pathlib.Path, eval_kwargs, original_size_wh=None,
                mode: str = "crop") -> dict:
-    """Write the reconstruction into `folder` exactly as `httm-vggt reconstruct` does (pipeline.decode ->
+    """Write the reconstruction into `folder` exactly as `httm-vggt reconstruct` does (httm_jax.run.decode ->
     Reconstruction.save: predictions.npz, points.ply, cameras.json) and score it as `httm-vggt eval` does
     (utils.evaluation.evaluate). out: model outputs (batch 1); images [1, S, H, W, 3] in [0, 1];
     original_size_wh [S, 2] the input image sizes (None: unknown, then a GT of depth maps cannot be sampled)."""
-    from httm_jax import run as pipeline
     from httm_jax.eval.evaluation import evaluate
+    from httm_jax.run import Frames, decode
 
-    frames = pipeline.Frames(images=images[0], names=list(frame_names), original_size_wh=original_size_wh)
-    pipeline.decode(out, frames, mode).save(folder, preview=False)
+    frames = Frames(images=images[0], names=list(frame_names), original_size_wh=original_size_wh)
+    decode(out, frames, mode).save(folder, preview=False)
     return evaluate(folder, gt, **eval_kwargs)
 
 

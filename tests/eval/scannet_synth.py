@@ -10,7 +10,8 @@ import pathlib
 import numpy as np
 from PIL import Image
 
-LO, HI = np.array([-2.0, -1.5, -2.0]), np.array([2.0, 1.5, 3.0])       # the box room (world, metres)
+from box_room import on_box, render  # noqa: F401  (the room, shared with test_eval_protocol.py; on_box for the tests)
+
 COLOR_WH, DEPTH_WH = (320, 240), (640, 480)          # as ScanNet: the depth grid finer than the model's
 K_COLOR = np.array([[290.0, 0.0, 161.0], [0.0, 288.0, 118.5], [0.0, 0.0, 1.0]])
 K_DEPTH = np.array([[577.0, 0.0, 319.5], [0.0, 575.0, 239.5], [0.0, 0.0, 1.0]])
@@ -36,27 +37,6 @@ def pose(i: int) -> np.ndarray:
     m[:3, :3] = rot(1, 0.05 * i - 0.2) @ rot(0, 0.05)
     m[:3, 3] = [0.1 * i - 0.4, 0.1 + 0.03 * (i % 3), -0.4 + 0.03 * i + 0.005 * i * i]
     return m
-
-
-def render(c2w: np.ndarray, k: np.ndarray, size_wh) -> tuple[np.ndarray, np.ndarray]:
-    """(rgb [h, w, 3] uint8, depth [h, w] metres, z along the optical axis) of the room seen from c2w."""
-    w, h = size_wh
-    v, u = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
-    d_cam = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], -1)
-    d = d_cam @ c2w[:3, :3].T
-    o = c2w[:3, 3]
-    with np.errstate(divide="ignore"):
-        t = np.where(d > 0, (HI - o) / d, (LO - o) / d)
-    t = np.where(np.isfinite(t) & (t > 0), t, np.inf).min(-1)
-    x = o + t[..., None] * d
-    check = (np.floor(x * 4).astype(int).sum(-1) % 2).astype(np.float64)
-    rgb = np.stack([60 + 150 * check, 90 + 100 * (x[..., 1] > 0), 200 - 120 * check], -1)
-    return rgb.astype(np.uint8), t
-
-
-def on_box(points: np.ndarray) -> np.ndarray:
-    """Distance of world points [..., 3] to the nearest wall of the room."""
-    return np.minimum(np.abs(points - LO), np.abs(points - HI)).min(-1)
 
 
 def depth_points_world(i: int) -> np.ndarray:

@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import box_room
+from box_room import HI, LO, on_box
 from httm_jax.eval import datasets
 from httm_jax.eval import protocol
 
 W, H = 640, 480
-LO, HI = np.array([-2.0, -1.5, -2.0]), np.array([2.0, 1.5, 3.0])      # the box room (world, metres)
 
 
 def rot_y(a: float) -> np.ndarray:
@@ -35,22 +36,7 @@ def pose(i: int) -> np.ndarray:
 
 def render(c2w: np.ndarray, f: float) -> tuple[np.ndarray, np.ndarray]:
     """(rgb [H, W, 3] uint8, depth [H, W] metres) of the box room seen from c2w with focal f, centre (320, 240)."""
-    v, u = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")
-    d_cam = np.stack([(u - 320.0) / f, (v - 240.0) / f, np.ones_like(u)], -1)
-    d = d_cam @ c2w[:3, :3].T
-    o = c2w[:3, 3]
-    with np.errstate(divide="ignore"):
-        t = np.where(d > 0, (HI - o) / d, (LO - o) / d)
-    t = np.where(np.isfinite(t) & (t > 0), t, np.inf).min(-1)       # depth: d_cam has z = 1
-    x = o + t[..., None] * d
-    check = (np.floor(x * 4).astype(int).sum(-1) % 2).astype(np.float64)
-    rgb = np.stack([60 + 150 * check, 90 + 100 * (x[..., 1] > 0), 200 - 120 * check], -1)
-    return rgb.astype(np.uint8), t
-
-
-def on_box(points: np.ndarray) -> np.ndarray:
-    """Distance of world points [..., 3] to the nearest wall of the room."""
-    return np.minimum(np.abs(points - LO), np.abs(points - HI)).min(-1)
+    return box_room.render(c2w, np.array([[f, 0.0, 320.0], [0.0, f, 240.0], [0.0, 0.0, 1.0]]), (W, H))
 
 
 def write_png16(path: pathlib.Path, depth_m: np.ndarray, invalid=None) -> None:
