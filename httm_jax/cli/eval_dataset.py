@@ -48,9 +48,12 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    import sys
+
     out_console, err_console = consoles(args.quiet)
     from httm_jax.eval import results, runner
     from httm_jax.io import MissingExtraError
+    from httm_jax.safety import OutputWriteError
 
     if args.max_points < 0:
         raise CLIError(f"--max-points {args.max_points} must be >= 0 (0: no cap)")
@@ -63,9 +66,21 @@ def run(args) -> int:
                          log=err_console.print, devices=args.devices, **_scannet_kwargs(args))
     except ImportError as e:
         raise MissingExtraError(str(e)) from None
+    except KeyboardInterrupt as e:                     # one line: what stays in --out (the runner's note)
+        print(f"httm-vggt eval-dataset: interrupted; {_kept(e) or 'nothing was written'}", file=sys.stderr)
+        return 130
+    except OutputWriteError as e:                      # a full disk: its cause, the path, what stays in --out
+        if not _kept(e):
+            raise
+        raise CLIError(f"{e.strerror}; {_kept(e)}") from None
     out_console.print(results.table_markdown(res["runs"]), markup=False, soft_wrap=True)
     out_console.print(f"wrote {res['out']}/results.json and table.md")
     return EXIT_OK
+
+
+def _kept(exc: BaseException) -> str:
+    """The note httm_jax.eval.runner.run adds to a stop or a failed write: the scene rows kept in --out."""
+    return "; ".join(getattr(exc, "__notes__", ()))
 
 
 def _add_scannet_arguments(parser) -> None:

@@ -356,23 +356,24 @@ def _view_paths(ref: SceneRef, i: str) -> tuple[pathlib.Path, pathlib.Path, Opti
     return color, depth, None
 
 
-def check_scene(ref: SceneRef) -> None:
+def check_scene(ref: SceneRef) -> int:
     """What can be checked of a scene without decoding a frame, so that a bad file of any scene is found
     before the first scene runs: every keyframe's colour image, depth map (16-bit: from its header) and pose
-    (read: finite poses must be invertible). Raises DatasetLayoutError."""
+    (read: finite poses must be invertible) -> the number of frames the scene runs (keyframes with a finite
+    pose, as `load_scene` keeps them). Raises DatasetLayoutError."""
     from PIL import Image
 
-    if ref.dataset == "nrgbd":
-        _nrgbd_poses(ref)
+    poses_all = _nrgbd_poses(ref) if ref.dataset == "nrgbd" else None
+    kept = 0
     for i in ref.frame_ids:
         color, depth, pose = _view_paths(ref, i)
-        if pose is not None:
-            read_pose(pose)
+        kept += bool(np.all(np.isfinite(read_pose(pose) if pose is not None else poses_all[int(i)])))
         try:
             with Image.open(depth) as d:
                 check_depth_mode(depth, d.mode)
         except OSError as e:
             raise DatasetLayoutError(f"cannot read depth map {depth}: {e}") from None
+    return kept
 
 
 def _nrgbd_poses(ref: SceneRef) -> np.ndarray:

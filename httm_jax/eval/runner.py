@@ -146,6 +146,40 @@ def scene_inputs(ref) -> str:
     return "sha256:" + hashlib.sha256("\n".join(items).encode()).hexdigest()[:16]
 
 
+# ---------------------------------------------------------------- several devices
+
+def check_devices(m: Method, frames: int, devices: int, where: str = "") -> None:
+    """ValueError unless `frames` frames of method m split over `devices` devices give the numbers of one device
+    under the same method config (the rule of eval-dataset --devices; docs/EVAL_SCANNET.md).
+
+    Every device holds frames / devices frames (a multiple is needed: httm_jax.ops.sharded.check_frames). Dense
+    and FastVGGT attention see every key, sharded or not. HTTM's temporal groups (temporal_block consecutive
+    frames, the last one shorter, n_t clipped to the sequence) are formed inside each device's frames by the
+    sharded path, which are the one-device groups only when the frames a device holds are a multiple of
+    temporal_block; otherwise the groups, hence the merged tokens and the numbers, differ (or the sharded path
+    refuses), so the sharded run is refused rather than run under another temporal block."""
+    from httm_jax.ops.config import HTTMConfig
+    from httm_jax.ops.sharded import check_frames
+
+    if devices <= 1:
+        return
+    at = f"{where}: " if where else ""
+    try:
+        local = check_frames(frames, devices)
+    except ValueError as e:
+        raise ValueError(f"{at}{e}") from None
+    if not isinstance(m.merge, HTTMConfig) or local % m.merge.temporal_block == 0:
+        return
+    n_t = m.merge.temporal_block
+    raise ValueError(
+        f"{at}--devices {devices} would change the {m.label} method: a sharded run must give the numbers of one "
+        f"device under the protocol's config, and frame sharding forms HTTM's temporal groups ({n_t} consecutive "
+        f"frames) inside each device's frames, which equals one device only when a device holds a multiple of "
+        f"{n_t} frames; {frames} frames over {devices} devices are {local} a device. Run the {m.name} rows on one "
+        f"device (--devices 1), or use a frame count that is a multiple of {n_t * devices} (ScanNet: --frames); "
+        f"dense and fastvggt rows take --devices {devices} whenever it divides the frames")
+
+
 # ---------------------------------------------------------------- one scene
 
 def _device_peak_bytes() -> Optional[int]:
@@ -165,12 +199,13 @@ def _plan_bytes(compiled) -> Optional[int]:
         return None
 
 
-def forward(frames, config, params, m: Method, devices: Optional[int] = None) -> tuple[Any, dict]:
+def forward(frames, config, params, m: Method, devices: Optional[int] = None, where: str = "") -> tuple[Any, dict]:
     """One forward pass of `config` (merge set to m.merge) on httm_jax.run.Frames -> (Reconstruction,
     {tokens_kept, seconds, compile_seconds, peak_memory_bytes, memory_plan_bytes, devices}). The device count
     and the device-memory fit check come first (httm_jax.parallel.device_memory.plan_devices: `devices`, or
     None: one device unless several accelerators are present and one does not hold the frames; a
-    DeviceMemoryError naming the fix when the frames do not fit)."""
+    DeviceMemoryError naming the fix when the frames do not fit), then `check_devices` (where: the scene, for
+    its message)."""
     import jax
 
     from httm_jax.parallel.device_memory import plan_devices
@@ -180,6 +215,7 @@ def forward(frames, config, params, m: Method, devices: Optional[int] = None) ->
     config = dataclasses.replace(config, merge=m.merge, enable_track=False)
     batch = frames.images[None]
     n = plan_devices(config, params, batch.shape[1], batch.shape[2], batch.shape[3], devices)
+    check_devices(m, batch.shape[1], n, where)
     t0 = time.perf_counter()
     compiled = compile_forward(config, params, batch,
                                mesh=frame_mesh(n, devices=jax.local_devices()) if n > 1 else None)
@@ -239,7 +275,7 @@ def evaluate_scene(scene, config, params, m: Method, *, seed: int = 0,
     else:
         ids = list(scene.frame_ids)
         frames = frames_from_array(scene.images, [f"{scene.ref.name}/{i}" for i in ids])
-    rec, info = forward(frames, config, params, m, devices)
+    rec, info = forward(frames, config, params, m, devices, where=scene.ref.name)
     row: dict[str, Any] = {"scene": scene.ref.name, "frames": scene.num_frames}
     if isinstance(scene, scannet.Scene):
         row.update(frames_in_sequence=scene.counts["usable"], images=scene.counts["images"],
@@ -286,6 +322,17 @@ def _scene_log(row: dict, label: str) -> str:
 
 
 # ---------------------------------------------------------------- the command
+
+def kept_rows_note(out: pathlib.Path, new: int, left: int) -> str:
+    """What a stopped run leaves in OUT, for its one-line message: the scene rows kept (from earlier runs and
+    `new` from this one) and that the same command resumes (`left` rows still to run); "" when OUT holds no
+    row."""
+    total = sum(1 for _ in out.glob("runs/*/*/row.json"))
+    if not total:
+        return ""
+    return (f"{total} scene row(s) kept in {out} ({total - new} from earlier runs, {new} from this one); the same "
+            f"command again resumes with the {left} left")
+
 
 def resolve_dtype(dtype: str) -> str:
     """auto: bfloat16 on a GPU (the protocol's precision), float32 elsewhere."""
@@ -334,8 +381,8 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         refs = scannet.list_scenes(root, gt_mesh, num_scenes, scenes, min_scene_frames)
     else:
         refs = list_scenes(dataset, root, kf, scenes)
-        for ref in refs:                       # a bad file of any scene is found before the first scene runs
-            check_scene(ref)
+    check = (lambda r: scannet.check_scene(r, frames)) if is_scannet else check_scene
+    num_frames = {r.name: check(r) for r in refs}   # a bad file of any scene is found before the first scene runs
     if not refs:
         raise ValueError(f"no {dataset} test scenes found in {root}")
     out_real = pathlib.Path(out).resolve()
@@ -361,13 +408,23 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
                 row = None
             if row is None:
                 todo.add((m.name, r.name))
+                if devices is not None and num_frames[r.name]:
+                    check_devices(m, num_frames[r.name], devices, r.name)     # before the model loads
     log(f"{dataset}: {len(refs)} scene(s) x {len(ms)} method(s), {len(todo)} to run "
         f"({len(refs) * len(ms) - len(todo)} already in {out}), dtype {dtype}")
     if todo and model is None:
         model = load_model(checkpoint, dtype)
     if not resumed:
         create_out(out)
-        safety.on_stop(out, lambda: remove_if_empty(out))     # a signal before the first row: no folder left
+    written: set = set()                           # (method, scene) rows this run wrote
+    done: set = set()                              # ... and those it skipped (ScanNet scenes the protocol skips)
+
+    def stopped() -> str:
+        if not resumed:
+            remove_if_empty(out)                   # a stop before the first row: no folder left
+        return kept_rows_note(out, len(written), len(todo - done))
+
+    safety.on_stop(out, stopped)                   # the signal guard's line says what stays in --out
     warn = lambda msg: log(f"warning: {msg}")  # noqa: E731
     try:
         for ref in refs:
@@ -379,6 +436,7 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
                     scene = scannet.load_scene(ref, frames, warn=warn)
                 except scannet.SceneSkipped as e:
                     warn(f"{e}: scene skipped")
+                    done.update((m.name, ref.name) for m, _ in pending)
                     continue
             else:
                 scene = load_scene(ref, warn=warn)
@@ -387,15 +445,18 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
                                            depth_conf=depth_conf, devices=devices)
                 row["config"], row["inputs"] = c, fingerprints[ref.name]
                 write_row(out, run_key(c), row, traj)
+                written.add((m.name, ref.name))
+                done.add((m.name, ref.name))
                 log(_scene_log(row, m.label))
                 for k in (*POINTS, "poses", "chamfer"):
                     if f"{k}_not_scored" in row:
                         warn(f"{ref.name} [{m.label}]: {k} row not scored: {row[f'{k}_not_scored']}")
             del scene
             write_summary(out)
-    except BaseException:
-        if not resumed:
-            remove_if_empty(out)
+    except BaseException as e:
+        note = stopped()
+        if note and isinstance(e, (KeyboardInterrupt, OSError)):    # a stop or a failed write (full disk)
+            e.add_note(note)
         raise
     finally:
         safety.off_stop(out)

@@ -252,14 +252,9 @@ def list_scenes(root, gt_mesh, num_scenes: int = DEFAULT_NUM_SCENES, scenes: Opt
     refs = []
     for n in names:
         p = folders[n]
-        for sub, example in (("color", "<id>.jpg"), ("pose", "<id>.txt")):
-            if not (p / sub).is_dir():
-                raise DatasetLayoutError(f"ScanNet folder {p / sub} not found (expected {p / sub / example}): every "
-                                         f"folder of {root} is read as a scene")
-        mesh = meshes / n / f"{n}{MESH_SUFFIX}"
-        if not mesh.is_file():
-            raise DatasetLayoutError(f"ground-truth mesh {mesh} not found (ScanNet's scans/<scene>/<scene>"
-                                     f"{MESH_SUFFIX}; --gt-mesh names the scans folder)")
+        _require_folders(p)
+        mesh = _require(meshes / n / f"{n}{MESH_SUFFIX}", "ground-truth mesh",
+                        f" (ScanNet's scans/<scene>/<scene>{MESH_SUFFIX}; --gt-mesh names the scans folder)")
         refs.append(SceneRef(n, p, mesh))
     return refs
 
@@ -289,38 +284,127 @@ def _grid_points(frames, i: int, depth: np.ndarray, k_color: np.ndarray, k_depth
 def gt_points_on_grid(ref: SceneRef, frames, frame_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
     """ScanNet's depth maps of the selected frames as points on the model's grid (module docstring) ->
     (points [S, H, W, 3] float32 in each frame's camera, valid [S, H, W])."""
-    intr = ref.path / "intrinsic"
-    k_depth = read_intrinsics(_require(intr / "intrinsic_depth.txt", "depth intrinsics",
-                                       " (ScanNet's intrinsic/ folder, written beside color/, depth/ and pose/)"))
     s, h, w = frames.images.shape[:3]
     pts = np.zeros((s, h, w, 3), np.float32)
     valid = np.zeros((s, h, w), bool)
-    color_file = intr / "intrinsic_color.txt"
-    k_color = read_intrinsics(color_file) if color_file.is_file() else None
+    k_color = k_depth = None
     for i, fid in enumerate(frame_ids):
         depth = read_depth_mm(_require(ref.path / "depth" / f"{fid}.png", "depth map"))
-        dh, dw = depth.shape
-        if i == 0:
-            _check_principal_point(k_depth, (dw, dh), str(intr / "intrinsic_depth.txt"), "depth maps")
         size = tuple(int(x) for x in frames.original_size_wh[i])
-        k_c = k_color
-        if k_c is None:
-            if size != (dw, dh):
-                raise DatasetLayoutError(f"colour intrinsics {color_file} not found, and the colour frames "
-                                         f"({size[0]}x{size[1]}) do not have the depth maps' size ({dw}x{dh}), "
-                                         "whose intrinsics would then apply")
-            k_c = k_depth
         if i == 0:
-            _check_principal_point(k_c, size, str(color_file if k_color is not None else intr / "intrinsic_depth.txt"),
-                                   "colour frames")
+            k_color, k_depth = scene_intrinsics(ref, size, depth.shape[::-1])
+        k_c = _color_intrinsics(ref, k_color, k_depth, size, depth.shape[::-1])
         pts[i], valid[i] = _grid_points(frames, i, depth, k_c, k_depth)
     return pts, valid
+
+
+def scene_intrinsics(ref: SceneRef, color_wh: tuple[int, int], depth_wh: tuple[int, int]
+                     ) -> tuple[Optional[np.ndarray], np.ndarray]:
+    """(K of the colour camera or None when intrinsic_color.txt is left out, K of the depth camera) of a scene
+    with depth/, checked against the first selected frame's colour and depth sizes (their principal points
+    near the image centres). Raises DatasetLayoutError naming the file."""
+    intr = ref.path / "intrinsic"
+    depth_file = _require(intr / "intrinsic_depth.txt", "depth intrinsics",
+                          " (ScanNet's intrinsic/ folder, written beside color/, depth/ and pose/)")
+    k_depth = read_intrinsics(depth_file)
+    _check_principal_point(k_depth, depth_wh, str(depth_file), "depth maps")
+    color_file = intr / "intrinsic_color.txt"
+    k_color = read_intrinsics(color_file) if color_file.is_file() else None
+    _check_principal_point(_color_intrinsics(ref, k_color, k_depth, color_wh, depth_wh), color_wh,
+                           str(color_file if k_color is not None else depth_file), "colour frames")
+    return k_color, k_depth
+
+
+def _color_intrinsics(ref: SceneRef, k_color: Optional[np.ndarray], k_depth: np.ndarray,
+                      color_wh: tuple[int, int], depth_wh: tuple[int, int]) -> np.ndarray:
+    """The colour camera's K of one frame: intrinsic_color.txt's, else the depth camera's when the colour frame
+    has the depth map's size (DatasetLayoutError otherwise)."""
+    if k_color is not None:
+        return k_color
+    if tuple(color_wh) != tuple(depth_wh):
+        raise DatasetLayoutError(f"colour intrinsics {ref.path / 'intrinsic' / 'intrinsic_color.txt'} not found, "
+                                 f"and the colour frames ({color_wh[0]}x{color_wh[1]}) do not have the depth maps' "
+                                 f"size ({depth_wh[0]}x{depth_wh[1]}), whose intrinsics would then apply")
+    return k_depth
 
 
 def _require(path: pathlib.Path, what: str, hint: str = "") -> pathlib.Path:
     if not path.is_file():
         raise DatasetLayoutError(f"{what} {path} not found{hint}")
     return path
+
+
+def _require_folders(scene: pathlib.Path) -> None:
+    for sub, example in (("color", "<id>.jpg"), ("pose", "<id>.txt")):
+        if not (scene / sub).is_dir():
+            raise DatasetLayoutError(f"ScanNet folder {scene / sub} not found (expected {scene / sub / example}): "
+                                     f"every folder of {scene.parent} is read as a scene")
+
+
+def _check_mesh(path: pathlib.Path) -> None:
+    """The ground-truth mesh's PLY header (the file starts with "ply", declares vertices, ends its header)."""
+    _require(path, "ground-truth mesh", f" (ScanNet's scans/<scene>/<scene>{MESH_SUFFIX}; --gt-mesh names the scans "
+                                        "folder)")
+    try:
+        with path.open("rb") as f:
+            head = f.read(1 << 16)
+    except OSError as e:
+        raise DatasetLayoutError(f"cannot read ground-truth mesh {path}: {e}") from None
+    lines = head.split(b"end_header")[0].decode("latin-1").splitlines()
+    if not lines or lines[0].strip() != "ply" or b"end_header" not in head:
+        raise DatasetLayoutError(f"ground-truth mesh {path} is not a PLY file (its header must start with 'ply' and "
+                                 "end with 'end_header'): expected ScanNet's mesh, <scene>" + MESH_SUFFIX)
+    counts = [ln.split() for ln in lines if ln.startswith("element vertex")]
+    if not counts or len(counts[0]) != 3 or not counts[0][2].isdigit() or int(counts[0][2]) == 0:
+        raise DatasetLayoutError(f"ground-truth mesh {path} declares no vertices (no 'element vertex N' line with N "
+                                 "> 0 in its PLY header)")
+
+
+def _header_size(path: pathlib.Path, what: str, depth: bool = False) -> tuple[int, int]:
+    """(width, height) of an image from its header (nothing decoded); a depth map must be 16-bit."""
+    from PIL import Image
+
+    from httm_jax.eval.datasets import check_depth_mode
+
+    try:
+        with Image.open(path) as im:
+            if depth:
+                check_depth_mode(path, im.mode)
+            return im.size
+    except OSError as e:
+        raise DatasetLayoutError(f"cannot read {what} {path}: {e}") from None
+
+
+def check_scene(ref: SceneRef, frames: int = DEFAULT_FRAMES) -> int:
+    """What can be checked of a scene without decoding a frame, so that a bad file of any scene is found before
+    the first scene runs: color/ and pose/, a pose file for every colour image (ScanNet's export writes one
+    per frame, inf / nan where tracking was lost), the mesh's PLY header, and for the frames `load_scene`
+    selects their colour images and, with depth/, their depth maps (headers; depth 16-bit) and the
+    intrinsics. -> the number of frames the scene runs (0: the protocol skips it; load_scene says why).
+    Raises DatasetLayoutError naming the file and what to do."""
+    _require_folders(ref.path)
+    _check_mesh(ref.mesh)
+    images = image_files(ref.path / "color")
+    ids, _, bad = read_poses(ref.path / "pose")
+    missing = sorted(set(images) - set(ids) - set(bad))
+    if missing:
+        first = ref.path / "pose" / f"{missing[0]}.txt"
+        raise DatasetLayoutError(f"pose file {first} not found for colour image {images[missing[0]]} ({len(missing)} "
+                                 f"colour image(s) of {ref.name} without a pose file, ids "
+                                 f"{', '.join(map(str, missing[:8]))}{', ...' if len(missing) > 8 else ''}): "
+                                 "ScanNet's export writes a pose for every frame (inf where tracking was lost); "
+                                 "copy the scene's pose/ folder whole")
+    selected, _ = select_frames(list(images), ids, frames)
+    if len(selected) < MIN_FRAMES:
+        return 0
+    color_wh = [_header_size(images[i], "colour image") for i in selected]
+    if (ref.path / "depth").is_dir():
+        depth_wh = [_header_size(_require(ref.path / "depth" / f"{i}.png", "depth map"), "depth map", depth=True)
+                    for i in selected]
+        k_color, k_depth = scene_intrinsics(ref, color_wh[0], depth_wh[0])
+        for c, d in zip(color_wh, depth_wh):
+            _color_intrinsics(ref, k_color, k_depth, c, d)
+    return len(selected)
 
 
 def load_scene(ref: SceneRef, frames: int = DEFAULT_FRAMES, warn: Optional[Callable[[str], None]] = None,

@@ -23,12 +23,12 @@ from httm_jax.safety.folders import (CHECKPOINT_MANIFEST, KINDS, MARKER, atomic_
 from httm_jax.safety.signals import install_orbax_noise_filter, install_signal_guard, quiet_async_logs
 from httm_jax.safety.strict_json import dumps_strict, json_safe
 from httm_jax.safety.temps import (OLD_TAG, TMP_TAG, TRASH_TAG, clean_stale, cleanup_live, display_path, off_stop,
-                                   on_stop, remove_tree, temp_sibling)
+                                   on_stop, remove_tree, stop_notes, temp_sibling)
 
 __all__ = ["MARKER", "KINDS", "CHECKPOINT_MANIFEST", "UnsafeOutputError", "OutputWriteError", "owner_kind", "write_marker",
            "foreign_entries", "check_output_target", "probe_writable", "write_errno", "write_error", "display_path",
            "install_orbax_noise_filter", "temp_sibling", "clean_stale", "remove_tree", "atomic_dir", "cleanup_live",
-           "install_signal_guard", "on_stop", "off_stop", "quiet_async_logs", "json_safe", "dumps_strict",
+           "install_signal_guard", "on_stop", "off_stop", "stop_notes", "quiet_async_logs", "json_safe", "dumps_strict",
            "check_output_file",
            "atomic_file", "atomic_files", "write_output_file", "is_ours", "signed_json", "html_signature",
            "png_metadata", "TMP_TAG", "OLD_TAG", "TRASH_TAG"]

@@ -11,7 +11,7 @@ import sys
 import threading
 from typing import Any, Callable, Optional
 
-from httm_jax.safety.temps import cleanup_live
+from httm_jax.safety.temps import cleanup_live, stop_notes
 
 _SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s is not None)
 _guard_installed = False
@@ -58,7 +58,8 @@ def install_signal_guard(prog: str, *, what: Callable[[], str] = lambda: "") -> 
             removed = cleanup_live()
             detail = what()
             left = "; removed the partial output" if removed else ""
-            msg = f"{prog}: stopped by {name}{' ' + detail if detail else ''}{left}; nothing was written"
+            kept = "; ".join(stop_notes()) or "nothing was written"
+            msg = f"{prog}: stopped by {name}{' ' + detail if detail else ''}{left}; {kept}"
             if sys.stderr is not None and sys.stderr.isatty():
                 sys.stderr.write("\x1b[?25h\n")     # rich hid the cursor for its progress bar
             sys.stderr.write(msg + "\n")

@@ -24,6 +24,7 @@ _LOCK = threading.RLock()
 _LIVE_TEMPS: dict[pathlib.Path, None] = {}
 _BACKUPS: dict[pathlib.Path, pathlib.Path] = {}       # backup -> the destination it must return to
 _ON_STOP: dict[object, object] = {}                     # key -> what the signal guard calls after the cleanup
+_STOP_NOTES: list[str] = []                             # what those calls said the stopped run left
 
 _STALE = re.compile(r"^\.(?P<name>.+)\.(?P<tag>httm-tmp|httm-old|httm-trash|tmp|old|partial)-(?:(?P<pid>\d+)-)?"
                     r"[0-9A-Za-z_]+$")
@@ -76,7 +77,9 @@ def unregister(p: pathlib.Path) -> None:
 
 def on_stop(key: object, fn) -> None:
     """Have the signal guard call fn() after it removed the live temporaries (e.g. take back a new output
-    folder that holds nothing yet); `off_stop(key)` when that is no longer wanted."""
+    folder that holds nothing yet); `off_stop(key)` when that is no longer wanted. A non-empty string fn()
+    returns says what the stopped run left (`stop_notes`), in the guard's line instead of "nothing was
+    written"."""
     with _LOCK:
         _ON_STOP[key] = fn
 
@@ -84,6 +87,12 @@ def on_stop(key: object, fn) -> None:
 def off_stop(key: object) -> None:
     with _LOCK:
         _ON_STOP.pop(key, None)
+
+
+def stop_notes() -> list[str]:
+    """The notes the on_stop functions returned in the last cleanup_live (what a stopped run left)."""
+    with _LOCK:
+        return list(_STOP_NOTES)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -185,8 +194,11 @@ def cleanup_live() -> list[pathlib.Path]:
         for p in gone:
             remove_tree(p, settle=0.2, timeout=5.0)
             _LIVE_TEMPS.pop(p, None)
+        _STOP_NOTES.clear()
         for key, fn in list(_ON_STOP.items()):
             with contextlib.suppress(Exception):
-                fn()
+                note = fn()
+                if isinstance(note, str) and note:
+                    _STOP_NOTES.append(note)
             _ON_STOP.pop(key, None)
     return gone
