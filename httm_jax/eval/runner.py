@@ -32,7 +32,11 @@ OUT holds:
 A scene whose row.json exists with the same configuration (dataset, kf or frames, method and merge settings,
 checkpoint, dtype, seed, point cap, depth confidence, protocol) and the same scene files (their sizes and
 modification times: `scene_inputs`) is not recomputed; a changed scene is, with a warning; --force recomputes
-every scene.
+every scene. A run stopped (Ctrl-C, SIGTERM) or ended by a failed write (a full disk) says in its one line how
+many scene rows stay in OUT (from earlier runs and from this one) and that the same command resumes
+(`kept_rows_note`).
+Every scene's files are checked before the first scene runs (datasets.check_scene, scannet.check_scene), and
+with `devices` the rule of frame sharding (`check_devices`: the numbers of one device, or refused).
 The key in the run folder's name is a hash of that configuration. The device's peak memory is the process's
 peak so far (JAX keeps no per-call peak): the table shows its largest value over a run's scenes.
 

@@ -172,3 +172,109 @@ def test_the_signal_guard_takes_back_a_new_out_before_its_first_row(tmp_path, mo
     with pytest.raises(KeyboardInterrupt):
         runner.run("nrgbd", root, "ckpt", out=out, kf=1, model=(None, None), log=lambda m: None)
     assert seen == {"out_left": False}
+
+
+def _two_scene_root(tmp_path):
+    root = make_nrgbd(tmp_path / "n", frames=4, nan_frames=())
+    os.rename(make_nrgbd(tmp_path / "n2", frames=4, nan_frames=()) / "kitchen", root / "office")
+    return root
+
+
+@pytest.mark.parametrize("fault", ["sigint", "disk_full"])
+def test_a_stopped_resumed_run_says_which_rows_stay_and_that_it_resumes(tmp_path, monkeypatch, capsys, fault):
+    """A run over an earlier --out (2 rows) adds a method; its second new row is stopped (or the disk is full):
+    the one line says 3 rows are kept (2 from earlier runs, 1 from this one) and that the same command resumes,
+    through the command line and through the signal guard's note (safety.stop_notes)."""
+    from httm_jax.cli import main
+
+    root = _two_scene_root(tmp_path)
+    _fake_scene_rows(monkeypatch)
+    monkeypatch.setattr(runner, "load_model", lambda *a, **k: (None, None))
+    out = tmp_path / "o"
+    base = ["eval-dataset", "nrgbd", "--root", str(root), "--checkpoint", "ckpt", "--kf", "1", "--out", str(out),
+            "--quiet", "--method", "dense"]
+    monkeypatch.setattr(runner.poses, "plot_trajectories", lambda path, *a, **k: path.write_bytes(b"png"))
+    assert main(base) == 0
+    capsys.readouterr()
+    plots, guard = [], []
+
+    def plot(path, *a, **k):
+        plots.append(path)
+        if len(plots) == 1:
+            return path.write_bytes(b"png")
+        safety.cleanup_live()                     # what the signal guard runs before its line
+        guard.extend(safety.stop_notes())
+        if fault == "sigint":
+            raise KeyboardInterrupt
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(runner.poses, "plot_trajectories", plot)
+    rc = main(base + ["fastvggt"])
+    err = _strip(capsys.readouterr().err)
+    kept = f"3 scene row(s) kept in {out} (2 from earlier runs, 1 from this one); the same command again resumes " \
+           "with the 1 left"
+    assert rc == (130 if fault == "sigint" else 1), err
+    assert kept in err and len(err.splitlines()) == 1, err
+    assert ("interrupted" in err) if fault == "sigint" else ("no space left" in err.lower() and "row.json" in err), err
+    assert guard == [kept]
+    assert len(list(out.glob("runs/*/*/row.json"))) == 3
+    monkeypatch.setattr(runner.poses, "plot_trajectories", lambda path, *a, **k: path.write_bytes(b"png"))
+    logs = []
+    runner.run("nrgbd", root, "ckpt", out=out, kf=1, methods=["dense", "fastvggt"], model=(None, None),
+               log=logs.append)
+    assert "1 to run (3 already in" in logs[0], logs
+
+
+def test_a_stop_before_any_row_still_says_nothing_was_written(tmp_path, monkeypatch, capsys):
+    from httm_jax.cli import main
+
+    root = make_nrgbd(tmp_path / "n", frames=4, nan_frames=())
+    _fake_scene_rows(monkeypatch)
+    monkeypatch.setattr(runner, "load_model", lambda *a, **k: (None, None))
+
+    def plot(path, *a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner.poses, "plot_trajectories", plot)
+    out = tmp_path / "o"
+    assert main(["eval-dataset", "nrgbd", "--root", str(root), "--checkpoint", "ckpt", "--kf", "1", "--out", str(out),
+                 "--quiet", "--method", "dense"]) == 130
+    assert "interrupted; nothing was written" in capsys.readouterr().err and not out.exists()
+
+
+# ---------------------------------------------------------------- --devices N
+
+def test_sharding_rule_of_each_method():
+    """HTTM splits over D devices only when a device's frames are a multiple of its temporal block (30); dense
+    and FastVGGT whenever D divides the frames."""
+    httm, dense, fast = (runner.method(n) for n in ("httm", "dense", "fastvggt"))
+    for m in (httm, dense, fast):
+        runner.check_devices(m, 120, 2)               # 60 frames a device: two whole groups of 30
+        runner.check_devices(m, 100, 1)
+    for m in (dense, fast):
+        runner.check_devices(m, 100, 2)
+        with pytest.raises(ValueError, match=r"kitchen: 7 frames cannot be split evenly over 2 devices"):
+            runner.check_devices(m, 7, 2, "kitchen")
+    for frames, devices, local in ((100, 2, 50), (1000, 8, 125), (20, 2, 10), (30, 2, 15)):
+        with pytest.raises(ValueError) as e:
+            runner.check_devices(httm, frames, devices, "chess/seq-01")
+        msg = _strip(str(e.value))
+        assert msg.startswith(f"chess/seq-01: --devices {devices} would change the HTTM (q 0.2, kv 0.3) method"), msg
+        assert "must give the numbers of one device" in msg and f"are {local} a device" in msg, msg
+        assert "--devices 1" in msg and f"multiple of {30 * devices}" in msg, msg
+
+
+def test_devices_for_httm_refused_before_the_model_loads(tmp_path, monkeypatch):
+    """NRGBD: 4 keyframes over 2 devices (2 a device, HTTM's block 30): refused before the model loads, the
+    scene named; the dense rows of the same run go on (the model's part faked)."""
+    root = make_nrgbd(tmp_path / "n", frames=4, nan_frames=())
+    calls = []
+    monkeypatch.setattr(runner, "load_model", lambda *a, **k: calls.append("load") or (None, None))
+    with pytest.raises(ValueError, match=r"kitchen: --devices 2 would change the HTTM"):
+        runner.run("nrgbd", root, "ckpt", out=tmp_path / "o", kf=1, methods=["dense", "httm"], devices=2,
+                   log=lambda m: None)
+    assert calls == [] and not (tmp_path / "o").exists()
+    _fake_scene_rows(monkeypatch)
+    monkeypatch.setattr(runner.poses, "plot_trajectories", lambda path, *a, **k: path.write_bytes(b"png"))
+    runner.run("nrgbd", root, "ckpt", out=tmp_path / "o", kf=1, methods=["dense"], devices=2, log=lambda m: None)
+    assert calls == ["load"]
