@@ -93,7 +93,6 @@ if __name__ == "__main__" and len(sys.argv) == 5 and sys.argv[1] == "--worker":
 
 # ============================================================================================ pytest side
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from test_eval_protocol import make_nrgbd  # noqa: E402

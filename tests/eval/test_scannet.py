@@ -4,7 +4,6 @@ ScanNet's intrinsics files, a mesh written with Open3D, ids without an image and
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 
