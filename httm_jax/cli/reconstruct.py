@@ -201,8 +201,10 @@ def run(args) -> int:
 
 def _merge_within_shards(config, frames: int, devices: int, log):
     """config with an HTTM temporal_block that keeps every temporal group inside one device's frames
-    (ops.sharded.aligned_temporal_block: the nearest block below that divides the frames a device holds); the
-    change is logged. Any other merge, or a block that already fits, is returned as it is."""
+    (ops.sharded.aligned_temporal_block: the nearest block below that divides the frames a device holds, or
+    those frames when the block is larger); the change is logged and recorded in the run's config, since it is
+    another method than one device's. Any other merge, or a block that divides a device's frames, is returned
+    as it is."""
     import dataclasses
 
     from httm_jax.ops.config import HTTMConfig
@@ -212,10 +214,11 @@ def _merge_within_shards(config, frames: int, devices: int, log):
     if not isinstance(merge, HTTMConfig):
         return config
     block = aligned_temporal_block(merge.temporal_block, frames, devices)
-    if block == min(merge.temporal_block, frames // devices):      # already inside the shards
+    if block == merge.temporal_block:                              # already inside the shards
         return config
     log(f"note: HTTM temporal block {merge.temporal_block} -> {block}, so that every temporal group lies within "
-        f"the {frames // devices} frames of one device")
+        f"the {frames // devices} frames of one device (one device would group {min(merge.temporal_block, frames)}"
+        f" frames; --devices 1 keeps that)")
     return dataclasses.replace(config, merge=dataclasses.replace(merge, temporal_block=block))
 
 
