@@ -209,33 +209,70 @@ def _per_head(q, k, v, bias, chunk):
     return out.reshape(b, h, n * chunk, e)[:, :, :lq]
 
 
-def dense_partial(q, k, v, *, bias=None):
+def empty_partial(rows_shape: tuple, e: int):
+    """The partial of no keys for queries of shape rows_shape + (E,): (acc 0 [..., E], m -inf [..., 1], l 0
+    [..., 1]), all f32. `combine_partial` with it returns the other partial exactly; it finishes to 0."""
+    return (jnp.zeros((*rows_shape, e), jnp.float32), jnp.full((*rows_shape, 1), -jnp.inf, jnp.float32),
+            jnp.zeros((*rows_shape, 1), jnp.float32))
+
+
+def _accumulate(part, steps, rows):
+    """The running partial `part` (acc [..., R, E], m, l [..., R, 1], f32) with one key block attended into
+    it, `steps` query tiles one after the other (a `fori_loop`; `steps` may be traced), each tile's rows
+    combined in place (`combine_partial` on a slice of the loop carry, written back with
+    `dynamic_update_slice`: no second accumulator).
+
+    rows(t) -> (start, q [T, E], k, v [Lk, E], bias [1, Lk] or None, keep [T, 1] bool or None): tile t's
+    query rows, at index `start` of part's leading axes (one entry per axis but the last), with its head's
+    keys; rows where keep is true are left as they are (already combined by an overlapping tile)."""
+
+    def step(t, part):
+        start, qi, kh, vh, bh, keep = rows(t)
+        new = attend_partial(qi, kh, vh, bh)
+        new = tuple(n.reshape((1,) * (p.ndim - n.ndim) + n.shape) for p, n in zip(part, new))
+        at = (*start, 0)
+        old = tuple(jax.lax.dynamic_slice(p, at, n.shape) for p, n in zip(part, new))
+        upd = combine_partial(old, new)
+        if keep is not None:
+            upd = tuple(jnp.where(keep, o, u) for o, u in zip(old, upd))
+        return tuple(jax.lax.dynamic_update_slice(p, u, at) for p, u in zip(part, upd))
+
+    return jax.lax.fori_loop(0, steps, step, tuple(part))
+
+
+def dense_partial(q, k, v, *, bias=None, into=None):
     """`attend_partial` of q [B, H, Lq, E] on one key block k, v [B, H, Lk, E] (bias: per key, broadcastable
-    to [B, H, 1, Lk]) at dense attention's memory: small problems in one step, larger ones one (batch, head)
-    at a time in query chunks of <= 16 MiB of f32 logits. Returns (acc [B, H, Lq, E], m, l [B, H, Lq, 1])."""
+    to [B, H, 1, Lk]) combined into `into`, the partial of the earlier blocks ((acc [B, H, Lq, E], m, l
+    [B, H, Lq, 1]) f32; None: no earlier block, `empty_partial`), at dense attention's memory: small problems
+    in one step, larger ones one (batch, head) at a time in query chunks of <= 16 MiB of f32 logits, each
+    chunk's rows of the partial updated in place (`_accumulate`). The last chunk of a head ends at Lq (it
+    overlaps the one before where the chunk does not divide Lq) and leaves the overlapped rows alone, so q is
+    never padded. Returns the combined partial."""
     if bias is not None:
         bias = jnp.asarray(bias)
         if bias.ndim == 3:
             bias = bias[:, :, None, :]
     b, h, lq, e = q.shape
     lk = k.shape[2]
+    if into is None:
+        into = empty_partial((b, h, lq), e)
     if b * h * lq * lk * 4 <= SMALL_LOGITS_BYTES:
-        return attend_partial(q, k, v, bias)
-    chunk = auto_chunk(1, lk, RAGGED_LOGITS_BYTES)
+        return combine_partial(into, attend_partial(q, k, v, bias))
+    chunk = min(lq, auto_chunk(1, lk, RAGGED_LOGITS_BYTES))
     n = -(-lq // chunk)
-    if n * chunk != lq:
-        q = jnp.pad(q, ((0, 0), (0, 0), (0, n * chunk - lq), (0, 0)))
     if bias is not None:
         bias = jnp.broadcast_to(bias, (b, h, 1, lk)).reshape(b * h, 1, lk)
     read = head_reader(b * h)
 
-    def per_head(i):
-        qh, kh, vh = read(q, i), read(k, i), read(v, i)
-        bh = None if bias is None else bias[i]
-        return jax.lax.map(lambda qi: attend_partial(qi, kh, vh, bh), qh.reshape(n, chunk, e))
+    def rows(t):
+        i, j = t // n, t % n
+        start = jnp.minimum(j * chunk, lq - chunk)
+        qi = jax.lax.dynamic_slice_in_dim(read(q, i), start, chunk, axis=0)
+        keep = (start + jnp.arange(chunk) < j * chunk)[:, None] if lq % chunk else None
+        return (i, start), qi, read(k, i), read(v, i), None if bias is None else bias[i], keep
 
-    parts = jax.lax.map(per_head, jnp.arange(b * h, dtype=jnp.int32))      # each [B*H, n, chunk, .]
-    return tuple(t.reshape(b, h, n * chunk, t.shape[-1])[:, :, :lq] for t in parts)
+    flat = tuple(t.reshape(b * h, lq, t.shape[-1]) for t in into)
+    return tuple(t.reshape(b, h, lq, t.shape[-1]) for t in _accumulate(flat, b * h * n, rows))
 
 
 def head_reader(steps: int):
@@ -318,27 +355,28 @@ def packed_attention(q, tile_head, used_tiles, k, v, *, bias=None):
     return jax.lax.map(per_batch, (q, tile_head, used_tiles, k, v, bias))
 
 
-def packed_partial(q, tile_head, used_tiles, k, v, *, bias=None):
-    """`packed_attention` on one key block, unnormalised (`attend_partial`): q [B, R, E] packed tiles,
-    tile_head [B, tiles], used_tiles [B], k, v [B, H, Lk, E], bias [B, H, Lk] or None -> (acc [B, R, E],
-    m [B, R, 1], l [B, R, 1]) f32; rows of unused tiles hold acc 0, m 0, l 1 (they finish to 0)."""
+def packed_partial(q, tile_head, used_tiles, k, v, *, bias=None, into=None):
+    """`packed_attention` on one key block with its softmax left open (`attend_partial`), combined into `into`,
+    the partial of the earlier blocks, tile by tile in place (`_accumulate`): q [B, R, E] packed tiles,
+    tile_head [B, tiles], used_tiles [B], k, v [B, H, Lk, E], bias [B, H, Lk] or None, into (acc [B, R, E],
+    m, l [B, R, 1]) f32 or None (no earlier block: `empty_partial`) -> the combined partial. Only the used
+    tiles run; rows of unused tiles keep `into`'s (the empty partial finishes to 0)."""
     b, r, e = q.shape
     tiles = tile_head.shape[1]
     if tile_head.shape[0] != b or r % tiles or k.shape != v.shape or k.shape[0] != b or k.shape[3] != e:
         raise ValueError(f"packed_partial needs q [B, tiles * T, E], tile_head [B, tiles], k, v [B, H, Lk, E];"
                          f" got {q.shape}, {tile_head.shape}, {k.shape}, {v.shape}")
     tile = r // tiles
+    part = empty_partial((b, r), e) if into is None else into
 
-    def per_batch(args):
-        qb, heads, n, kb, vb, bb = args
+    def per_batch(i, part):
+        def rows(t):
+            head = tile_head[i, t]
+            qi = jax.lax.dynamic_slice(q, (i, t * tile, 0), (1, tile, e))[0]
+            bh = None if bias is None else bias[i, head][None, :]
+            return (i, t * tile), qi, k[i, head], v[i, head], bh, None
 
-        def step(t, out):
-            head = heads[t]
-            qi = jax.lax.dynamic_slice_in_dim(qb, t * tile, tile, axis=0)
-            part = attend_partial(qi, kb[head], vb[head], None if bb is None else bb[head][None, :])
-            return tuple(jax.lax.dynamic_update_slice_in_dim(o, p, t * tile, axis=0) for o, p in zip(out, part))
+        return _accumulate(part, used_tiles[i], rows)
 
-        init = (jnp.zeros((r, e), jnp.float32), jnp.zeros((r, 1), jnp.float32), jnp.ones((r, 1), jnp.float32))
-        return jax.lax.fori_loop(0, n, step, init)
-
-    return jax.lax.map(per_batch, (q, tile_head, used_tiles, k, v, bias))
+    # the batch in a fori_loop too (not lax.map): one carried partial, updated in place
+    return jax.lax.fori_loop(0, b, per_batch, tuple(part))

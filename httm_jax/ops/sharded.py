@@ -22,8 +22,8 @@ tests/parallel/test_sharding.py).
 exchange "ring" (dense and HTTM) never holds every device's keys and values at once: each device attends
 its queries to its own (merged) key / value block, then passes the block to the next device on the ring
 (`jax.lax.ppermute`) and attends to the one it receives, D steps in all, combining the blocks' partial
-softmaxes online (`ring_exchange`). Two blocks are live instead of the D of the all-gather; the bytes each
-device receives are the same. Every block runs the XLA attention with its softmax left open
+softmaxes online into one f32 accumulator updated in place (`ring_exchange`). Two blocks are live instead of
+the D of the all-gather; the bytes each device receives are the same. Every block runs the XLA attention with its softmax left open
 (`attention.dense_partial`, `attention.packed_partial`), on GPU too (cuDNN and the Pallas packed kernel do
 not return the softmax statistics the combination needs).
 
@@ -60,8 +60,7 @@ from jax.sharding import PartitionSpec as P
 
 from httm_jax.ops import aggregate as agg
 from httm_jax.ops import httm as ht
-from httm_jax.ops.attention import (combine_partial, dense_attention, dense_partial, finish_partial,
-                                    packed_partial)
+from httm_jax.ops.attention import dense_attention, dense_partial, empty_partial, finish_partial, packed_partial
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig
 from httm_jax.ops.fastvggt import fastvggt_attention
 
@@ -178,28 +177,27 @@ def frame_sharded_attention(q: Array, k: Array, v: Array, x: Array, *, merge: An
     raise ValueError(f"merge must be None, an HTTMConfig or a FastVGGTConfig, got {type(merge).__name__}")
 
 
-def ring_exchange(partial_fn: Callable[[Any], tuple], block: Any, *, axis: str, num_devices: int,
-                  dtype: Any) -> Array:
+def ring_exchange(accumulate: Callable[[Any, tuple], tuple], block: Any, init: tuple, *, axis: str,
+                  num_devices: int, dtype: Any) -> Array:
     """Attention of this device's queries on the key / value blocks of all `num_devices` devices of `axis`,
     one block at a time (inside shard_map).
 
-    partial_fn(block) -> (acc, m, l): the unnormalised attention on one block (`attention.attend_partial`'s
-    form); block: this device's pytree of arrays (k, v, and a per-key bias if any), passed to the next device
-    (`ppermute`, i -> i + 1) D - 1 times. Step t attends the block that is there while the next one is in
-    flight (both read the same block), so two blocks are live at a time; the partials combine with the online
-    softmax (`combine_partial`). Returns acc / l in `dtype`."""
+    accumulate(block, part) -> part: the running partial `part` (acc, m, l: the unnormalised attention on the
+    blocks so far, `attention.attend_partial`'s form) combined with the attention on `block`, in place
+    (`attention.dense_partial` / `packed_partial` with `into=`), so one f32 accumulator is live; init: the
+    partial of no block (`attention.empty_partial`); block: this device's pytree of arrays (k, v, and a
+    per-key bias if any), passed to the next device (`ppermute`, i -> i + 1) D - 1 times. Each step attends
+    the block that is there while the next one is in flight (both read the same block), so two blocks are
+    live at a time. Returns acc / l in `dtype`."""
     perm = [(i, (i + 1) % num_devices) for i in range(num_devices)]
-    shapes = jax.eval_shape(partial_fn, block)
-    acc, m, l = (jnp.zeros(t.shape, t.dtype) for t in shapes)
-    empty = (acc, jnp.full(m.shape, -jnp.inf, m.dtype), l)  # combines with any partial to that partial
 
     def step(carry, _):
         part, blk = carry
         nxt = jax.tree_util.tree_map(lambda t: jax.lax.ppermute(t, axis, perm), blk)
-        return (combine_partial(part, partial_fn(blk)), nxt), None
+        return (accumulate(blk, part), nxt), None
 
-    (part, last), _ = jax.lax.scan(step, (empty, block), None, length=num_devices - 1)
-    return finish_partial(combine_partial(part, partial_fn(last)), dtype)
+    (part, last), _ = jax.lax.scan(step, (init, block), None, length=num_devices - 1)
+    return finish_partial(accumulate(last, part), dtype)
 
 
 def _dense_local(q: Array, k: Array, v: Array, *, axis: str, exchange: str = "all_gather",
@@ -207,8 +205,9 @@ def _dense_local(q: Array, k: Array, v: Array, *, axis: str, exchange: str = "al
     """Per device: local q [B, H, L/D, E] against the all-gathered k, v [B, H, L, E], or (ring) against each
     device's k, v [B, H, L/D, E] in turn."""
     if exchange == "ring":
-        return ring_exchange(lambda kv: dense_partial(q, *kv), (k, v), axis=axis, num_devices=num_devices,
-                             dtype=q.dtype)
+        b, h, l, e = q.shape
+        return ring_exchange(lambda kv, part: dense_partial(q, *kv, into=part), (k, v), empty_partial((b, h, l), e),
+                             axis=axis, num_devices=num_devices, dtype=q.dtype)
     k = jax.lax.all_gather(k, axis, axis=2, tiled=True)
     v = jax.lax.all_gather(v, axis, axis=2, tiled=True)
     return dense_attention(q, k, v)
@@ -282,11 +281,13 @@ def _httm_local(q: Array, k: Array, v: Array, *, axis: str, merge: HTTMConfig, f
 
     q_set, q_count, k_set, v_set, bias, row, tile_head, used_tiles = branch(aggregate)
     if exchange == "ring":
-        def partial(blk):
-            return packed_partial(q_set, tile_head, used_tiles, blk[0], blk[1], bias=blk[2] if need_bias else None)
+        def accumulate(blk, part):
+            return packed_partial(q_set, tile_head, used_tiles, blk[0], blk[1], bias=blk[2] if need_bias else None,
+                                  into=part)
 
         block = (k_set, v_set, bias) if need_bias else (k_set, v_set)
-        o = ring_exchange(partial, block, axis=axis, num_devices=d, dtype=q_set.dtype)
+        init = empty_partial(q_set.shape[:2], q_set.shape[2])
+        o = ring_exchange(accumulate, block, init, axis=axis, num_devices=d, dtype=q_set.dtype)
         return ht.unmerge(o, row)
     k_all = jax.lax.all_gather(k_set, axis, axis=2, tiled=True)               # [B, H, D * (Ns + Kk), E]
     v_all = jax.lax.all_gather(v_set, axis, axis=2, tiled=True)

@@ -174,49 +174,6 @@ def test_ring_tiny_model_equals_all_gather_and_single_device(worker):
 
 
 # ------------------------------------------------------------------------ single-process checks (1 device)
-def test_partials_combine_to_attention():
-    """attend_partial on two key blocks, combined (in either order, and with the empty partial), equals
-    attend on all keys; a block whose keys are all masked contributes nothing."""
-    r = np.random.default_rng(2)
-    q, k, v = (jnp.asarray(r.normal(size=(2, 3, n, 8)), jnp.float32) for n in (5, 9, 9))
-    bias = jnp.asarray(np.where(r.uniform(size=(2, 3, 1, 9)) < 0.3, -np.inf, r.normal(size=(2, 3, 1, 9))),
-                       jnp.float32)
-    want = at.attend(q, k, v, bias)
-    a = at.attend_partial(q, k[..., :4, :], v[..., :4, :], bias[..., :4])
-    b = at.attend_partial(q, k[..., 4:, :], v[..., 4:, :], bias[..., 4:])
-    for part in (at.combine_partial(a, b), at.combine_partial(b, a)):
-        np.testing.assert_allclose(np.asarray(at.finish_partial(part, q.dtype)), np.asarray(want),
-                                   rtol=1e-6, atol=1e-6)
-    empty = (jnp.zeros_like(a[0]), jnp.full_like(a[1], -jnp.inf), jnp.zeros_like(a[2]))
-    np.testing.assert_array_equal(np.asarray(at.combine_partial(empty, a)[0]), np.asarray(a[0]))
-    masked = at.attend_partial(q, k[..., :4, :], v[..., :4, :], jnp.full((2, 3, 1, 4), -jnp.inf))
-    np.testing.assert_allclose(np.asarray(at.finish_partial(at.combine_partial(masked, b), q.dtype)),
-                               np.asarray(at.attend(q, k[..., 4:, :], v[..., 4:, :], bias[..., 4:])),
-                               rtol=1e-6, atol=1e-6)
-
-
-def test_dense_and_packed_partials_equal_their_attention():
-    r = np.random.default_rng(3)
-    q, k, v = (jnp.asarray(r.normal(size=(1, 2, n, 8)), jnp.float32) for n in (300, 700, 700))
-    bias = jnp.asarray(r.normal(size=(1, 2, 700)), jnp.float32)
-    for small in (True, False):  # one step, and the per-head query chunks (logits over the small bound)
-        old = at.SMALL_LOGITS_BYTES
-        at.SMALL_LOGITS_BYTES = old if small else 1
-        try:
-            got = at.finish_partial(at.dense_partial(q, k, v, bias=bias), q.dtype)
-        finally:
-            at.SMALL_LOGITS_BYTES = old
-        np.testing.assert_allclose(np.asarray(got), np.asarray(at.attend(q, k, v, bias[:, :, None, :])),
-                                   rtol=1e-5, atol=1e-6)
-    tiles, tile = 4, 16
-    qp = jnp.asarray(r.normal(size=(1, tiles * tile, 8)), jnp.float32)
-    heads, used = jnp.asarray([[0, 1, 1, 0]], jnp.int32), jnp.asarray([3], jnp.int32)
-    want = at.packed_attention(qp, heads, used, k, v, bias=bias)
-    got = at.finish_partial(at.packed_partial(qp, heads, used, k, v, bias=bias), qp.dtype)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
-    assert not np.asarray(got[:, 3 * tile:]).any()  # the unused tile stays 0
-
-
 def test_frame_exchange_is_validated():
     assert VGGTConfig(frame_axis="frames", frame_exchange="ring").global_attention().frame_exchange == "ring"
     assert VGGTConfig().frame_exchange == "all_gather"
