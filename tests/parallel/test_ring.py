@@ -5,8 +5,8 @@ Each device attends its queries to one key / value block at a time and passes th
 the single device) up to fp32 summation order, and move the same bytes as collective-permutes.
 
 The multi-device checks run in a subprocess with 4 fake CPU devices (this file run as a script,
-`python tests/parallel/test_ring.py --worker OUT.json`, writing JSON for the tests to assert on), as in
-test_sharding.py. Tolerances (fp32, highest precision): one layer on identical inputs <= 1e-5 absolute (the
+`python tests/parallel/test_ring.py --worker OUT.json`, writing JSON for the tests to assert on;
+tests/parallel/_workers.py), as in test_sharding.py. Tolerances (fp32, highest precision): one layer on identical inputs <= 1e-5 absolute (the
 ring and the gather differ only in the order keys are summed: observed <= 1e-6); the whole tiny model <=
 1e-5 x max |output| per output.
 """
@@ -14,12 +14,10 @@ ring and the gather differ only in the order keys are summed: observed <= 1e-6);
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import subprocess
-import sys
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
+from _workers import ROOT, run_worker, serve, worker_jax
+
 NUM_DEVICES = 4
 ATOL_LAYER = 1e-5
 RTOL_MODEL = 1e-5
@@ -28,10 +26,7 @@ HEIGHT, WIDTH = 56, 70  # a 4 x 5 patch grid: P = 25 tokens a frame
 
 # ============================================================================================ worker side
 def _worker(out_path: str) -> None:
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
-    from _jax_env import configure_jax
-
-    jax = configure_jax(NUM_DEVICES)
+    jax = worker_jax(NUM_DEVICES)
     import dataclasses
 
     import jax.numpy as jnp
@@ -112,22 +107,16 @@ def _worker(out_path: str) -> None:
     pathlib.Path(out_path).write_text(json.dumps(res, indent=1))
 
 
-if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
-    sys.path.insert(0, str(ROOT))
-    _worker(sys.argv[2])
-    sys.exit(0)
+if __name__ == "__main__":
+    serve({"--worker": _worker})
 
 
 # ============================================================================================ pytest side
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from httm_jax.parallel import comm  # noqa: E402
 from httm_jax.models.vggt import VGGTConfig  # noqa: E402
-from httm_jax.ops import attention as at  # noqa: E402
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig  # noqa: E402
 from httm_jax.ops.merge import GlobalAttention  # noqa: E402
 
@@ -136,14 +125,8 @@ WORKER_TIMEOUT_S = 900
 
 @pytest.fixture(scope="module")
 def worker(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ring") / "result.json"
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.pop("XLA_FLAGS", None)
-    proc = subprocess.run([sys.executable, __file__, "--worker", str(out)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
-    assert proc.returncode == 0, f"ring worker failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return json.loads(out.read_text())
+    return run_worker(__file__, "--worker", tmp_path_factory.mktemp("ring") / "result.json",
+                      timeout_s=WORKER_TIMEOUT_S)
 
 
 @pytest.mark.slow

@@ -19,13 +19,11 @@ two summation orders; on these inputs they do not (the bound above would catch a
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import subprocess
-import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
+from _workers import ROOT, run_worker, serve, worker_jax
+
 NUM_DEVICES = 4
 RTOL_MODEL = 1e-5
 RTOL_TRACK = 1e-4
@@ -38,10 +36,7 @@ CHUNK_DEVICES, CHUNK_FRAMES, CHUNK = 2, 6, 2
 
 # ============================================================================================ worker side
 def _worker(out_path: str) -> None:
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
-    from _jax_env import configure_jax
-
-    jax = configure_jax(NUM_DEVICES)
+    jax = worker_jax(NUM_DEVICES)
     import jax.numpy as jnp
     import numpy as np
     from jax.sharding import NamedSharding
@@ -186,10 +181,7 @@ def _chunks_worker(out_path: str, checkpoint: str) -> None:
     device's DPT heads (depth, points, the track head's feature extractor) run 2 chunks, the last one ragged;
     the camera head and the tracker attend over the 6 frames. Params as a user gets them: `load_pretrained`
     of a converted checkpoint (on one device), handed to sharded_apply as they are."""
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
-    from _jax_env import configure_jax
-
-    jax = configure_jax(CHUNK_DEVICES)
+    jax = worker_jax(CHUNK_DEVICES)
     import dataclasses
 
     import jax.numpy as jnp
@@ -243,14 +235,8 @@ def dataclasses_replace(obj, **kw):
     return dataclasses.replace(obj, **kw)
 
 
-if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
-    sys.path.insert(0, str(ROOT))
-    _worker(sys.argv[2])
-    sys.exit(0)
-if __name__ == "__main__" and len(sys.argv) == 4 and sys.argv[1] == "--chunks-worker":
-    sys.path.insert(0, str(ROOT))
-    _chunks_worker(sys.argv[2], sys.argv[3])
-    sys.exit(0)
+if __name__ == "__main__":
+    serve({"--worker": _worker, "--chunks-worker": _chunks_worker})
 
 
 # ============================================================================================ pytest side
@@ -270,29 +256,17 @@ WORKER_TIMEOUT_S = 600
 
 @pytest.fixture(scope="module")
 def worker(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sharding") / "result.json"
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.pop("XLA_FLAGS", None)
     t = time.time()
-    proc = subprocess.run([sys.executable, __file__, "--worker", str(out)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
-    assert proc.returncode == 0, f"sharding worker failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    res = json.loads(out.read_text())
+    res = run_worker(__file__, "--worker", tmp_path_factory.mktemp("sharding") / "result.json",
+                     timeout_s=WORKER_TIMEOUT_S)
     res["wall_s"] = time.time() - t
     return res
 
 
 @pytest.fixture(scope="module")
 def chunks_worker(tmp_path_factory, tiny_track_checkpoint):
-    out = tmp_path_factory.mktemp("sharding_chunks") / "result.json"
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.pop("XLA_FLAGS", None)
-    proc = subprocess.run([sys.executable, __file__, "--chunks-worker", str(out), str(tiny_track_checkpoint)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
-    assert proc.returncode == 0, f"sharding worker failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return json.loads(out.read_text())
+    return run_worker(__file__, "--chunks-worker", tmp_path_factory.mktemp("sharding_chunks") / "result.json",
+                      tiny_track_checkpoint, timeout_s=WORKER_TIMEOUT_S)
 
 
 @pytest.mark.slow
