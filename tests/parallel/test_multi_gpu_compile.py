@@ -4,9 +4,9 @@
 ("1x1x8": 8 in one host, "2x1x8": two hosts of 8): the frames are split over a 1-D mesh of them, the weights
 replicated, and XLA's GPU pipeline turns the frame-sharded global attention's all-gathers into NCCL
 collectives. The buffer assignment (`H100Program.memory`) is one device's. Each test checks what the layer
-bodies move against `httm_jax.parallel.comm`'s analytic figure, that nothing else of the aggregator moves
-(the MLP chunk loops included), and that one device holds its share: the replicated weights, its frames of
-the images and of the outputs.
+bodies move against `httm_jax.parallel.comm`'s analytic figure (with the ring exchange, what each step of its
+loop permutes too), that nothing else of the aggregator moves (the MLP chunk loops included), and that one
+device holds its share: the replicated weights, its frames of the images and of the outputs.
 
 FRAMES_PER_DEVICE stays within the tiny model's `dpt_frames_chunk` (8): the DPT heads' chunk loop over
 more frames a device does not trace inside shard_map yet; raising it is the whole change once it does.
@@ -77,9 +77,10 @@ def _shard_bytes(info) -> int:
 
 @needs_plugin
 @pytest.mark.slow
-@pytest.mark.parametrize("topology", ["1x1x8", "2x1x8"])
-@pytest.mark.parametrize("method", ["dense", "httm"])
-def test_tiny_model_compiles_frame_sharded(fixtures_dir, topology, method):
+@pytest.mark.parametrize("topology,method,exchange", [
+    ("1x1x8", "dense", "all_gather"), ("1x1x8", "httm", "all_gather"), ("2x1x8", "dense", "all_gather"),
+    ("2x1x8", "httm", "all_gather"), ("2x1x8", "httm", "ring")])
+def test_tiny_model_compiles_frame_sharded(fixtures_dir, topology, method, exchange):
     from httm_jax.models.vggt import VGGT, VGGTConfig, abstract_params
     from httm_jax.ops import HTTMConfig
     from httm_jax.parallel.sharding import sharded_config
@@ -91,7 +92,7 @@ def test_tiny_model_compiles_frame_sharded(fixtures_dir, topology, method):
 
     cfg = read_config(fixtures_dir / "tiny" / "config.json", enable_track=False,
                                          dtype="bfloat16", merge=None if method == "dense" else HTTMConfig(),
-                                         mlp_chunk_tokens=64)
+                                         mlp_chunk_tokens=64, frame_exchange=exchange)
     params = abstract_params(cfg)
     weights = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(params))
     images = jax.ShapeDtypeStruct((1, frames, HEIGHT, WIDTH, 3), jnp.float32)
@@ -107,10 +108,17 @@ def test_tiny_model_compiles_frame_sharded(fixtures_dir, topology, method):
     layers = comm.layer_collectives(text)
     depth_loops = 2  # the tiny model's layers read (0, 2, 3, 5): two scan bodies (models/aggregator.py)
     assert len(layers) == depth_loops, [[c["op_name"] for c in g] for g in layers]
-    ana = comm.communication_bytes(cfg, frames, HEIGHT // 14, WIDTH // 14, method, devices)
-    for body in layers:
+    ana = comm.communication_bytes(cfg, frames, HEIGHT // 14, WIDTH // 14, method, devices, exchange=exchange)
+    for body in layers:  # the ring too: the outlier threshold's candidates, never the merged k/v
         assert {c["kind"] for c in body} == {"all-gather"}
         assert sum(c["bytes"] for c in body) == ana["all_gather_bytes"], (body, ana)
+    steps = comm.layer_collectives(text, loop_depth=2)  # the ring's step loop, one in each layer body
+    if exchange == "ring":
+        assert len(steps) == depth_loops, steps
+        assert all({c["kind"] for c in g} == {"collective-permute"} for g in steps), steps
+        assert all(sum(c["bytes"] for c in g) == ana["permute_bytes"] > 0 for g in steps), (steps, ana)
+    else:
+        assert steps == [], steps
 
     mlp = [c for c in comm.hlo_collectives(text) if "mlp" in c["op_name"]]
     assert not mlp, mlp  # the MLP chunk loops run on each device's own frames
