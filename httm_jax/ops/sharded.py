@@ -23,9 +23,9 @@ exchange "ring" (dense and HTTM) never holds every device's keys and values at o
 its queries to its own (merged) key / value block, then passes the block to the next device on the ring
 (`jax.lax.ppermute`) and attends to the one it receives, D steps in all, combining the blocks' partial
 softmaxes online into one f32 accumulator updated in place (`ring_exchange`). Two blocks are live instead of
-the D of the all-gather; the bytes each device receives are the same. Every block runs the XLA attention with its softmax left open
-(`attention.dense_partial`, `attention.packed_partial`), on GPU too (cuDNN and the Pallas packed kernel do
-not return the softmax statistics the combination needs).
+the D of the all-gather; the bytes each device receives are the same. Every block runs the XLA attention
+with its softmax left open (`attention.dense_partial`, `attention.packed_partial`), on GPU too (cuDNN and the
+Pallas packed kernel do not return the softmax statistics the combination needs).
 
 Frame 0 (the reference frame: its own camera/register tokens, first-frame anchoring) lives on device 0.
 The special tokens are chosen in the global view before attention, so frame 0 keeps its own tokens.

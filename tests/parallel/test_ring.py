@@ -6,9 +6,10 @@ the single device) up to fp32 summation order, and move the same bytes as collec
 
 The multi-device checks run in a subprocess with 4 fake CPU devices (this file run as a script,
 `python tests/parallel/test_ring.py --worker OUT.json`, writing JSON for the tests to assert on;
-tests/parallel/_workers.py), as in test_sharding.py. Tolerances (fp32, highest precision): one layer on identical inputs <= 1e-5 absolute (the
-ring and the gather differ only in the order keys are summed: observed <= 1e-6); the whole tiny model <=
-1e-5 x max |output| per output.
+tests/parallel/_workers.py), as in test_sharding.py. Tolerances (fp32, highest precision): one layer on
+identical inputs <= 1e-5 absolute (the ring and the gather differ only in the order keys are summed:
+observed <= 1e-6); the whole tiny model <= 1e-5 x max |output| per output. The block attention itself
+(dense_partial / packed_partial combined in place) is tested in tests/ops/test_ops_attention_partial.py.
 """
 
 from __future__ import annotations
