@@ -5,21 +5,20 @@ Each device attends its queries to one key / value block at a time and passes th
 the single device) up to fp32 summation order, and move the same bytes as collective-permutes.
 
 The multi-device checks run in a subprocess with 4 fake CPU devices (this file run as a script,
-`python tests/parallel/test_ring.py --worker OUT.json`, writing JSON for the tests to assert on), as in
-test_sharding.py. Tolerances (fp32, highest precision): one layer on identical inputs <= 1e-5 absolute (the
-ring and the gather differ only in the order keys are summed: observed <= 1e-6); the whole tiny model <=
-1e-5 x max |output| per output.
+`python tests/parallel/test_ring.py --worker OUT.json`, writing JSON for the tests to assert on;
+tests/parallel/_workers.py), as in test_sharding.py. Tolerances (fp32, highest precision): one layer on
+identical inputs <= 1e-5 absolute (the ring and the gather differ only in the order keys are summed:
+observed <= 1e-6); the whole tiny model <= 1e-5 x max |output| per output. The block attention itself
+(dense_partial / packed_partial combined in place) is tested in tests/ops/test_ops_attention_partial.py.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import subprocess
-import sys
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
+from _workers import ROOT, run_worker, serve, worker_jax
+
 NUM_DEVICES = 4
 ATOL_LAYER = 1e-5
 RTOL_MODEL = 1e-5
@@ -28,10 +27,7 @@ HEIGHT, WIDTH = 56, 70  # a 4 x 5 patch grid: P = 25 tokens a frame
 
 # ============================================================================================ worker side
 def _worker(out_path: str) -> None:
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/: _jax_env
-    from _jax_env import configure_jax
-
-    jax = configure_jax(NUM_DEVICES)
+    jax = worker_jax(NUM_DEVICES)
     import dataclasses
 
     import jax.numpy as jnp
@@ -112,22 +108,16 @@ def _worker(out_path: str) -> None:
     pathlib.Path(out_path).write_text(json.dumps(res, indent=1))
 
 
-if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "--worker":
-    sys.path.insert(0, str(ROOT))
-    _worker(sys.argv[2])
-    sys.exit(0)
+if __name__ == "__main__":
+    serve({"--worker": _worker})
 
 
 # ============================================================================================ pytest side
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from httm_jax.parallel import comm  # noqa: E402
 from httm_jax.models.vggt import VGGTConfig  # noqa: E402
-from httm_jax.ops import attention as at  # noqa: E402
 from httm_jax.ops.config import FastVGGTConfig, HTTMConfig  # noqa: E402
 from httm_jax.ops.merge import GlobalAttention  # noqa: E402
 
@@ -136,14 +126,8 @@ WORKER_TIMEOUT_S = 900
 
 @pytest.fixture(scope="module")
 def worker(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ring") / "result.json"
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.pop("XLA_FLAGS", None)
-    proc = subprocess.run([sys.executable, __file__, "--worker", str(out)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=WORKER_TIMEOUT_S)
-    assert proc.returncode == 0, f"ring worker failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return json.loads(out.read_text())
+    return run_worker(__file__, "--worker", tmp_path_factory.mktemp("ring") / "result.json",
+                      timeout_s=WORKER_TIMEOUT_S)
 
 
 @pytest.mark.slow
@@ -174,49 +158,6 @@ def test_ring_tiny_model_equals_all_gather_and_single_device(worker):
 
 
 # ------------------------------------------------------------------------ single-process checks (1 device)
-def test_partials_combine_to_attention():
-    """attend_partial on two key blocks, combined (in either order, and with the empty partial), equals
-    attend on all keys; a block whose keys are all masked contributes nothing."""
-    r = np.random.default_rng(2)
-    q, k, v = (jnp.asarray(r.normal(size=(2, 3, n, 8)), jnp.float32) for n in (5, 9, 9))
-    bias = jnp.asarray(np.where(r.uniform(size=(2, 3, 1, 9)) < 0.3, -np.inf, r.normal(size=(2, 3, 1, 9))),
-                       jnp.float32)
-    want = at.attend(q, k, v, bias)
-    a = at.attend_partial(q, k[..., :4, :], v[..., :4, :], bias[..., :4])
-    b = at.attend_partial(q, k[..., 4:, :], v[..., 4:, :], bias[..., 4:])
-    for part in (at.combine_partial(a, b), at.combine_partial(b, a)):
-        np.testing.assert_allclose(np.asarray(at.finish_partial(part, q.dtype)), np.asarray(want),
-                                   rtol=1e-6, atol=1e-6)
-    empty = (jnp.zeros_like(a[0]), jnp.full_like(a[1], -jnp.inf), jnp.zeros_like(a[2]))
-    np.testing.assert_array_equal(np.asarray(at.combine_partial(empty, a)[0]), np.asarray(a[0]))
-    masked = at.attend_partial(q, k[..., :4, :], v[..., :4, :], jnp.full((2, 3, 1, 4), -jnp.inf))
-    np.testing.assert_allclose(np.asarray(at.finish_partial(at.combine_partial(masked, b), q.dtype)),
-                               np.asarray(at.attend(q, k[..., 4:, :], v[..., 4:, :], bias[..., 4:])),
-                               rtol=1e-6, atol=1e-6)
-
-
-def test_dense_and_packed_partials_equal_their_attention():
-    r = np.random.default_rng(3)
-    q, k, v = (jnp.asarray(r.normal(size=(1, 2, n, 8)), jnp.float32) for n in (300, 700, 700))
-    bias = jnp.asarray(r.normal(size=(1, 2, 700)), jnp.float32)
-    for small in (True, False):  # one step, and the per-head query chunks (logits over the small bound)
-        old = at.SMALL_LOGITS_BYTES
-        at.SMALL_LOGITS_BYTES = old if small else 1
-        try:
-            got = at.finish_partial(at.dense_partial(q, k, v, bias=bias), q.dtype)
-        finally:
-            at.SMALL_LOGITS_BYTES = old
-        np.testing.assert_allclose(np.asarray(got), np.asarray(at.attend(q, k, v, bias[:, :, None, :])),
-                                   rtol=1e-5, atol=1e-6)
-    tiles, tile = 4, 16
-    qp = jnp.asarray(r.normal(size=(1, tiles * tile, 8)), jnp.float32)
-    heads, used = jnp.asarray([[0, 1, 1, 0]], jnp.int32), jnp.asarray([3], jnp.int32)
-    want = at.packed_attention(qp, heads, used, k, v, bias=bias)
-    got = at.finish_partial(at.packed_partial(qp, heads, used, k, v, bias=bias), qp.dtype)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
-    assert not np.asarray(got[:, 3 * tile:]).any()  # the unused tile stays 0
-
-
 def test_frame_exchange_is_validated():
     assert VGGTConfig(frame_axis="frames", frame_exchange="ring").global_attention().frame_exchange == "ring"
     assert VGGTConfig().frame_exchange == "all_gather"
