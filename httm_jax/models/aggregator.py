@@ -11,7 +11,9 @@ last is the final carry (the residual stream and the frame-block output), so the
 than the layers read and two scan bodies cover the usual case. Their dtype is `config.kept_layers_dtype` (bf16
 halves them; the heads read the rounded tokens). With `config.offload_kept_layers` a segment ends at every
 layer read and each is put to host memory (`jax.memory.Space.Host`) as it is produced, with no device buffer
-(with `kept_buffer`, a `KeptLayers` whose reads return device copies of what they read).
+(with `kept_buffer`, a `KeptLayers` whose reads return device copies of what they read). `embed` and
+`Aggregator.segment` run the same steps outside `apply`, one segment of `read_segments` at a time (how
+`httm_jax.run` compiles one program per segment and moves each kept layer to the host between them).
 """
 
 from __future__ import annotations
@@ -68,6 +70,22 @@ def segments(num_layers: int, merged: tuple, ends: tuple = ()) -> list[tuple[int
             out.append((start, i + 1))
             start = i + 1
     return out
+
+
+def patch_embedder(config: Any, **kwargs: Any) -> DinoViT:
+    """The aggregator's DINOv2 patch embedding of VGGTConfig `config` (kwargs: Flax module arguments, e.g. name)."""
+    c = config
+    return DinoViT(c.dino, img_size=c.img_size, patch_size=c.patch_size, dtype=c.compute_dtype,
+                   mlp_chunk_tokens=c.mlp_chunk_tokens, **kwargs)
+
+
+def embed(config: Any, params: Any, images: Array) -> Array:
+    """The residual stream before the first block, outside `apply`: the aggregator's params (`patch_embed`,
+    `camera_token`, `register_token`; the rest is not read) + images [B, S, H, W, 3] in [0, 1] -> tokens
+    [B*S, P, C] (camera token, registers, patches), as `Aggregator.__call__` builds them."""
+    b, s = images.shape[:2]
+    patches = patch_embedder(config).apply({"params": params["patch_embed"]}, normalize(images))
+    return frame_tokens(params["camera_token"], params["register_token"], patches, b, s)
 
 
 class Aggregator(nn.Module):
@@ -128,8 +146,7 @@ class Aggregator(nn.Module):
             if not 0 <= i < c.depth:
                 raise ValueError(f"aggregator output layer {i} is out of range: the model has {c.depth} layers")
 
-        patches = DinoViT(c.dino, img_size=c.img_size, patch_size=p, dtype=c.compute_dtype,
-                          mlp_chunk_tokens=c.mlp_chunk_tokens, name="patch_embed")(normalize(images))  # [B*S, h*w, C]
+        patches = patch_embedder(c, name="patch_embed")(normalize(images))  # [B*S, h*w, C]
         init = nn.initializers.normal(1e-6)
         camera_token = self.param("camera_token", init, (1, 2, 1, dim), jnp.float32)
         register_token = self.param("register_token", init, (1, 2, reg, dim), jnp.float32)
@@ -139,6 +156,76 @@ class Aggregator(nn.Module):
         frame_params = stacked_param(self, "frame_blocks", self.block(), c.depth, example)
         global_params = stacked_param(self, "global_blocks", self.block(), c.depth, example)
         return self.blocks(frame_params, global_params, tokens, (b, s), (height // p, width // p), collect)
+
+    def read_segments(self) -> list[tuple[int, int]]:
+        """The depth loop's [start, stop) segments when every layer the heads read ends one (the layout of
+        `offload_kept_layers`, and of running one segment per compiled program, `httm_jax.run`'s staged
+        offload): layer stop - 1 of each segment that ends at a read layer is a kept layer; layers after the
+        last one read are in none."""
+        wanted = sorted(set(self.output_layers))
+        return segments(wanted[-1] + 1, self.merged_layers(), tuple(wanted)) if wanted else []
+
+    def segment(self, frame_params: Any, global_params: Any, tokens: Array, start: int, stop: int,
+                batch_frames: tuple[int, int], patch_hw: tuple[int, int]) -> tuple[Array, Array]:
+        """Layers start .. stop - 1 (one merge setting: a segment of `read_segments`) on the residual stream
+        outside `apply`: stacked block params (all layers; sliced here) + tokens [B*S, P, C] -> (the residual
+        stream after layer stop - 1 [B*S, P, C], layer stop - 1 as the heads read it [B, S, P, 2C] in
+        `kept_layers_dtype`). Running the segments one after the other gives `blocks`' layers."""
+        b, s = batch_frames
+        pos, pos_global = self.positions(patch_hw, s)
+        carry = (tokens, jnp.zeros_like(tokens), None)
+        (tokens, frame_out, _), _ = self._scan(frame_params, global_params, carry, start, stop, batch_frames,
+                                               patch_hw, pos, pos_global, None, False)
+        return tokens, self._kept(frame_out, tokens, batch_frames)
+
+    def _kept(self, f: Array, x: Array, batch_frames: tuple[int, int]) -> Array:
+        """[B*S, P, C] frame-block and global-block outputs -> one kept layer [B, S, P, 2C] (kept_layers_dtype)."""
+        b, s = batch_frames
+        n_tok, dim = f.shape[1:]
+        both = jnp.concatenate([f.reshape(b, s, n_tok, dim), x.reshape(b, s, n_tok, dim)], axis=-1)
+        return both.astype(jnp.dtype(self.config.kept_layers_dtype))
+
+    def _global_block(self, merge: Any, collect_stats: bool) -> Block:
+        """The global block of a segment whose merge setting is `merge` (None: dense)."""
+        attention = self.attention()
+        if merge is not None:
+            return self.block(dataclasses.replace(attention, merge=merge), collect_stats)
+        return self.block(attention.without_merge())
+
+    def _scan(self, frame_params: Any, global_params: Any, carry: tuple, start: int, stop: int,
+              batch_frames: tuple[int, int], patch_hw: tuple[int, int], pos: Any, pos_global: Any,
+              slot_of: Any, collect_stats: bool) -> tuple[tuple, Any]:
+        """One segment's scan over layers start .. stop - 1: carry (residual stream [B*S, P, C], latest
+        frame-block output [B*S, P, C], kept buffer [slots, B, S, P, 2C] or None) -> (carry, stacked merge
+        stats or None). With a buffer each layer writes kept(f, g) into its slot (slot_of [depth]: the slot of
+        each layer; the depth loop's writes overwrite the slots of layers not read)."""
+        b, s = batch_frames
+        n_tok, dim = carry[0].shape[1:]
+        frame_block = self.block()
+        global_block = self._global_block(self.merged_layers()[start], collect_stats)
+        sow = global_block.collect_stats
+        writes = carry[2] is not None
+
+        def layer(carry, xs):
+            x_in, _, out = carry
+            pf, pg, slot = xs
+            f = frame_block.apply({"params": pf}, x_in, pos)  # [B*S, P, C]
+            g = global_block.apply({"params": pg}, f.reshape(b, s * n_tok, dim), pos_global,
+                                   num_frames=s, patch_hw=patch_hw, mutable=["intermediates"] if sow else False)
+            stats = None
+            if sow:  # (output, {"intermediates": {"attn": {"merge_stats": (stats,)}}})
+                g, state = g
+                stats = state["intermediates"]["attn"]["merge_stats"][0]
+            g = g.reshape(b * s, n_tok, dim)
+            if writes:
+                out = jax.lax.dynamic_update_index_in_dim(out, self._kept(f, g, batch_frames), slot, axis=0)
+            return (g, f, out), stats
+
+        slots = (jnp.zeros((stop - start,), jnp.int32) if slot_of is None
+                 else jnp.asarray(slot_of[start:stop]))
+        xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop), slots)
+        carry, ys = jax.lax.scan(layer, carry, xs)
+        return carry, (ys if sow else None)
 
     def blocks(self, frame_params: Any, global_params: Any, tokens: Array, batch_frames: tuple[int, int],
                patch_hw: tuple[int, int], collect_stats: bool = False):
@@ -161,7 +248,6 @@ class Aggregator(nn.Module):
         wanted = sorted(set(self.output_layers))
         stop_at = wanted[-1] + 1
         merged = self.merged_layers()
-        frame_block = self.block()
         kept_dtype = jnp.dtype(c.kept_layers_dtype)
         offload = c.offload_kept_layers
         slotted = [] if offload else wanted[:-1]
@@ -170,46 +256,18 @@ class Aggregator(nn.Module):
         buf = jnp.zeros((len(slotted), b, s, n_tok, 2 * dim), kept_dtype) if slotted else None
         to_kept = (lambda t: jax.device_put(t, jax.memory.Space.Host)) if offload else (lambda t: t)
 
-        def kept(f, x):
-            """[B*S, P, C] frame-block and global-block outputs -> one kept layer [B, S, P, 2C]."""
-            both = jnp.concatenate([f.reshape(b, s, n_tok, dim), x.reshape(b, s, n_tok, dim)], axis=-1)
-            return both.astype(kept_dtype)
-
         layers, run_stats = {}, []
-        attention = self.attention()
         frame_out = jnp.zeros_like(tokens)
         for start, stop in segments(stop_at, merged, ends):
-            if merged[start] is not None:
-                global_block = self.block(dataclasses.replace(attention, merge=merged[start]), collect_stats)
-            else:
-                global_block = self.block(attention.without_merge())
-            sow = global_block.collect_stats
             writes = bool(slotted) and start <= slotted[-1]
-
-            def layer(carry, xs, global_block=global_block, sow=sow, writes=writes):
-                x_in, _, out = carry
-                pf, pg, slot = xs
-                f = frame_block.apply({"params": pf}, x_in, pos)  # [B*S, P, C]
-                g = global_block.apply({"params": pg}, f.reshape(b, s * n_tok, dim), pos_global,
-                                       num_frames=s, patch_hw=patch_hw, mutable=["intermediates"] if sow else False)
-                stats = None
-                if sow:  # (output, {"intermediates": {"attn": {"merge_stats": (stats,)}}})
-                    g, state = g
-                    stats = state["intermediates"]["attn"]["merge_stats"][0]
-                g = g.reshape(b * s, n_tok, dim)
-                if writes:
-                    out = jax.lax.dynamic_update_index_in_dim(out, kept(f, g), slot, axis=0)
-                return (g, f, out), stats
-
-            xs = (slice_stack(frame_params, start, stop), slice_stack(global_params, start, stop),
-                  jnp.asarray(slot_of[start:stop]))
             carry = (tokens, frame_out, buf if writes else None)
-            (tokens, frame_out, out), ys = jax.lax.scan(layer, carry, xs)
+            (tokens, frame_out, out), ys = self._scan(frame_params, global_params, carry, start, stop, batch_frames,
+                                                      patch_hw, pos, pos_global, slot_of, collect_stats)
             if writes:
                 buf = out
             if stop - 1 in wanted and stop - 1 not in slotted:
-                layers[stop - 1] = to_kept(kept(frame_out, tokens))
-            if sow:
+                layers[stop - 1] = to_kept(self._kept(frame_out, tokens, batch_frames))
+            if ys is not None:
                 run_stats.append({"layer": jnp.arange(start, stop, dtype=jnp.int32), **ys})
         if self.kept_buffer:
             layers = KeptLayers(layers, buf, {layer_idx: i for i, layer_idx in enumerate(slotted)}, on_host=offload)

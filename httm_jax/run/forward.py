@@ -165,6 +165,10 @@ class StagedForward:
     VGGT(config).apply(..., return_images=False): the DPT heads see every frame on its own, and the chunks
     follow utils.chunks as DPTHead._chunked's do (the ragged last one overlaps the previous one).
 
+    With `config.offload_kept_layers` the aggregator runs one segment per program and each kept layer goes to
+    host memory between programs (`run.offload.OffloadedSteps`: the device holds no kept layer; the per-frame
+    maps come back as numpy arrays).
+
         staged = StagedForward(config, params, batch)      # compiles every step
         out = staged(params, batch, on_step=lambda stage, done, total: ...)
     """
@@ -181,6 +185,12 @@ class StagedForward:
             raise ValueError(f"StagedForward takes one sequence (batch 1), got batch {b}")
         self.chunk = min(int(config.dpt_frames_chunk), self.num_frames)
         self.config = config = dataclasses.replace(config, dpt_frames_chunk=self.chunk)
+        self._offloaded = None
+        if config.offload_kept_layers:
+            from httm_jax.run.offload import OffloadedSteps
+
+            self._offloaded = OffloadedSteps(config, params, batch)
+            return
         self.model = model = VGGT(config)
         p = params["params"] if "params" in params else params
 
@@ -208,7 +218,10 @@ class StagedForward:
                 self._heads[name] = (step(name, method).lower(p[name], needed, chunk_images).compile(), keys, layers)
 
     def steps(self) -> int:
-        """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head."""
+        """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head (offloaded:
+        the patch embedding and each aggregator segment instead of the aggregator)."""
+        if self._offloaded is not None:
+            return self._offloaded.steps()
         n_chunks = num_chunks(self.num_frames, self.chunk)
         return 1 + int(self.config.enable_camera) + n_chunks * len(self._heads)
 
@@ -217,6 +230,8 @@ class StagedForward:
         import jax.numpy as jnp
 
         check_batch(batch)
+        if self._offloaded is not None:
+            return self._offloaded(params, batch, on_step)
         p = params["params"] if "params" in params else params
         total, done = self.steps(), 0
 
