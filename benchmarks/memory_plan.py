@@ -35,6 +35,15 @@ devices instead of all-gathering them; `--heads camera` leaves out the depth and
         --dtypes bfloat16 --params-dtype bfloat16 --kept-layers-dtype bfloat16 --mlp-chunk-tokens 32768 \
         --frames 4000 8000 12000 16000
 
+The staged offload (`--staged-offload`, target h100): `httm_jax.run.offload`'s programs (the patch embedding, the
+aggregator one segment per program, the camera head, one DPT chunk of each head with the kept layers in host
+memory), each compiled for the compile-only H100; the device peak is the most of any program (its arguments +
+outputs + temporaries - aliased, plus the weights it does not take, which stay on the device), the kept layers
+are held in host memory. Written to results/memory_plan_h100_staged_offload.json.
+
+    python -m benchmarks.memory_plan --target h100 --staged-offload --methods httm --dtypes bfloat16 \
+        --params-dtype bfloat16 --kept-layers-dtype bfloat16 --mlp-chunk-tokens 32768 --frames 2000 3000 4000
+
 Other options:
     --attention-only --with-projection --methods none dense httm
                               one attention call with the block's qkv projection in the program (where
@@ -203,6 +212,63 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
         "kept_layers_on_device": kept_on_device, **host, "temp_other": temp - kept_on_device, "total": total,
         **extra, "compile_s": compile_s,
     }
+
+
+def staged_offload_memory(frames: int, method: str, dtype: str, height: int, width: int,
+                          params_dtype: str | None = None, dump_dir: str | None = None, **overrides) -> dict:
+    """XLA's H100 buffer assignment of every program of the staged offload (`httm_jax.run.offload.offload_programs`)
+    of VGGT-1B (camera + depth + point heads) at `frames` frames, compiled one after the other.
+
+    Per program: arguments / outputs / temp / alias (device) and host_* (the kept layers a head's program
+    takes from host memory), `device` = arguments + outputs + temp - alias, and `resident` = that plus the
+    weights the program does not take (they stay on the device between programs). The run's device peak is
+    the largest `resident`; `host_kept_layers` the bytes the host holds (every layer the heads read). dump_dir:
+    keep each program's XLA dump in dump_dir/<program> (its memory-usage-report names the temporaries)."""
+    import os
+
+    import jax
+    import jax.numpy as jnp
+
+    from httm_jax.aot.lowering import compile_for_h100, h100_sharding
+    from httm_jax.models.vggt import VGGTConfig, abstract_params
+    from httm_jax.run.offload import offload_programs
+
+    cfg = VGGTConfig(merge=merge_config(method), dtype=dtype, enable_track=False, offload_kept_layers=True,
+                     **overrides)
+    params = abstract_params(cfg)
+    if params_dtype is not None:
+        params = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.dtype(params_dtype)), params)
+    images = jax.ShapeDtypeStruct((1, frames, height, width, 3), jnp.float32)
+    nbytes = lambda tree: sum(x.size * jnp.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))  # noqa: E731
+    weights = nbytes(params)
+    rows, t_all = [], time.perf_counter()
+    for pr in offload_programs(cfg, params, images, h100_sharding("pinned_host")):
+        t0 = time.perf_counter()
+        dump = None if dump_dir is None else os.path.join(dump_dir, pr.name.replace(" ", "_"))
+        program = compile_for_h100(pr.fn, *pr.args, memory_only=True, donate_argnums=pr.donate, dump_dir=dump)
+        mem = program.memory
+        taken = nbytes(pr.args[0])  # every program's first argument is the weights of its submodule
+        row = {"program": pr.name, "kind": pr.kind, **({"layers": list(pr.layers), "keeps_layer": pr.keeps}
+                                                       if pr.kind == "segment" else {}),
+               "arguments": mem["arguments"], "outputs": mem["outputs"], "temp": mem["temp"], "alias": mem["alias"],
+               **{k: v for k, v in mem.items() if k.startswith("host_")},
+               "weights_taken": taken, "device": program.device_bytes,
+               "resident": program.device_bytes + weights - taken, "compile_s": time.perf_counter() - t0}
+        rows.append(row)
+        print(f"  {method:8s} S={frames:5d} {pr.name:22s} device {row['device'] / 1e9:6.2f} GB (+ other weights: "
+              f"{row['resident'] / 1e9:6.2f})  args {row['arguments'] / 1e9:6.2f}  out {row['outputs'] / 1e9:6.2f}  "
+              f"temp {row['temp'] / 1e9:6.2f}  host args {row['host_arguments'] / 1e9:6.2f}  "
+              f"(compile {row['compile_s']:.0f} s)", flush=True)
+    p_tok = 1 + cfg.num_register_tokens + (height // cfg.patch_size) * (width // cfg.patch_size)
+    host_kept = (len(set(cfg.output_layers())) * frames * p_tok * 2 * cfg.embed_dim
+                 * jnp.dtype(cfg.kept_layers_dtype).itemsize)
+    worst = max(rows, key=lambda r: r["resident"])
+    return {"frames": frames, "method": method, "dtype": dtype, "target": "h100", "program": "staged offload",
+            "params_dtype": params_dtype or "float32", "overrides": {k: str(v) for k, v in overrides.items()},
+            "mlp_chunk_tokens": cfg.mlp_chunk_tokens, "kept_layers_dtype": cfg.kept_layers_dtype,
+            "dpt_frames_chunk": min(cfg.dpt_frames_chunk, frames), "weights": weights,
+            "host_kept_layers": host_kept, "programs": rows, "peak": worst["resident"],
+            "peak_program": worst["program"], "compile_s": time.perf_counter() - t_all}
 
 
 def attention_memory(frames: int, method: str, dtype: str, patch_hw: tuple[int, int], heads: int = 16,
@@ -444,14 +510,25 @@ def main(argv=None) -> dict:
                     help="with --topology: VGGTConfig.frame_exchange (how global attention reaches every key)")
     ap.add_argument("--heads", choices=("all", "camera"), default="all",
                     help="camera: the depth and point heads off (the aggregator and the camera head only)")
+    ap.add_argument("--staged-offload", action="store_true",
+                    help="with --target h100: every program of the staged offload (run.offload: one aggregator "
+                         "segment a program, the kept layers in host memory between them)")
+    ap.add_argument("--rows", nargs="*", default=None, metavar="METHOD:FRAMES",
+                    help="with --staged-offload: these rows in this order instead of every method x frame count")
+    ap.add_argument("--dump-dir", default=None,
+                    help="with --staged-offload: keep each program's XLA dump under DIR/<frames>_<method>/")
     ap.add_argument("--out", default=None,
                     help="JSON path (default: results/memory_plan_{target}[_{topology}].json)")
     args = ap.parse_args(argv)
     if args.topology is not None and args.target != "h100":
         ap.error("--topology needs --target h100 (the compile-only H100s)")
-    suffix = f"_{args.topology}" if args.topology else ""
+    if args.staged_offload and (args.target != "h100" or args.topology):
+        ap.error("--staged-offload needs --target h100 and one device (no --topology)")
+    suffix = f"_{args.topology}" if args.topology else "_staged_offload" if args.staged_offload else ""
     args.out = args.out or str(C.RESULTS / f"memory_plan_{args.target}{suffix}.json")
     C.setup_jax(cache=False)
+    if args.staged_offload:
+        return _staged_offload(args)
     if args.remat_check:
         res = {"remat": [remat_check(s, m, d, args.height, args.width) for s in args.frames for m in args.methods
                          for d in args.dtypes]}
@@ -537,6 +614,36 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                       f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB; compile {a['compile_s']:.0f} s)",
                       flush=True)
             _write(result, args.out)  # after every (method, dtype): a long run keeps what it measured
+
+
+def _staged_offload(args) -> dict:
+    """The --staged-offload rows (`staged_offload_memory`): every method x frame count, or the `--rows` pairs, in
+    that order, each for every dtype; then their table. The JSON is rewritten after every row."""
+    import os
+
+    base = {k: v for k, v in (("kept_layers_dtype", args.kept_layers_dtype), ("dpt_frames_chunk", args.dpt_frames_chunk),
+                              ("mlp_chunk_tokens", args.mlp_chunk_tokens)) if v}
+    gb = 1e9
+    result = {"machine": "compile-only NVIDIA H100 80GB HBM3 (jax CUDA plugin, deviceless XLA GPU compile on "
+                         f"{C.machine()}); no autotuning, cuDNN workspace not included",
+              "target": "h100", "height": args.height, "width": args.width, "budget_gb": args.budget_gb,
+              "model": []}
+    rows = ([(m, int(f)) for m, f in (pair.split(":") for pair in args.rows)] if args.rows
+            else [(m, s) for m in args.methods for s in args.frames])
+    for method, s in rows:
+        for dtype in args.dtypes:
+            dump = None if args.dump_dir is None else os.path.join(args.dump_dir, f"{s}_{method}")
+            r = staged_offload_memory(s, method, dtype, args.height, args.width, params_dtype=args.params_dtype,
+                                      dump_dir=dump, **base)
+            r["fits_budget"] = r["peak"] <= args.budget_gb * gb
+            result["model"].append(r)
+            _write(result, args.out)
+    print(f"{'method':8s} {'dtype':8s} {'frames':>6s} {'device peak':>12s} {'in program':22s} {'host (kept)':>12s}")
+    for r in result["model"]:
+        print(f"{r['method']:8s} {r['dtype']:8s} {r['frames']:6d} {r['peak'] / gb:9.2f} GB {r['peak_program']:22s} "
+              f"{r['host_kept_layers'] / gb:9.2f} GB  {'fits' if r['fits_budget'] else 'over'} {args.budget_gb:.0f} GB")
+    print(f"wrote {args.out}")
+    return result
 
 
 def _print_collectives(row: dict) -> None:

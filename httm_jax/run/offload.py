@@ -1,25 +1,30 @@
 """The staged forward pass with the kept layers in host memory: the aggregator one segment per compiled program,
-each layer the heads read moved to the host between programs, the heads reading them back chunk by chunk.
+each layer the heads read leaving the device as the program that makes it ends, the heads reading them back
+chunk by chunk.
 
 Inside one program (`VGGTConfig.offload_kept_layers` under one jit) XLA turns each put to the host into an async
-copy whose device source stays allocated, so the device still holds the layers (docs/MEMORY.md). Here no program
-both makes a layer and sends it away: the programs are
+copy whose device source stays allocated while the rest of the program runs, so the device still holds the
+layers (docs/MEMORY.md). Here a layer is the result of the segment program that makes it, placed in host memory
+(`jax.memory.Space.Host`: "pinned_host" on a GPU, which the CPU backend also offers): its device copy lives only
+from the layer's concatenation to the program's end, and no later program holds it. The programs are
 
-    patch embed        images [1, S, H, W, 3] -> the residual stream [S, P, C] (f32)
+    patch embed        the residual stream [S, P, C] (f32, donated) + the first frame of a chunk + the chunk's
+                       images [1, c, H, W, 3] -> the stream with those frames' tokens written in (DINOv2 and
+                       the special tokens are per frame: EMBED_FRAMES_CHUNK frames a call, the whole
+                       sequence's images never on the device at once)
     aggregator a-b     one segment of `Aggregator.read_segments` (layers a .. b - 1, one merge setting): the
                        residual stream (donated) -> the residual stream after layer b - 1 and, when the heads
-                       read layer b - 1, that layer [1, S, P, 2C] (kept_layers_dtype); the segment of the last
-                       layer also gives the camera tokens [1, S, 1, 2C] and no residual stream
+                       read layer b - 1, that layer [1, S, P, 2C] (kept_layers_dtype) in host memory; the
+                       segment of the last layer also gives the camera tokens [1, S, 1, 2C] and no stream
     camera head        the camera tokens -> pose_enc [1, S, 9]
     depth / point head the four layers in host memory (arguments in the host memory kind) + the first frame of a
                        chunk + the chunk's images [1, chunk, H, W, 3] -> the chunk's map and confidence; the
                        program copies that chunk of each layer to the device (`KeptLayers(on_host=True)`)
 
-and between them each layer goes to the host (`jax.device_put` to the host memory kind: "pinned_host" on a GPU,
-which the CPU backend also offers) and each head chunk's outputs to numpy, so at any time the device holds the
-weights and one program's arguments, outputs and temporaries. `offload_programs` builds the programs (abstract
-arguments, donations) for any placement: `OffloadedSteps` compiles and runs them on the local device, and
-benchmarks/memory_plan.py (`--staged-offload`) compiles the same list for a compile-only H100.
+and each head chunk's outputs go to numpy, so at any time the device holds the weights and one program's
+arguments, outputs and temporaries. `offload_programs` builds the programs (abstract arguments, donations) for
+any placement: `OffloadedSteps` compiles and runs them on the local device, and benchmarks/memory_plan.py
+(`--staged-offload`) compiles the same list for a compile-only H100.
 """
 
 from __future__ import annotations
@@ -30,6 +35,9 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from httm_jax.utils.chunks import chunk_starts
+
+# frames a patch-embedding call embeds (at 518x392 its temporaries are about 15 MB a frame on an H100)
+EMBED_FRAMES_CHUNK = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +106,14 @@ def offload_programs(config, params, batch, host_sharding) -> list[Program]:
     tokens = jax.eval_shape(lambda pp, x: embed(config, pp, x), p_agg, images)
     read = set(config.output_layers())
     last = max(read)
-    programs = [Program("patch embed", "embed", lambda pp, x: embed(config, pp, x), (p_agg, images))]
+    c = min(EMBED_FRAMES_CHUNK, s)
+
+    def embed_fn(pp, stream, start, x):
+        return jax.lax.dynamic_update_slice_in_dim(stream, embed(config, pp, x), start * b, axis=0)
+
+    programs = [Program("patch embed", "embed", embed_fn,
+                        (p_agg, tokens, jax.ShapeDtypeStruct((), jnp.int32),
+                         jax.ShapeDtypeStruct((b, c, height, width, 3), batch.dtype)), donate=(1,))]
 
     def segment_fn(start, stop):
         keeps, final = stop - 1 in read, stop - 1 == last
@@ -106,8 +121,8 @@ def offload_programs(config, params, batch, host_sharding) -> list[Program]:
         def fn(pp, x):
             x, layer = agg.segment(pp["frame_blocks"], pp["global_blocks"], x, start, stop, (b, s), patch_hw)
             res = {} if final else {"tokens": x}
-            if keeps:
-                res["layer"] = layer
+            if keeps:   # the program's result in host memory: the device holds the layer only as it ends
+                res["layer"] = jax.device_put(layer, jax.memory.Space.Host)
             if final and config.enable_camera:
                 res["camera"] = layer[:, :, 0:1]       # token 0 of the last layer, [1, S, 1, 2C]
             return res
@@ -172,6 +187,18 @@ class OffloadedSteps:
         chunks = len(chunk_starts(self.num_frames, self.chunk))
         return sum(chunks if pr.kind == "head" else 1 for pr in self.programs)
 
+    def _embed(self, fn, p_agg, batch):
+        """The residual stream [S, P, C] on the device, embedded EMBED_FRAMES_CHUNK frames a call (utils.chunks:
+        the ragged last chunk overlaps the one before and writes the same tokens again)."""
+        import jax
+        import jax.numpy as jnp
+
+        c = self.programs[0].args[3].shape[1]
+        stream = jnp.zeros(self.programs[0].args[1].shape, self.programs[0].args[1].dtype)
+        for a in chunk_starts(self.num_frames, c):
+            stream = fn(p_agg, stream, np.int32(a), batch[:, a:a + c])
+        return jax.block_until_ready(stream)
+
     def __call__(self, params, batch, on_step: Optional[Callable[[str, int, int], None]] = None) -> dict:
         import jax
 
@@ -191,13 +218,12 @@ class OffloadedSteps:
         starts = chunk_starts(s, chunk)
         for pr, fn in zip(self.programs, self.compiled):
             if pr.kind == "embed":
-                tokens = jax.block_until_ready(fn(p["aggregator"], batch))
+                tokens = self._embed(fn, p["aggregator"], batch)
             elif pr.kind == "segment":
                 res = fn(p["aggregator"], tokens)                # the residual stream is donated
                 tokens, camera = res.get("tokens"), res.get("camera", camera)
-                if "layer" in res:                                # to the host; the device copy goes with res
-                    host[pr.layers[1] - 1] = jax.block_until_ready(jax.device_put(res.pop("layer"), self.host))
-                del res
+                if "layer" in res:                                # a result in host memory
+                    host[pr.layers[1] - 1] = jax.block_until_ready(res.pop("layer"))
             elif pr.kind == "camera":
                 out["pose_enc"] = jax.block_until_ready(fn(p["camera_head"], camera))
                 camera = None

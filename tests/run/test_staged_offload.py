@@ -1,8 +1,8 @@
 """The staged forward pass with the kept layers in host memory (run.offload, reached through run.StagedForward
-with offload_kept_layers): the aggregator one segment per program, each kept layer put to host memory between
-programs, the DPT heads reading it back a chunk at a time. Same outputs as the one-program forward pass on the
-tiny golden model (fp32, highest matmul precision, CPU), dense and HTTM, at 5 frames in DPT chunks of 2 (three
-chunks, the last overlapping)."""
+with offload_kept_layers): the patch embedding a chunk of frames a call, the aggregator one segment per program,
+each kept layer a result in host memory of the program that makes it, the DPT heads reading it back a chunk at a
+time. Same outputs as the one-program forward pass on the tiny golden model (fp32, highest matmul precision,
+CPU), dense and HTTM, at 5 frames in DPT chunks of 2 (three chunks, the last overlapping)."""
 import dataclasses
 
 import jax
@@ -60,6 +60,13 @@ def test_staged_offload_equals_the_one_program_forward(fixtures_dir, merge):
     assert [d for _, d, _ in steps] == list(range(1, len(steps) + 1)) and steps[-1][2] == len(steps)
     ends = {int(s.split()[1].split("-")[1]) for s in segs}
     assert set(cfg.output_layers()) <= ends
+    # each kept layer is a result in host memory of the segment program that makes it
+    steps_ = forward._offloaded
+    for pr, compiled in zip(steps_.programs, steps_.compiled):
+        if pr.kind == "segment":
+            kinds = {k: o.memory_kind for k, o in compiled.output_shardings.items()}
+            assert (kinds.get("layer") == "pinned_host") == pr.keeps, (pr.name, kinds)
+            assert kinds.get("tokens", "device") == "device" and kinds.get("camera", "device") == "device"
 
 
 def test_the_kept_layers_leave_the_device_between_programs(fixtures_dir):
