@@ -246,14 +246,25 @@ def staged_offload_memory(frames: int, method: str, dtype: str, height: int, wid
         t0 = time.perf_counter()
         dump = None if dump_dir is None else os.path.join(dump_dir, pr.name.replace(" ", "_"))
         program = compile_for_h100(pr.fn, *pr.args, memory_only=True, donate_argnums=pr.donate, dump_dir=dump)
-        mem = program.memory
+        mem = dict(program.memory)
         taken = nbytes(pr.args[0])  # every program's first argument is the weights of its submodule
+        device = program.device_bytes
+        if pr.kind == "head":
+            # The compile-only H100 lists no memories, so a host-memory sharding of an argument is dropped: the
+            # head's layers compile as device arguments. They are host arguments on the card (their chunk's
+            # device copy, 4 layers x chunk frames, is then a temporary the fused reads do without here).
+            on_host = nbytes(pr.args[1])
+            if mem["host_arguments"] == 0 and mem["arguments"] >= on_host:
+                mem["arguments"] -= on_host
+                mem["host_arguments"] = on_host
+                device -= on_host
         row = {"program": pr.name, "kind": pr.kind, **({"layers": list(pr.layers), "keeps_layer": pr.keeps}
                                                        if pr.kind == "segment" else {}),
                "arguments": mem["arguments"], "outputs": mem["outputs"], "temp": mem["temp"], "alias": mem["alias"],
                **{k: v for k, v in mem.items() if k.startswith("host_")},
-               "weights_taken": taken, "device": program.device_bytes,
-               "resident": program.device_bytes + weights - taken, "compile_s": time.perf_counter() - t0}
+               **({"layers_compiled_as_device_arguments": True} if pr.kind == "head" else {}),
+               "weights_taken": taken, "device": device, "resident": device + weights - taken,
+               "compile_s": time.perf_counter() - t0}
         rows.append(row)
         print(f"  {method:8s} S={frames:5d} {pr.name:22s} device {row['device'] / 1e9:6.2f} GB (+ other weights: "
               f"{row['resident'] / 1e9:6.2f})  args {row['arguments'] / 1e9:6.2f}  out {row['outputs'] / 1e9:6.2f}  "

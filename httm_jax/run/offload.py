@@ -15,7 +15,7 @@ from the layer's concatenation to the program's end, and no later program holds 
     aggregator a-b     one segment of `Aggregator.read_segments` (layers a .. b - 1, one merge setting): the
                        residual stream (donated) -> the residual stream after layer b - 1 and, when the heads
                        read layer b - 1, that layer [1, S, P, 2C] (kept_layers_dtype) in host memory; the
-                       segment of the last layer also gives the camera tokens [1, S, 1, 2C] and no stream
+                       segment of the last layer also gives the camera tokens [1, S, 1, 2C]
     camera head        the camera tokens -> pose_enc [1, S, 9]
     depth / point head the four layers in host memory (arguments in the host memory kind) + the first frame of a
                        chunk + the chunk's images [1, chunk, H, W, 3] -> the chunk's map and confidence; the
@@ -55,6 +55,14 @@ class Program:
     layers: tuple[int, int] = (0, 0)
     keeps: bool = False
     head: str = ""
+    params: tuple[str, tuple[str, ...]] = ("", ())
+
+    def weights(self, params):
+        """The first argument of fn from the model's params {"params": ...} (or the inner tree): the params of
+        the submodule it runs, only the entries it reads (e.g. a segment: the stacked blocks, no patch embed)."""
+        p = params["params"] if "params" in params else params
+        module, keys = self.params
+        return {k: p[module][k] for k in keys} if keys else p[module]
 
 
 def host_memory_kind(device=None) -> str:
@@ -101,9 +109,12 @@ def offload_programs(config, params, batch, host_sharding) -> list[Program]:
     model = VGGT(config)
     agg = Aggregator(config, config.output_layers(), global_attention=config.global_attention())
     p = params["params"] if "params" in params else params
-    p_agg, images = _abstract(p["aggregator"]), _abstract(batch)
+    images = _abstract(batch)
+    embed_keys, block_keys = ("patch_embed", "camera_token", "register_token"), ("frame_blocks", "global_blocks")
+    p_embed = {k: _abstract(p["aggregator"][k]) for k in embed_keys}
+    p_blocks = {k: _abstract(p["aggregator"][k]) for k in block_keys}
     patch_hw = (height // config.patch_size, width // config.patch_size)
-    tokens = jax.eval_shape(lambda pp, x: embed(config, pp, x), p_agg, images)
+    tokens = jax.eval_shape(lambda pp, x: embed(config, pp, x), p_embed, images)
     read = set(config.output_layers())
     last = max(read)
     c = min(EMBED_FRAMES_CHUNK, s)
@@ -112,15 +123,16 @@ def offload_programs(config, params, batch, host_sharding) -> list[Program]:
         return jax.lax.dynamic_update_slice_in_dim(stream, embed(config, pp, x), start * b, axis=0)
 
     programs = [Program("patch embed", "embed", embed_fn,
-                        (p_agg, tokens, jax.ShapeDtypeStruct((), jnp.int32),
-                         jax.ShapeDtypeStruct((b, c, height, width, 3), batch.dtype)), donate=(1,))]
+                        (p_embed, tokens, jax.ShapeDtypeStruct((), jnp.int32),
+                         jax.ShapeDtypeStruct((b, c, height, width, 3), batch.dtype)), donate=(1,),
+                        params=("aggregator", embed_keys))]
 
     def segment_fn(start, stop):
         keeps, final = stop - 1 in read, stop - 1 == last
 
         def fn(pp, x):
             x, layer = agg.segment(pp["frame_blocks"], pp["global_blocks"], x, start, stop, (b, s), patch_hw)
-            res = {} if final else {"tokens": x}
+            res = {"tokens": x}   # the last segment's too: aliased to the donated stream, the scan runs in place
             if keeps:   # the program's result in host memory: the device holds the layer only as it ends
                 res["layer"] = jax.device_put(layer, jax.memory.Space.Host)
             if final and config.enable_camera:
@@ -131,17 +143,16 @@ def offload_programs(config, params, batch, host_sharding) -> list[Program]:
 
     for start, stop in agg.read_segments():
         fn, keeps = segment_fn(start, stop)
-        donate = () if stop - 1 == last else (1,)      # the last segment returns no residual stream to alias
-        programs.append(Program(f"aggregator {start}-{stop - 1}", "segment", fn, (p_agg, tokens), donate=donate,
-                                layers=(start, stop), keeps=keeps))
+        programs.append(Program(f"aggregator {start}-{stop - 1}", "segment", fn, (p_blocks, tokens), donate=(1,),
+                                layers=(start, stop), keeps=keeps, params=("aggregator", block_keys)))
     layer = jax.eval_shape(lambda pp, x: agg.segment(pp["frame_blocks"], pp["global_blocks"], x, 0, 1, (b, s),
-                                                     patch_hw)[1], p_agg, tokens)
+                                                     patch_hw)[1], p_blocks, tokens)
     if config.enable_camera:
         cam = jax.ShapeDtypeStruct((b, s, 1, layer.shape[-1]), layer.dtype)
         programs.append(Program("camera head", "camera",
                                 lambda pp, t: model.apply({"params": {"camera_head": pp}}, t,
                                                           method=VGGT.camera)[-1],
-                                (_abstract(p["camera_head"]), cam)))
+                                (_abstract(p["camera_head"]), cam), params=("camera_head", ())))
     host_layer = jax.ShapeDtypeStruct(layer.shape, layer.dtype, sharding=host_sharding)
     chunk_images = jax.ShapeDtypeStruct((b, chunk, height, width, 3), batch.dtype)
     for name, on, method, hcfg in (("depth_head", config.enable_depth, VGGT.depth, config.depth_head_config()),
@@ -157,7 +168,8 @@ def offload_programs(config, params, batch, host_sharding) -> list[Program]:
 
         programs.append(Program(f"{name.replace('_', ' ')} chunk", "head", head_fn,
                                 (_abstract(p[name]), {i: host_layer for i in needed},
-                                 jax.ShapeDtypeStruct((), jnp.int32), chunk_images), head=name))
+                                 jax.ShapeDtypeStruct((), jnp.int32), chunk_images), head=name,
+                                params=(name, ())))
     return programs
 
 
@@ -218,20 +230,20 @@ class OffloadedSteps:
         starts = chunk_starts(s, chunk)
         for pr, fn in zip(self.programs, self.compiled):
             if pr.kind == "embed":
-                tokens = self._embed(fn, p["aggregator"], batch)
+                tokens = self._embed(fn, pr.weights(p), batch)
             elif pr.kind == "segment":
-                res = fn(p["aggregator"], tokens)                # the residual stream is donated
+                res = fn(pr.weights(p), tokens)                   # the residual stream is donated
                 tokens, camera = res.get("tokens"), res.get("camera", camera)
                 if "layer" in res:                                # a result in host memory
                     host[pr.layers[1] - 1] = jax.block_until_ready(res.pop("layer"))
             elif pr.kind == "camera":
-                out["pose_enc"] = jax.block_until_ready(fn(p["camera_head"], camera))
+                out["pose_enc"] = jax.block_until_ready(fn(pr.weights(p), camera))
                 camera = None
             else:
                 layers = {i: host[i] for i in pr.args[1]}
                 parts = []
                 for k, a in enumerate(starts):
-                    res = fn(p[pr.head], layers, np.int32(a), batch[:, a:a + chunk])
+                    res = fn(pr.weights(p), layers, np.int32(a), batch[:, a:a + chunk])
                     lo = 0 if k == 0 else (starts[k - 1] + chunk) - a          # skip the overlap
                     parts.append([np.asarray(r)[:, lo:] for r in res])
                     step(f"{pr.head.replace('_', ' ')} {k + 1}/{len(starts)}")

@@ -80,7 +80,7 @@ def test_the_kept_layers_leave_the_device_between_programs(fixtures_dir):
     segs = [p for p in programs if p.kind == "segment"]
     assert segs[0].layers[0] == 0 and all(a.layers[1] == b.layers[0] for a, b in zip(segs, segs[1:]))
     assert {p.layers[1] - 1 for p in segs if p.keeps} == set(cfg.output_layers())
-    assert all(p.donate == (1,) for p in segs[:-1]) and segs[-1].donate == ()
+    assert all(p.donate == (1,) for p in segs)    # the residual stream, aliased to the next one
     for p in programs:
         kinds = {getattr(getattr(a, "sharding", None), "memory_kind", None) for a in jax.tree_util.tree_leaves(p.args)}
         assert ("pinned_host" in kinds) == (p.kind == "head"), p.name
