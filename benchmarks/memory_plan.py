@@ -215,7 +215,8 @@ def model_memory(frames: int, method: str, dtype: str, height: int, width: int, 
 
 
 def staged_offload_memory(frames: int, method: str, dtype: str, height: int, width: int,
-                          params_dtype: str | None = None, dump_dir: str | None = None, **overrides) -> dict:
+                          params_dtype: str | None = None, dump_dir: str | None = None, only: str | None = None,
+                          **overrides) -> dict:
     """XLA's H100 buffer assignment of every program of the staged offload (`httm_jax.run.offload.offload_programs`)
     of VGGT-1B (camera + depth + point heads) at `frames` frames, compiled one after the other.
 
@@ -223,7 +224,8 @@ def staged_offload_memory(frames: int, method: str, dtype: str, height: int, wid
     takes from host memory), `device` = arguments + outputs + temp - alias, and `resident` = that plus the
     weights the program does not take (they stay on the device between programs). The run's device peak is
     the largest `resident`; `host_kept_layers` the bytes the host holds (every layer the heads read). dump_dir:
-    keep each program's XLA dump in dump_dir/<program> (its memory-usage-report names the temporaries)."""
+    keep each program's XLA dump in dump_dir/<program> (its memory-usage-report names the temporaries). only:
+    compile only the programs whose name contains it (e.g. "aggregator 5-11", for a dump)."""
     import os
 
     import jax
@@ -243,6 +245,8 @@ def staged_offload_memory(frames: int, method: str, dtype: str, height: int, wid
     weights = nbytes(params)
     rows, t_all = [], time.perf_counter()
     for pr in offload_programs(cfg, params, images, h100_sharding("pinned_host")):
+        if only is not None and only not in pr.name:
+            continue
         t0 = time.perf_counter()
         dump = None if dump_dir is None else os.path.join(dump_dir, pr.name.replace(" ", "_"))
         program = compile_for_h100(pr.fn, *pr.args, memory_only=True, donate_argnums=pr.donate, dump_dir=dump)
@@ -526,6 +530,8 @@ def main(argv=None) -> dict:
                          "segment a program, the kept layers in host memory between them)")
     ap.add_argument("--rows", nargs="*", default=None, metavar="METHOD:FRAMES",
                     help="with --staged-offload: these rows in this order instead of every method x frame count")
+    ap.add_argument("--program", default=None,
+                    help="with --staged-offload: only the programs whose name contains this (with --dump-dir)")
     ap.add_argument("--dump-dir", default=None,
                     help="with --staged-offload: keep each program's XLA dump under DIR/<frames>_<method>/")
     ap.add_argument("--out", default=None,
@@ -645,7 +651,7 @@ def _staged_offload(args) -> dict:
         for dtype in args.dtypes:
             dump = None if args.dump_dir is None else os.path.join(args.dump_dir, f"{s}_{method}")
             r = staged_offload_memory(s, method, dtype, args.height, args.width, params_dtype=args.params_dtype,
-                                      dump_dir=dump, **base)
+                                      dump_dir=dump, only=args.program, **base)
             r["fits_budget"] = r["peak"] <= args.budget_gb * gb
             result["model"].append(r)
             _write(result, args.out)

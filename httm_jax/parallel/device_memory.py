@@ -39,7 +39,9 @@ PER_FRAME_BYTES = {
     ("bfloat16", "float32", False, False): 57_900_000,    # fp32 weights, MLP whole: 62.6 GB at 1000 frames
     ("bfloat16", "float32", False, True): 52_000_000,     # the defaults (MLP chunked), fp32 weights: 56.8 GB at 1000
     ("bfloat16", "bfloat16", False, True): 38_300_000,    # mlp_chunk_tokens=32768, bf16 weights: 40.7 GB at 1000
-    ("bfloat16", "bfloat16", True, True): 52_100_000,     # offloaded: XLA keeps device copies (docs/MEMORY.md)
+    # offloaded: the staged run (more frames than one DPT chunk: the aggregator one segment per program, the layers
+    # on the host between them), 73.8 GB at 3000 frames; a one-program run keeps device copies (52.1 MB a frame)
+    ("bfloat16", "bfloat16", True, True): 23_800_000,
 }
 
 
