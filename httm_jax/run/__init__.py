@@ -11,7 +11,8 @@
 
 Modules: frames.py (`load_frames`, `frames_from_array`, `Frames`), forward.py (`compile_forward`, `run_forward`,
 `StagedForward`, `ShardedForward`: the one compile-and-run path, whole, in steps, or the frames split over
-devices), reconstruction.py (`decode`, `Reconstruction`, `reconstruct`), tracks.py (`predict_tracks`,
+devices), offload.py (`offload_programs`, `OffloadedSteps`: StagedForward with the kept layers on the host, the
+aggregator one segment per program), reconstruction.py (`decode`, `Reconstruction`, `reconstruct`), tracks.py (`predict_tracks`,
 `bundle_adjust`), bench.py (the latency benchmark of `httm-vggt bench`).
 """
 
