@@ -193,6 +193,7 @@ class OffloadedSteps:
         self.programs = offload_programs(config, params, batch, self.host)
         self.compiled = [jax.jit(pr.fn, donate_argnums=pr.donate).lower(*pr.args).compile() for pr in self.programs]
         self.heads = {"depth_head": ("depth", "depth_conf"), "point_head": ("world_points", "world_points_conf")}
+        self.last = max(config.output_layers())
 
     def steps(self) -> int:
         """Steps a call reports: the patch embedding, each aggregator segment, the camera head, each DPT chunk."""
@@ -235,7 +236,10 @@ class OffloadedSteps:
                 res = fn(pr.weights(p), tokens)                   # the residual stream is donated
                 tokens, camera = res.get("tokens"), res.get("camera", camera)
                 if "layer" in res:                                # a result in host memory
-                    host[pr.layers[1] - 1] = jax.block_until_ready(res.pop("layer"))
+                    host[pr.layers[1] - 1] = jax.block_until_ready(res["layer"])
+                res = None
+                if pr.layers[1] - 1 == self.last:
+                    tokens = None                                 # the heads do not read the stream
             elif pr.kind == "camera":
                 out["pose_enc"] = jax.block_until_ready(fn(pr.weights(p), camera))
                 camera = None
