@@ -47,6 +47,10 @@ def add_parser(sub) -> None:
                    help="leave the P%% least confident pixels out of points.ply (and the --colmap/--glb points)")
     r.add_argument("--frames-chunk", type=int, default=None, metavar="N",
                    help="frames per DPT-head chunk (lower: less memory; default: the model's, 8)")
+    r.add_argument("--offload-kept-layers", action="store_true",
+                   help="keep the aggregator layers the heads read in host memory (the aggregator then runs one "
+                        "program per segment): more frames on one GPU (VGGT-1B httm on an H100: about 3250 "
+                        "instead of 2050, docs/MEMORY.md), a host copy of each layer")
     r.add_argument("--compare", action="store_true",
                    help="also run dense attention and report the speed-up of --merge over it (best of 2 runs each)")
     r.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
@@ -146,6 +150,8 @@ def run(args) -> int:
             "load model", load_model, checkpoint=args.checkpoint, config_json=args.config, dtype=args.dtype,
             seed=args.seed, log=st.log, frames_chunk=args.frames_chunk, track_head=args.ba, quiet=args.quiet,
             resolved=resolved)
+        if args.offload_kept_layers:
+            config = dataclasses.replace(config, offload_kept_layers=True)
         merged_cfg = dataclasses.replace(config, merge=merge_config(merge))
         if merge == "httm" and n < merged_cfg.merge.temporal_block:
             st.log(f"note: {n} frame(s) < HTTM temporal block {merged_cfg.merge.temporal_block}: "
@@ -174,6 +180,7 @@ def run(args) -> int:
         meta = {
             "merge": merge, "merge_config": merged_cfg.to_dict()["merge"], "dtype": args.dtype,
             "mode": args.mode, "checkpoint": args.checkpoint, "random_weights": random_weights,
+            "offload_kept_layers": bool(merged_cfg.offload_kept_layers),
             "num_frames": n, "devices": devices, "image_size_hw": list(frames.images.shape[1:3]),
             "conf_threshold_percentile": args.conf_threshold,
             "timings_s": dict(st.times), "inference_runs_s": runs,

@@ -139,7 +139,8 @@ def check_fits(config, params, frames: int, height: int, width: int, *, devices:
                                 f"{min(0.95, need / card + 0.03):.2f} (set before jax starts)")
     weights = _weights(params)
     fit = int((0.92 * card - weights) // ((need - weights) / (frames / devices)))
-    hints = [] if config.offload_kept_layers else ["offload_kept_layers=True (the kept layers in host memory)"]
+    hints = [] if config.offload_kept_layers else ["offload_kept_layers=True (the kept layers in host memory; "
+                                                  "httm-vggt reconstruct --offload-kept-layers)"]
     if getattr(config, "kept_layers_dtype", "float32") == "float32":
         hints.append("kept_layers_dtype='bfloat16'")
     hints.append("fewer frames")

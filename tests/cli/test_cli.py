@@ -252,3 +252,20 @@ def test_study_cli(tmp_path, TINY, capsys):
     assert res["summary"]["paper"] == "paper q=0.2 kv=0.3"
     assert cli.main(argv) == 1                              # an existing --out needs --force
     assert "--force" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_offload_kept_layers_gives_the_same_reconstruction(recon, tmp_path, TINY):
+    """--offload-kept-layers over DPT chunks of 2 (the staged run: one program per aggregator segment, the layers
+    in host memory) writes the reconstruction of the one-device run without it, and records the setting."""
+    _, ref, _ = recon
+    out = tmp_path / "off"
+    rc = cli.main(["reconstruct", "--out", str(out), "--merge", MERGE, "--offload-kept-layers", "--frames-chunk",
+                   "2", "--quiet", "--no-preview", *TINY])
+    assert rc == 0
+    a, b = np.load(ref / "predictions.npz"), np.load(out / "predictions.npz")
+    for k in ("depth", "world_points", "pose_enc", "depth_conf"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    run = json.loads((out / "cameras.json").read_text())["run"]
+    assert run["offload_kept_layers"] is True
+    assert json.loads((ref / "cameras.json").read_text())["run"]["offload_kept_layers"] is False
