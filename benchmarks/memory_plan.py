@@ -616,6 +616,7 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                       f"(compile {r['compile_s']:.0f} s)", flush=True)
                 if "collectives" in r:
                     _print_collectives(r)
+                _write(result, args.out)  # after every row: a run that dies keeps the rows it compiled
             if rows:
                 icpt, slope = fit(rows)
                 n = max_frames(icpt, slope, args.budget_gb * gb)
@@ -630,7 +631,7 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                 print(f"{method:8s} {dtype:8s} one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "
                       f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB; compile {a['compile_s']:.0f} s)",
                       flush=True)
-            _write(result, args.out)  # after every (method, dtype): a long run keeps what it measured
+            _write(result, args.out)  # the fit of this (method, dtype)
 
 
 def _staged_offload(args) -> dict:
