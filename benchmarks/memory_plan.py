@@ -631,7 +631,7 @@ def _plan(args, overrides: dict, result: dict, patch_hw, gb: float, attention: b
                 print(f"{method:8s} {dtype:8s} one global-attention call S={s}: temp {a['temp'] / gb:.3f} GB = "
                       f"{a['temp_over_qkv']:.2f} x q/k/v ({a['qkv'] / gb:.3f} GB; compile {a['compile_s']:.0f} s)",
                       flush=True)
-            _write(result, args.out)  # the fit of this (method, dtype)
+            _write(result, args.out)  # the fit and the attention rows of this (method, dtype)
 
 
 def _staged_offload(args) -> dict:
