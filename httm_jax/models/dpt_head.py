@@ -127,13 +127,10 @@ def _linspace_f32(start: float, end: float, steps: int) -> np.ndarray:
     return np.where(idx < steps // 2, fwd, bwd).astype(np.float32)
 
 
-def uv_pos_embed(h: int, w: int, channels: int, aspect_ratio: float, ratio: float = _POS_EMBED_RATIO) -> np.ndarray:
-    """Scaled UV sincos embedding of an h x w grid: float32 [h, w, channels] (a trace-time constant).
-
-    UV grid: x spans +-a/sqrt(a^2+1) * (w-1)/w, y spans +-1/sqrt(a^2+1) * (h-1)/h, with a = image W / H.
-    Each coordinate gets channels/2 features: [sin(p * f), cos(p * f)] with f_i = 100^(-i / (channels/4)),
-    x's block first, then y's; the whole embedding is multiplied by `ratio`.
-    """
+def uv_pos_tables(h: int, w: int, channels: int, aspect_ratio: float,
+                  ratio: float = _POS_EMBED_RATIO) -> tuple[np.ndarray, np.ndarray]:
+    """The two factors of `uv_pos_embed`: its x block, float32 [w, channels/2] (the same for every row), and
+    its y block, float32 [h, channels/2] (the same for every column), both already times `ratio`."""
     if channels % 4:
         raise ValueError(f"the UV pos-embed needs channels divisible by 4, got {channels}")
     diag = (aspect_ratio ** 2 + 1.0) ** 0.5
@@ -147,10 +144,31 @@ def uv_pos_embed(h: int, w: int, channels: int, aspect_ratio: float, ratio: floa
         ang = p.astype(np.float64)[:, None] * freqs[None, :]
         return np.concatenate([np.sin(ang), np.cos(ang)], axis=-1).astype(np.float32)
 
-    ex = np.broadcast_to(sincos(xs)[None, :, :], (h, w, channels // 2))
-    ey = np.broadcast_to(sincos(ys)[:, None, :], (h, w, channels // 2))
-    emb = np.concatenate([ex, ey], axis=-1)
-    return (emb * np.float32(ratio)).astype(np.float32)
+    return sincos(xs) * np.float32(ratio), sincos(ys) * np.float32(ratio)
+
+
+def uv_pos_embed(h: int, w: int, channels: int, aspect_ratio: float, ratio: float = _POS_EMBED_RATIO) -> np.ndarray:
+    """Scaled UV sincos embedding of an h x w grid: float32 [h, w, channels].
+
+    UV grid: x spans +-a/sqrt(a^2+1) * (w-1)/w, y spans +-1/sqrt(a^2+1) * (h-1)/h, with a = image W / H.
+    Each coordinate gets channels/2 features: [sin(p * f), cos(p * f)] with f_i = 100^(-i / (channels/4)),
+    x's block first, then y's; the whole embedding is multiplied by `ratio`.
+    """
+    tx, ty = uv_pos_tables(h, w, channels, aspect_ratio, ratio)
+    half = channels // 2
+    return np.concatenate([np.broadcast_to(tx[None], (h, w, half)), np.broadcast_to(ty[:, None], (h, w, half))],
+                          axis=-1)
+
+
+def add_uv_pos_embed(x: jnp.ndarray, aspect_ratio: float) -> jnp.ndarray:
+    """x [N, h, w, C] + uv_pos_embed(h, w, C, aspect_ratio), the same values; the embedding is broadcast from
+    its two small tables inside the program, so the program carries (h + w) x C/2 constants instead of
+    h x w x C (hundreds of MB at the image size, which every lowering, cache key and executable would carry)."""
+    _, h, w, c = x.shape
+    tx, ty = (jnp.asarray(t, x.dtype) for t in uv_pos_tables(h, w, c, aspect_ratio))
+    half = c // 2
+    return x + jnp.concatenate([jnp.broadcast_to(tx[None], (h, w, half)), jnp.broadcast_to(ty[:, None], (h, w, half))],
+                               axis=-1)
 
 
 def _inverse_log(y):
@@ -336,12 +354,12 @@ class DPTHead(nn.Module):
             x = self.norm(tok)
             x = project(x.reshape(n, ph, pw, x.shape[-1]))
             if cfg.pos_embed:
-                x = x + jnp.asarray(uv_pos_embed(ph, pw, x.shape[-1], aspect), x.dtype)
+                x = add_uv_pos_embed(x, aspect)
             feats.append(x if resize is None else resize(x))
         out = self.scratch.fuse(feats)
         out = resize_bilinear_align_corners(out, self.output_size(height, width))
         if cfg.pos_embed:
-            out = out + jnp.asarray(uv_pos_embed(out.shape[1], out.shape[2], out.shape[3], aspect), out.dtype)
+            out = add_uv_pos_embed(out, aspect)
         if cfg.feature_only:
             return (out,)
         return activate_head(self.scratch.predict(out), cfg.activation, cfg.conf_activation)
