@@ -19,6 +19,7 @@ One module per command (`add_parser(subparsers)`, `run(args) -> int`), the share
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Optional, Sequence
 
@@ -53,8 +54,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     from httm_jax.io import MissingExtraError
-    from httm_jax.run.compile_cache import enable_compile_cache
+    from httm_jax.run.compile_cache import ENV, enable_compile_cache
 
+    if getattr(args, "no_compile_cache", False):
+        os.environ[ENV] = "0"              # off for every later enable_compile_cache of the command too
     enable_compile_cache(not getattr(args, "no_compile_cache", False))   # before anything compiles
     try:
         return args.func(args)

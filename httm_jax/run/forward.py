@@ -25,10 +25,11 @@ def compile_forward(config, params, batch, *, mesh=None, return_stats: bool = Fa
     else one executable (on_step then sees one step, ("forward", 1, 1)). mesh: a 1-D frame mesh
     (`httm_jax.parallel.sharding.frame_mesh`) of more than one device: a ShardedForward, the frames split over
     it (S a multiple of its size). return_stats: the outputs carry the merge's statistics too (`merge_stats`;
-    one executable on one device, whatever the length)."""
-    import jax
-
+    one executable on one device, whatever the length). The one executable goes through
+    `run.compile_cache.compile_cached`: once `enable_compile_cache` is on, a second run of the same shapes
+    neither traces nor lowers the model."""
     from httm_jax.models.vggt import VGGT
+    from httm_jax.run.compile_cache import compile_cached
 
     if mesh is not None and mesh.size > 1:
         if return_stats:
@@ -37,7 +38,8 @@ def compile_forward(config, params, batch, *, mesh=None, return_stats: bool = Fa
     if runs_in_steps(config, batch.shape[1]) and not return_stats:
         return StagedForward(config, params, batch)
     fn, donate = one_step_program(VGGT(config), return_stats=return_stats)
-    return _OneStep(jax.jit(fn, donate_argnums=donate).lower(params, batch).compile())
+    return _OneStep(compile_cached(fn, (params, batch), key=(config, return_stats), donate_argnums=donate,
+                                   name="forward"))
 
 
 def compile_tracks(config, params, batch, query_points):
