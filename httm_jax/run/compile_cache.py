@@ -92,7 +92,9 @@ def compile_cached(fn: Callable, args: Sequence, *, key: Any, donate_argnums: tu
     `programs_folder()` (when on): a hit compiles the stored program without tracing fn. args: the example
     arguments (arrays or jax.ShapeDtypeStruct trees, on one device). key: what fn is, beyond its arguments'
     shapes (repr'd: e.g. the frozen model config and the flags fn closes over); name: the entry's file name
-    prefix. A program on several devices, or one jax.export refuses, is compiled as it is (uncached)."""
+    prefix. A program on several devices, or one jax.export refuses, is compiled as it is (uncached). fn's trace
+    must follow from key, the arguments and the package's source: a module constant patched at run time is
+    not seen (tests that patch one compile without the program cache)."""
     import jax
 
     folder = programs_folder()
