@@ -10,6 +10,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from httm_jax.run.compile_cache import compile_cached
 from httm_jax.utils.chunks import chunk_starts, num_chunks
 
 
@@ -25,11 +26,10 @@ def compile_forward(config, params, batch, *, mesh=None, return_stats: bool = Fa
     else one executable (on_step then sees one step, ("forward", 1, 1)). mesh: a 1-D frame mesh
     (`httm_jax.parallel.sharding.frame_mesh`) of more than one device: a ShardedForward, the frames split over
     it (S a multiple of its size). return_stats: the outputs carry the merge's statistics too (`merge_stats`;
-    one executable on one device, whatever the length). The one executable goes through
+    one executable on one device, whatever the length). The one executable and the staged steps go through
     `run.compile_cache.compile_cached`: once `enable_compile_cache` is on, a second run of the same shapes
-    neither traces nor lowers the model."""
+    neither traces nor lowers the model (the sharded program and the host-offload steps are compiled anew)."""
     from httm_jax.models.vggt import VGGT
-    from httm_jax.run.compile_cache import compile_cached
 
     if mesh is not None and mesh.size > 1:
         if return_stats:
@@ -46,7 +46,8 @@ def compile_tracks(config, params, batch, query_points):
     """Compile VGGT(config)'s forward pass with the track head for batch [1, S, H, W, 3] and query points
     [1, N, 2] (host arrays) -> track(params, batch, query_points) -> the outputs of
     `VGGT.apply(params, batch, query_points, return_images=False)` (track, vis, conf and the heads the config
-    enables), waited for. One executable serves every call of these shapes."""
+    enables), waited for. One executable serves every call of these shapes (through the program cache, as
+    compile_forward's)."""
     import jax
 
     from httm_jax.models.vggt import VGGT
@@ -56,7 +57,7 @@ def compile_tracks(config, params, batch, query_points):
     def fn(p, x, q):
         return model.apply(p, x, q, return_images=False)
 
-    compiled = jax.jit(fn).lower(params, batch, query_points).compile()
+    compiled = compile_cached(fn, (params, batch, query_points), key=(config, "tracks"), name="tracks")
 
     def track(p, x, q):
         check_batch(x)
@@ -196,17 +197,18 @@ class StagedForward:
         self.model = model = VGGT(config)
         p = params["params"] if "params" in params else params
 
-        def step(name, method):
-            """A jitted model step that reads only its submodule's params."""
-            return jax.jit(lambda pp, *a: model.apply({"params": {name: pp}}, *a, method=method))
+        def step(name, method, *args):
+            """A model step that reads only its submodule's params, compiled for args through the program
+            cache (a second run of these shapes does not trace it)."""
+            return compile_cached(lambda pp, *a: model.apply({"params": {name: pp}}, *a, method=method), args,
+                                  key=(config, name, method.__name__), name=f"step-{name}")
 
-        self._agg = step("aggregator", VGGT.aggregate).lower(p["aggregator"], batch).compile()
-        kept = jax.eval_shape(lambda pp, x: model.apply({"params": {"aggregator": pp}}, x, method=VGGT.aggregate),
-                              p["aggregator"], batch)
+        self._agg = step("aggregator", VGGT.aggregate, p["aggregator"], batch)
+        kept = self._agg.out_info             # the kept layers' shapes, from the executable (no second trace)
         layer_shape, dtype = kept.layer_shape(), kept.dtype
         if config.enable_camera:
-            self._cam = step("camera_head", VGGT.camera).lower(
-                p["camera_head"], jax.ShapeDtypeStruct((*layer_shape[:2], 1, layer_shape[3]), dtype)).compile()
+            self._cam = step("camera_head", VGGT.camera, p["camera_head"],
+                             jax.ShapeDtypeStruct((*layer_shape[:2], 1, layer_shape[3]), dtype))
         chunk_tokens = {k: jax.ShapeDtypeStruct((1, self.chunk, *layer_shape[2:]), dtype) for k in kept}
         chunk_images = jax.ShapeDtypeStruct((1, self.chunk, *batch.shape[2:]), batch.dtype)
         self._heads = {}
@@ -217,7 +219,7 @@ class StagedForward:
             if on:
                 layers = hcfg.intermediate_layer_idx
                 needed = {k: chunk_tokens[k] for k in layers}
-                self._heads[name] = (step(name, method).lower(p[name], needed, chunk_images).compile(), keys, layers)
+                self._heads[name] = (step(name, method, p[name], needed, chunk_images), keys, layers)
 
     def steps(self) -> int:
         """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head (offloaded:

@@ -168,7 +168,7 @@ def test_opt_outs_turn_the_program_cache_off(programs, monkeypatch, how):
 
 
 _CHILD = textwrap.dedent("""
-    import json, sys, time
+    import functools, json, sys, time
     sys.path.insert(0, sys.argv[1])
     import _jax_env
     jax = _jax_env.configure_jax()
@@ -181,15 +181,19 @@ _CHILD = textwrap.dedent("""
     hits = []
     jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name))
     enable_compile_cache(True)
-    cfg = read_config(sys.argv[2], enable_track=False)
+    staged = sys.argv[4] == "staged"         # DPT chunks of one frame: the staged steps (run.StagedForward)
+    cfg = read_config(sys.argv[2], enable_track=False, **({"dpt_frames_chunk": 1} if staged else {}))
     params = random_params(cfg, seed=1)
     batch = np.random.default_rng(0).random((1, 2, cfg.img_size, cfg.img_size, 3), np.float32)
     traces = [0]
-    call = VGGT.__call__
-    def counted(self, *a, **k):
-        traces[0] += 1
-        return call(self, *a, **k)
-    VGGT.__call__ = counted                  # counts traces of the model (run once per trace)
+    def counted(call):
+        @functools.wraps(call)
+        def traced(self, *a, **k):
+            traces[0] += 1
+            return call(self, *a, **k)
+        return traced
+    for name in ("__call__", "aggregate", "camera", "depth", "points"):
+        setattr(VGGT, name, counted(getattr(VGGT, name)))   # counts traces of the model and its steps
     t = time.perf_counter()
     forward = compile_forward(cfg, params, batch)
     seconds = time.perf_counter() - t
@@ -201,15 +205,17 @@ _CHILD = textwrap.dedent("""
 
 
 @pytest.mark.slow
-def test_second_process_neither_traces_nor_compiles(tmp_path):
-    """compile_forward of the tiny model in two fresh processes sharing a fresh cache: the second one does not
-    trace the model, reads its executable from JAX's cache, and gives bit-identical outputs."""
+@pytest.mark.parametrize("mode,entries", [("one", 1), ("staged", 4)])
+def test_second_process_neither_traces_nor_compiles(tmp_path, mode, entries):
+    """compile_forward of the tiny model in two fresh processes sharing a fresh cache, as one executable and as
+    the staged steps (aggregator, camera head, depth and point heads): the second process does not trace the
+    model, reads its executables from JAX's cache, and gives bit-identical outputs."""
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu", HTTM_JAX_COMPILE_CACHE=str(tmp_path / "cc"),
                JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"))
     runs = []
     for i in range(2):
         res = subprocess.run([sys.executable, "-c", _CHILD, str(ROOT / "tests"),
-                              str(ROOT / "tests" / "fixtures" / "tiny" / "config.json"), str(tmp_path / f"out{i}.npz")],
+                              str(ROOT / "tests" / "fixtures" / "tiny" / "config.json"), str(tmp_path / f"out{i}.npz"), mode],
                              env=env, capture_output=True, text=True, timeout=900)
         assert res.returncode == 0, res.stderr[-3000:]
         assert "Traceback" not in res.stderr and "compile cache:" not in res.stderr, res.stderr[-3000:]
@@ -217,7 +223,7 @@ def test_second_process_neither_traces_nor_compiles(tmp_path):
     cold, warm = runs
     assert cold["traces"] >= 1 and warm["traces"] == 0, runs
     assert warm["xla_hits"] >= 1, runs
-    assert len(list((tmp_path / "cc" / "programs").iterdir())) == 1
+    assert len(list((tmp_path / "cc" / "programs").iterdir())) == entries
     a, b = np.load(tmp_path / "out0.npz"), np.load(tmp_path / "out1.npz")
     assert sorted(a.files) == sorted(b.files) and a.files
     for k in a.files:
