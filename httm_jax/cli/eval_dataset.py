@@ -36,6 +36,9 @@ def add_parser(sub) -> None:
                     help="results folder (new, empty, or an earlier eval-dataset folder: resumed)")
     ed.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                     help="auto: bfloat16 on a GPU (as the protocol), float32 on CPU")
+    ed.add_argument("--offload-kept-layers", action="store_true",
+                    help="keep the aggregator layers the heads read in host memory (the same numbers, more frames "
+                         "on one device: e.g. HTTM rows that one GPU does not hold and --devices may not split)")
     add_seed(ed, help="seed of the protocol's point subsampling (>= 0)")
     ed.add_argument("--max-points", type=int, default=999_999, metavar="N",
                     help="cap of each cloud, drawn with --seed (the protocol's: 999999; lower only for a quick "
@@ -63,7 +66,8 @@ def run(args) -> int:
         res = runner.run(args.dataset, args.root, args.checkpoint, out=args.out, kf=args.kf,
                          methods=args.method, q=args.q, kv=args.kv, scenes=args.scenes, dtype=args.dtype,
                          seed=args.seed, force=args.force, max_points=args.max_points or None,
-                         log=err_console.print, devices=args.devices, **_scannet_kwargs(args))
+                         log=err_console.print, devices=args.devices,
+                         offload_kept_layers=args.offload_kept_layers, **_scannet_kwargs(args))
     except ImportError as e:
         raise MissingExtraError(str(e)) from None
     except KeyboardInterrupt as e:                     # one line: what stays in --out (the runner's note)

@@ -180,7 +180,8 @@ def check_devices(m: Method, frames: int, devices: int, where: str = "") -> None
         f"device under the protocol's config, and frame sharding forms HTTM's temporal groups ({n_t} consecutive "
         f"frames) inside each device's frames, which equals one device only when a device holds a multiple of "
         f"{n_t} frames; {frames} frames over {devices} devices are {local} a device. Run the {m.name} rows on one "
-        f"device (--devices 1), or use a frame count that is a multiple of {n_t * devices} (ScanNet: --frames); "
+        f"device (--devices 1; --offload-kept-layers where one device's memory is short), or use a frame count "
+        f"that is a multiple of {n_t * devices} (ScanNet: --frames); "
         f"dense and fastvggt rows take --devices {devices} whenever it divides the frames")
 
 
@@ -364,13 +365,16 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         seed: int = 0, force: bool = False, max_points: Optional[int] = protocol.MAX_POINTS,
         gt_mesh=None, frames: int = scannet.DEFAULT_FRAMES, num_scenes: int = scannet.DEFAULT_NUM_SCENES,
         min_scene_frames: Optional[int] = None, depth_conf: float = scannet.DEPTH_CONF,
-        log: Callable[[str], None] = print, model=None, devices: Optional[int] = None) -> dict:
+        log: Callable[[str], None] = print, model=None, devices: Optional[int] = None,
+        offload_kept_layers: bool = False) -> dict:
     """Evaluate every selected scene with every method (module docstring) -> the summary of OUT.
 
     kf: the keyframe stride (7-Scenes, NRGBD). ScanNet (httm_jax.eval.scannet): gt_mesh (the scans folder),
     frames per scene, num_scenes sampled (scenes: names instead), min_scene_frames, depth_conf (its Chamfer).
     model: (config, params) already loaded (tests; None: load `checkpoint`). devices: local devices to split
     each scene's frames over (`forward`; None: one, unless one accelerator does not hold them).
+    offload_kept_layers: the kept layers in host memory (the staged run, httm_jax.run.offload: more frames on
+    one device, the same numbers), so that HTTM rows too long for one device need no sharding.
     """
     protocol.require_libraries()
     poses.require_evo()
@@ -418,6 +422,8 @@ def run(dataset: str, root, checkpoint: str, *, out, kf: int = 10, methods: Sequ
         f"({len(refs) * len(ms) - len(todo)} already in {out}), dtype {dtype}")
     if todo and model is None:
         model = load_model(checkpoint, dtype)
+    if model is not None and offload_kept_layers:
+        model = (dataclasses.replace(model[0], offload_kept_layers=True), model[1])
     if not resumed:
         create_out(out)
     written: set = set()                           # (method, scene) rows this run wrote

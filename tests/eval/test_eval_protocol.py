@@ -361,3 +361,27 @@ def test_eval_protocol_fastvggt_on_a_prediction_made_from_the_gt(seven, tmp_path
         assert "belong to the sim3 protocol" in capsys.readouterr().err
     finally:
         (seq / "intrinsics.txt").unlink()
+
+
+@pytest.mark.slow
+def test_offload_kept_layers_gives_the_same_rows(nrgbd, tiny_checkpoint, tmp_path, monkeypatch):
+    """runner.run(offload_kept_layers=True) over DPT chunks of 2 runs the staged host-offload steps and writes
+    the rows of the run without it (eval-dataset --offload-kept-layers)."""
+    import dataclasses
+
+    from httm_jax.eval import runner
+    from httm_jax.run import offload
+
+    config, params = runner.load_model(str(tiny_checkpoint), "float32")
+    model = (dataclasses.replace(config, dpt_frames_chunk=2), params)
+    built = []
+    init = offload.OffloadedSteps.__init__
+    monkeypatch.setattr(offload.OffloadedSteps, "__init__", lambda self, *a, **k: (built.append(1), init(self, *a, **k))[1])
+    rows = {}
+    for off in (False, True):
+        res = runner.run("nrgbd", nrgbd, str(tiny_checkpoint), out=tmp_path / f"ev{off}", kf=2, methods=["httm"],
+                         max_points=5000, model=model, offload_kept_layers=off, log=lambda m: None)
+        rows[off] = res["runs"][0]["scenes"][0]
+        assert len(built) == int(off)
+    for k in protocol.ROW_KEYS:
+        assert rows[True]["points"][k] == pytest.approx(rows[False]["points"][k], rel=1e-4, abs=1e-6), k
