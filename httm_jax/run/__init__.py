@@ -13,7 +13,8 @@ Modules: frames.py (`load_frames`, `frames_from_array`, `Frames`), forward.py (`
 `StagedForward`, `ShardedForward`: the one compile-and-run path, whole, in steps, or the frames split over
 devices), offload.py (`offload_programs`, `OffloadedSteps`: StagedForward with the kept layers on the host, the
 aggregator one segment per program), reconstruction.py (`decode`, `Reconstruction`, `reconstruct`), tracks.py (`predict_tracks`,
-`bundle_adjust`), bench.py (the latency benchmark of `httm-vggt bench`).
+`bundle_adjust`), bench.py (the latency benchmark of `httm-vggt bench`), compile_cache.py (the compile
+and program caches), steps.py (the progress of a run in steps).
 """
 
 from httm_jax.run.forward import (ShardedForward, StagedForward, check_batch, compile_forward, compile_tracks,

@@ -11,7 +11,8 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from httm_jax.run.compile_cache import compile_cached
-from httm_jax.utils.chunks import chunk_starts, num_chunks
+from httm_jax.run.steps import step_reporter
+from httm_jax.utils.chunks import chunk_new, chunk_starts, num_chunks
 
 
 def runs_in_steps(config, num_frames: int) -> bool:
@@ -237,13 +238,7 @@ class StagedForward:
         if self._offloaded is not None:
             return self._offloaded(params, batch, on_step)
         p = params["params"] if "params" in params else params
-        total, done = self.steps(), 0
-
-        def step(stage):
-            nonlocal done
-            done += 1
-            if on_step is not None:
-                on_step(stage, done, total)
+        step = step_reporter(on_step, self.steps())
 
         tokens = jax.block_until_ready(self._agg(p["aggregator"], batch))
         step("aggregator")
@@ -259,7 +254,7 @@ class StagedForward:
             for k, a in enumerate(starts):
                 tok = {i: tokens.frames(i, a, chunk)[None] for i in layers}  # batch 1: frames a .. a + chunk
                 res = jax.block_until_ready(fn(p[name], tok, batch[:, a:a + chunk]))
-                lo = 0 if k == 0 else (starts[k - 1] + chunk) - a          # skip the overlap
+                lo = chunk_new(starts, k, chunk)
                 parts.append([r[:, lo:] for r in res])
                 step(f"{name.replace('_', ' ')} {k + 1}/{len(starts)}")
             for j, key in enumerate(keys):

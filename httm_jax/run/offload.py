@@ -34,7 +34,8 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from httm_jax.utils.chunks import chunk_starts
+from httm_jax.run.steps import step_reporter
+from httm_jax.utils.chunks import chunk_new, chunk_starts
 
 # frames a patch-embedding call embeds (at 518x392 its temporaries are about 15 MB a frame on an H100)
 EMBED_FRAMES_CHUNK = 64
@@ -216,13 +217,7 @@ class OffloadedSteps:
         import jax
 
         p = params["params"] if "params" in params else params
-        total, done = self.steps(), 0
-
-        def step(stage):
-            nonlocal done
-            done += 1
-            if on_step is not None:
-                on_step(stage, done, total)
+        step = step_reporter(on_step, self.steps())
 
         out: dict[str, Any] = {}
         host: dict[int, Any] = {}
@@ -248,7 +243,7 @@ class OffloadedSteps:
                 parts = []
                 for k, a in enumerate(starts):
                     res = fn(pr.weights(p), layers, np.int32(a), batch[:, a:a + chunk])
-                    lo = 0 if k == 0 else (starts[k - 1] + chunk) - a          # skip the overlap
+                    lo = chunk_new(starts, k, chunk)
                     parts.append([np.asarray(r)[:, lo:] for r in res])
                     step(f"{pr.head.replace('_', ' ')} {k + 1}/{len(starts)}")
                 for j, key in enumerate(self.heads[pr.head]):
