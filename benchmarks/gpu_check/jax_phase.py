@@ -22,7 +22,8 @@ from benchmarks.gpu_check.weights import converted_checkpoint, model_config, wei
 # item kind -> its function of (phase, item); "env" and "weights" are methods of the phase
 ITEMS = {"kernels": jax_checks.kernels, "httm_attention": jax_checks.httm_attention, "golden": jax_checks.golden,
          "latency": jax_timings.latency, "dense_estimate": jax_timings.dense_estimate, "split": jax_timings.split,
-         "sweep": jax_timings.sweep, "offload": jax_timings.offload}
+         "sweep": jax_timings.sweep, "offload": jax_timings.offload, "staged": jax_timings.staged,
+         "capacity": jax_timings.capacity}
 KINDS = ("env", "weights", *ITEMS)
 
 
@@ -40,7 +41,9 @@ class JaxPhase(Phase):
         setup_jax(precision=None)  # the compile cache; bf16 rows keep jax's default matmul precision
         self.jax = jax
         self._params = None
+        self._head_params = None
         self.base = None  # the loaded model's config without merging, set by params()
+        self.offload_reference = {}  # frames -> the on-device httm row's outputs (numpy), for the staged row
 
     def run(self, items):
         handlers = {"env": self.env, "weights": self.weights}
@@ -72,6 +75,27 @@ class JaxPhase(Phase):
             log(f"params from {ckpt.name} (load_pretrained): {time.time() - t:.1f} s on {on}")
         return self._params
 
+    def head_params(self):
+        """(params, config) of the model with the camera, depth and point heads, without merging: the GPU run's
+        params(); in the smoke run the tiny checkpoint loaded once more with its DPT heads (the offload rows
+        compare depth and world_points, and the staged offload's head programs are what read the kept layers)."""
+        params = self.params()
+        if not self.smoke:
+            return params, self.base
+        if self._head_params is None:
+            from httm_jax.weights.load import load_pretrained
+
+            ckpt = converted_checkpoint(self.smoke, self.work, self.rep)
+            overrides = {"enable_camera": True, "enable_depth": True, "enable_point": True, "enable_track": False,
+                         "dtype": self.base.dtype}
+            model, p = load_pretrained(ckpt, overrides=overrides)
+            self._head_params = (p, dataclasses.replace(model.config, merge=None))
+        return self._head_params
+
+    def drop_params(self):
+        """Let go of the cached params (the capacity item holds its own bf16 copy and needs the device memory)."""
+        self._params = self._head_params = None
+
     @staticmethod
     def devices_of(tree) -> list[str]:
         """The devices holding a pytree's arrays (e.g. ["cuda:0"])."""
@@ -91,7 +115,8 @@ class JaxPhase(Phase):
         except Exception:  # not every backend reports it
             return {}
         keys = ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes",
-                "generated_code_size_in_bytes", "host_temp_size_in_bytes")
+                "generated_code_size_in_bytes", "host_temp_size_in_bytes", "host_argument_size_in_bytes",
+                "host_output_size_in_bytes", "alias_size_in_bytes")
         return {k: int(getattr(m, k)) for k in keys if m is not None and hasattr(m, k)}
 
     def timed(self, fn, *args):

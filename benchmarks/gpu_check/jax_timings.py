@@ -1,6 +1,7 @@
 """The timed items of the jax phase, each a function of (phase, item): whole-model latency rows, dense at the
 large slot estimated from one timed layer, the split of one global layer, the tile sweep of the cluster-sums
-kernel, and the kept layers offloaded to host memory against on the device."""
+kernel, the kept layers offloaded to host memory (in one program, and staged: one program per step) against
+on the device, and the staged offload at more frames than the device alone holds."""
 
 from __future__ import annotations
 
@@ -46,34 +47,235 @@ def latency(ph, item):
     log(f"latency {method}@{frames}: {rec['run_s']:.3f} s (compile {rec['compile_s']:.1f} s), finite={finite}")
 
 
-def offload(ph, item):
-    """VGGTConfig(offload_kept_layers=True) against the same httm model without it, bf16: XLA's memory
-    figures of both programs (device and host temporaries), one run each, outputs compared."""
+COMPARED = ("depth", "world_points", "pose_enc")   # the outputs the offload rows compare
+
+
+def _compared(out) -> dict:
+    """The compared outputs of a forward pass as fp32 numpy arrays (those the model gave)."""
     import numpy as np
 
+    return {k: np.asarray(out[k], np.float32) for k in COMPARED if k in out}
+
+
+def _rel_diff(got: dict, ref: dict) -> dict:
+    """Per output: max |got - ref| / max |ref|."""
+    import numpy as np
+
+    return {k: float(np.abs(got[k] - ref[k]).max() / max(float(np.abs(ref[k]).max()), 1e-6)) for k in ref}
+
+
+def _finite(outs: dict) -> bool:
+    import numpy as np
+
+    return all(bool(np.isfinite(v).all()) for v in outs.values())
+
+
+def offload(ph, item):
+    """VGGTConfig(offload_kept_layers=True) against the same httm model without it, bf16: XLA's memory
+    figures of both programs (device and host temporaries), one run each, outputs compared. The on-device
+    row's outputs stay with the phase for the staged row (`staged`)."""
     from httm_jax.models.vggt import VGGT
     from httm_jax.ops.config import HTTMConfig
 
     frames = ph.scale.frames[item.split(":")[1]]
-    params = ph.params()
+    params, base = ph.head_params()
     images = _random_images(ph, frames)
     outs, recs = {}, {}
     for off in (False, True):
-        cfg = dataclasses.replace(ph.base, merge=HTTMConfig(), offload_kept_layers=off)
+        cfg = dataclasses.replace(base, merge=HTTMConfig(), offload_kept_layers=off)
         out, rec = ph.timed(VGGT(cfg).apply, params, images)
-        outs[off] = {k: np.asarray(v, np.float32) for k, v in out.items() if k in ("depth", "world_points",
-                                                                                   "pose_enc")}
+        outs[off] = _compared(out)
         del out
         rec["device_memory_after"] = ph.device_memory()
         recs["offloaded" if off else "on_device"] = rec
-    diff = {k: float(np.abs(outs[True][k] - outs[False][k]).max() / max(np.abs(outs[False][k]).max(), 1e-6))
-            for k in outs[False]}
-    finite = all(bool(np.isfinite(v).all()) for o in outs.values() for v in o.values())
-    ph.rep.put("offload", f"httm@{frames}", {"frames": frames, "dtype": ph.base.dtype, **recs,
-                                             "rel_diff": diff, "outputs_finite": finite})
+    ph.offload_reference[frames] = outs[False]
+    diff = _rel_diff(outs[True], outs[False])
+    finite = _finite(outs[True]) and _finite(outs[False])
+    with ph.rep.edit() as data:   # the staged row (item staged) may already be in this entry
+        data.setdefault("offload", {}).setdefault(f"httm@{frames}", {}).update(
+            {"frames": frames, "dtype": base.dtype, **recs, "rel_diff": diff, "outputs_finite": finite})
     t = {k: r["compiled_memory"].get("temp_size_in_bytes", 0) / 1e9 for k, r in recs.items()}
     log(f"offload httm@{frames}: device temporaries {t['on_device']:.2f} -> {t['offloaded']:.2f} GB, "
         f"run {recs['on_device']['run_s']:.2f} -> {recs['offloaded']['run_s']:.2f} s, rel diff {diff}")
+
+
+def _staged_config(ph, base, slot: str, **overrides):
+    """The httm model with offload_kept_layers=True (compile_forward then runs the staged offload, when the
+    frames are more than one DPT chunk) and the scale's DPT chunk of that slot."""
+    from httm_jax.ops.config import HTTMConfig
+
+    cfg = dataclasses.replace(base, merge=HTTMConfig(), offload_kept_layers=True, **overrides)
+    if slot in ph.scale.dpt_chunk:
+        cfg = dataclasses.replace(cfg, dpt_frames_chunk=ph.scale.dpt_chunk[slot])
+    return cfg
+
+
+def _memory_kinds(shardings) -> list[str]:
+    import jax
+
+    return sorted({str(getattr(sh, "memory_kind", None)) for sh in jax.tree_util.tree_leaves(shardings)})
+
+
+def staged_programs(ph, forward) -> dict:
+    """What the compiled steps of a compile_forward result say about the staged offload: `program` (the class),
+    `offloaded_steps` (it runs run.offload.OffloadedSteps), and then per program its name, kind, XLA's memory
+    figures and the memory kind of the kept layer it returns (a segment) or takes (a DPT head);
+    `kept_layers_memory_kinds` (those of every returned layer) and `kept_layers_on_host` (all a host kind)."""
+    steps = getattr(forward, "_offloaded", None)
+    rec = {"program": type(forward).__name__, "offloaded_steps": steps is not None}
+    if steps is None:
+        return rec
+    rows, kept = [], set()
+    for pr, compiled in zip(steps.programs, steps.compiled):
+        row = {"program": pr.name, "kind": pr.kind, "compiled_memory": ph.compiled_memory(compiled)}
+        try:
+            if pr.keeps:
+                row["layer_memory_kind"] = _memory_kinds(compiled.output_shardings["layer"])
+                kept.update(row["layer_memory_kind"])
+            if pr.kind == "head":
+                row["layers_memory_kind"] = _memory_kinds(compiled.input_shardings[0][1])
+        except Exception as err:  # an executable that does not list its shardings
+            row["memory_kind_error"] = f"{type(err).__name__}: {err}"[:300]
+        rows.append(row)
+    rec.update({"host_memory_kind": steps.host.memory_kind, "programs": rows,
+                "kept_layers_memory_kinds": sorted(kept),
+                "kept_layers_on_host": bool(kept) and all("host" in k for k in kept)})
+    return rec
+
+
+def _step_times(marks: list) -> dict:
+    """Seconds per step of one staged run from on_step's (stage, time since start) marks; the DPT chunks of a
+    head summed under the head's name ("depth head 3/300" -> "depth head")."""
+    out, before = {}, 0.0
+    for stage, t in marks:
+        name = stage.rsplit(" ", 1)[0] if stage.split(" ")[-1].count("/") == 1 else stage
+        out[name] = out.get(name, 0.0) + (t - before)
+        before = t
+    return out
+
+
+def staged(ph, item):
+    """The staged host offload (httm, kept layers in host memory between programs) through
+    `run.compile_forward`, as a user runs it, against the on-device row of offload:small (timed here when that
+    item did not run in this phase): compile and run times, the device memory after, outputs compared, where
+    the kept layers were. The images come from the host, as compile_forward takes them."""
+    import time
+
+    import numpy as np
+
+    from httm_jax.models.vggt import VGGT
+    from httm_jax.ops.config import HTTMConfig
+    from httm_jax.run.forward import compile_forward
+
+    slot = item.split(":")[1]
+    frames = ph.scale.frames[slot]
+    params, base = ph.head_params()
+    images = _random_images(ph, frames)
+    extra = {}
+    ref = ph.offload_reference.get(frames)
+    if ref is None:
+        out, extra["on_device"] = ph.timed(VGGT(dataclasses.replace(base, merge=HTTMConfig())).apply, params, images)
+        ref = ph.offload_reference[frames] = _compared(out)
+        del out
+    images = np.asarray(images)
+    cfg = _staged_config(ph, base, slot)
+    t = time.perf_counter()
+    forward = compile_forward(cfg, params, images)
+    rec = {"compile_s": time.perf_counter() - t, "frames": frames, "dpt_frames_chunk": cfg.dpt_frames_chunk,
+           "kept_layers_dtype": cfg.kept_layers_dtype, **staged_programs(ph, forward)}
+    runs = []
+    while not runs or (len(runs) < 2 and (runs[0] < ph.scale.repeat_below_s or ph.smoke)):
+        marks, t = [], time.perf_counter()
+        out = forward(params, images, on_step=lambda stage, done, total: marks.append((stage, time.perf_counter() - t)))
+        runs.append(time.perf_counter() - t)
+        got = _compared(out)
+        del out
+    rec.update({"runs_s": runs, "run_s": min(runs), "step_s": _step_times(marks),
+                "device_memory_after": ph.device_memory(), "rel_diff": _rel_diff(got, ref),
+                "outputs_finite": _finite(got) and _finite(ref),
+                "reference": "on_device row of this entry" if not extra else "on_device row timed here", **extra})
+    with ph.rep.edit() as data:
+        data.setdefault("offload", {}).setdefault(f"httm@{frames}", {})["staged"] = rec
+    log(f"staged offload httm@{frames} ({rec['program']}, kept layers on host: {rec.get('kept_layers_on_host')}): "
+        f"compile {rec['compile_s']:.1f} s, run {rec['run_s']:.2f} s, rel diff {rec['rel_diff']}")
+
+
+def _host_images(shape, seed: int):
+    """Uniform float32 images made in host memory (numpy), as a user's frames arrive: a sequence the device
+    could not hold with the model never goes to it whole."""
+    import numpy as np
+
+    return np.random.default_rng(seed).random(shape, dtype=np.float32)
+
+
+def _out_of_memory(err) -> bool:
+    text = str(err)
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower() or isinstance(err, MemoryError)
+
+
+def capacity(ph, item):
+    """The staged offload at more frames than the device alone holds (httm, bf16 weights and kept layers,
+    mlp_chunk_tokens 32768: the row of results/memory_plan_h100_staged_offload.json), one run through
+    `run.compile_forward`: `ok` and the run time, step times and device memory; or, out of memory, `ok: false`,
+    `failed_at` (compile / run) and XLA's error text. Any other error is recorded and raised."""
+    import gc
+    import time
+
+    import numpy as np
+
+    jax = ph.jax
+    import jax.numpy as jnp
+
+    from httm_jax.run.forward import compile_forward
+
+    slot = item.split(":")[1]
+    frames = ph.scale.frames[slot]
+    params, base = ph.head_params()
+    params = jax.tree_util.tree_map(
+        lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
+    ph.drop_params()   # the phase's fp32 copy leaves the device: the staged programs get all of it
+    gc.collect()
+    cfg = _staged_config(ph, base, slot, kept_layers_dtype="bfloat16", mlp_chunk_tokens=32768)
+    p_tok = 1 + cfg.num_register_tokens + (ph.scale.height // cfg.patch_size) * (ph.scale.width // cfg.patch_size)
+    shape = (1, frames, ph.scale.height, ph.scale.width, 3)
+    t = time.perf_counter()
+    images = _host_images(shape, frames)
+    rec = {"frames": frames, "method": "httm", "dtype": cfg.dtype, "params_dtype": "bfloat16",
+           "kept_layers_dtype": cfg.kept_layers_dtype, "mlp_chunk_tokens": cfg.mlp_chunk_tokens,
+           "dpt_frames_chunk": min(cfg.dpt_frames_chunk, frames), "tokens": frames * p_tok,
+           "host_kept_layers": (len(set(cfg.output_layers())) * frames * p_tok * 2 * cfg.embed_dim
+                                * jnp.dtype(cfg.kept_layers_dtype).itemsize),
+           "images_bytes": images.nbytes, "images_s": time.perf_counter() - t,
+           "device_memory_before": ph.device_memory()}
+    key = f"httm@{frames}"
+    stage = "compile"
+    try:
+        t = time.perf_counter()
+        forward = compile_forward(cfg, params, images)
+        rec["compile_s"] = time.perf_counter() - t
+        rec.update(staged_programs(ph, forward))
+        ph.rep.put("capacity", key, rec)   # the compile's figures stay if the run is killed at the deadline
+        stage = "run"
+        marks, t = [], time.perf_counter()
+        out = forward(params, images, on_step=lambda st, done, total: marks.append((st, time.perf_counter() - t)))
+        rec["run_s"] = time.perf_counter() - t
+        rec["step_s"] = _step_times(marks)
+        rec["outputs_finite"] = all(bool(np.isfinite(np.asarray(v)).all()) for v in out.values())
+        rec["output_shapes"] = {k: list(v.shape) for k, v in out.items()}
+        del out
+        rec.update({"ok": True, "device_memory_after": ph.device_memory()})
+    except Exception as err:
+        rec.update({"ok": False, "failed_at": stage, "out_of_memory": _out_of_memory(err),
+                    "error": f"{type(err).__name__}: {err}"[:3000], "device_memory_after": ph.device_memory()})
+        ph.rep.put("capacity", key, rec)
+        log(f"capacity {key}: {stage} failed: {rec['error'][:300]}")
+        if not rec["out_of_memory"]:
+            raise
+        return None
+    ph.rep.put("capacity", key, rec)
+    peak = rec["device_memory_after"].get("peak_bytes_in_use", 0) / 1e9
+    log(f"capacity {key}: ok, compile {rec['compile_s']:.1f} s, run {rec['run_s']:.1f} s, peak {peak:.1f} GB, "
+        f"finite={rec['outputs_finite']}")
 
 
 def global_layer(ph, method: str, frames: int):
