@@ -11,8 +11,11 @@ killed and what it measured stays in the JSON. Items run in the order of the val
 
   env, weights, correctness (kernels, httm_attention, golden), latency at 100 frames (dense / fastvggt / httm),
   torch at 100 (official VGGT, FastVGGT), the 1000-frame layer split, latency at 300, torch at 300,
-  latency at 1000 (httm, with the bf16 finite check; dense estimated; fastvggt), the tile sweep, and the
-  kept layers offloaded to host memory against on the device (httm, 100 frames).
+  latency at 1000 (httm, with the bf16 finite check; dense estimated; fastvggt), the tile sweep, the
+  kept layers offloaded to host memory against on the device (httm, 100 frames: in one program, then staged
+  through run.compile_forward), and last, in its own phase, the staged offload at 2400 frames, more than the
+  device alone holds (`capacity:xl`, ~500 s: the default budget skips it; measure it alone with
+  `--only capacity:xl --budget-s 560`).
 
 All full-model rows use ONE safetensors file with the real VGGT-1B key layout (random values, written by the
 `weights` item into --work-dir, not OUT_DIR). Our side loads it as a user does: converted once by
@@ -61,6 +64,30 @@ OUT_DIR/gpu_check.json, by field:
                           autocast), `fastvggt` (bf16 weights + autocast, merging from block 0, as its eval
                           scripts run it): `run_s`, `first_run_s`, `peak_memory_bytes`, `outputs_finite`, or
                           `error` (e.g. out of memory)
+  offload["httm@<frames>"]
+                          the kept layers in host memory inside one program (VGGTConfig.offload_kept_layers under
+                          one jit) against the same httm model without it, bf16: `on_device` / `offloaded` (the
+                          latency rows' timing fields + `device_memory_after`), `rel_diff` (max abs difference /
+                          max abs of the on-device output: depth, world_points, pose_enc), `outputs_finite`
+  offload["httm@<frames>"].staged
+                          the staged host offload (run.offload.OffloadedSteps: one program per aggregator segment,
+                          each kept layer in host memory between programs) as `run.compile_forward` gives it for
+                          host images: `compile_s` (every step), `runs_s` / `run_s`, `step_s` (seconds per step of
+                          the last run, a head's DPT chunks summed), `device_memory_after`, `rel_diff` against the
+                          on-device row, `outputs_finite`, `program` (StagedForward) and `offloaded_steps`,
+                          `programs` (per step: name, kind, `compiled_memory`, the memory kind of the kept layer a
+                          segment returns / a head takes), `host_memory_kind`, `kept_layers_memory_kinds`,
+                          `kept_layers_on_host` (every returned layer compiled into a host memory kind),
+                          `dpt_frames_chunk`, `kept_layers_dtype`, `reference` (and `on_device` when that row
+                          was timed by this item)
+  capacity["httm@<frames>"]
+                          the staged offload at more frames than the device alone holds (2400; bf16 weights and
+                          kept layers, mlp_chunk_tokens 32768, as results/memory_plan_h100_staged_offload.json):
+                          `ok`; then `compile_s`, `run_s` (one run), `step_s`, `outputs_finite`, `output_shapes`,
+                          `device_memory_after` (its own process: `peak_bytes_in_use` is this item's peak), the
+                          fields of `staged_programs` as above; or `failed_at` (compile / run), `out_of_memory`,
+                          `error` (the text). Also `tokens`, `host_kept_layers` (bytes), `images_bytes`,
+                          `device_memory_before`
   sweep.cluster_means     tile sweep of the cluster-sums kernel (block_k, block_n, warps, stages -> run_s)
   summary                 speed-ups of this run: merged vs jax dense, jax vs torch VGGT, jax httm vs torch
                           FastVGGT, the split ratio, `correctness ok`
@@ -72,7 +99,7 @@ The modules, by job: plan (items, estimates, shapes), orchestrate (command line,
 report (the shared JSON, the log, the summary), phase (one phase's item loop), weights (the shared weights
 file, the model config, our converted checkpoint), jax_phase (the jax phase's shared state: weights,
 timer, memory figures; env and weights items), jax_checks (correctness items), jax_timings (latency, dense
-estimate, layer split, tile sweep, offload), torch_phase (the PyTorch originals).
+estimate, layer split, tile sweep, offload in one program and staged, capacity), torch_phase (the PyTorch originals).
 """
 
 from benchmarks.gpu_check.orchestrate import main, parse_args

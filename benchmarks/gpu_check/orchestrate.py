@@ -155,7 +155,9 @@ def orchestrate(args) -> int:
         data["summary"] = summarize(data)
         budget_cut = [s_["item"] for s_ in data["skipped"] if s_["reason"].startswith("budget")]
         if budget_cut:
-            data["rerun_skipped"] = (f"bash benchmarks/gpu_check.sh {out} --only {','.join(budget_cut)}")
+            need = sum(ESTIMATE_S.get(it, 10) for it in budget_cut) + sum(PHASE_START_S.values())
+            data["rerun_skipped"] = (f"bash benchmarks/gpu_check.sh {out} --only {','.join(budget_cut)}"
+                                     + (f" --budget-s {need:.0f}" if need > args.budget_s else ""))
             log(f"skipped for the budget; to measure them: {data['rerun_skipped']}")
     log(f"wrote {rep.path} ({rep.data['elapsed_s']:.0f} s); summary: {json.dumps(rep.data['summary'])}")
     _LOG.remove(logf)

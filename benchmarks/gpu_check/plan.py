@@ -14,8 +14,10 @@ SCHEMA = 1
 # (phase runtime, items). Rough H100 seconds per item (compile included) for the budget guard.
 # Order = value: correctness, the 100-frame table and its torch side (the headline speed-up), the layer split,
 # the 1000-frame HTTM row (also the bf16 finite check and the 1000-frame memory plan) with dense estimated,
-# then the 300-frame rows, torch at 300, FastVGGT at 1000, the tile sweep. A 480 s budget on an H100 is
-# expected to end around the 300-frame rows: rerun the skipped items with --only (the run prints the line).
+# then the 300-frame rows, torch at 300, FastVGGT at 1000, the tile sweep, the offload rows at 100 frames, and
+# last the staged offload at 2400 frames (its own phase: it cannot take time from an earlier item). A 480 s
+# budget on an H100 is expected to end around the 300-frame rows: rerun the skipped items with --only (the run
+# prints the line; capacity:xl alone needs --budget-s 560).
 PLAN = [
     ("jax", ["env", "weights", "kernels", "httm_attention", "golden",
              "latency:dense:small", "latency:fastvggt:small", "latency:httm:small"]),

@@ -96,6 +96,13 @@ def summarize(d: dict) -> dict:
     if "ratio_matching_aggregation_to_attention" in split:
         s["layer split (matching + aggregation) / attention"] = split["ratio_matching_aggregation_to_attention"]
         s["layer split target <= 0.05 met"] = split["ratio_matching_aggregation_to_attention"] <= 0.05
+    for key, row in d.get("offload", {}).items():
+        st, ref = row.get("staged", {}), row.get("on_device") or row.get("staged", {}).get("on_device")
+        if "run_s" in st and ref and "run_s" in ref:
+            s[f"{key} staged host offload vs on the device (time ratio)"] = st["run_s"] / ref["run_s"]
+    for key, row in d.get("capacity", {}).items():
+        if "ok" in row:
+            s[f"{key} staged host offload ran"] = row["ok"]
     corr = d.get("correctness", {})
     s["correctness ok"] = all(v.get("ok", False) for v in corr.values() if isinstance(v, dict)) if corr else None
     return s

@@ -43,6 +43,29 @@ def test_plan_items_have_handlers_and_estimates():
     order = _plan_items()
     assert order.index("golden") < order.index("latency:dense:small") < order.index("torch:vggt:small")
     assert order.index("torch:vggt:small") < order.index("latency:httm:large")
+    # the capacity row runs last, alone in its phase (the whole GPU; it cannot take time from an earlier item)
+    assert gpu_check.PLAN[-1] == ("jax", ["capacity:xl"]) and order[-1] == "capacity:xl"
+    assert order.index("offload:small") < order.index("staged:small")
+
+
+def test_capacity_frames_need_the_staged_offload():
+    # both scales run the staged path (frames > one DPT chunk), and the GPU's capacity row is past the ~2050
+    # frames the device alone holds (httm, bf16)
+    from benchmarks.gpu_check.plan import GPU, SMOKE
+
+    assert GPU.frames["xl"] > 2050 and GPU.frames["small"] > GPU.dpt_chunk.get("small", 8)
+    for slot in ("small", "xl"):
+        assert SMOKE.frames[slot] > SMOKE.dpt_chunk[slot]
+    assert SMOKE.frames["xl"] % SMOKE.dpt_chunk["xl"]  # a ragged last chunk
+
+
+def test_step_times_sum_a_heads_chunks():
+    from benchmarks.gpu_check.jax_timings import _out_of_memory, _step_times
+
+    marks = [("patch embed", 1.0), ("aggregator 0-4", 3.0), ("depth head 1/2", 3.5), ("depth head 2/2", 4.5)]
+    assert _step_times(marks) == {"patch embed": 1.0, "aggregator 0-4": 2.0, "depth head": 1.5}
+    assert _out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 1 bytes"))
+    assert not _out_of_memory(ValueError("bad shape"))
 
 
 def test_budget_guard_skips_everything_when_no_time_is_left(tmp_path):
@@ -87,6 +110,21 @@ def test_smoke_run(tmp_path):
     off = data["offload"]["httm@2"]
     assert off["outputs_finite"] and max(off["rel_diff"].values()) == 0.0  # CPU: one memory space
     assert off["offloaded"]["run_s"] > 0 and off["on_device"]["compiled_memory"]["temp_size_in_bytes"] >= 0
+    assert set(off["rel_diff"]) == {"depth", "world_points", "pose_enc"}
+    # the staged offload through run.compile_forward: its steps, the kept layers in host memory, same outputs
+    st = off["staged"]
+    assert st["program"] == "StagedForward" and st["offloaded_steps"] and st["kept_layers_on_host"]
+    assert st["run_s"] > 0 and st["compile_s"] > 0 and st["outputs_finite"]
+    assert max(st["rel_diff"].values()) < 1e-3, st["rel_diff"]
+    assert st["reference"].startswith("on_device row of this entry")
+    assert {"patch embed", "camera head", "depth head", "point head"} <= set(st["step_s"])
+    kinds = {r["kind"] for r in st["programs"]}
+    assert kinds == {"embed", "segment", "camera", "head"}
+    assert all(r["layers_memory_kind"] == [st["host_memory_kind"]] for r in st["programs"] if r["kind"] == "head")
+    cap = data["capacity"]["httm@5"]
+    assert cap["ok"] and cap["outputs_finite"] and cap["run_s"] > 0 and cap["kept_layers_on_host"]
+    assert cap["params_dtype"] == cap["kept_layers_dtype"] == "bfloat16" and cap["dpt_frames_chunk"] == 2
+    assert cap["output_shapes"]["depth"][:2] == [1, 5]
     # every plan item either ran or says why not
     done = set(data["done"])
     skipped = {s["item"]: s["reason"] for s in data["skipped"]}
