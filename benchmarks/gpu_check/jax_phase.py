@@ -83,18 +83,19 @@ class JaxPhase(Phase):
         if not self.smoke:
             return params, self.base
         if self._head_params is None:
-            from httm_jax.weights.load import load_pretrained
-
-            ckpt = converted_checkpoint(self.smoke, self.work, self.rep)
-            overrides = {"enable_camera": True, "enable_depth": True, "enable_point": True, "enable_track": False,
-                         "dtype": self.base.dtype}
-            model, p = load_pretrained(ckpt, overrides=overrides)
-            self._head_params = (p, dataclasses.replace(model.config, merge=None))
+            self._head_params = self.load_with_heads()
         return self._head_params
 
-    def drop_params(self):
-        """Let go of the cached params (the capacity item holds its own bf16 copy and needs the device memory)."""
-        self._params = self._head_params = None
+    def load_with_heads(self, dtype=None):
+        """(params, config without merging) of the converted checkpoint with the camera, depth and point heads, by
+        `load_pretrained` (dtype: the weights' dtype, default the stored fp32), not cached."""
+        from httm_jax.weights.load import load_pretrained
+
+        ckpt = converted_checkpoint(self.smoke, self.work, self.rep)
+        overrides = {"enable_camera": True, "enable_depth": True, "enable_point": True, "enable_track": False,
+                     "dtype": self.base_config().dtype}
+        model, p = load_pretrained(ckpt, dtype=dtype, overrides=overrides)
+        return p, dataclasses.replace(model.config, merge=None)
 
     @staticmethod
     def devices_of(tree) -> list[str]:

@@ -218,29 +218,24 @@ def capacity(ph, item):
     mlp_chunk_tokens 32768: the row of results/memory_plan_h100_staged_offload.json), one run through
     `run.compile_forward`: `ok` and the run time, step times and device memory; or, out of memory, `ok: false`,
     `failed_at` (compile / run) and XLA's error text. Any other error is recorded and raised."""
-    import gc
     import time
 
-    import numpy as np
-
-    jax = ph.jax
     import jax.numpy as jnp
+    import numpy as np
 
     from httm_jax.run.forward import compile_forward
 
     slot = item.split(":")[1]
     frames = ph.scale.frames[slot]
-    params, base = ph.head_params()
-    params = jax.tree_util.tree_map(
-        lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
-    ph.drop_params()   # the phase's fp32 copy leaves the device: the staged programs get all of it
-    gc.collect()
+    # bf16 weights as a user loads them (the phase's fp32 params are not loaded: the device is the programs')
+    params, base = ph.load_with_heads(dtype="bfloat16")
     cfg = _staged_config(ph, base, slot, kept_layers_dtype="bfloat16", mlp_chunk_tokens=32768)
     p_tok = 1 + cfg.num_register_tokens + (ph.scale.height // cfg.patch_size) * (ph.scale.width // cfg.patch_size)
     shape = (1, frames, ph.scale.height, ph.scale.width, 3)
     t = time.perf_counter()
     images = _host_images(shape, frames)
-    rec = {"frames": frames, "method": "httm", "dtype": cfg.dtype, "params_dtype": "bfloat16",
+    dtypes = sorted({str(x.dtype) for x in ph.jax.tree_util.tree_leaves(params)})
+    rec = {"frames": frames, "method": "httm", "dtype": cfg.dtype, "params_dtype": "/".join(dtypes),
            "kept_layers_dtype": cfg.kept_layers_dtype, "mlp_chunk_tokens": cfg.mlp_chunk_tokens,
            "dpt_frames_chunk": min(cfg.dpt_frames_chunk, frames), "tokens": frames * p_tok,
            "host_kept_layers": (len(set(cfg.output_layers())) * frames * p_tok * 2 * cfg.embed_dim
