@@ -75,8 +75,11 @@ OUT_DIR/gpu_check.json, by field:
                           host images: `compile_s` (every step), `runs_s` / `run_s`, `step_s` (seconds per step of
                           the last run, a head's DPT chunks summed), `device_memory_after`, `rel_diff` against the
                           on-device row, `outputs_finite`, `program` (StagedForward) and `offloaded_steps`,
-                          `programs` (per step: name, kind, `compiled_memory`, the memory kind of the kept layer a
-                          segment returns / a head takes), `host_memory_kind`, `kept_layers_memory_kinds`,
+                          `programs` (per step: name, kind, `compiled_memory`, `resident` = its device arguments +
+                          outputs + temp - alias + the weights it does not take, as benchmarks/memory_plan.py
+                          counts them, the memory kind of the kept layer a segment returns / a head takes),
+                          `resident_peak` / `resident_peak_program` (the step's own peak: `device_memory_after`
+                          is the phase process's peak so far), `host_memory_kind`, `kept_layers_memory_kinds`,
                           `kept_layers_on_host` (every returned layer compiled into a host memory kind),
                           `dpt_frames_chunk`, `kept_layers_dtype`, `reference` (and `on_device` when that row
                           was timed by this item)

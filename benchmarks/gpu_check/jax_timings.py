@@ -116,18 +116,32 @@ def _memory_kinds(shardings) -> list[str]:
     return sorted({str(getattr(sh, "memory_kind", None)) for sh in jax.tree_util.tree_leaves(shardings)})
 
 
-def staged_programs(ph, forward) -> dict:
+def _nbytes(tree) -> int:
+    import jax
+    import numpy as np
+
+    return int(sum(x.size * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree)))
+
+
+def staged_programs(ph, forward, params) -> dict:
     """What the compiled steps of a compile_forward result say about the staged offload: `program` (the class),
     `offloaded_steps` (it runs run.offload.OffloadedSteps), and then per program its name, kind, XLA's memory
-    figures and the memory kind of the kept layer it returns (a segment) or takes (a DPT head);
-    `kept_layers_memory_kinds` (those of every returned layer) and `kept_layers_on_host` (all a host kind)."""
+    figures, `resident` (arguments + outputs + temp - alias on the device, plus the weights it does not take,
+    as benchmarks/memory_plan.py counts them) and the memory kind of the kept layer it returns (a segment) or
+    takes (a DPT head); `resident_peak` / `resident_peak_program` (the largest), `kept_layers_memory_kinds`
+    (those of every returned layer) and `kept_layers_on_host` (all a host kind)."""
     steps = getattr(forward, "_offloaded", None)
     rec = {"program": type(forward).__name__, "offloaded_steps": steps is not None}
     if steps is None:
         return rec
-    rows, kept = [], set()
+    rows, kept, weights = [], set(), _nbytes(params)
     for pr, compiled in zip(steps.programs, steps.compiled):
-        row = {"program": pr.name, "kind": pr.kind, "compiled_memory": ph.compiled_memory(compiled)}
+        mem = ph.compiled_memory(compiled)
+        row = {"program": pr.name, "kind": pr.kind, "compiled_memory": mem}
+        if mem:
+            row["resident"] = (mem.get("argument_size_in_bytes", 0) + mem.get("output_size_in_bytes", 0)
+                               + mem.get("temp_size_in_bytes", 0) - mem.get("alias_size_in_bytes", 0)
+                               + weights - _nbytes(pr.args[0]))
         try:
             if pr.keeps:
                 row["layer_memory_kind"] = _memory_kinds(compiled.output_shardings["layer"])
@@ -137,6 +151,9 @@ def staged_programs(ph, forward) -> dict:
         except Exception as err:  # an executable that does not list its shardings
             row["memory_kind_error"] = f"{type(err).__name__}: {err}"[:300]
         rows.append(row)
+    worst = max(rows, key=lambda r: r.get("resident", -1))
+    if "resident" in worst:
+        rec.update({"resident_peak": worst["resident"], "resident_peak_program": worst["program"]})
     rec.update({"host_memory_kind": steps.host.memory_kind, "programs": rows,
                 "kept_layers_memory_kinds": sorted(kept),
                 "kept_layers_on_host": bool(kept) and all("host" in k for k in kept)})
@@ -182,7 +199,7 @@ def staged(ph, item):
     t = time.perf_counter()
     forward = compile_forward(cfg, params, images)
     rec = {"compile_s": time.perf_counter() - t, "frames": frames, "dpt_frames_chunk": cfg.dpt_frames_chunk,
-           "kept_layers_dtype": cfg.kept_layers_dtype, **staged_programs(ph, forward)}
+           "kept_layers_dtype": cfg.kept_layers_dtype, **staged_programs(ph, forward, params)}
     runs = []
     while not runs or (len(runs) < 2 and (runs[0] < ph.scale.repeat_below_s or ph.smoke)):
         marks, t = [], time.perf_counter()
@@ -248,7 +265,7 @@ def capacity(ph, item):
         t = time.perf_counter()
         forward = compile_forward(cfg, params, images)
         rec["compile_s"] = time.perf_counter() - t
-        rec.update(staged_programs(ph, forward))
+        rec.update(staged_programs(ph, forward, params))
         ph.rep.put("capacity", key, rec)   # the compile's figures stay if the run is killed at the deadline
         stage = "run"
         marks, t = [], time.perf_counter()

@@ -118,6 +118,7 @@ def test_smoke_run(tmp_path):
     assert max(st["rel_diff"].values()) < 1e-3, st["rel_diff"]
     assert st["reference"].startswith("on_device row of this entry")
     assert {"patch embed", "camera head", "depth head", "point head"} <= set(st["step_s"])
+    assert st["resident_peak"] == max(r["resident"] for r in st["programs"]) > 0
     kinds = {r["kind"] for r in st["programs"]}
     assert kinds == {"embed", "segment", "camera", "head"}
     assert all(r["layers_memory_kind"] == [st["host_memory_kind"]] for r in st["programs"] if r["kind"] == "head")
