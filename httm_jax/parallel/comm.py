@@ -58,17 +58,19 @@ def hlo_collectives(hlo_text: str) -> list[dict]:
     return out
 
 
-def layer_collectives(hlo_text: str, scope: str = "aggregator.blocks/while/body/",
+def layer_collectives(hlo_text: str, scope: str = "aggregator.blocks/",
                       loop_depth: int = 1) -> list[list[dict]]:
     """The collectives of each scanned layer body of a compiled frame-sharded VGGT: one list per HLO
-    computation whose collectives come from `scope` exactly one loop deep (the aggregator's depth loop runs
-    one frame block + global block per iteration, so each list is what one layer moves). loop_depth 2: those
-    of the loops inside a layer instead (the ring exchange's steps: one list per loop body, each running
+    computation whose collectives come from inside `scope`'s loops exactly one loop deep (the aggregator's
+    depth loop runs one frame block + global block per iteration, so each list is what one layer moves; the
+    loop may sit under a method's scope, e.g. "aggregator.blocks/aggregator._scan/while/body/"). loop_depth 2:
+    those of the loops inside a layer instead (the ring exchange's steps: one list per loop body, each running
     several times a layer)."""
     groups: dict[str, list[dict]] = {}
     for c in hlo_collectives(hlo_text):
         name = c["op_name"]
-        if scope in name and name.count("while/body/") == loop_depth:
+        inside = name.split(scope, 1)[1] if scope in name else ""
+        if inside.count("while/body/") == loop_depth:
             groups.setdefault(c["computation"], []).append(c)
     return list(groups.values())
 

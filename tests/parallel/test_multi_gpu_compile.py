@@ -37,6 +37,7 @@ def test_topology_devices():
 
 
 def test_layer_collectives_groups_by_loop_body():
+    # the second body's loop sits under a method's scope (aggregator._scan), as the aggregator's depth loop does
     text = """
 %body.1 (p: (s32[], f32[4])) -> (s32[], f32[4]) {
   %ag = bf16[4,80,16]{2,1,0} all-gather-done(%s), metadata={op_name="jit(f)/aggregator.blocks/while/body/attn/all_gather"}
@@ -44,7 +45,7 @@ def test_layer_collectives_groups_by_loop_body():
 }
 
 %body.2 (p: (s32[], f32[4])) -> (s32[], f32[4]) {
-  %ag.2 = (bf16[4,80,16]{2,1,0}, bf16[4,80,16]{2,1,0}) all-gather-done(%u), metadata={op_name="jit(f)/aggregator.blocks/while/body/attn/all_gather"}
+  %ag.2 = (bf16[4,80,16]{2,1,0}, bf16[4,80,16]{2,1,0}) all-gather-done(%u), metadata={op_name="jit(f)/aggregator.blocks/aggregator._scan/while/body/attn/all_gather"}
 }
 
 ENTRY %main.3 (a: f32[4]) -> f32[4] {
