@@ -11,8 +11,8 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from httm_jax.run.compile_cache import compile_cached
-from httm_jax.run.steps import step_reporter
-from httm_jax.utils.chunks import chunk_new, chunk_starts, num_chunks
+from httm_jax.run.steps import dpt_heads, step_reporter, stitch_chunks
+from httm_jax.utils.chunks import chunk_starts, num_chunks
 
 
 def runs_in_steps(config, num_frames: int) -> bool:
@@ -213,14 +213,10 @@ class StagedForward:
         chunk_tokens = {k: jax.ShapeDtypeStruct((1, self.chunk, *layer_shape[2:]), dtype) for k in kept}
         chunk_images = jax.ShapeDtypeStruct((1, self.chunk, *batch.shape[2:]), batch.dtype)
         self._heads = {}
-        for name, on, method, hcfg, keys in (
-                ("depth_head", config.enable_depth, VGGT.depth, config.depth_head_config(), ("depth", "depth_conf")),
-                ("point_head", config.enable_point, VGGT.points, config.point_head_config(),
-                 ("world_points", "world_points_conf"))):
-            if on:
-                layers = hcfg.intermediate_layer_idx
-                needed = {k: chunk_tokens[k] for k in layers}
-                self._heads[name] = (step(name, method, p[name], needed, chunk_images), keys, layers)
+        for name, method, hcfg, keys in dpt_heads(config):
+            layers = hcfg.intermediate_layer_idx
+            needed = {k: chunk_tokens[k] for k in layers}
+            self._heads[name] = (step(name, method, p[name], needed, chunk_images), keys, layers)
 
     def steps(self) -> int:
         """Number of steps a call reports: aggregator, camera head, then each DPT chunk of each head (offloaded:
@@ -250,13 +246,11 @@ class StagedForward:
         s, chunk = self.num_frames, self.chunk
         starts = chunk_starts(s, chunk)
         for name, (fn, keys, layers) in self._heads.items():
-            parts = []
-            for k, a in enumerate(starts):
+            def run_chunk(a, fn=fn, name=name, layers=layers):
                 tok = {i: tokens.frames(i, a, chunk)[None] for i in layers}  # batch 1: frames a .. a + chunk
-                res = jax.block_until_ready(fn(p[name], tok, batch[:, a:a + chunk]))
-                lo = chunk_new(starts, k, chunk)
-                parts.append([r[:, lo:] for r in res])
-                step(f"{name.replace('_', ' ')} {k + 1}/{len(starts)}")
-            for j, key in enumerate(keys):
-                out[key] = jnp.concatenate([pt[j] for pt in parts], axis=1)
+                return jax.block_until_ready(fn(p[name], tok, batch[:, a:a + chunk]))
+
+            maps = stitch_chunks(run_chunk, starts, chunk, jnp.concatenate,
+                                 lambda k, name=name: step(f"{name.replace('_', ' ')} {k + 1}/{len(starts)}"))
+            out.update(zip(keys, maps))
         return out

@@ -34,8 +34,8 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from httm_jax.run.steps import step_reporter
-from httm_jax.utils.chunks import chunk_new, chunk_starts
+from httm_jax.run.steps import dpt_heads, step_reporter, stitch_chunks
+from httm_jax.utils.chunks import chunk_starts
 
 # frames a patch-embedding call embeds (at 518x392 its temporaries are about 15 MB a frame on an H100)
 EMBED_FRAMES_CHUNK = 64
@@ -156,10 +156,7 @@ def offload_programs(config, params, batch, host_sharding) -> list[Program]:
                                 (_abstract(p["camera_head"]), cam), params=("camera_head", ())))
     host_layer = jax.ShapeDtypeStruct(layer.shape, layer.dtype, sharding=host_sharding)
     chunk_images = jax.ShapeDtypeStruct((b, chunk, height, width, 3), batch.dtype)
-    for name, on, method, hcfg in (("depth_head", config.enable_depth, VGGT.depth, config.depth_head_config()),
-                                   ("point_head", config.enable_point, VGGT.points, config.point_head_config())):
-        if not on:
-            continue
+    for name, method, hcfg, _ in dpt_heads(config):
         needed = tuple(sorted(set(hcfg.intermediate_layer_idx)))
 
         def head_fn(pp, layers, start, x, name=name, method=method, needed=needed):
@@ -193,7 +190,7 @@ class OffloadedSteps:
         self.host = jax.sharding.SingleDeviceSharding(device, memory_kind=host_memory_kind(device))
         self.programs = offload_programs(config, params, batch, self.host)
         self.compiled = [jax.jit(pr.fn, donate_argnums=pr.donate).lower(*pr.args).compile() for pr in self.programs]
-        self.heads = {"depth_head": ("depth", "depth_conf"), "point_head": ("world_points", "world_points_conf")}
+        self.heads = {name: keys for name, _, _, keys in dpt_heads(config)}
         self.last = max(config.output_layers())
 
     def steps(self) -> int:
@@ -239,15 +236,12 @@ class OffloadedSteps:
                 out["pose_enc"] = jax.block_until_ready(fn(pr.weights(p), camera))
                 camera = None
             else:
-                layers = {i: host[i] for i in pr.args[1]}
-                parts = []
-                for k, a in enumerate(starts):
-                    res = fn(pr.weights(p), layers, np.int32(a), batch[:, a:a + chunk])
-                    lo = chunk_new(starts, k, chunk)
-                    parts.append([np.asarray(r)[:, lo:] for r in res])
-                    step(f"{pr.head.replace('_', ' ')} {k + 1}/{len(starts)}")
-                for j, key in enumerate(self.heads[pr.head]):
-                    out[key] = np.concatenate([pt[j] for pt in parts], axis=1)
+                layers, w = {i: host[i] for i in pr.args[1]}, pr.weights(p)
+                maps = stitch_chunks(
+                    lambda a: [np.asarray(r) for r in fn(w, layers, np.int32(a), batch[:, a:a + chunk])],
+                    starts, chunk, np.concatenate,
+                    lambda k: step(f"{pr.head.replace('_', ' ')} {k + 1}/{len(starts)}"))
+                out.update(zip(self.heads[pr.head], maps))
                 continue
             step(pr.name)
         return out
