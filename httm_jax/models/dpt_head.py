@@ -154,9 +154,13 @@ def uv_pos_embed(h: int, w: int, channels: int, aspect_ratio: float, ratio: floa
     Each coordinate gets channels/2 features: [sin(p * f), cos(p * f)] with f_i = 100^(-i / (channels/4)),
     x's block first, then y's; the whole embedding is multiplied by `ratio`.
     """
-    tx, ty = uv_pos_tables(h, w, channels, aspect_ratio, ratio)
-    half = channels // 2
-    return np.concatenate([np.broadcast_to(tx[None], (h, w, half)), np.broadcast_to(ty[:, None], (h, w, half))],
+    return _uv_grid(np, *uv_pos_tables(h, w, channels, aspect_ratio, ratio))
+
+
+def _uv_grid(xp, tx, ty):
+    """The [h, w, C] embedding from its x table [w, C/2] and y table [h, C/2] (xp: numpy or jax.numpy)."""
+    (w, half), h = tx.shape, ty.shape[0]
+    return xp.concatenate([xp.broadcast_to(tx[None], (h, w, half)), xp.broadcast_to(ty[:, None], (h, w, half))],
                           axis=-1)
 
 
@@ -165,10 +169,7 @@ def add_uv_pos_embed(x: jnp.ndarray, aspect_ratio: float) -> jnp.ndarray:
     its two small tables inside the program, so the program carries (h + w) x C/2 constants instead of
     h x w x C (hundreds of MB at the image size, which every lowering, cache key and executable would carry)."""
     _, h, w, c = x.shape
-    tx, ty = (jnp.asarray(t, x.dtype) for t in uv_pos_tables(h, w, c, aspect_ratio))
-    half = c // 2
-    return x + jnp.concatenate([jnp.broadcast_to(tx[None], (h, w, half)), jnp.broadcast_to(ty[:, None], (h, w, half))],
-                               axis=-1)
+    return x + _uv_grid(jnp, *(jnp.asarray(t, x.dtype) for t in uv_pos_tables(h, w, c, aspect_ratio)))
 
 
 def _inverse_log(y):
