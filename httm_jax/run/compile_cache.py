@@ -30,10 +30,9 @@ import json
 import os
 import pathlib
 import pickle
-import tempfile
 import warnings
 from collections.abc import Mapping
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, Sequence
 
 ENV = "HTTM_JAX_COMPILE_CACHE"
 _OFF = {"0", "off", "false", "no", "none"}
@@ -97,10 +96,13 @@ def compile_cached(fn: Callable, args: Sequence, *, key: Any, donate_argnums: tu
     not seen (tests that patch one compile without the program cache)."""
     import jax
 
+    def traced():
+        return jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+
     folder = programs_folder()
     digest = program_key(key, args, donate_argnums) if folder is not None else None
     if digest is None:
-        return jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+        return traced()
     path = folder / f"{name}-{digest}.jaxprog"
     exported = _read_entry(path, digest)
     if exported is not None:
@@ -110,7 +112,7 @@ def compile_cached(fn: Callable, args: Sequence, *, key: Any, donate_argnums: tu
             _warn_once(f"the cached program {path} does not load ({type(e).__name__}: {e}); tracing it again")
     exported = _export(fn, args)
     if exported is None:
-        return jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+        return traced()
     _write_entry(path, digest, exported)
     return _compile_exported(exported, args, donate_argnums)
 
@@ -272,25 +274,17 @@ def _read_entry(path: pathlib.Path, digest: str):
 
 
 def _write_entry(path: pathlib.Path, digest: str, exported) -> None:
-    """Store exported at path atomically (a temporary file in the same folder, renamed into place); a failure
-    (disk full, read-only folder, an Exported that does not pickle) only costs the next run a trace."""
+    """Store exported at path atomically (safety.atomic_file: a temporary beside it, renamed into place, removed
+    on any failure or signal); a failure (disk full, read-only folder, an Exported that does not pickle) only
+    costs the next run a trace."""
+    from httm_jax.safety import atomic_file
+
     if any(f.name == "_get_vjp" for f in dataclasses.fields(exported)):
         exported = dataclasses.replace(exported, _get_vjp=None)   # a closure; the forward pass needs no VJP
-    tmp: Optional[str] = None
     try:
         payload = pickle.dumps(exported, protocol=pickle.HIGHEST_PROTOCOL)
         header = json.dumps({"key": digest, "sha256": hashlib.sha256(payload).hexdigest()}).encode()
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as f:
-            f.write(_MAGIC + header + b"\n" + payload)
-        os.chmod(tmp, 0o644)               # as JAX's own entries (mkstemp makes it private)
-        os.replace(tmp, path)
-        tmp = None
+        with atomic_file(path) as tmp:
+            tmp.write_bytes(_MAGIC + header + b"\n" + payload)
     except Exception as e:  # not cached this time
         _warn_once(f"cannot store the program in {path.parent} ({type(e).__name__}: {e})")
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
