@@ -253,8 +253,7 @@ def list_scenes(root, gt_mesh, num_scenes: int = DEFAULT_NUM_SCENES, scenes: Opt
     for n in names:
         p = folders[n]
         _require_folders(p)
-        mesh = _require(meshes / n / f"{n}{MESH_SUFFIX}", "ground-truth mesh",
-                        f" (ScanNet's scans/<scene>/<scene>{MESH_SUFFIX}; --gt-mesh names the scans folder)")
+        mesh = _require(meshes / n / f"{n}{MESH_SUFFIX}", "ground-truth mesh", _MESH_HINT)
         refs.append(SceneRef(n, p, mesh))
     return refs
 
@@ -328,6 +327,9 @@ def _color_intrinsics(ref: SceneRef, k_color: Optional[np.ndarray], k_depth: np.
     return k_depth
 
 
+_MESH_HINT = f" (ScanNet's scans/<scene>/<scene>{MESH_SUFFIX}; --gt-mesh names the scans folder)"
+
+
 def _require(path: pathlib.Path, what: str, hint: str = "") -> pathlib.Path:
     if not path.is_file():
         raise DatasetLayoutError(f"{what} {path} not found{hint}")
@@ -343,8 +345,7 @@ def _require_folders(scene: pathlib.Path) -> None:
 
 def _check_mesh(path: pathlib.Path) -> None:
     """The ground-truth mesh's PLY header (the file starts with "ply", declares vertices, ends its header)."""
-    _require(path, "ground-truth mesh", f" (ScanNet's scans/<scene>/<scene>{MESH_SUFFIX}; --gt-mesh names the scans "
-                                        "folder)")
+    _require(path, "ground-truth mesh", _MESH_HINT)
     try:
         with path.open("rb") as f:
             head = f.read(1 << 16)
